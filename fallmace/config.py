@@ -1,0 +1,112 @@
+"""Frozen configuration dataclasses. Defaults are the papers' settings (DESIGN.md).
+
+Each field's docstring is its ``--help`` text. ``validate()`` refuses values
+outside their allowed range with a message that names the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+
+def _check(cls_name: str, field: str, value: float, lo: float, hi: float, *, lo_open=False, hi_open=False) -> None:
+    bad = (
+        not math.isfinite(value)
+        or (value <= lo if lo_open else value < lo)
+        or (value >= hi if hi_open else value > hi)
+    )
+    if bad:
+        left, right = "(" if lo_open else "[", ")" if hi_open else "]"
+        raise ValueError(f"{cls_name}.{field} must be in {left}{lo}, {hi}{right}; got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The abstract pendulum-and-stopper model (Ha & Liu 2015, DESIGN.md section 2)."""
+
+    gravity: float = 9.8
+    """Gravitational acceleration g (m/s^2)."""
+    dt: float = 0.005
+    """Integrator step (s); a phase of duration delta takes floor(delta/dt) steps and one fractional step."""
+    integrator: Literal["euler", "rk4"] = "euler"
+    """Integrator of the contact phase: explicit Euler (the papers' reference) or RK4."""
+    rdot_max: float = 0.03
+    """Largest rod speed command |rdot1^d| (m/s); the 2015 text says 0.03, its code used 0.01."""
+    delta_min: float = 0.005
+    """Shortest contact phase delta (s)."""
+    delta_max: float = 1.0
+    """Longest contact phase delta (s)."""
+    reach_rate: float = 1.57
+    """Reachability: |theta2 - theta2_hat| must stay below (t + delta) * reach_rate (rad/s)."""
+    min_rod_length: float = 0.02
+    """A phase whose rod would shrink below this length (m) is infeasible."""
+
+    def validate(self) -> "ModelConfig":
+        n = type(self).__name__
+        _check(n, "gravity", self.gravity, 0.0, 100.0, lo_open=True)
+        _check(n, "dt", self.dt, 0.0, 0.1, lo_open=True)
+        if self.integrator not in ("euler", "rk4"):
+            raise ValueError(f"{n}.integrator must be 'euler' or 'rk4'; got {self.integrator!r}")
+        _check(n, "rdot_max", self.rdot_max, 0.0, 1.0)
+        _check(n, "delta_min", self.delta_min, 0.0, self.delta_max, lo_open=True)
+        _check(n, "delta_max", self.delta_max, self.delta_min, 10.0)
+        _check(n, "reach_rate", self.reach_rate, 0.0, 100.0, lo_open=True)
+        _check(n, "min_rod_length", self.min_rod_length, 0.0, 1.0, lo_open=True)
+        return self
+
+
+@dataclasses.dataclass(frozen=True)
+class TableConfig:
+    """Kinematic feasibility tables: occupancy grids over (r1, r2, theta2) per contact-graph edge."""
+
+    n_samples: int = 10_000
+    """Random poses drawn to fill the tables."""
+    seed: int = 0
+    """Seed of the pose sampler."""
+    r_min: float = 0.05
+    """Lower edge of the r1 and r2 axes (m)."""
+    r_max: float = 0.20
+    """Upper edge of the r1 and r2 axes (m)."""
+    r_bins: int = 30
+    """Bins of the r1 and r2 axes."""
+    theta2_min: float = 0.0
+    """Lower edge of the theta2 axis (rad)."""
+    theta2_max: float = 3.0
+    """Upper edge of the theta2 axis (rad)."""
+    theta2_bins: int = 30
+    """Bins of the theta2 axis."""
+
+    def validate(self) -> "TableConfig":
+        n = type(self).__name__
+        _check(n, "n_samples", self.n_samples, 1, 10_000_000)
+        _check(n, "r_min", self.r_min, 0.0, self.r_max, hi_open=True)
+        _check(n, "r_max", self.r_max, self.r_min, 10.0, lo_open=True)
+        _check(n, "r_bins", self.r_bins, 1, 1000)
+        _check(n, "theta2_min", self.theta2_min, 0.0, self.theta2_max, hi_open=True)
+        _check(n, "theta2_max", self.theta2_max, self.theta2_min, math.pi, lo_open=True)
+        _check(n, "theta2_bins", self.theta2_bins, 1, 1000)
+        return self
+
+
+@dataclasses.dataclass(frozen=True)
+class StartConfig:
+    """The initial-state distribution N0 (the state just after the push)."""
+
+    theta1_std: float = 0.02
+    """Gaussian spread of theta1 around the stance's value (rad)."""
+    r1_std: float = 0.005
+    """Gaussian spread of r1 around the stance's value (m)."""
+    dtheta1_mean: float = 2.0
+    """Mean initial angular velocity (rad/s), before clipping to the stance's range."""
+    dtheta1_std: float = 1.0
+    """Standard deviation of the initial angular velocity (rad/s)."""
+
+    def validate(self) -> "StartConfig":
+        n = type(self).__name__
+        _check(n, "theta1_std", self.theta1_std, 0.0, 1.0)
+        _check(n, "r1_std", self.r1_std, 0.0, 0.1)
+        _check(n, "dtheta1_mean", self.dtheta1_mean, 0.0, 50.0)
+        _check(n, "dtheta1_std", self.dtheta1_std, 0.0, 50.0)
+        return self

@@ -1,0 +1,80 @@
+"""A whole fall of the abstract model under a given contact plan."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from fallmace.abstract import Action, FallModel, FallState, fall_without_stopper, phase, reward
+
+
+@struct.dataclass
+class FallResult:
+    """A fall under a plan of K contacts (leading axis K on the per-contact fields)."""
+
+    impulses: jax.Array
+    """(K, ...) impulse of each planned contact (N s); 0 where the fall was already over."""
+    taken: jax.Array
+    """(K, ...) bool: the planned contact was executed (the fall was not over before it)."""
+    landed: jax.Array
+    """(K, ...) bool: the contact's stopper landed."""
+    feasible: jax.Array
+    """(K, ...) bool: the executed action was feasible (True where not taken)."""
+    reasons: jax.Array
+    """(K, ...) int32 infeasibility bit flags (``abstract.REASONS``)."""
+    states: FallState
+    """States with leading axis K + 1: the state before each contact, then the last one."""
+    terminal_impulse: jax.Array
+    """Torso impulse after the plan ran out with the fall still going (N s), else 0."""
+    max_impulse: jax.Array
+    """Largest impulse of the fall, terminal impulse included (N s); 0 if it stopped before any."""
+    stopped: jax.Array
+    """The fall ended by rotating back (success)."""
+    failed: jax.Array
+    """The fall ended lying flat (torso impact)."""
+
+    @property
+    def min_reward(self) -> jax.Array:
+        """Minimal reward 1 / (1 + max impulse) over the fall."""
+        return reward(self.max_impulse)
+
+    @property
+    def n_contacts(self) -> jax.Array:
+        """Stoppers that landed."""
+        return self.landed.sum(0)
+
+
+def simulate_fall(model: FallModel, state: FallState, parts, actions: Action) -> FallResult:
+    """Roll a fall forward from ``state`` under K planned (body part, action) pairs.
+
+    ``parts`` is (K, ...) int, ``actions`` an Action of (K, ...) arrays, with the
+    batch shape ``...`` of the state. Contacts after the fall is over are ignored.
+    If the plan runs out before the fall is over, the body falls on with no
+    stopper (``fall_without_stopper``), the same rule as an infeasible action.
+    """
+
+    def step(carry, plan):
+        s, done, stopped, failed, max_j = carry
+        nxt, tr = phase(model, s, *plan)
+        taken = ~done
+        keep = lambda new, old: jnp.where(taken, new, old)  # noqa: E731
+        j = keep(tr.impulse, 0.0)
+        out = (s, j, taken, taken & tr.landed, keep(tr.feasible, True), keep(tr.reasons, 0))
+        carry = (jax.tree.map(keep, nxt, s), done | tr.done, stopped | (taken & tr.stopped),
+                 failed | (taken & tr.failed), jnp.maximum(max_j, j))
+        return carry, out
+
+    no = jnp.zeros_like(state.theta1, bool)
+    carry0 = (state, no, no, no, jnp.zeros_like(state.theta1))
+    (last, done, stopped, failed, max_j), (before, impulses, taken, landed, feasible, reasons) = jax.lax.scan(
+        step, carry0, (jnp.asarray(parts, jnp.int32), actions)
+    )
+    j_end, end_stopped = fall_without_stopper(model, last)
+    terminal = jnp.where(done, 0.0, j_end)
+    states = jax.tree.map(lambda b, x: jnp.concatenate([b, x[None]], 0), before, last)
+    return FallResult(
+        impulses=impulses, taken=taken, landed=landed, feasible=feasible, reasons=reasons, states=states,
+        terminal_impulse=terminal, max_impulse=jnp.maximum(max_j, terminal),
+        stopped=stopped | (~done & end_stopped), failed=failed | (~done & ~end_stopped),
+    )
