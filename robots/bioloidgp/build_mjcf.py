@@ -193,7 +193,7 @@ def _keyframes(xml: str) -> list[dict[str, str]]:
             qpos[model.joint(joint).qposadr[0]] = angle
         data.qpos[:] = qpos
         mujoco.mj_kinematics(model, data)
-        qpos[2] -= _lowest_collision_z(model, data)
+        qpos[2] -= _lowest_collision_z(model, data) + 3e-4  # settle 0.3 mm into the floor, as when standing
         ctrl = qpos[model.jnt_qposadr[model.actuator_trnid[:, 0]]]
         keys.append({"name": name, "qpos": _fmt(np.round(qpos, 7)), "ctrl": _fmt(ctrl)})
     return keys
