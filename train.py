@@ -90,7 +90,11 @@ def main(config: TrainConfig) -> pathlib.Path:
     return run_dir
 
 
-if __name__ == "__main__":
+def parse_cli(args=None) -> TrainConfig:
     from fallmace.cli import parse
 
-    main(parse(TrainConfig, PRESETS, "paper", description=__doc__.split("\n\n")[0]))
+    return parse(TrainConfig, PRESETS, "paper", args, description=__doc__.split("\n\n")[0])
+
+
+if __name__ == "__main__":
+    main(parse_cli())

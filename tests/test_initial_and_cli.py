@@ -1,0 +1,73 @@
+"""N0, the push estimate, config validation, and the main job end to end."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from fallmace.config import ModelConfig, StartConfig, TableConfig
+from fallmace.initial import make_start_distribution, push_to_dtheta1, sample_initial_states
+
+
+def test_n0_matches_its_definition(spec):
+    states, stance = sample_initial_states(make_start_distribution(spec), jax.random.key(0), (30_000,))
+    stance, s = np.asarray(stance), jax.tree.map(np.asarray, states)
+    counts = np.bincount(stance, minlength=3) / len(stance)
+    np.testing.assert_allclose(counts, 1 / 3, atol=0.015)
+    for i, st in enumerate(spec.stances):
+        sel = stance == i
+        assert (s.c1[sel] == st.contact).all()
+        assert s.theta1[sel].mean() == pytest.approx(st.theta1, abs=0.002)
+        assert s.theta1[sel].std() == pytest.approx(0.02, rel=0.05)
+        assert s.r1[sel].mean() == pytest.approx(st.r1, abs=5e-4)
+        assert s.r1[sel].std() == pytest.approx(0.005, rel=0.05)
+        lo, hi = st.dtheta1_range
+        assert s.dtheta1[sel].min() >= lo - 1e-6 and s.dtheta1[sel].max() <= hi + 1e-6
+    two = stance == spec.stance_index("two_feet")
+    assert s.dtheta1[two].min() >= 1.6 - 1e-6
+    # Unclipped part of N(2, 1): the median stays at 2 rad/s for the [0.2, 4] stances.
+    assert np.median(s.dtheta1[~two]) == pytest.approx(2.0, abs=0.05)
+    assert (s.dr1 == 0).all() and (s.t == 0).all()
+
+
+def test_push_estimate_scale(spec):
+    # DESIGN: about 0.5 F rad/s (with a 0.25 m lever); the head is 0.32 m above the toes here.
+    w = push_to_dtheta1(spec, "two_feet", 1.0)
+    assert 0.4 < w < 0.8
+    assert push_to_dtheta1(spec, "two_feet", 6.0) == pytest.approx(6 * w)
+
+
+@pytest.mark.parametrize(
+    "config, field",
+    [(ModelConfig(dt=-0.01), "ModelConfig.dt"), (ModelConfig(integrator="leapfrog"), "ModelConfig.integrator"),
+     (ModelConfig(delta_min=2.0), "ModelConfig.delta_min"), (TableConfig(r_bins=0), "TableConfig.r_bins"),
+     (TableConfig(theta2_max=4.0), "TableConfig.theta2_max"), (StartConfig(r1_std=float("nan")), "StartConfig.r1_std")],
+)
+def test_bad_config_names_field_and_range(config, field):
+    with pytest.raises(ValueError, match=rf"{field} must be"):
+        config.validate()
+
+
+def test_main_job_quick_preset(tmp_path, table_cache, capsys):
+    import train
+
+    config = train.parse_cli(["--preset", "quick", "--out-dir", str(tmp_path), "--run-name", "smoke", "--cache-dir", str(table_cache)])
+    assert config.tables.n_samples == 2000 and config.n_falls == 1
+    run_dir = train.main(config)
+    out = capsys.readouterr().out
+    assert "m = 1.0770 kg" in out and "max impulse" in out
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["tables"]["n_samples"] == 2000 and saved["model"]["dt"] == 0.005
+    assert "fall 0" in (run_dir / "summary.txt").read_text()
+
+
+def test_main_job_help_documents_fields(capsys):
+    import train
+
+    with pytest.raises(SystemExit):
+        train.parse_cli(["--help"])
+    text = capsys.readouterr().out
+    for flag in ("--model.rdot-max", "--tables.n-samples", "--start.dtheta1-mean", "--preset"):
+        assert flag in text
+    assert "0.03" in text and "10000" in text
