@@ -216,9 +216,15 @@ def free_phase(model: FallModel, state: FallState, delta, rdot):
     zero = jnp.zeros_like(state.theta1)
     carry0 = (y0, state.dtheta1 <= 0, jnp.zeros_like(state.theta1, bool), zero)
 
+    # Whole steps, then the remainder; a remainder below 1e-4 dt (float rounding) is dropped,
+    # so that delta = k dt takes exactly k whole steps.
+    n_whole = jnp.floor(delta / dt + 1e-4)
+    rest = jnp.maximum(delta - n_whole * dt, 0.0)
+    rest = jnp.where(rest > 1e-4 * dt, rest, 0.0)
+
     def step(carry, k):
         (theta, dtheta, r, t), stopped, failed, j_fail = carry
-        h = jnp.clip(delta - k * dt, 0.0, dt)
+        h = jnp.where(k < n_whole, dt, jnp.where(k == n_whole, rest, 0.0))
         active = ~stopped & ~failed & (h > 0)
         nt, nd, nr = integrate(model, theta, dtheta, r, rdot, h)
         now_failed = active & (jnp.abs(nt) > HALF_PI)
