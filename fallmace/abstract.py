@@ -167,6 +167,11 @@ def wrap(a):
     return jnp.pi - jnp.mod(jnp.pi - a, 2 * jnp.pi)
 
 
+def wrap_once(a):
+    """Wrap angles in (-3 pi, 3 pi] to (-pi, pi] (cheaper than ``wrap``)."""
+    return jnp.where(a > jnp.pi, a - 2 * jnp.pi, jnp.where(a <= -jnp.pi, a + 2 * jnp.pi, a))
+
+
 def reward(impulse):
     """Per-contact reward r = 1 / (1 + j)."""
     return 1.0 / (1.0 + impulse)
@@ -203,6 +208,23 @@ def com_velocity(theta, dtheta, r, rdot):
     return rdot * s + r * c * dtheta, rdot * c - r * s * dtheta
 
 
+def advance(model: FallModel, theta, dtheta, r, rdot, h):
+    """One integrator step and what it ends: ((theta, dtheta, r), failed, stopped, torso impulse).
+
+    ``failed``: |theta1| > pi/2 after the step (the body lies flat); the torso
+    impulse m max(0, -ydot1) is taken where the rod crosses pi/2, interpolated
+    within the step. ``stopped``: dtheta1 <= 0 after the step (and not failed).
+    """
+    nt, nd, nr = integrate(model, theta, dtheta, r, rdot, h)
+    failed = jnp.abs(nt) > HALF_PI
+    stopped = ~failed & (nd <= 0)
+    frac = jnp.clip((HALF_PI - jnp.abs(theta)) / jnp.maximum(jnp.abs(nt) - jnp.abs(theta), 1e-12), 0.0, 1.0)
+    ydot_a = com_velocity(theta, dtheta, r, rdot)[1]
+    ydot_b = com_velocity(nt, nd, nr, rdot)[1]
+    j_cross = model.mass * jnp.maximum(0.0, -(ydot_a + frac * (ydot_b - ydot_a)))
+    return (nt, nd, nr), failed, stopped, j_cross
+
+
 def free_phase(model: FallModel, state: FallState, delta, rdot):
     """Fall about the pivot for ``delta`` s at rod speed ``rdot``: floor(delta/dt) steps, then the rest.
 
@@ -226,13 +248,8 @@ def free_phase(model: FallModel, state: FallState, delta, rdot):
         (theta, dtheta, r, t), stopped, failed, j_fail = carry
         h = jnp.where(k < n_whole, dt, jnp.where(k == n_whole, rest, 0.0))
         active = ~stopped & ~failed & (h > 0)
-        nt, nd, nr = integrate(model, theta, dtheta, r, rdot, h)
-        now_failed = active & (jnp.abs(nt) > HALF_PI)
-        now_stopped = active & ~now_failed & (nd <= 0)
-        frac = jnp.clip((HALF_PI - jnp.abs(theta)) / jnp.maximum(jnp.abs(nt) - jnp.abs(theta), 1e-12), 0.0, 1.0)
-        ydot_a = com_velocity(theta, dtheta, r, rdot)[1]
-        ydot_b = com_velocity(nt, nd, nr, rdot)[1]
-        j_cross = model.mass * jnp.maximum(0.0, -(ydot_a + frac * (ydot_b - ydot_a)))
+        (nt, nd, nr), now_failed, now_stopped, j_cross = advance(model, theta, dtheta, r, rdot, h)
+        now_failed, now_stopped = active & now_failed, active & now_stopped
         y = tuple(jnp.where(active, new, old) for new, old in zip((nt, nd, nr, t + h), (theta, dtheta, r, t)))
         return (y, stopped | now_stopped, failed | now_failed, jnp.where(now_failed, j_cross, j_fail)), None
 
@@ -278,27 +295,40 @@ def action_box(model: FallModel, c1, c2):
             jnp.stack([hi, model.delta_max * ones, model.rdot_max * ones], -1))
 
 
+def _bin(x, lo, hi, n):
+    """Bin index of x on [lo, hi) split in n (int32, clipped) and whether x is inside."""
+    f = jnp.floor((x - lo) / (hi - lo) * n)
+    inside = (f >= 0) & (f < n)
+    return jnp.clip(jnp.nan_to_num(f), 0, n - 1).astype(jnp.int32), inside
+
+
 def in_table(model: FallModel, c1, c2, r1, r2, theta2):
-    """Whether (r1, r2, theta2) falls in an occupied cell of the edge's kinematic table."""
-    bins = jnp.asarray(model.occupancy.shape[1:])
-    x = jnp.stack([r1, r2, theta2], -1)
-    idx = jnp.floor((x - model.table_lo) / (model.table_hi - model.table_lo) * bins)
-    inside = jnp.all((idx >= 0) & (idx < bins), -1)
-    idx = jnp.clip(jnp.nan_to_num(idx), 0, bins - 1).astype(jnp.int32)
-    e = jnp.maximum(model.edge_index[c1, c2], 0)
-    return inside & (model.edge_index[c1, c2] >= 0) & model.occupancy[e, idx[..., 0], idx[..., 1], idx[..., 2]]
+    """Whether (r1, r2, theta2) falls in an occupied cell of the edge's kinematic table.
+
+    Each axis is binned on its own (unbroadcast) shape, then one flat gather.
+    """
+    _, n_r, _, n_t = model.occupancy.shape
+    i, in_i = _bin(r1, model.table_lo[0], model.table_hi[0], n_r)
+    j, in_j = _bin(r2, model.table_lo[1], model.table_hi[1], n_r)
+    k, in_k = _bin(theta2, model.table_lo[2], model.table_hi[2], n_t)
+    e = model.edge_index[c1, c2]
+    flat = ((jnp.maximum(e, 0) * n_r + i) * n_r + j) * n_t + k
+    return in_i & in_j & in_k & (e >= 0) & model.occupancy.reshape(-1)[flat]
 
 
 def stopper_geometry(theta1, r1, theta2):
     """Stopper length r2 to the ground and horizontal tip offset x2 - x1 (m), and whether it hits.
 
     r2 = r1 cos(theta1) / -cos(theta1 + theta2), valid only if cos(theta1 + theta2) < 0 and r2 > 0.
+    Also returns (sin, cos) of theta1 + theta2, by angle addition so that the
+    sines and cosines are taken on the operands' own (unbroadcast) shapes.
     """
-    phi = theta1 + theta2
-    cos_phi = jnp.cos(phi)
-    hits = (cos_phi < -1e-6) & (r1 * jnp.cos(theta1) > 0)
-    r2 = jnp.where(hits, r1 * jnp.cos(theta1) / -jnp.where(hits, cos_phi, -1.0), 0.0)
-    return r2, r2 * jnp.sin(phi), hits & (r2 > 0)
+    s1, c1, s2, c2 = jnp.sin(theta1), jnp.cos(theta1), jnp.sin(theta2), jnp.cos(theta2)
+    sin_phi, cos_phi = s1 * c2 + c1 * s2, c1 * c2 - s1 * s2
+    y1 = r1 * c1
+    hits = (cos_phi < -1e-6) & (y1 > 0)
+    r2 = jnp.where(hits, y1 / -jnp.where(hits, cos_phi, -1.0), 0.0)
+    return r2, r2 * sin_phi, hits & (r2 > 0), sin_phi, cos_phi
 
 
 def impact(model: FallModel, theta1, dtheta1, r1, rdot, theta2):
@@ -310,13 +340,14 @@ def impact(model: FallModel, theta1, dtheta1, r1, rdot, theta2):
     dr1' = post-impact COM velocity projected on the new rod (tip -> COM).
     Returns (j, ydot2-, theta1', dtheta1', r1', dr1', hits).
     """
-    r2, dx, hits = stopper_geometry(theta1, r1, theta2)
+    r2, dx, hits, sin_phi, cos_phi = stopper_geometry(theta1, r1, theta2)
     xdot1, ydot1 = com_velocity(theta1, dtheta1, r1, rdot)
     ydot2 = ydot1 - dx * dtheta1
     j = -ydot2 / (1.0 / model.mass + dx**2 / model.inertia)
-    new_theta = wrap(theta1 + theta2 - jnp.pi)
+    new_theta = wrap_once(theta1 + theta2 - jnp.pi)
     new_dtheta = dtheta1 - dx * j / model.inertia
-    new_dr = xdot1 * jnp.sin(new_theta) + (ydot1 + j / model.mass) * jnp.cos(new_theta)
+    # The new rod points from the tip to the COM: direction -(sin phi, cos phi).
+    new_dr = -(xdot1 * sin_phi + (ydot1 + j / model.mass) * cos_phi)
     return j, ydot2, new_theta, new_dtheta, r2, new_dr, hits
 
 

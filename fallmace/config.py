@@ -110,3 +110,33 @@ class StartConfig:
         _check(n, "dtheta1_mean", self.dtheta1_mean, 0.0, 50.0)
         _check(n, "dtheta1_std", self.dtheta1_std, 0.0, 50.0)
         return self
+
+
+@dataclasses.dataclass(frozen=True)
+class DPConfig:
+    """The DP grid-search planner (Ha & Liu 2015): action grid, value-table grid, batching."""
+
+    n_rdot: int = 21
+    """Values of the rod speed command rdot1^d, evenly over [-rdot_max, rdot_max] (2015: 21)."""
+    n_theta2: int = 21
+    """Values of the stopper angle theta2, evenly over each edge's range (2015: 21). Delta takes every integrator step."""
+    n_theta1: int = 64
+    """Value-table points along theta1, evenly over [-pi/2, pi/2]."""
+    n_dtheta1: int = 61
+    """Value-table points along dtheta1 over [0, dtheta1_max], quadratically spaced (finer near 0)."""
+    n_r1: int = 9
+    """Value-table points along r1, evenly over the kinematic tables' r range."""
+    dtheta1_max: float = 30.0
+    """Top of the dtheta1 axis (rad/s); faster states are looked up at this value (clamped)."""
+    batch: int = 512
+    """States searched at once (memory grows as batch x n_rdot x successors x n_theta2)."""
+
+    def validate(self) -> "DPConfig":
+        n = type(self).__name__
+        for field, lo in (("n_rdot", 1), ("n_theta2", 1), ("n_theta1", 2), ("n_dtheta1", 2), ("n_r1", 2), ("batch", 1)):
+            value = getattr(self, field)
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise ValueError(f"{n}.{field} must be an integer >= {lo}; got {value!r}")
+            _check(n, field, value, lo, 100_000)
+        _check(n, "dtheta1_max", self.dtheta1_max, 0.0, 1000.0, lo_open=True)
+        return self

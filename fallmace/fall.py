@@ -49,32 +49,35 @@ def simulate_fall(model: FallModel, state: FallState, parts, actions: Action) ->
     """Roll a fall forward from ``state`` under K planned (body part, action) pairs.
 
     ``parts`` is (K, ...) int, ``actions`` an Action of (K, ...) arrays, with the
-    batch shape ``...`` of the state. Contacts after the fall is over are ignored.
-    If the plan runs out before the fall is over, the body falls on with no
-    stopper (``fall_without_stopper``), the same rule as an infeasible action.
+    batch shape ``...`` of the state. Contacts after the fall is over are ignored;
+    a negative part ends the plan there. If the plan ends before the fall is over,
+    the body falls on with no stopper (``fall_without_stopper``), the same rule as
+    an infeasible action.
     """
 
     def step(carry, plan):
-        s, done, stopped, failed, max_j = carry
-        nxt, tr = phase(model, s, *plan)
-        taken = ~done
+        s, over, ended, stopped, failed, max_j = carry
+        c2, a = plan
+        nxt, tr = phase(model, s, jnp.maximum(c2, 0), a)
+        ended = ended | (c2 < 0)
+        taken = ~over & ~ended
         keep = lambda new, old: jnp.where(taken, new, old)  # noqa: E731
         j = keep(tr.impulse, 0.0)
         out = (s, j, taken, taken & tr.landed, keep(tr.feasible, True), keep(tr.reasons, 0))
-        carry = (jax.tree.map(keep, nxt, s), done | tr.done, stopped | (taken & tr.stopped),
+        carry = (jax.tree.map(keep, nxt, s), over | (taken & tr.done), ended, stopped | (taken & tr.stopped),
                  failed | (taken & tr.failed), jnp.maximum(max_j, j))
         return carry, out
 
     no = jnp.zeros_like(state.theta1, bool)
-    carry0 = (state, no, no, no, jnp.zeros_like(state.theta1))
-    (last, done, stopped, failed, max_j), (before, impulses, taken, landed, feasible, reasons) = jax.lax.scan(
+    carry0 = (state, no, no, no, no, jnp.zeros_like(state.theta1))
+    (last, over, _, stopped, failed, max_j), (before, impulses, taken, landed, feasible, reasons) = jax.lax.scan(
         step, carry0, (jnp.asarray(parts, jnp.int32), actions)
     )
     j_end, end_stopped = fall_without_stopper(model, last)
-    terminal = jnp.where(done, 0.0, j_end)
+    terminal = jnp.where(over, 0.0, j_end)
     states = jax.tree.map(lambda b, x: jnp.concatenate([b, x[None]], 0), before, last)
     return FallResult(
         impulses=impulses, taken=taken, landed=landed, feasible=feasible, reasons=reasons, states=states,
         terminal_impulse=terminal, max_impulse=jnp.maximum(max_j, terminal),
-        stopped=stopped | (~done & end_stopped), failed=failed | (~done & ~end_stopped),
+        stopped=stopped | (~over & end_stopped), failed=failed | (~over & ~end_stopped),
     )

@@ -19,7 +19,7 @@ def action_grid(model: FallModel, c1, n_theta2: int = 21, n_rdot: int = 5):
     theta2 spans each edge's range (non-edges get a grid of zeros and are infeasible),
     delta every integrator step up to delta_max.
     """
-    n_delta = int(round(float(model.delta_max) / model.dt))
+    n_delta = model.n_substeps - 1
     parts = jnp.arange(model.n_parts)
     u = jnp.linspace(0.0, 1.0, n_theta2)
     theta2 = model.theta2_lo[c1][:, None] + u[None] * (model.theta2_hi[c1] - model.theta2_lo[c1])[:, None]

@@ -1,0 +1,312 @@
+"""The DP planner of Ha & Liu (2015) as a vectorised grid search.
+
+    V(s) = min_a max(j(s, a), V(f(s, a))),   V = 0 once the fall has stopped,
+
+with the finite torso impulse of ``abstract.fall_without_stopper`` for a fall
+with no feasible stopper (the simulator's rule, so DP and policy share one
+scale). The action grid is the 2015 one: ``n_rdot`` rod speeds, ``n_theta2``
+stopper angles over each edge's range, and delta at every integrator step until
+the rod lies flat or stops (at most delta_max).
+
+``search`` evaluates every action of the grid for a batch of states at once:
+for each rod speed it integrates the phase step by step (a ``while_loop`` that
+ends when every trajectory of the batch has stopped or lies flat) and at every
+step lands every stopper of every successor, taking the cost-to-go of the next
+state from the successor's value table (``ValueTables``; trilinear in theta1,
+dtheta1, r1). The tables are filled by the same search over a state grid, one
+sweep per contact in reverse topological order of the contact graph. Parts
+without successors need no table: their value is the no-stopper fall in closed
+form. Tables omit the reachability test, whose window depends on the time since
+the fall began (the tables have no t axis); every search from a query state
+applies it exactly. A plan is scored by replaying it in the simulator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from fallmace.abstract import (
+    HALF_PI, Action, FallModel, FallState, advance, fall_without_stopper, impact, in_table, phase, wrap,
+)
+from fallmace.config import DPConfig
+from fallmace.robot import topological_order
+
+# How a searched action ends the phase (``SearchResult.kind``).
+LAND, STOP, FAIL, NO_STOPPER = 0, 1, 2, 3
+
+
+@struct.dataclass
+class ValueTables:
+    """Cost-to-go V_c(theta1, dtheta1, r1) of every part on a state grid (max impulse, N s)."""
+
+    values: jax.Array
+    """(P, n_theta1, n_dtheta1, n_r1); rows of parts without a table are unused."""
+    terminal: jax.Array
+    """(P,) bool: the part has no successors; its value is the no-stopper fall in closed form."""
+    r_lo: jax.Array
+    r_hi: jax.Array
+    dtheta1_max: jax.Array
+
+
+@struct.dataclass
+class SearchResult:
+    value: jax.Array
+    """(B,) best value: max impulse of the rest of the fall, cost-to-go from the tables (N s)."""
+    part: jax.Array
+    """(B,) int32 next body part c2 of the best action (-1 for NO_STOPPER)."""
+    action: Action
+    """(B,) best action (theta2, delta, rdot)."""
+    kind: jax.Array
+    """(B,) int32: LAND, STOP (the body rotates back in the phase), FAIL (lies flat in it) or NO_STOPPER."""
+
+
+def grid_axes(config: DPConfig, r_lo: float, r_hi: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The state grid: theta1 (rad), dtheta1 (rad/s, quadratic spacing), r1 (m)."""
+    theta1 = np.linspace(-HALF_PI, HALF_PI, config.n_theta1)
+    dtheta1 = config.dtheta1_max * np.linspace(0.0, 1.0, config.n_dtheta1) ** 2
+    r1 = np.linspace(r_lo, r_hi, config.n_r1)
+    return theta1, dtheta1, r1
+
+
+def lookup(model: FallModel, tables: ValueTables, c, theta1, dtheta1, r1):
+    """V_c at arbitrary states (any common batch shape): 0 if stopped, closed form for terminal parts."""
+    _, n_th, n_w, n_r = tables.values.shape
+    f_th = jnp.clip((theta1 + HALF_PI) / jnp.pi, 0.0, 1.0) * (n_th - 1)
+    f_w = jnp.sqrt(jnp.clip(dtheta1 / tables.dtheta1_max, 0.0, 1.0)) * (n_w - 1)
+    f_r = jnp.clip((r1 - tables.r_lo) / (tables.r_hi - tables.r_lo), 0.0, 1.0) * (n_r - 1)
+    i = [jnp.clip(jnp.floor(f), 0, n - 2).astype(jnp.int32) for f, n in ((f_th, n_th), (f_w, n_w), (f_r, n_r))]
+    w = [f - ii for f, ii in zip((f_th, f_w, f_r), i)]
+    flat = tables.values.reshape(-1)
+    base = ((c * n_th + i[0]) * n_w + i[1]) * n_r + i[2]
+    v = 0.0
+    for a in (0, 1):
+        for b in (0, 1):
+            for d in (0, 1):
+                weight = (w[0] if a else 1 - w[0]) * (w[1] if b else 1 - w[1]) * (w[2] if d else 1 - w[2])
+                v = v + weight * flat[base + (a * n_w + b) * n_r + d]
+    state = FallState(c1=c, theta1=theta1, dtheta1=dtheta1, r1=r1, dr1=jnp.zeros_like(r1), t=jnp.zeros_like(r1))
+    v = jnp.where(tables.terminal[c], fall_without_stopper(model, state)[0], v)
+    return jnp.where(dtheta1 <= 0, 0.0, v)
+
+
+def successor_lists(successors: np.ndarray) -> np.ndarray:
+    """(P, S) int32: each part's successors, padded with -1 (S = largest out-degree, at least 1)."""
+    width = max(1, int(successors.sum(1).max()))
+    out = np.full((len(successors), width), -1, np.int32)
+    for c in range(len(successors)):
+        nz = np.flatnonzero(successors[c])
+        out[c, : len(nz)] = nz
+    return out
+
+
+def search(model: FallModel, tables: ValueTables, state: FallState, succ, config: DPConfig, reach: bool = True) -> SearchResult:
+    """Best grid action of each state of a (B,) batch; ``succ`` (B, S) lists its candidate stoppers (-1 pads).
+
+    The first level is exact on the grid: every action is simulated from the
+    query state itself; only the cost-to-go after the impact is interpolated.
+    ``reach`` applies the reachability test (off when filling t-free tables).
+    """
+    dt = model.dt
+    n_delta = model.n_substeps - 1  # delta = k dt, k = 1 .. n_delta
+    rdots = jnp.linspace(-1.0, 1.0, config.n_rdot) * model.rdot_max  # (R,)
+    u = jnp.linspace(0.0, 1.0, config.n_theta2)  # (T,)
+    c1 = state.c1
+    valid = succ >= 0  # (B, S)
+    c2 = jnp.maximum(succ, 0)
+    lo, hi = model.theta2_lo[c1[:, None], c2], model.theta2_hi[c1[:, None], c2]
+    theta2 = lo[..., None] + u * (hi - lo)[..., None]  # (B, S, T)
+    hat = model.theta2_hat[c1[:, None], c2][..., None]  # (B, S, 1)
+    reach_gap = jnp.abs(wrap(theta2 - hat))  # (B, S, T)
+    any_succ = valid.any(1)
+    B = c1.shape[0]
+
+    j_free, _ = fall_without_stopper(model, state)
+    start_stopped = state.dtheta1 <= 0
+    zero_i = jnp.zeros(B, jnp.int32)
+    best = dict(value=jnp.where(start_stopped, 0.0, j_free), k=zero_i, r=zero_i, s=zero_i, t=zero_i,
+                kind=jnp.where(start_stopped, STOP, NO_STOPPER).astype(jnp.int32))
+    shape = (B, config.n_rdot)
+    y0 = tuple(jnp.broadcast_to(x[:, None], shape) for x in (state.theta1, state.dtheta1, state.r1))
+    alive0 = jnp.broadcast_to((~start_stopped)[:, None], shape)
+    bcast = lambda x: x[:, None, :, :]  # (B, S, T) -> (B, 1, S, T)  # noqa: E731
+
+    def consider(best, value, k, r, s, t, kind, better):
+        better = better & (value < best["value"])
+        new = dict(value=value, k=jnp.broadcast_to(k, (B,)).astype(jnp.int32), r=r, s=s, t=t, kind=jnp.full((B,), kind, jnp.int32))
+        return {key: jnp.where(better, new[key], best[key]) for key in best}
+
+    def body(carry):
+        k, y, alive, best = carry
+        k = k + 1
+        delta = k * dt
+        (nt, nd, nr), failed, stopped, j_cross = advance(model, *y, rdots, dt)
+        rod_ok = state.r1[:, None] + jnp.minimum(rdots, 0.0) * delta >= model.min_rod_length  # (B, R)
+        can_act = alive & rod_ok & any_succ[:, None]
+        # Stopping or lying flat within the phase, for each rod speed.
+        stop_here = can_act & stopped
+        best = consider(best, jnp.zeros(B), k, jnp.argmax(stop_here, 1).astype(jnp.int32), zero_i, zero_i, STOP, stop_here.any(1))
+        fail_q = jnp.where(can_act & failed, j_cross, jnp.inf)
+        best = consider(best, fail_q.min(1), k, jnp.argmin(fail_q, 1).astype(jnp.int32), zero_i, zero_i, FAIL, True)
+        # Land every stopper at this step.
+        lands = can_act & ~failed & ~stopped
+        e = lambda x: x[:, :, None, None]  # (B, R) -> (B, R, 1, 1)  # noqa: E731
+        j, ydot2, th2, w2, r2, _, hits = impact(model, e(nt), e(nd), e(nr), e(jnp.broadcast_to(rdots, shape)), bcast(theta2))
+        ok = e(lands) & bcast(valid[..., None]) & hits & (ydot2 < 0)
+        ok = ok & in_table(model, c1[:, None, None, None], bcast(c2[..., None]), e(nr), r2, bcast(theta2))
+        if reach:
+            ok = ok & (bcast(reach_gap) < (state.t[:, None, None, None] + delta) * model.reach_rate)
+        q = jnp.where(ok, jnp.maximum(j, lookup(model, tables, bcast(c2[..., None]), th2, w2, r2)), jnp.inf)
+        flat = q.reshape(B, -1)
+        idx = jnp.argmin(flat, 1)
+        r_i, s_i, t_i = jnp.unravel_index(idx, q.shape[1:])
+        best = consider(best, flat.min(1), k, r_i.astype(jnp.int32), s_i.astype(jnp.int32), t_i.astype(jnp.int32), LAND, True)
+        alive = alive & ~failed & ~stopped & (best["value"] > 0)[:, None]
+        y = tuple(jnp.where(alive, new, old) for new, old in zip((nt, nd, nr), y))
+        return k, y, alive, best
+
+    def cond(carry):
+        k, _, alive, _ = carry
+        return (k < n_delta) & alive.any()
+
+    _, _, _, best = jax.lax.while_loop(cond, body, (jnp.int32(0), y0, alive0, best))
+    rows = jnp.arange(B)
+    part = jnp.where(best["kind"] == NO_STOPPER, -1, c2[rows, best["s"]])
+    action = Action(theta2=theta2[rows, best["s"], best["t"]], delta=best["k"] * dt, rdot=rdots[best["r"]])
+    return SearchResult(value=best["value"], part=part.astype(jnp.int32), action=action, kind=best["kind"])
+
+
+@functools.partial(jax.jit, static_argnames=("config", "reach"))
+def _search_jit(model, tables, state, succ, config, reach):
+    return search(model, tables, state, succ, config, reach)
+
+
+def _map_batches(fn, state: FallState, batch: int):
+    """Apply ``fn`` to fixed-size chunks of a (N,) host-side state batch (padding the last one)."""
+    n = int(np.shape(state.theta1)[0])
+    batch = min(batch, n)
+    outs = []
+    for start in range(0, n, batch):
+        chunk = jax.tree.map(lambda x: np.asarray(x)[start : start + batch], state)
+        m = int(chunk.theta1.shape[0])
+        if m < batch:  # pad with copies of the first row so that every chunk has one shape
+            chunk = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[:1], batch - m, 0)]), chunk)
+        out = fn(jax.device_put(chunk))
+        outs.append(jax.tree.map(lambda x: np.asarray(x)[:m], out))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
+
+
+def build_value_tables(model: FallModel, successors: np.ndarray, config: DPConfig, r_lo: float, r_hi: float,
+                       progress=None) -> ValueTables:
+    """Fill the value tables, one sweep per contact in reverse topological order.
+
+    ``progress(part_index, done_states, total_states)`` is called after every chunk.
+    """
+    config.validate()
+    n = len(successors)
+    order = topological_order(successors)
+    if order is None:
+        raise ValueError("the contact graph has a cycle; the DP needs an acyclic graph")
+    terminal = ~successors.any(1)
+    needed = successors.any(0) & ~terminal  # a successor of something, with successors of its own
+    th, w, r = grid_axes(config, r_lo, r_hi)
+    grid = np.stack(np.meshgrid(th, w, r, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
+    values = np.zeros((n, len(th), len(w), len(r)), np.float32)
+    succ_lists = successor_lists(successors)
+    for c in reversed(order):
+        if not needed[c]:
+            continue
+        width = max(1, int(successors[c].sum()))
+        tables = ValueTables(values=jnp.asarray(values), terminal=jnp.asarray(terminal), r_lo=jnp.float32(r_lo),
+                             r_hi=jnp.float32(r_hi), dtheta1_max=jnp.float32(config.dtheta1_max))
+        zeros = np.zeros(len(grid), np.float32)
+        states = FallState(c1=np.full(len(grid), c, np.int32), theta1=grid[:, 0], dtheta1=grid[:, 1], r1=grid[:, 2], dr1=zeros, t=zeros)
+        succ = np.broadcast_to(succ_lists[c, :width], (config.batch, width))
+        done = [0]
+
+        def fn(chunk, succ=succ, tables=tables, c=c):
+            out = _search_jit(model, tables, chunk, jnp.asarray(succ), config, False).value
+            done[0] += config.batch
+            if progress is not None:
+                progress(c, min(done[0], len(grid)), len(grid))
+            return out
+
+        values[c] = _map_batches(fn, states, config.batch).reshape(values.shape[1:])
+    return ValueTables(values=jnp.asarray(values), terminal=jnp.asarray(terminal), r_lo=jnp.float32(r_lo),
+                       r_hi=jnp.float32(r_hi), dtheta1_max=jnp.float32(config.dtheta1_max))
+
+
+@struct.dataclass
+class Plan:
+    """DP plans of a (B,) batch: K contacts each (K = the graph's longest path), replayable.
+
+    Batch-major; ``simulate_fall(model, state, plan.parts.T, plan.time_major_actions())`` replays it.
+    """
+
+    parts: jax.Array
+    """(B, K) int32 next body parts; -1 after the plan's end."""
+    actions: Action
+    """(B, K) actions (theta2, delta, rdot); zeros after the end."""
+    kinds: jax.Array
+    """(B, K) int32 how each searched action ends its phase (LAND, STOP, FAIL, NO_STOPPER); -1 after the end."""
+    search_values: jax.Array
+    """(B,) the first level's value (cost-to-go from the tables)."""
+
+    def time_major_actions(self) -> Action:
+        return jax.tree.map(lambda x: jnp.swapaxes(jnp.asarray(x), 0, 1), self.actions)
+
+
+def plan(model: FallModel, tables: ValueTables, state: FallState, succ_lists, config: DPConfig, depth: int) -> Plan:
+    """Plan each state of a (B,) batch: a first-level search at every contact, from the simulated state."""
+
+    def level(carry, _):
+        s, over = carry
+        res = search(model, tables, s, succ_lists[s.c1], config, reach=True)
+        nxt, tr = phase(model, s, jnp.maximum(res.part, 0), res.action)
+        ends = over | (res.kind == NO_STOPPER)
+        part = jnp.where(ends, -1, res.part)
+        action = jax.tree.map(lambda x: jnp.where(ends, 0.0, x), res.action)
+        kind = jnp.where(over, -1, res.kind)
+        s = jax.tree.map(lambda a, b: jnp.where(ends, b, a), nxt, s)
+        return (s, over | ends | tr.done), (part, action, kind, res.value)
+
+    no = jnp.zeros(state.c1.shape, bool)
+    _, (parts, actions, kinds, values) = jax.lax.scan(level, (state, no), None, length=depth)
+    T = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731
+    return Plan(parts=T(parts), actions=jax.tree.map(T, actions), kinds=T(kinds), search_values=values[0])
+
+
+def longest_path(successors: np.ndarray) -> int:
+    """Edges on the longest path of the acyclic contact graph (the most impacts of a fall)."""
+    order = topological_order(successors)
+    length = np.zeros(len(successors), int)
+    for c in reversed(order):
+        nz = np.flatnonzero(successors[c])
+        length[c] = 1 + length[nz].max() if len(nz) else 0
+    return int(length.max())
+
+
+@dataclasses.dataclass(frozen=True)
+class Planner:
+    """A ready DP planner: the model, its value tables and the successor lists."""
+
+    model: FallModel
+    tables: ValueTables
+    succ_lists: jax.Array
+    config: DPConfig
+    depth: int
+
+    def plan(self, state: FallState) -> Plan:
+        """Plan a (B,) batch (any B; processed in chunks of ``config.batch``)."""
+        return _map_batches(lambda s: _plan_jit(self.model, self.tables, s, self.succ_lists, self.config, self.depth),
+                            state, self.config.batch)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "depth"))
+def _plan_jit(model, tables, state, succ_lists, config, depth):
+    return plan(model, tables, state, succ_lists, config, depth)
