@@ -74,22 +74,30 @@ def grid_axes(config: DPConfig, r_lo: float, r_hi: float) -> tuple[np.ndarray, n
     return theta1, dtheta1, r1
 
 
-def lookup(model: FallModel, tables: ValueTables, c, theta1, dtheta1, r1):
-    """V_c at arbitrary states (any common batch shape): 0 if stopped, closed form for terminal parts."""
-    _, n_th, n_w, n_r = tables.values.shape
-    f_th = jnp.clip((theta1 + HALF_PI) / jnp.pi, 0.0, 1.0) * (n_th - 1)
-    f_w = jnp.sqrt(jnp.clip(dtheta1 / tables.dtheta1_max, 0.0, 1.0)) * (n_w - 1)
-    f_r = jnp.clip((r1 - tables.r_lo) / (tables.r_hi - tables.r_lo), 0.0, 1.0) * (n_r - 1)
-    i = [jnp.clip(jnp.floor(f), 0, n - 2).astype(jnp.int32) for f, n in ((f_th, n_th), (f_w, n_w), (f_r, n_r))]
-    w = [f - ii for f, ii in zip((f_th, f_w, f_r), i)]
-    flat = tables.values.reshape(-1)
-    base = ((c * n_th + i[0]) * n_w + i[1]) * n_r + i[2]
+def _trilinear(flat, dims, lead, tail, tail_index, tables: ValueTables, theta1, dtheta1, r1):
+    """Trilinear interpolation in (theta1, sqrt(dtheta1), r1) of ``flat`` laid out as (lead, *dims, tail).
+
+    Coordinates outside the axes are clamped to them (dtheta1 above dtheta1_max included).
+    """
+    n_th, n_w, n_r = dims
+    f = (jnp.clip((theta1 + HALF_PI) / jnp.pi, 0.0, 1.0) * (n_th - 1),
+         jnp.sqrt(jnp.clip(dtheta1 / tables.dtheta1_max, 0.0, 1.0)) * (n_w - 1),
+         jnp.clip((r1 - tables.r_lo) / (tables.r_hi - tables.r_lo), 0.0, 1.0) * (n_r - 1))
+    i = [jnp.clip(jnp.floor(x), 0, n - 2).astype(jnp.int32) for x, n in zip(f, dims)]
+    w = [x - ii for x, ii in zip(f, i)]
+    base = (((lead * n_th + i[0]) * n_w + i[1]) * n_r + i[2]) * tail + tail_index
     v = 0.0
     for a in (0, 1):
         for b in (0, 1):
             for d in (0, 1):
                 weight = (w[0] if a else 1 - w[0]) * (w[1] if b else 1 - w[1]) * (w[2] if d else 1 - w[2])
-                v = v + weight * flat[base + (a * n_w + b) * n_r + d]
+                v = v + weight * flat[base + ((a * n_w + b) * n_r + d) * tail]
+    return v
+
+
+def lookup(model: FallModel, tables: ValueTables, c, theta1, dtheta1, r1):
+    """V_c at arbitrary states (any common batch shape): 0 if stopped, closed form for terminal parts."""
+    v = _trilinear(tables.values.reshape(-1), tables.values.shape[1:], c, 1, 0, tables, theta1, dtheta1, r1)
     state = FallState(c1=c, theta1=theta1, dtheta1=dtheta1, r1=r1, dr1=jnp.zeros_like(r1), t=jnp.zeros_like(r1))
     v = jnp.where(tables.terminal[c], fall_without_stopper(model, state)[0], v)
     return jnp.where(dtheta1 <= 0, 0.0, v)
@@ -105,40 +113,73 @@ def successor_lists(successors: np.ndarray) -> np.ndarray:
     return out
 
 
-def search(model: FallModel, tables: ValueTables, state: FallState, succ, config: DPConfig, reach: bool = True) -> SearchResult:
-    """Best grid action of each state of a (B,) batch; ``succ`` (B, S) lists its candidate stoppers (-1 pads).
+@struct.dataclass
+class Stoppers:
+    """The stopper grid of a (B,) batch: S candidate parts x T angles each."""
 
-    The first level is exact on the grid: every action is simulated from the
-    query state itself; only the cost-to-go after the impact is interpolated.
-    ``reach`` applies the reachability test (off when filling t-free tables).
-    """
-    dt = model.dt
-    n_delta = model.n_substeps - 1  # delta = k dt, k = 1 .. n_delta
-    rdots = jnp.linspace(-1.0, 1.0, config.n_rdot) * model.rdot_max  # (R,)
-    u = jnp.linspace(0.0, 1.0, config.n_theta2)  # (T,)
-    c1 = state.c1
-    valid = succ >= 0  # (B, S)
+    c1: jax.Array
+    """(B,) current contact."""
+    c2: jax.Array
+    """(B, S) candidate stoppers (0 where padded)."""
+    valid: jax.Array
+    """(B, S) the candidate exists."""
+    theta2: jax.Array
+    """(B, S, T) stopper angles, evenly over each edge's range (rad)."""
+    reach_gap: jax.Array
+    """(B, S, T) |theta2 - theta2_hat| (rad), for the reachability test."""
+
+
+def stopper_grid(model: FallModel, c1, succ, n_theta2: int) -> Stoppers:
+    valid = succ >= 0
     c2 = jnp.maximum(succ, 0)
     lo, hi = model.theta2_lo[c1[:, None], c2], model.theta2_hi[c1[:, None], c2]
-    theta2 = lo[..., None] + u * (hi - lo)[..., None]  # (B, S, T)
-    hat = model.theta2_hat[c1[:, None], c2][..., None]  # (B, S, 1)
-    reach_gap = jnp.abs(wrap(theta2 - hat))  # (B, S, T)
-    any_succ = valid.any(1)
-    B = c1.shape[0]
+    theta2 = lo[..., None] + jnp.linspace(0.0, 1.0, n_theta2) * (hi - lo)[..., None]
+    gap = jnp.abs(wrap(theta2 - model.theta2_hat[c1[:, None], c2][..., None]))
+    return Stoppers(c1=c1, c2=c2, valid=valid, theta2=theta2, reach_gap=gap)
 
+
+def landing_values(model: FallModel, tables: ValueTables, st: Stoppers, theta1, dtheta1, r1, rdot, reach_time=None):
+    """max(j, V_c2(next)) of landing every stopper now, inf where infeasible: (B, R, S, T).
+
+    theta1, dtheta1, r1, rdot are (B, R) impact states; ``reach_time`` (B, 1) is
+    t + delta for the reachability test, or None to skip it.
+    """
+    e = lambda x: x[:, :, None, None]  # (B, R) -> (B, R, 1, 1)  # noqa: E731
+    q = lambda x: x[:, None, :, :]  # (B, S, T) -> (B, 1, S, T)  # noqa: E731
+    j, ydot2, th2, w2, r2, _, hits = impact(model, e(theta1), e(dtheta1), e(r1), e(rdot), q(st.theta2))
+    ok = q(st.valid[..., None]) & hits & (ydot2 < 0)
+    ok = ok & in_table(model, st.c1[:, None, None, None], q(st.c2[..., None]), e(r1), r2, q(st.theta2))
+    if reach_time is not None:
+        ok = ok & (q(st.reach_gap) < reach_time[:, :, None, None] * model.reach_rate)
+    return jnp.where(ok, jnp.maximum(j, lookup(model, tables, q(st.c2[..., None]), th2, w2, r2)), jnp.inf)
+
+
+def _trajectory_search(model: FallModel, state: FallState, can_stop, n_rdot: int, land):
+    """Walk every rod speed's phase step by step, keeping each state's best option.
+
+    ``land(k, delta, theta1, dtheta1, r1, rdots)`` gives the (B, R, S, T) values of
+    landing at step k (inf where infeasible). Options: land; rotate back in the
+    phase (0); lie flat in it (the crossing's torso impulse); or no stopper at all
+    (``fall_without_stopper`` of the state). Returns the best value and the indices
+    (k, r, s, t) and kind of the option that gives it. The loop ends when every
+    trajectory of the batch has stopped, lies flat, or found a zero value.
+    """
+    dt, n_delta = model.dt, model.n_substeps - 1  # delta = k dt, k = 1 .. n_delta
+    rdots = jnp.linspace(-1.0, 1.0, n_rdot) * model.rdot_max
+    B = state.c1.shape[0]
     j_free, _ = fall_without_stopper(model, state)
     start_stopped = state.dtheta1 <= 0
     zero_i = jnp.zeros(B, jnp.int32)
     best = dict(value=jnp.where(start_stopped, 0.0, j_free), k=zero_i, r=zero_i, s=zero_i, t=zero_i,
                 kind=jnp.where(start_stopped, STOP, NO_STOPPER).astype(jnp.int32))
-    shape = (B, config.n_rdot)
+    shape = (B, n_rdot)
     y0 = tuple(jnp.broadcast_to(x[:, None], shape) for x in (state.theta1, state.dtheta1, state.r1))
     alive0 = jnp.broadcast_to((~start_stopped)[:, None], shape)
-    bcast = lambda x: x[:, None, :, :]  # (B, S, T) -> (B, 1, S, T)  # noqa: E731
 
-    def consider(best, value, k, r, s, t, kind, better):
-        better = better & (value < best["value"])
-        new = dict(value=value, k=jnp.broadcast_to(k, (B,)).astype(jnp.int32), r=r, s=s, t=t, kind=jnp.full((B,), kind, jnp.int32))
+    def consider(best, value, k, r, s, t, kind):
+        better = value < best["value"]
+        new = dict(value=value, k=jnp.broadcast_to(k, (B,)), r=r.astype(jnp.int32), s=s.astype(jnp.int32),
+                   t=t.astype(jnp.int32), kind=jnp.full((B,), kind, jnp.int32))
         return {key: jnp.where(better, new[key], best[key]) for key in best}
 
     def body(carry):
@@ -146,26 +187,17 @@ def search(model: FallModel, tables: ValueTables, state: FallState, succ, config
         k = k + 1
         delta = k * dt
         (nt, nd, nr), failed, stopped, j_cross = advance(model, *y, rdots, dt)
-        rod_ok = state.r1[:, None] + jnp.minimum(rdots, 0.0) * delta >= model.min_rod_length  # (B, R)
-        can_act = alive & rod_ok & any_succ[:, None]
-        # Stopping or lying flat within the phase, for each rod speed.
-        stop_here = can_act & stopped
-        best = consider(best, jnp.zeros(B), k, jnp.argmax(stop_here, 1).astype(jnp.int32), zero_i, zero_i, STOP, stop_here.any(1))
-        fail_q = jnp.where(can_act & failed, j_cross, jnp.inf)
-        best = consider(best, fail_q.min(1), k, jnp.argmin(fail_q, 1).astype(jnp.int32), zero_i, zero_i, FAIL, True)
-        # Land every stopper at this step.
-        lands = can_act & ~failed & ~stopped
-        e = lambda x: x[:, :, None, None]  # (B, R) -> (B, R, 1, 1)  # noqa: E731
-        j, ydot2, th2, w2, r2, _, hits = impact(model, e(nt), e(nd), e(nr), e(jnp.broadcast_to(rdots, shape)), bcast(theta2))
-        ok = e(lands) & bcast(valid[..., None]) & hits & (ydot2 < 0)
-        ok = ok & in_table(model, c1[:, None, None, None], bcast(c2[..., None]), e(nr), r2, bcast(theta2))
-        if reach:
-            ok = ok & (bcast(reach_gap) < (state.t[:, None, None, None] + delta) * model.reach_rate)
-        q = jnp.where(ok, jnp.maximum(j, lookup(model, tables, bcast(c2[..., None]), th2, w2, r2)), jnp.inf)
+        rod_ok = state.r1[:, None] + jnp.minimum(rdots, 0.0) * delta >= model.min_rod_length
+        acts = alive & rod_ok & can_stop[:, None]
+        stop = jnp.where(acts & stopped, 0.0, jnp.inf)
+        best = consider(best, stop.min(1), k, jnp.argmin(stop, 1), zero_i, zero_i, STOP)
+        fail = jnp.where(acts & failed, j_cross, jnp.inf)
+        best = consider(best, fail.min(1), k, jnp.argmin(fail, 1), zero_i, zero_i, FAIL)
+        q = land(k, delta, nt, nd, nr, rdots)
+        q = jnp.where((acts & ~failed & ~stopped)[:, :, None, None], q, jnp.inf)
         flat = q.reshape(B, -1)
-        idx = jnp.argmin(flat, 1)
-        r_i, s_i, t_i = jnp.unravel_index(idx, q.shape[1:])
-        best = consider(best, flat.min(1), k, r_i.astype(jnp.int32), s_i.astype(jnp.int32), t_i.astype(jnp.int32), LAND, True)
+        r_i, s_i, t_i = jnp.unravel_index(jnp.argmin(flat, 1), q.shape[1:])
+        best = consider(best, flat.min(1), k, r_i, s_i, t_i, LAND)
         alive = alive & ~failed & ~stopped & (best["value"] > 0)[:, None]
         y = tuple(jnp.where(alive, new, old) for new, old in zip((nt, nd, nr), y))
         return k, y, alive, best
@@ -175,15 +207,58 @@ def search(model: FallModel, tables: ValueTables, state: FallState, succ, config
         return (k < n_delta) & alive.any()
 
     _, _, _, best = jax.lax.while_loop(cond, body, (jnp.int32(0), y0, alive0, best))
-    rows = jnp.arange(B)
-    part = jnp.where(best["kind"] == NO_STOPPER, -1, c2[rows, best["s"]])
-    action = Action(theta2=theta2[rows, best["s"], best["t"]], delta=best["k"] * dt, rdot=rdots[best["r"]])
+    return best, rdots
+
+
+def search(model: FallModel, tables: ValueTables, state: FallState, succ, config: DPConfig) -> SearchResult:
+    """Best grid action of each state of a (B,) batch; ``succ`` (B, S) lists its candidate stoppers (-1 pads).
+
+    Exact on the grid: every action is simulated from the query state itself,
+    reachability included; only the cost-to-go after the impact is interpolated.
+    """
+    st = stopper_grid(model, state.c1, succ, config.n_theta2)
+
+    def land(k, delta, theta1, dtheta1, r1, rdots):
+        rdot = jnp.broadcast_to(rdots, theta1.shape)
+        return landing_values(model, tables, st, theta1, dtheta1, r1, rdot, (state.t + delta)[:, None])
+
+    best, rdots = _trajectory_search(model, state, st.valid.any(1), config.n_rdot, land)
+    rows = jnp.arange(state.c1.shape[0])
+    part = jnp.where(best["kind"] == NO_STOPPER, -1, st.c2[rows, best["s"]])
+    action = Action(theta2=st.theta2[rows, best["s"], best["t"]], delta=best["k"] * model.dt, rdot=rdots[best["r"]])
     return SearchResult(value=best["value"], part=part.astype(jnp.int32), action=action, kind=best["kind"])
 
 
-@functools.partial(jax.jit, static_argnames=("config", "reach"))
-def _search_jit(model, tables, state, succ, config, reach):
-    return search(model, tables, state, succ, config, reach)
+def _landing_table(model, tables, c1, succ, grid_states: FallState, config: DPConfig):
+    """W_c1 on grid states: the best landing value at each (theta1, dtheta1, r1) and rod speed, (G, R)."""
+    st = stopper_grid(model, c1, succ, config.n_theta2)
+    shape = (c1.shape[0], config.n_rdot)
+    rdot = jnp.broadcast_to(jnp.linspace(-1.0, 1.0, config.n_rdot) * model.rdot_max, shape)
+    y = [jnp.broadcast_to(x[:, None], shape) for x in (grid_states.theta1, grid_states.dtheta1, grid_states.r1)]
+    q = landing_values(model, tables, st, *y, rdot)
+    return jnp.minimum(q.min((2, 3)), W_INFEASIBLE)
+
+
+def _sweep(model, tables, landing_flat, grid_shape, state: FallState, can_stop, config: DPConfig):
+    """V on grid states from the landing table: the trajectory search with W looked up at each step."""
+    n_r = config.n_rdot
+    r_index = jnp.arange(n_r)
+
+    def land(k, delta, theta1, dtheta1, r1, rdots):
+        w = _trilinear(landing_flat, grid_shape, 0, n_r, r_index, tables, theta1, dtheta1, r1)
+        return jnp.where(w < W_FEASIBLE, w, jnp.inf)[:, :, None, None]
+
+    best, _ = _trajectory_search(model, state, can_stop, n_r, land)
+    return best["value"]
+
+
+W_INFEASIBLE = 1e3  # landing-table entry of an impact state with no feasible stopper (N s)
+W_FEASIBLE = 50.0  # interpolated landing values above this count as infeasible
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _search_jit(model, tables, state, succ, config):
+    return search(model, tables, state, succ, config)
 
 
 def _map_batches(fn, state: FallState, batch: int):
@@ -205,7 +280,12 @@ def build_value_tables(model: FallModel, successors: np.ndarray, config: DPConfi
                        progress=None) -> ValueTables:
     """Fill the value tables, one sweep per contact in reverse topological order.
 
-    ``progress(part_index, done_states, total_states)`` is called after every chunk.
+    For each contact c1 with a table: first its landing table W_c1 (the best
+    stopper landing at each grid state and rod speed, exact at the grid points),
+    then V_c1 at each grid state: the best over rod speeds and phase durations of
+    landing (W_c1 interpolated along the exactly integrated phase), rotating back,
+    lying flat, or falling with no stopper. ``progress(part, done, total)`` is
+    called after each contact.
     """
     config.validate()
     n = len(successors)
@@ -214,31 +294,42 @@ def build_value_tables(model: FallModel, successors: np.ndarray, config: DPConfi
         raise ValueError("the contact graph has a cycle; the DP needs an acyclic graph")
     terminal = ~successors.any(1)
     needed = successors.any(0) & ~terminal  # a successor of something, with successors of its own
-    th, w, r = grid_axes(config, r_lo, r_hi)
-    grid = np.stack(np.meshgrid(th, w, r, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
-    values = np.zeros((n, len(th), len(w), len(r)), np.float32)
+    axes = grid_axes(config, r_lo, r_hi)
+    grid_shape = tuple(len(a) for a in axes)
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
+    values = np.zeros((n, *grid_shape), np.float32)
     succ_lists = successor_lists(successors)
-    for c in reversed(order):
-        if not needed[c]:
-            continue
-        width = max(1, int(successors[c].sum()))
-        tables = ValueTables(values=jnp.asarray(values), terminal=jnp.asarray(terminal), r_lo=jnp.float32(r_lo),
-                             r_hi=jnp.float32(r_hi), dtheta1_max=jnp.float32(config.dtheta1_max))
-        zeros = np.zeros(len(grid), np.float32)
-        states = FallState(c1=np.full(len(grid), c, np.int32), theta1=grid[:, 0], dtheta1=grid[:, 1], r1=grid[:, 2], dr1=zeros, t=zeros)
-        succ = np.broadcast_to(succ_lists[c, :width], (config.batch, width))
-        done = [0]
+    zeros = np.zeros(len(grid), np.float32)
+    total = int(needed.sum())
+    for done, c in enumerate([c for c in reversed(order) if needed[c]]):
+        tables = make_value_tables(values, terminal, config, r_lo, r_hi)
+        states = FallState(c1=np.full(len(grid), c, np.int32), theta1=grid[:, 0], dtheta1=grid[:, 1], r1=grid[:, 2],
+                           dr1=zeros, t=zeros)
+        width = int(successors[c].sum())
+        succ = jnp.asarray(np.broadcast_to(succ_lists[c, :width], (min(config.batch, len(grid)), width)))
+        landing = _map_batches(lambda s: _landing_jit(model, tables, s.c1, succ, s, config), states, config.batch)
+        landing_flat = jnp.asarray(landing.reshape(-1))
+        can_stop = jnp.ones(min(config.batch, len(grid)), bool)
+        v = _map_batches(lambda s: _sweep_jit(model, tables, landing_flat, grid_shape, s, can_stop, config), states, config.batch)
+        values[c] = v.reshape(grid_shape)
+        if progress is not None:
+            progress(c, done + 1, total)
+    return make_value_tables(values, terminal, config, r_lo, r_hi)
 
-        def fn(chunk, succ=succ, tables=tables, c=c):
-            out = _search_jit(model, tables, chunk, jnp.asarray(succ), config, False).value
-            done[0] += config.batch
-            if progress is not None:
-                progress(c, min(done[0], len(grid)), len(grid))
-            return out
 
-        values[c] = _map_batches(fn, states, config.batch).reshape(values.shape[1:])
+def make_value_tables(values: np.ndarray, terminal: np.ndarray, config: DPConfig, r_lo: float, r_hi: float) -> ValueTables:
     return ValueTables(values=jnp.asarray(values), terminal=jnp.asarray(terminal), r_lo=jnp.float32(r_lo),
                        r_hi=jnp.float32(r_hi), dtheta1_max=jnp.float32(config.dtheta1_max))
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _landing_jit(model, tables, c1, succ, states, config):
+    return _landing_table(model, tables, c1, succ, states, config)
+
+
+@functools.partial(jax.jit, static_argnames=("grid_shape", "config"))
+def _sweep_jit(model, tables, landing_flat, grid_shape, states, can_stop, config):
+    return _sweep(model, tables, landing_flat, grid_shape, states, can_stop, config)
 
 
 @struct.dataclass
@@ -266,7 +357,7 @@ def plan(model: FallModel, tables: ValueTables, state: FallState, succ_lists, co
 
     def level(carry, _):
         s, over = carry
-        res = search(model, tables, s, succ_lists[s.c1], config, reach=True)
+        res = search(model, tables, s.replace(dtheta1=jnp.where(over, 0.0, s.dtheta1)), succ_lists[s.c1], config)
         nxt, tr = phase(model, s, jnp.maximum(res.part, 0), res.action)
         ends = over | (res.kind == NO_STOPPER)
         part = jnp.where(ends, -1, res.part)
