@@ -23,7 +23,6 @@ applies it exactly. A plan is scored by replaying it in the simulator.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax
@@ -195,9 +194,10 @@ def _trajectory_search(model: FallModel, state: FallState, can_stop, n_rdot: int
         best = consider(best, fail.min(1), k, jnp.argmin(fail, 1), zero_i, zero_i, FAIL)
         q = land(k, delta, nt, nd, nr, rdots)
         q = jnp.where((acts & ~failed & ~stopped)[:, :, None, None], q, jnp.inf)
-        flat = q.reshape(B, -1)
-        r_i, s_i, t_i = jnp.unravel_index(jnp.argmin(flat, 1), q.shape[1:])
-        best = consider(best, flat.min(1), k, r_i, s_i, t_i, LAND)
+        flat = jax.lax.optimization_barrier(q.reshape(B, -1))  # materialise once: min and argmin read it
+        idx = jnp.argmin(flat, 1)
+        r_i, s_i, t_i = jnp.unravel_index(idx, q.shape[1:])
+        best = consider(best, jnp.take_along_axis(flat, idx[:, None], 1)[:, 0], k, r_i, s_i, t_i, LAND)
         alive = alive & ~failed & ~stopped & (best["value"] > 0)[:, None]
         y = tuple(jnp.where(alive, new, old) for new, old in zip((nt, nd, nr), y))
         return k, y, alive, best
@@ -210,22 +210,79 @@ def _trajectory_search(model: FallModel, state: FallState, can_stop, n_rdot: int
     return best, rdots
 
 
-def search(model: FallModel, tables: ValueTables, state: FallState, succ, config: DPConfig) -> SearchResult:
+def search(model: FallModel, tables: ValueTables, state: FallState, succ, config: DPConfig, reach: bool = True) -> SearchResult:
     """Best grid action of each state of a (B,) batch; ``succ`` (B, S) lists its candidate stoppers (-1 pads).
 
-    Exact on the grid: every action is simulated from the query state itself,
-    reachability included; only the cost-to-go after the impact is interpolated.
+    The first level is exact on the grid: every action is simulated from the
+    query state itself; only the cost-to-go after the impact is interpolated.
+    ``reach`` applies the reachability test (off when filling t-free tables).
     """
-    st = stopper_grid(model, state.c1, succ, config.n_theta2)
+    dt = model.dt
+    n_delta = model.n_substeps - 1  # delta = k dt, k = 1 .. n_delta
+    rdots = jnp.linspace(-1.0, 1.0, config.n_rdot) * model.rdot_max  # (R,)
+    u = jnp.linspace(0.0, 1.0, config.n_theta2)  # (T,)
+    c1 = state.c1
+    valid = succ >= 0  # (B, S)
+    c2 = jnp.maximum(succ, 0)
+    lo, hi = model.theta2_lo[c1[:, None], c2], model.theta2_hi[c1[:, None], c2]
+    theta2 = lo[..., None] + u * (hi - lo)[..., None]  # (B, S, T)
+    hat = model.theta2_hat[c1[:, None], c2][..., None]  # (B, S, 1)
+    reach_gap = jnp.abs(wrap(theta2 - hat))  # (B, S, T)
+    any_succ = valid.any(1)
+    B = c1.shape[0]
 
-    def land(k, delta, theta1, dtheta1, r1, rdots):
-        rdot = jnp.broadcast_to(rdots, theta1.shape)
-        return landing_values(model, tables, st, theta1, dtheta1, r1, rdot, (state.t + delta)[:, None])
+    j_free, _ = fall_without_stopper(model, state)
+    start_stopped = state.dtheta1 <= 0
+    zero_i = jnp.zeros(B, jnp.int32)
+    best = dict(value=jnp.where(start_stopped, 0.0, j_free), k=zero_i, r=zero_i, s=zero_i, t=zero_i,
+                kind=jnp.where(start_stopped, STOP, NO_STOPPER).astype(jnp.int32))
+    shape = (B, config.n_rdot)
+    y0 = tuple(jnp.broadcast_to(x[:, None], shape) for x in (state.theta1, state.dtheta1, state.r1))
+    alive0 = jnp.broadcast_to((~start_stopped)[:, None], shape)
+    bcast = lambda x: x[:, None, :, :]  # (B, S, T) -> (B, 1, S, T)  # noqa: E731
 
-    best, rdots = _trajectory_search(model, state, st.valid.any(1), config.n_rdot, land)
-    rows = jnp.arange(state.c1.shape[0])
-    part = jnp.where(best["kind"] == NO_STOPPER, -1, st.c2[rows, best["s"]])
-    action = Action(theta2=st.theta2[rows, best["s"], best["t"]], delta=best["k"] * model.dt, rdot=rdots[best["r"]])
+    def consider(best, value, k, r, s, t, kind, better):
+        better = better & (value < best["value"])
+        new = dict(value=value, k=jnp.broadcast_to(k, (B,)).astype(jnp.int32), r=r, s=s, t=t, kind=jnp.full((B,), kind, jnp.int32))
+        return {key: jnp.where(better, new[key], best[key]) for key in best}
+
+    def body(carry):
+        k, y, alive, best = carry
+        k = k + 1
+        delta = k * dt
+        (nt, nd, nr), failed, stopped, j_cross = advance(model, *y, rdots, dt)
+        rod_ok = state.r1[:, None] + jnp.minimum(rdots, 0.0) * delta >= model.min_rod_length  # (B, R)
+        can_act = alive & rod_ok & any_succ[:, None]
+        # Stopping or lying flat within the phase, for each rod speed.
+        stop_here = can_act & stopped
+        best = consider(best, jnp.zeros(B), k, jnp.argmax(stop_here, 1).astype(jnp.int32), zero_i, zero_i, STOP, stop_here.any(1))
+        fail_q = jnp.where(can_act & failed, j_cross, jnp.inf)
+        best = consider(best, fail_q.min(1), k, jnp.argmin(fail_q, 1).astype(jnp.int32), zero_i, zero_i, FAIL, True)
+        # Land every stopper at this step.
+        lands = can_act & ~failed & ~stopped
+        e = lambda x: x[:, :, None, None]  # (B, R) -> (B, R, 1, 1)  # noqa: E731
+        j, ydot2, th2, w2, r2, _, hits = impact(model, e(nt), e(nd), e(nr), e(jnp.broadcast_to(rdots, shape)), bcast(theta2))
+        ok = e(lands) & bcast(valid[..., None]) & hits & (ydot2 < 0)
+        ok = ok & in_table(model, c1[:, None, None, None], bcast(c2[..., None]), e(nr), r2, bcast(theta2))
+        if reach:
+            ok = ok & (bcast(reach_gap) < (state.t[:, None, None, None] + delta) * model.reach_rate)
+        q = jnp.where(ok, jnp.maximum(j, lookup(model, tables, bcast(c2[..., None]), th2, w2, r2)), jnp.inf)
+        flat = q.reshape(B, -1)
+        idx = jnp.argmin(flat, 1)
+        r_i, s_i, t_i = jnp.unravel_index(idx, q.shape[1:])
+        best = consider(best, flat.min(1), k, r_i.astype(jnp.int32), s_i.astype(jnp.int32), t_i.astype(jnp.int32), LAND, True)
+        alive = alive & ~failed & ~stopped & (best["value"] > 0)[:, None]
+        y = tuple(jnp.where(alive, new, old) for new, old in zip((nt, nd, nr), y))
+        return k, y, alive, best
+
+    def cond(carry):
+        k, _, alive, _ = carry
+        return (k < n_delta) & alive.any()
+
+    _, _, _, best = jax.lax.while_loop(cond, body, (jnp.int32(0), y0, alive0, best))
+    rows = jnp.arange(B)
+    part = jnp.where(best["kind"] == NO_STOPPER, -1, c2[rows, best["s"]])
+    action = Action(theta2=theta2[rows, best["s"], best["t"]], delta=best["k"] * dt, rdot=rdots[best["r"]])
     return SearchResult(value=best["value"], part=part.astype(jnp.int32), action=action, kind=best["kind"])
 
 
@@ -257,20 +314,28 @@ W_FEASIBLE = 50.0  # interpolated landing values above this count as infeasible
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def _search_jit(model, tables, state, succ, config):
-    return search(model, tables, state, succ, config)
+def search_and_step(model, tables, state, succ_lists, config):
+    """``search`` a batch, then simulate the chosen action: (SearchResult, next FallState, Transition)."""
+    res = search(model, tables, state, succ_lists[state.c1], config)
+    nxt, tr = phase(model, state, jnp.maximum(res.part, 0), res.action)
+    return res, nxt, tr
 
 
-def _map_batches(fn, state: FallState, batch: int):
-    """Apply ``fn`` to fixed-size chunks of a (N,) host-side state batch (padding the last one)."""
+def map_batches(fn, state: FallState, batch: int):
+    """Apply ``fn`` to chunks of a (N,) host-side state batch and concatenate the (N, ...) results.
+
+    Chunks have ``batch`` rows; a smaller remainder is padded (with copies of its
+    first row) to the next of 1, 8, 64, ... below ``batch``, so that few shapes compile.
+    """
     n = int(np.shape(state.theta1)[0])
-    batch = min(batch, n)
+    sizes = sorted({b for b in (1, 8, 64, 512) if b < batch} | {batch})
     outs = []
     for start in range(0, n, batch):
         chunk = jax.tree.map(lambda x: np.asarray(x)[start : start + batch], state)
         m = int(chunk.theta1.shape[0])
-        if m < batch:  # pad with copies of the first row so that every chunk has one shape
-            chunk = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[:1], batch - m, 0)]), chunk)
+        size = next(b for b in sizes if b >= m)
+        if m < size:
+            chunk = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[:1], size - m, 0)]), chunk)
         out = fn(jax.device_put(chunk))
         outs.append(jax.tree.map(lambda x: np.asarray(x)[:m], out))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
@@ -307,10 +372,10 @@ def build_value_tables(model: FallModel, successors: np.ndarray, config: DPConfi
                            dr1=zeros, t=zeros)
         width = int(successors[c].sum())
         succ = jnp.asarray(np.broadcast_to(succ_lists[c, :width], (min(config.batch, len(grid)), width)))
-        landing = _map_batches(lambda s: _landing_jit(model, tables, s.c1, succ, s, config), states, config.batch)
+        landing = map_batches(lambda s: _landing_jit(model, tables, s.c1, succ, s, config), states, config.batch)
         landing_flat = jnp.asarray(landing.reshape(-1))
         can_stop = jnp.ones(min(config.batch, len(grid)), bool)
-        v = _map_batches(lambda s: _sweep_jit(model, tables, landing_flat, grid_shape, s, can_stop, config), states, config.batch)
+        v = map_batches(lambda s: _sweep_jit(model, tables, landing_flat, grid_shape, s, can_stop, config), states, config.batch)
         values[c] = v.reshape(grid_shape)
         if progress is not None:
             progress(c, done + 1, total)
@@ -352,26 +417,6 @@ class Plan:
         return jax.tree.map(lambda x: jnp.swapaxes(jnp.asarray(x), 0, 1), self.actions)
 
 
-def plan(model: FallModel, tables: ValueTables, state: FallState, succ_lists, config: DPConfig, depth: int) -> Plan:
-    """Plan each state of a (B,) batch: a first-level search at every contact, from the simulated state."""
-
-    def level(carry, _):
-        s, over = carry
-        res = search(model, tables, s.replace(dtheta1=jnp.where(over, 0.0, s.dtheta1)), succ_lists[s.c1], config)
-        nxt, tr = phase(model, s, jnp.maximum(res.part, 0), res.action)
-        ends = over | (res.kind == NO_STOPPER)
-        part = jnp.where(ends, -1, res.part)
-        action = jax.tree.map(lambda x: jnp.where(ends, 0.0, x), res.action)
-        kind = jnp.where(over, -1, res.kind)
-        s = jax.tree.map(lambda a, b: jnp.where(ends, b, a), nxt, s)
-        return (s, over | ends | tr.done), (part, action, kind, res.value)
-
-    no = jnp.zeros(state.c1.shape, bool)
-    _, (parts, actions, kinds, values) = jax.lax.scan(level, (state, no), None, length=depth)
-    T = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731
-    return Plan(parts=T(parts), actions=jax.tree.map(T, actions), kinds=T(kinds), search_values=values[0])
-
-
 def longest_path(successors: np.ndarray) -> int:
     """Edges on the longest path of the acyclic contact graph (the most impacts of a fall)."""
     order = topological_order(successors)
@@ -380,24 +425,3 @@ def longest_path(successors: np.ndarray) -> int:
         nz = np.flatnonzero(successors[c])
         length[c] = 1 + length[nz].max() if len(nz) else 0
     return int(length.max())
-
-
-@dataclasses.dataclass(frozen=True)
-class Planner:
-    """A ready DP planner: the model, its value tables and the successor lists."""
-
-    model: FallModel
-    tables: ValueTables
-    succ_lists: jax.Array
-    config: DPConfig
-    depth: int
-
-    def plan(self, state: FallState) -> Plan:
-        """Plan a (B,) batch (any B; processed in chunks of ``config.batch``)."""
-        return _map_batches(lambda s: _plan_jit(self.model, self.tables, s, self.succ_lists, self.config, self.depth),
-                            state, self.config.batch)
-
-
-@functools.partial(jax.jit, static_argnames=("config", "depth"))
-def _plan_jit(model, tables, state, succ_lists, config, depth):
-    return plan(model, tables, state, succ_lists, config, depth)

@@ -23,6 +23,8 @@ class FallResult:
     """(K, ...) bool: the executed action was feasible (True where not taken)."""
     reasons: jax.Array
     """(K, ...) int32 infeasibility bit flags (``abstract.REASONS``)."""
+    ends_fall: jax.Array
+    """(K, ...) bool: the fall was over after this contact (it stopped, failed, or was infeasible)."""
     states: FallState
     """States with leading axis K + 1: the state before each contact, then the last one."""
     terminal_impulse: jax.Array
@@ -63,21 +65,21 @@ def simulate_fall(model: FallModel, state: FallState, parts, actions: Action) ->
         taken = ~over & ~ended
         keep = lambda new, old: jnp.where(taken, new, old)  # noqa: E731
         j = keep(tr.impulse, 0.0)
-        out = (s, j, taken, taken & tr.landed, keep(tr.feasible, True), keep(tr.reasons, 0))
+        out = (s, j, taken, taken & tr.landed, keep(tr.feasible, True), keep(tr.reasons, 0), taken & tr.done)
         carry = (jax.tree.map(keep, nxt, s), over | (taken & tr.done), ended, stopped | (taken & tr.stopped),
                  failed | (taken & tr.failed), jnp.maximum(max_j, j))
         return carry, out
 
     no = jnp.zeros_like(state.theta1, bool)
     carry0 = (state, no, no, no, no, jnp.zeros_like(state.theta1))
-    (last, over, _, stopped, failed, max_j), (before, impulses, taken, landed, feasible, reasons) = jax.lax.scan(
+    (last, over, _, stopped, failed, max_j), (before, impulses, taken, landed, feasible, reasons, ends_fall) = jax.lax.scan(
         step, carry0, (jnp.asarray(parts, jnp.int32), actions)
     )
     j_end, end_stopped = fall_without_stopper(model, last)
     terminal = jnp.where(over, 0.0, j_end)
     states = jax.tree.map(lambda b, x: jnp.concatenate([b, x[None]], 0), before, last)
     return FallResult(
-        impulses=impulses, taken=taken, landed=landed, feasible=feasible, reasons=reasons, states=states,
+        impulses=impulses, taken=taken, landed=landed, feasible=feasible, reasons=reasons, ends_fall=ends_fall, states=states,
         terminal_impulse=terminal, max_impulse=jnp.maximum(max_j, terminal),
         stopped=stopped | (~over & end_stopped), failed=failed | (~over & ~end_stopped),
     )

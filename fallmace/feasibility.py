@@ -17,7 +17,6 @@ import hashlib
 import json
 import os
 import pathlib
-import tempfile
 import warnings
 
 import mujoco
@@ -25,6 +24,7 @@ import numpy as np
 
 from fallmace.config import TableConfig
 from fallmace.robot import PosePoints, RobotSpec, stopper_angle
+from fallmace.storage import atomic_savez
 
 CACHE_VERSION = 1
 
@@ -121,18 +121,6 @@ def build_tables(spec: RobotSpec, config: TableConfig = TableConfig()) -> Kinema
     return KinematicTables(occupancy, spec.edges, theta2_range, config, cache_key(spec, config), from_cache=False)
 
 
-def _atomic_savez(path: pathlib.Path, **arrays) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def _read_cache(path: pathlib.Path, key: str, spec: RobotSpec, config: TableConfig) -> KinematicTables | None:
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -156,5 +144,5 @@ def load_tables(spec: RobotSpec, config: TableConfig = TableConfig(), cache_dir:
         if tables is not None:
             return tables
     tables = build_tables(spec, config)
-    _atomic_savez(path, key=np.asarray(key), edges=tables.edges, occupancy=tables.occupancy, theta2_range=tables.theta2_range)
+    atomic_savez(path, key=np.asarray(key), edges=tables.edges, occupancy=tables.occupancy, theta2_range=tables.theta2_range)
     return tables
