@@ -130,6 +130,10 @@ class DPConfig:
     """Top of the dtheta1 axis (rad/s); faster states are looked up at this value (clamped)."""
     batch: int = 512
     """States searched at once (memory grows as batch x n_rdot x successors x n_theta2)."""
+    table_method: Literal["landing", "exact"] = "landing"
+    """How grid values are filled: 'exact' searches every grid state like a query (exact at the grid
+    points, slow on a CPU); 'landing' first tabulates the best landing at each grid state and rod
+    speed, then interpolates it along each phase (much faster, slightly less exact)."""
 
     def validate(self) -> "DPConfig":
         n = type(self).__name__
@@ -139,4 +143,6 @@ class DPConfig:
                 raise ValueError(f"{n}.{field} must be an integer >= {lo}; got {value!r}")
             _check(n, field, value, lo, 100_000)
         _check(n, "dtheta1_max", self.dtheta1_max, 0.0, 1000.0, lo_open=True)
+        if self.table_method not in ("landing", "exact"):
+            raise ValueError(f"{n}.table_method must be 'landing' or 'exact'; got {self.table_method!r}")
         return self

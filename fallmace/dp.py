@@ -372,10 +372,12 @@ def build_value_tables(model: FallModel, successors: np.ndarray, config: DPConfi
                            dr1=zeros, t=zeros)
         width = int(successors[c].sum())
         succ = jnp.asarray(np.broadcast_to(succ_lists[c, :width], (min(config.batch, len(grid)), width)))
-        landing = map_batches(lambda s: _landing_jit(model, tables, s.c1, succ, s, config), states, config.batch)
-        landing_flat = jnp.asarray(landing.reshape(-1))
-        can_stop = jnp.ones(min(config.batch, len(grid)), bool)
-        v = map_batches(lambda s: _sweep_jit(model, tables, landing_flat, grid_shape, s, can_stop, config), states, config.batch)
+        if config.table_method == "exact":
+            v = map_batches(lambda s: _search_jit(model, tables, s, succ[: len(s.c1)], config).value, states, config.batch)
+        else:
+            landing = map_batches(lambda s: _landing_jit(model, tables, s.c1, succ[: len(s.c1)], s, config), states, config.batch)
+            landing_flat = jnp.asarray(landing.reshape(-1))
+            v = map_batches(lambda s: _sweep_jit(model, tables, landing_flat, grid_shape, s, config), states, config.batch)
         values[c] = v.reshape(grid_shape)
         if progress is not None:
             progress(c, done + 1, total)
@@ -393,8 +395,14 @@ def _landing_jit(model, tables, c1, succ, states, config):
 
 
 @functools.partial(jax.jit, static_argnames=("grid_shape", "config"))
-def _sweep_jit(model, tables, landing_flat, grid_shape, states, can_stop, config):
-    return _sweep(model, tables, landing_flat, grid_shape, states, can_stop, config)
+def _sweep_jit(model, tables, landing_flat, grid_shape, states, config):
+    return _sweep(model, tables, landing_flat, grid_shape, states, jnp.ones(states.c1.shape, bool), config)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _search_jit(model, tables, state, succ, config):
+    """Table filling: a search without the reachability test (the tables have no t axis)."""
+    return search(model, tables, state, succ, config, reach=False)
 
 
 @struct.dataclass
