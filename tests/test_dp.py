@@ -81,7 +81,7 @@ def brute_force(model, succ, c1, th0, w0, r0, t0, n_rdot, n_theta2, next_value):
                     ok = land & (np.cos(phi) < -1e-6) & (r2 > 0) & (ydot2 < 0) & in_tab & reach
                     nth2 = nth + theta2 - np.pi
                     nw2 = nw - dx * j / inertia
-                    q = np.where(ok, np.maximum(j, next_value(c2, nth2, nw2, np.where(ok, r2, 0.1))), np.inf)
+                    q = np.where(ok, np.maximum(j, next_value(c2, nth2, nw2, np.where(ok, r2, 0.1), t0 + k * dt)), np.inf)
                     better = q < best
                     best, best_action[better] = np.where(better, q, best), (theta2, k * dt, rdot)
             alive = alive & ~failed & ~stopped
@@ -91,7 +91,7 @@ def brute_force(model, succ, c1, th0, w0, r0, t0, n_rdot, n_theta2, next_value):
 
 def terminal_value(model):
     m, g = float(model.mass), float(model.gravity)
-    return lambda c2, th, w, r: np.where(w <= 0, 0.0, np_free_fall_value(m, g, th, w, r))
+    return lambda c2, th, w, r, t: np.where(w <= 0, 0.0, np_free_fall_value(m, g, th, w, r))
 
 
 # ----------------------------------------------------------------------------- tests
@@ -130,16 +130,27 @@ def test_two_levels_within_tolerance_and_never_below(spec, tables, coarse_model,
     value = np.asarray(planner.replay(s, planner.plan(s)).max_impulse)
     model, c_heel = planner.model, spec.part_index("l_heel")
 
-    def heel_value(c2, th, w, r):  # the exact second level, by brute force, at every first-level landing
-        th, w, r = np.broadcast_arrays(th, w, r)
-        out = np.zeros(th.shape)
-        going = (w > 0) & (r > 0.01)
-        if going.any():
-            t = np.full(going.sum(), 0.0)  # reachability at the second level with t = 0 is the strictest; use the real t below
-            out[going] = brute_force(model, succ, c_heel, th[going], w[going], r[going], t + 10.0, 3, 5, terminal_value(model))[0]
-        return out
+    # The exact second level at every first-level landing, in one batch: record the landings, search
+    # them all exhaustively, then run the first level again with those values.
+    calls = []
 
-    exact = brute_force(model, succ, spec.part_index("r_toe"), s.theta1.astype(float), w0, s.r1.astype(float), 0.0, 3, 5, heel_value)[0]
+    def record(c2, th, w, r, t):
+        calls.append(np.broadcast_arrays(th, w, r, t))
+        return np.zeros(calls[-1][0].shape)
+
+    first = (spec.part_index("r_toe"), s.theta1.astype(float), w0, s.r1.astype(float), 0.0, 3, 5)
+    brute_force(model, succ, first[0], *first[1:4], 0.0, 3, 5, record)
+    th, w, r, t = (np.concatenate([c[i].ravel() for c in calls]) for i in range(4))
+    going = (w > 0) & (r > 0.01)
+    second = np.zeros(len(th))
+    second[going] = brute_force(model, succ, c_heel, th[going], w[going], r[going], t[going], 3, 5, terminal_value(model))[0]
+    bounds = iter([0] + list(np.cumsum([c[0].size for c in calls])))
+
+    def replay_second(c2, th, w, r, t):
+        lo = next(bounds)
+        return second[lo : lo + np.broadcast(th, w, r).size].reshape(np.broadcast(th, w, r).shape)
+
+    exact = brute_force(model, succ, first[0], *first[1:4], 0.0, 3, 5, replay_second)[0]
     assert (value >= exact - 1e-4).all()  # a replayed grid plan is never better than the exhaustive search
     assert (value <= exact + 0.05).all(), (value, exact)  # tables interpolate: stated tolerance 0.05 N s
 

@@ -56,7 +56,11 @@ def test_main_job_quick_preset(tmp_path, table_cache, capsys):
     assert config.tables.n_samples == 2000 and config.n_falls == 1
     run_dir = train.main(config)
     out = capsys.readouterr().out
-    assert "m = 1.0770 kg" in out and "max impulse" in out
+    assert "m = 1.0770 kg" in out and "max impulse" in out and "DP experience: 200 tuples" in out
+    from fallmace.planner import load_experience
+
+    tuples, meta = load_experience(run_dir / "dp_experience.npz")
+    assert len(tuples["reward"]) == 200 and meta["config"]["n_tuples"] == 200
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["tables"]["n_samples"] == 2000 and saved["model"]["dt"] == 0.005
     assert "fall 0" in (run_dir / "summary.txt").read_text()
