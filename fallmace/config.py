@@ -146,3 +146,56 @@ class DPConfig:
         if self.table_method not in ("landing", "exact"):
             raise ValueError(f"{n}.table_method must be 'landing' or 'exact'; got {self.table_method!r}")
         return self
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """MACE training (Kumar, Ha & Liu 2017, Algorithm 1; DESIGN.md section 4)."""
+
+    iterations: int = 1000
+    """Training iterations."""
+    rollouts: int = 10
+    """K: falls rolled out from N0 per iteration."""
+    critic_updates: int = 100
+    """Critic minibatch updates per iteration."""
+    actor_updates: int = 100
+    """Actor minibatch updates per iteration."""
+    minibatch: int = 32
+    """Tuples per minibatch."""
+    buffer_size: int = 50_000
+    """Replay buffer capacity (tuples); the DP tuples seed it."""
+    learning_rate: float = 1e-4
+    """Adam step size of critics and actors."""
+    discount: float = 0.9
+    """gamma in y = min(r, gamma max_j V_j(s'))."""
+    target_every: int = 500
+    """Critic updates between copies into the target critics."""
+    temperature_start: float = 5.0
+    """Boltzmann temperature of expert selection at iteration 0."""
+    temperature_floor: float = 0.05
+    """Temperature after the anneal."""
+    anneal_iterations: int = 250
+    """Iterations over which the temperature falls linearly to the floor."""
+    action_noise: float = 0.2
+    """Gaussian exploration noise on the chosen actor's output, as a fraction of each action's range."""
+    eval_every: int = 25
+    """Iterations between evaluations of the greedy policy on the fixed evaluation states."""
+    eval_states: int = 100
+    """Fixed evaluation states (drawn with the evaluation seed) for the training curve."""
+    checkpoint_every: int = 100
+    """Iterations between checkpoints (one is always written at the end)."""
+
+    def validate(self) -> "LearnerConfig":
+        n = type(self).__name__
+        for field in ("iterations", "rollouts", "critic_updates", "actor_updates", "minibatch", "buffer_size",
+                      "target_every", "anneal_iterations", "eval_every", "eval_states", "checkpoint_every"):
+            value = getattr(self, field)
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise ValueError(f"{n}.{field} must be an integer; got {value!r}")
+            _check(n, field, value, 0 if field.endswith("updates") else 1, 100_000_000)
+        _check(n, "learning_rate", self.learning_rate, 0.0, 1.0, lo_open=True)
+        _check(n, "discount", self.discount, 0.0, 1.0, lo_open=True)
+        _check(n, "temperature_start", self.temperature_start, 0.0, 1e6, lo_open=True)
+        _check(n, "temperature_floor", self.temperature_floor, 0.0, self.temperature_start, lo_open=True)
+        _check(n, "action_noise", self.action_noise, 0.0, 10.0)
+        return self
