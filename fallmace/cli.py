@@ -29,3 +29,21 @@ def write_config(config, path: pathlib.Path) -> None:
     """Write the resolved config as JSON (nested dataclasses become objects)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(dataclasses.asdict(config), indent=2, default=str) + "\n")
+
+
+def from_dict(cls, data: dict):
+    """Rebuild a (nested) config dataclass from ``dataclasses.asdict``-style JSON."""
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for field in dataclasses.fields(cls):
+        if field.name not in data:
+            continue
+        value, kind = data[field.name], hints[field.name]
+        if dataclasses.is_dataclass(kind):
+            value = from_dict(kind, value)
+        elif kind is pathlib.Path:
+            value = pathlib.Path(value)
+        kwargs[field.name] = value
+    return cls(**kwargs)

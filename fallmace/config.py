@@ -77,6 +77,9 @@ class TableConfig:
     """Upper edge of the theta2 axis (rad)."""
     theta2_bins: int = 30
     """Bins of the theta2 axis."""
+    dilation: int = 1
+    """Cells by which each table's occupied set is grown along every axis (0: the raw samples, as in 2015).
+    10 000 poses leave holes between reachable cells; a continuous policy cannot steer around them."""
 
     def validate(self) -> "TableConfig":
         n = type(self).__name__
@@ -87,6 +90,7 @@ class TableConfig:
         _check(n, "theta2_min", self.theta2_min, 0.0, self.theta2_max, hi_open=True)
         _check(n, "theta2_max", self.theta2_max, self.theta2_min, math.pi, lo_open=True)
         _check(n, "theta2_bins", self.theta2_bins, 1, 1000)
+        _check(n, "dilation", self.dilation, 0, 10)
         return self
 
 

@@ -97,6 +97,22 @@ def bin_index(value: np.ndarray, lo: float, hi: float, bins: int) -> np.ndarray:
     return np.where((value >= lo) & (value < hi) & (idx < bins), idx, -1)
 
 
+def dilate(occupancy: np.ndarray, cells: int) -> np.ndarray:
+    """Grow each (E, a, b, c) table's occupied set by ``cells`` along every axis (a cube neighbourhood)."""
+    out = occupancy.copy()
+    for _ in range(cells):
+        for axis in (1, 2, 3):  # one axis after the other: a cube, not a cross
+            grown = out.copy()
+            for shift in (-1, 1):
+                rolled = np.roll(out, shift, axis)
+                edge = [slice(None)] * 4
+                edge[axis] = 0 if shift == 1 else -1
+                rolled[tuple(edge)] = False  # no wrap-around
+                grown |= rolled
+            out = grown
+    return out
+
+
 def build_tables(spec: RobotSpec, config: TableConfig = TableConfig()) -> KinematicTables:
     """Build the tables from random poses (no cache)."""
     config.validate()
@@ -111,6 +127,7 @@ def build_tables(spec: RobotSpec, config: TableConfig = TableConfig()) -> Kinema
     occupancy = np.zeros((n_edges, config.r_bins, config.r_bins, config.theta2_bins), bool)
     edge_of = np.broadcast_to(np.arange(n_edges), keep.shape)
     occupancy[edge_of[keep], i[keep], j[keep], k[keep]] = True
+    occupancy = dilate(occupancy, config.dilation)
     theta2_range = np.zeros((n_edges, 2))
     for e in range(n_edges):
         kept = th[keep[:, e], e]

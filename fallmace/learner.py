@@ -93,7 +93,7 @@ def optimizer(config: LearnerConfig) -> optax.GradientTransformation:
 def init_state(net: mace.MACE, config: LearnerConfig, key, seed_tuples: dict) -> TrainState:
     params = net.init(key)
     opt = optimizer(config)
-    return TrainState(params=params, target_critic=params["critic"], critic_opt=opt.init(params["critic"]),
+    return TrainState(params=params, target_critic=jax.tree.map(jnp.copy, params["critic"]), critic_opt=opt.init(params["critic"]),
                       actor_opt=opt.init(params["actor"]), buffer=buffer_from_tuples(seed_tuples, config.buffer_size),
                       critic_steps=jnp.int32(0), iteration=jnp.int32(0))
 

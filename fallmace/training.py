@@ -1,0 +1,150 @@
+"""A whole training run on the host: DP experience, the jitted iterations, evaluation, checkpoints, export.
+
+Only this loop crosses back to Python: per iteration it calls the jitted
+``learner.iteration`` with ``fold_in(key, iteration)``, so a run is a pure
+function of its config and seed and resumes exactly from any checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+
+import jax
+import numpy as np
+
+from fallmace import dp, learner, mace
+from fallmace.checkpoint import export_policy, load_checkpoint, save_checkpoint
+from fallmace.config import LearnerConfig
+from fallmace.initial import sample_initial_states
+from fallmace.planner import Planner, experience, save_experience
+
+EVAL_SEED = 2017  # evaluation states; training and the DP experience use the run's seed
+CHECKPOINT = "checkpoint.npz"
+
+
+@dataclasses.dataclass
+class Run:
+    """What a run needs beyond its config: the robot's model pieces and the planner."""
+
+    spec: object
+    model: object
+    start: object
+    planner: Planner
+
+
+def dp_tuples(run: Run, seed: int, n_tuples: int) -> dict:
+    """``n_tuples`` DP transition tuples from N0 (drawn with ``seed``), planning more falls until there are enough."""
+    key = jax.random.key(seed)
+    parts, have, round_ = [], 0, 0
+    while have < n_tuples:
+        states, _ = sample_initial_states(run.start, jax.random.fold_in(key, round_), (max(64, int(1.2 * (n_tuples - have))),))
+        t = experience(run.planner, states)
+        t["fall"] = t["fall"] + round_ * 10**6  # falls of later rounds get distinct indices
+        parts.append(t)
+        have += len(t["reward"])
+        round_ += 1
+    tuples = {k: np.concatenate([p[k] for p in parts])[:n_tuples] for k in parts[0]}
+    return tuples
+
+
+def evaluation_states(run: Run, n: int):
+    states, _ = sample_initial_states(run.start, jax.random.key(EVAL_SEED), (n,))
+    return jax.tree.map(np.asarray, states)
+
+
+def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pathlib.Path, config_json: dict,
+          resume: bool = False, progress: bool = True, log=print) -> dict:
+    """Train (or resume) in ``run_dir``; returns the final evaluation summary."""
+    config.validate()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    net = mace.make_mace(run.model, run.spec.n_experts)
+    depth = dp.longest_path(run.spec.successors) + 1
+    exp_path = run_dir / "dp_experience.npz"
+    if resume and exp_path.is_file():
+        from fallmace.planner import load_experience
+
+        tuples, _ = load_experience(exp_path)
+    else:
+        t0 = time.perf_counter()
+        tuples = dp_tuples(run, seed, n_tuples)
+        save_experience(exp_path, tuples, {"seed": seed, "n_tuples": n_tuples})
+        log(f"DP experience: {len(tuples['reward'])} tuples in {time.perf_counter() - t0:.1f} s -> {exp_path}")
+
+    key = jax.random.key(seed)
+    state = learner.init_state(net, config, jax.random.fold_in(key, 10**9), tuples)
+    history, ckpt = [], run_dir / CHECKPOINT
+    if resume:
+        state, extra = load_checkpoint(ckpt, state, config_json)
+        history = extra.get("history", [])
+        log(f"resumed from {ckpt} at iteration {int(state.iteration)}")
+    step = learner.make_iteration(net, run.model, run.start, config, depth)
+    evaluate = learner.make_evaluate(net, run.model, depth)
+    eval_states = evaluation_states(run, config.eval_states)
+    dp_plan = run.planner.plan(eval_states)
+    dp_eval = run.planner.replay(eval_states, dp_plan)
+    dp_reward = float(np.mean(dp_eval.min_reward))
+    metrics_path = run_dir / "metrics.jsonl"
+
+    def checkpoint():
+        save_checkpoint(ckpt, state, config_json, {"history": history})
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.iterations, initial=int(state.iteration), desc="train", unit="it", dynamic_ncols=True)
+    t_start, compile_s = time.perf_counter(), None
+    try:
+        while int(state.iteration) < config.iterations:
+            it = int(state.iteration)
+            t0 = time.perf_counter()
+            state, m = step(state, jax.random.fold_in(key, it))
+            m = {k: float(v) for k, v in m.items()}
+            if compile_s is None:
+                compile_s = time.perf_counter() - t0
+            row = {"iteration": it + 1, **m}
+            if (it + 1) % config.eval_every == 0 or it == 0 or it + 1 == config.iterations:
+                max_j, min_r = evaluate(state.params, eval_states)
+                row |= {"eval_reward": float(np.mean(min_r)), "eval_max_impulse": float(np.mean(max_j))}
+                history.append([it + 1, row["eval_reward"]])
+            with metrics_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(T=f"{m['temperature']:.2f}", eval=f"{history[-1][1]:.3f}" if history else "-", dp=f"{dp_reward:.3f}")
+            if (it + 1) % config.checkpoint_every == 0:
+                checkpoint()
+    except KeyboardInterrupt:
+        checkpoint()
+        log(f"\ninterrupted: checkpoint at iteration {int(state.iteration)} in {ckpt}; continue with --resume {run_dir}")
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    checkpoint()
+    train_s = time.perf_counter() - t_start
+    export_policy(run_dir / "policy.npz", jax.tree.map(np.asarray, state.params), run.spec, run.model, net)
+
+    from fallmace.report import training_curve
+
+    if history:
+        h = np.asarray(history)
+        training_curve(run_dir / "training_curve.png", h[:, 0], h[:, 1], dp_reward, f"{run.spec.name}: evaluation reward")
+    return {"train_s": train_s, "first_iteration_s": compile_s, "dp_eval_reward": dp_reward, "params": state.params,
+            "net": net, "depth": depth, "evaluate": evaluate}
+
+
+def compare(run: Run, result: dict, n: int, seed: int = EVAL_SEED) -> dict:
+    """Policy against DP on ``n`` states of N0 (held-out seed): mean reward, mean max impulse, win rate."""
+    states, _ = sample_initial_states(run.start, jax.random.key(seed + 1), (n,))
+    states = jax.tree.map(np.asarray, states)
+    max_j, min_r = result["evaluate"](result["params"], states)
+    plan = run.planner.plan(states)
+    d = run.planner.replay(states, plan)
+    pol_r, dp_r = np.asarray(min_r), np.asarray(d.min_reward)
+    return {"n_cases": n, "policy_mean_reward": float(pol_r.mean()), "dp_mean_reward": float(dp_r.mean()),
+            "policy_mean_max_impulse": float(np.mean(max_j)), "dp_mean_max_impulse": float(np.mean(d.max_impulse)),
+            "policy_win_rate": float(np.mean(pol_r > dp_r + 1e-6))}
