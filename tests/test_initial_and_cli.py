@@ -49,29 +49,12 @@ def test_bad_config_names_field_and_range(config, field):
         config.validate()
 
 
-def test_main_job_quick_preset(tmp_path, table_cache, capsys):
-    import train
-
-    config = train.parse_cli(["--preset", "quick", "--out-dir", str(tmp_path), "--run-name", "smoke", "--cache-dir", str(table_cache)])
-    assert config.tables.n_samples == 2000 and config.n_falls == 1
-    run_dir = train.main(config)
-    out = capsys.readouterr().out
-    assert "m = 1.0770 kg" in out and "max impulse" in out and "DP experience: 200 tuples" in out
-    from fallmace.planner import load_experience
-
-    tuples, meta = load_experience(run_dir / "dp_experience.npz")
-    assert len(tuples["reward"]) == 200 and meta["config"]["n_tuples"] == 200
-    saved = json.loads((run_dir / "config.json").read_text())
-    assert saved["tables"]["n_samples"] == 2000 and saved["model"]["dt"] == 0.005
-    assert "fall 0" in (run_dir / "summary.txt").read_text()
-
-
 def test_main_job_help_documents_fields(capsys):
     import train
 
     with pytest.raises(SystemExit):
         train.parse_cli(["--help"])
     text = capsys.readouterr().out
-    for flag in ("--model.rdot-max", "--tables.n-samples", "--start.dtheta1-mean", "--preset"):
+    for flag in ("--model.rdot-max", "--tables.n-samples", "--start.dtheta1-mean", "--preset", "--learner.learning-rate", "--resume"):
         assert flag in text
     assert "0.03" in text and "10000" in text

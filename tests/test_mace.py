@@ -1,0 +1,136 @@
+"""The MACE network, selection, the learner's targets and rules, and the numpy deployment export."""
+
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fallmace import learner, mace
+from fallmace.abstract import action_box
+from fallmace.config import LearnerConfig
+from fallmace.initial import make_start_distribution, sample_initial_states
+
+
+@pytest.fixture(scope="module")
+def net(model, spec):
+    return mace.make_mace(model, spec.n_experts)
+
+
+@pytest.fixture(scope="module")
+def params(net):
+    return net.init(jax.random.key(0))
+
+
+def random_states(spec, n, seed=0):
+    s, _ = sample_initial_states(make_start_distribution(spec), jax.random.key(seed), (n,))
+    k = jax.random.split(jax.random.key(seed + 1), 3)
+    # Any contact, not only the stances' pivots, and a spread of rates.
+    return s.replace(c1=jax.random.randint(k[0], (n,), 0, len(spec.parts)),
+                     dtheta1=jax.random.uniform(k[1], (n,), minval=0.1, maxval=8.0),
+                     dr1=jax.random.uniform(k[2], (n,), minval=-0.1, maxval=0.1))
+
+
+def test_shapes_and_parameter_count(net, params, spec, model):
+    s = random_states(spec, 7)
+    assert mace.values(net, params["critic"], s).shape == (7, 8)
+    acts = mace.actions(net, model, params["actor"], s)
+    assert acts.shape == (7, 8, 3)
+    # 13 inputs (one-hot of 9 parts + 4), dense layers with biases: 1056 d + 1032 a + 273960.
+    assert mace.parameter_count(params) == 1056 * 13 + 1032 * 3 + 273_960 == 290_784
+    lo, hi = action_box(model, s.c1[:, None], jnp.arange(8))
+    assert bool(jnp.all((acts >= lo - 1e-6) & (acts <= hi + 1e-6)))  # inside each expert's box
+
+
+def test_masking_never_chooses_a_non_successor(net, params, spec, model):
+    s = random_states(spec, 500, seed=3)
+    succ = np.asarray(spec.successors)
+    for key in (None, jax.random.key(1)):
+        part, _, _ = mace.act(net, model, params, s, key, temperature=5.0, noise=0.2)
+        part, c1 = np.asarray(part), np.asarray(s.c1)
+        has = succ[c1, : spec.n_experts].any(1)
+        assert (part[~has] == -1).all()
+        assert succ[c1[has], part[has]].all()
+
+
+def test_boltzmann_probabilities_by_hand():
+    v = jnp.array([0.2, 0.5, 0.9, 0.1])
+    mask = jnp.array([True, True, False, True])
+    p = np.asarray(mace.boltzmann_probabilities(v, mask, 0.5))
+    e = np.exp(np.array([0.2, 0.5, 0.1]) / 0.5)
+    np.testing.assert_allclose(p, [e[0] / e.sum(), e[1] / e.sum(), 0.0, e[2] / e.sum()], rtol=1e-6)
+    # Sampling follows them.
+    draws = jax.random.categorical(jax.random.key(0), jnp.log(jnp.maximum(jnp.asarray(p), 1e-30)), shape=(20000,))
+    np.testing.assert_allclose(np.bincount(np.asarray(draws), minlength=4) / 20000, p, atol=0.015)
+
+
+def test_temperature_schedule():
+    c = LearnerConfig()
+    assert float(learner.temperature(c, 0)) == pytest.approx(5.0)
+    assert float(learner.temperature(c, 125)) == pytest.approx(2.5)
+    assert float(learner.temperature(c, 250)) == pytest.approx(0.05)
+    assert float(learner.temperature(c, 900)) == pytest.approx(0.05)
+
+
+def test_critic_target_and_actor_rule_by_hand(net, params, spec, model):
+    config = LearnerConfig()
+    s = random_states(spec, 6, seed=5)
+    nxt = random_states(spec, 6, seed=6)
+    r = jnp.array([0.9, 0.3, 0.7, 0.5, 0.95, 0.6])
+    done = jnp.array([False, False, True, False, False, False])
+    y = np.asarray(learner.td_target(net, model, config, params["critic"], r, nxt, done))
+    v_next = np.asarray(mace.values(net, params["critic"], nxt))
+    succ = np.asarray(spec.successors)[np.asarray(nxt.c1), : spec.n_experts]
+    for i in range(6):
+        if bool(done[i]) or not succ[i].any():
+            assert y[i] == pytest.approx(float(r[i]))
+        else:
+            assert y[i] == pytest.approx(min(float(r[i]), 0.9 * v_next[i][succ[i]].max()), rel=1e-6)
+    # Positive TD: only tuples with y above the best successor value of s move their actor.
+    c = jnp.array([spec.part_index(p) for p in ("hands", "head", "knees", "hands", "l_toe", "head")])
+    a = jnp.asarray(np.random.default_rng(0).uniform([0.5, 0.05, -0.03], [2.5, 0.9, 0.03], (6, 3)), jnp.float32)
+    loss, frac = learner.actor_loss(params["actor"], net, model, config, params, params["critic"], (s, a, c, r, nxt, done))
+    v_s = np.asarray(mace.values(net, params["critic"], s))
+    succ_s = np.asarray(spec.successors)[np.asarray(s.c1), : spec.n_experts]
+    best = np.where(succ_s, v_s, -np.inf).max(1)
+    positive = y > best
+    raw = np.asarray(net.actors.apply({"params": params["actor"]}, net.features(s)))[np.arange(6), np.asarray(c)]
+    lo, hi = (np.asarray(x) for x in action_box(model, s.c1, c))
+    u_pred, u_taken = (np.tanh(raw) + 1) / 2, np.clip((np.asarray(a) - lo) / np.maximum(hi - lo, 1e-9), 0, 1)
+    per = 0.5 * ((u_pred - u_taken) ** 2).sum(1)
+    expected = per[positive].sum() / max(positive.sum(), 1)
+    assert float(loss) == pytest.approx(expected, rel=1e-5, abs=1e-8)
+    assert float(frac) == pytest.approx(positive.mean())
+
+
+def test_buffer_insert_wraps_and_drops_invalid():
+    buf = learner.empty_buffer(5)
+    z = jnp.zeros(4)
+    s = learner.FallState(c1=jnp.arange(4, dtype=jnp.int32), theta1=z, dtheta1=z, r1=z, dr1=z, t=z)
+    valid = jnp.array([True, False, True, True])
+    buf = learner.insert(buf, s, jnp.zeros((4, 3)), jnp.arange(4), jnp.arange(4.0), s, jnp.zeros(4, bool), valid)
+    assert int(buf.size) == 3 and np.asarray(buf.reward)[:3].tolist() == [0.0, 2.0, 3.0]
+    buf = learner.insert(buf, s, jnp.zeros((4, 3)), jnp.arange(4), jnp.arange(4.0) + 10, s, jnp.zeros(4, bool), jnp.ones(4, bool))
+    assert int(buf.size) == 5 and int(buf.ptr) == 2
+    assert np.asarray(buf.reward).tolist() == [12.0, 13.0, 3.0, 10.0, 11.0]
+
+
+def test_export_parity_and_numpy_only(net, params, spec, model, tmp_path):
+    from fallmace.checkpoint import export_policy
+    from fallmace.deploy import Policy
+
+    path = tmp_path / "policy.npz"
+    export_policy(path, jax.tree.map(np.asarray, params), spec, model, net)
+    policy = Policy.load(path)
+    s = random_states(spec, 300, seed=11)
+    part, action, _ = mace.act(net, model, params, s)
+    np_part, np_action = policy(np.asarray(s.c1), np.asarray(s.theta1), np.asarray(s.dtheta1), np.asarray(s.r1), np.asarray(s.dr1))
+    np.testing.assert_array_equal(np_part, np.asarray(part))
+    going = np_part >= 0
+    np.testing.assert_allclose(np_action[going], np.asarray(action.as_array())[going], atol=1e-5)
+    one_part, one_action = policy(int(s.c1[0]), float(s.theta1[0]), float(s.dtheta1[0]), float(s.r1[0]), float(s.dr1[0]))
+    assert int(one_part) == int(part[0])
+    code = f"import sys; from fallmace.deploy import Policy; Policy.load({str(path)!r})(0, 0.1, 2.0, 0.19); assert 'jax' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
