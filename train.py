@@ -70,7 +70,6 @@ PRESETS = {
 
 
 def main(config: TrainConfig) -> pathlib.Path:
-    import numpy as np
 
     from fallmace.abstract import make_model
     from fallmace.cli import from_dict, write_config

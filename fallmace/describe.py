@@ -1,12 +1,10 @@
-"""Plain-text descriptions of a robot spec and of a fall, for terminals and logs."""
+"""Plain-text description of a robot spec, for terminals and logs."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from fallmace.abstract import REASONS
 from fallmace.feasibility import KinematicTables
-from fallmace.fall import FallResult
 from fallmace.robot import RobotSpec
 
 
@@ -29,33 +27,4 @@ def describe_robot(spec: RobotSpec, tables: KinematicTables) -> str:
     for (c1, c2), size, (lo, hi) in zip(tables.edges, tables.sizes, tables.theta2_range):
         lines.append(f"    {names[c1]:>6} -> {names[c2]:<6} {int(size):5d} cells  theta2 in [{lo:.2f}, {hi:.2f}] "
                      f"rad  theta2_hat {spec.theta2_hat[c1, c2]:+.2f}")
-    return "\n".join(lines)
-
-
-def describe_fall(spec: RobotSpec, parts, result: FallResult) -> str:
-    """A single (unbatched) fall: its contact sequence with each contact's action and impulse."""
-    names = spec.part_names
-    r = result
-    lines = []
-    s0 = r.states
-    lines.append(f"start: pivot {names[int(s0.c1[0])]}, theta1 {float(s0.theta1[0]):+.3f} rad, "
-                 f"dtheta1 {float(s0.dtheta1[0]):.3f} rad/s, r1 {float(s0.r1[0]):.3f} m")
-    for k in range(len(parts)):
-        if not bool(r.taken[k]):
-            break
-        s = r.states
-        c1, c2 = names[int(s.c1[k])], names[int(parts[k])]
-        if bool(r.landed[k]):
-            lines.append(f"  {c1} -> {c2}: lands at t = {float(s.t[k + 1]):.3f} s, impulse {float(r.impulses[k]):.4f} N s")
-        elif not bool(r.feasible[k]):
-            why = ", ".join(v for bit, v in REASONS.items() if int(r.reasons[k]) & bit)
-            j = float(r.impulses[k])
-            after = f"torso impulse {j:.4f} N s" if j > 0 else "the body rotates back"
-            lines.append(f"  {c1} -> {c2}: infeasible ({why}); no stopper: {after}")
-        else:
-            lines.append(f"  {c1}: the fall ends before {c2} lands (impulse {float(r.impulses[k]):.4f} N s)")
-    if float(r.terminal_impulse) > 0:
-        lines.append(f"  plan exhausted: torso impulse {float(r.terminal_impulse):.4f} N s")
-    outcome = "stopped (rotates back)" if bool(r.stopped) else "failed (lies flat)"
-    lines.append(f"  {outcome}; max impulse {float(r.max_impulse):.4f} N s, min reward {float(r.min_reward):.4f}")
     return "\n".join(lines)

@@ -41,14 +41,6 @@ class FallResult:
         """Minimal reward 1 / (1 + max impulse) over the fall."""
         return reward(self.max_impulse)
 
-    def fall(self, i: int) -> "FallResult":
-        """The i-th fall of a (B,) batch of results (per-contact fields keep their K axis)."""
-        per_contact = {"impulses", "taken", "landed", "feasible", "reasons", "ends_fall"}
-        fields = {f: (getattr(self, f)[:, i] if f in per_contact else getattr(self, f)[i])
-                  for f in ("impulses", "taken", "landed", "feasible", "reasons", "ends_fall", "terminal_impulse",
-                            "max_impulse", "stopped", "failed")}
-        return self.replace(states=jax.tree.map(lambda x: x[:, i], self.states), **fields)
-
     @property
     def n_contacts(self) -> jax.Array:
         """Stoppers that landed."""

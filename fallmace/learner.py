@@ -17,7 +17,7 @@ import optax
 from flax import struct
 
 from fallmace import mace
-from fallmace.abstract import Action, FallModel, FallState, action_box, fall_without_stopper, phase, reward
+from fallmace.abstract import FallModel, FallState, action_box, fall_without_stopper, phase, reward
 from fallmace.config import LearnerConfig
 from fallmace.initial import StartDistribution, sample_initial_states
 
@@ -241,10 +241,3 @@ def make_evaluate(net, model, depth: int):
         return max_j, min_r
 
     return evaluate
-
-
-def greedy_plan(net, model, params, state: FallState, depth: int):
-    """The greedy policy's contacts as a replayable plan: parts (depth, B) (-1 after the end) and Action."""
-    out, _, _ = policy_fall(net, model, params, state, depth)
-    parts = jnp.where(out["valid"], out["part"], -1)
-    return parts, Action.from_array(out["action"])

@@ -1,6 +1,5 @@
 """N0, the push estimate, config validation, and the main job end to end."""
 
-import json
 
 import jax
 import numpy as np

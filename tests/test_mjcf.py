@@ -1,6 +1,5 @@
 """The BioloidGP MJCF: loads in MuJoCo and MJX, matches the URDF, and MJX agrees with CPU MuJoCo."""
 
-import pathlib
 
 import mujoco
 import numpy as np
