@@ -57,3 +57,10 @@ def test_main_job_help_documents_fields(capsys):
     for flag in ("--model.rdot-max", "--tables.n-samples", "--start.dtheta1-mean", "--preset", "--learner.learning-rate", "--resume"):
         assert flag in text
     assert "0.03" in text and "10000" in text
+
+
+def test_train_config_refuses_bad_counts():
+    import train
+
+    with pytest.raises(ValueError, match="TrainConfig.n_tuples"):
+        train.TrainConfig(n_tuples=0).validate()
