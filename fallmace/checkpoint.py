@@ -8,10 +8,10 @@ import pathlib
 import jax
 import numpy as np
 
+from fallmace.deploy import EXPORT_FORMAT
 from fallmace.storage import atomic_write
 
 FORMAT = "fallmace-checkpoint-1"
-EXPORT_FORMAT = "fallmace-policy-1"
 
 
 class CheckpointError(ValueError):

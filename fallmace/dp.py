@@ -216,6 +216,11 @@ def search(model: FallModel, tables: ValueTables, state: FallState, succ, config
     The first level is exact on the grid: every action is simulated from the
     query state itself; only the cost-to-go after the impact is interpolated.
     ``reach`` applies the reachability test (off when filling t-free tables).
+
+    The stopper grid and the landing are written out here rather than taken from
+    ``stopper_grid``/``landing_values`` and ``_trajectory_search``: that shared
+    form gives the same results but compiles to 1.6-6x slower CPU code (measured
+    with a batch of 512 N0 states).
     """
     dt = model.dt
     n_delta = model.n_substeps - 1  # delta = k dt, k = 1 .. n_delta

@@ -17,14 +17,13 @@ import hashlib
 import json
 import os
 import pathlib
-import warnings
 
 import mujoco
 import numpy as np
 
 from fallmace.config import TableConfig
 from fallmace.robot import PosePoints, RobotSpec, stopper_angle
-from fallmace.storage import atomic_savez
+from fallmace.storage import atomic_savez, read_cache
 
 CACHE_VERSION = 1
 
@@ -138,28 +137,14 @@ def build_tables(spec: RobotSpec, config: TableConfig = TableConfig()) -> Kinema
     return KinematicTables(occupancy, spec.edges, theta2_range, config, cache_key(spec, config), from_cache=False)
 
 
-def _read_cache(path: pathlib.Path, key: str, spec: RobotSpec, config: TableConfig) -> KinematicTables | None:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if str(z["key"]) != key or not np.array_equal(z["edges"], spec.edges):
-                return None
-            occupancy, theta2_range = z["occupancy"], z["theta2_range"]
-    except Exception as e:  # corrupt, truncated or foreign file: rebuild it
-        warnings.warn(f"ignoring unreadable kinematic-table cache {path}: {e}", stacklevel=3)
-        return None
-    if occupancy.shape != (len(spec.edges), config.r_bins, config.r_bins, config.theta2_bins):
-        return None
-    return KinematicTables(occupancy.astype(bool), spec.edges, theta2_range, config, key, from_cache=True)
-
-
 def load_tables(spec: RobotSpec, config: TableConfig = TableConfig(), cache_dir: str | pathlib.Path | None = None) -> KinematicTables:
     """The robot's tables: from the cache when its key matches, else built and cached."""
     key = cache_key(spec, config.validate())
     path = pathlib.Path(cache_dir or default_cache_dir()) / f"{spec.name}-kinematic-{key[:16]}.npz"
-    if path.is_file():
-        tables = _read_cache(path, key, spec, config)
-        if tables is not None:
-            return tables
+    cached = read_cache(path, key, "kinematic-table")
+    shape = (len(spec.edges), config.r_bins, config.r_bins, config.theta2_bins)
+    if cached is not None and np.array_equal(cached["edges"], spec.edges) and cached["occupancy"].shape == shape:
+        return KinematicTables(cached["occupancy"].astype(bool), spec.edges, cached["theta2_range"], config, key, from_cache=True)
     tables = build_tables(spec, config)
     atomic_savez(path, key=np.asarray(key), edges=tables.edges, occupancy=tables.occupancy, theta2_range=tables.theta2_range)
     return tables

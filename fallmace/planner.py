@@ -6,7 +6,6 @@ import dataclasses
 import hashlib
 import json
 import pathlib
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +16,7 @@ from fallmace.abstract import Action, FallModel, FallState
 from fallmace.config import DPConfig, ModelConfig
 from fallmace.fall import FallResult, simulate_fall
 from fallmace.feasibility import KinematicTables, default_cache_dir
-from fallmace.storage import atomic_savez
+from fallmace.storage import atomic_savez, read_cache
 
 CACHE_VERSION = 1
 
@@ -98,20 +97,16 @@ def load_planner(model: FallModel, successors: np.ndarray, kin: KinematicTables,
     path = pathlib.Path(cache_dir or default_cache_dir()) / f"{name}-dp-{key[:16]}.npz"
     r_lo, r_hi = kin.config.r_min, kin.config.r_max
     terminal = ~successors.any(1)
-    tables, from_cache = None, False
     shape = (len(successors), config.n_theta1, config.n_dtheta1, config.n_r1)
-    if path.is_file():
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if str(z["key"]) == key and z["values"].shape == shape:
-                    tables, from_cache = dp.make_value_tables(z["values"], terminal, config, r_lo, r_hi), True
-        except Exception as e:  # unreadable cache: rebuild
-            warnings.warn(f"ignoring unreadable DP-table cache {path}: {e}", stacklevel=2)
-    if tables is None:
-        tables = dp.build_value_tables(model.replace(successors=jnp.asarray(successors)), successors, config, r_lo, r_hi, progress)
+    model = model.replace(successors=jnp.asarray(successors))
+    cached = read_cache(path, key, "DP-table")
+    from_cache = cached is not None and cached["values"].shape == shape
+    if from_cache:
+        tables = dp.make_value_tables(cached["values"], terminal, config, r_lo, r_hi)
+    else:
+        tables = dp.build_value_tables(model, successors, config, r_lo, r_hi, progress)
         atomic_savez(path, key=np.asarray(key), values=np.asarray(tables.values))
-    return Planner(model=model.replace(successors=jnp.asarray(successors)), tables=tables,
-                   succ_lists=jnp.asarray(dp.successor_lists(successors)), config=config,
+    return Planner(model=model, tables=tables, succ_lists=jnp.asarray(dp.successor_lists(successors)), config=config,
                    depth=dp.longest_path(successors), from_cache=from_cache)
 
 

@@ -29,3 +29,24 @@ def atomic_savez(path: pathlib.Path, **arrays) -> None:
     import numpy as np
 
     atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+
+
+def read_cache(path: pathlib.Path, key: str, what: str) -> dict | None:
+    """The arrays of a cache file written with ``atomic_savez(path, key=key, ...)``; None if absent or stale.
+
+    An unreadable file is reported with a warning and treated as absent (it is rebuilt).
+    """
+    import warnings
+
+    import numpy as np
+
+    if not pathlib.Path(path).is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["key"]) != key:
+                return None
+            return {k: z[k] for k in z.files if k != "key"}
+    except Exception as e:  # corrupt, truncated or foreign file
+        warnings.warn(f"ignoring unreadable {what} cache {path}: {e}", stacklevel=3)
+        return None
