@@ -15,7 +15,7 @@ import datetime
 import json
 import pathlib
 
-from fallmace.config import DPConfig, LearnerConfig, ModelConfig, StartConfig, TableConfig
+from fallmace.config import DPConfig, LearnerConfig, ModelConfig, RepairConfig, StartConfig, TableConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,6 +39,7 @@ class TrainConfig:
     progress: bool = True
     """Show a progress bar."""
     learner: LearnerConfig = LearnerConfig()
+    repair: RepairConfig = RepairConfig()
     dp: DPConfig = DPConfig()
     model: ModelConfig = ModelConfig()
     tables: TableConfig = TableConfig()
@@ -49,7 +50,7 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or not lo <= value <= 10_000_000:
                 raise ValueError(f"TrainConfig.{name} must be an integer in [{lo}, 10000000]; got {value!r}")
-        self.learner.validate(), self.dp.validate(), self.model.validate(), self.tables.validate(), self.start.validate()
+        self.learner.validate(), self.repair.validate(), self.dp.validate(), self.model.validate(), self.tables.validate(), self.start.validate()
         return self
 
     def identity(self) -> dict:
@@ -104,7 +105,7 @@ def main(config: TrainConfig) -> pathlib.Path:
                            progress=lambda c, i, n: print(f"DP table {i}/{n} ({spec.part_names[c]})", flush=True), name=spec.name)
     run = Run(spec=spec, model=model, start=make_start_distribution(spec, config.start), planner=planner)
     result = train(run, config.learner, config.seed, config.n_tuples, run_dir, config.identity(),
-                   resume=bool(config.resume), progress=config.progress)
+                   resume=bool(config.resume), progress=config.progress, repair=config.repair)
     summary = compare(run, result, config.n_test)
     summary |= {"train_s": result["train_s"], "first_iteration_s": result["first_iteration_s"],
                 "parameters": parameter_count(result["params"]), "iterations": config.learner.iterations,

@@ -234,9 +234,10 @@ def free_phase(model: FallModel, state: FallState, delta, rdot):
     pi/2, interpolated within the step). The returned state is frozen there.
     """
     dt = model.dt
-    y0 = (state.theta1, state.dtheta1, state.r1, state.t)
-    zero = jnp.zeros_like(state.theta1)
-    carry0 = (y0, state.dtheta1 <= 0, jnp.zeros_like(state.theta1, bool), zero)
+    shape = jnp.broadcast_shapes(state.theta1.shape, jnp.shape(delta), jnp.shape(rdot))
+    y0 = tuple(jnp.broadcast_to(x, shape) for x in (state.theta1, state.dtheta1, state.r1, state.t))
+    zero = jnp.zeros(shape, y0[0].dtype)
+    carry0 = (y0, y0[1] <= 0, jnp.zeros(shape, bool), zero)
 
     # Whole steps, then the remainder; a remainder below 1e-4 dt (float rounding) is dropped,
     # so that delta = k dt takes exactly k whole steps.
@@ -254,7 +255,8 @@ def free_phase(model: FallModel, state: FallState, delta, rdot):
         return (y, stopped | now_stopped, failed | now_failed, jnp.where(now_failed, j_cross, j_fail)), None
 
     ((theta, dtheta, r, t), stopped, failed, j_fail), _ = jax.lax.scan(step, carry0, jnp.arange(model.n_substeps))
-    end = state.replace(theta1=theta, dtheta1=dtheta, r1=r, dr1=jnp.broadcast_to(rdot, theta.shape), t=t)
+    end = state.replace(c1=jnp.broadcast_to(state.c1, shape), theta1=theta, dtheta1=dtheta, r1=r,
+                        dr1=jnp.broadcast_to(rdot, shape), t=t)
     return end, stopped, failed, j_fail
 
 
@@ -285,6 +287,11 @@ def in_action_box(model: FallModel, c1, c2, action: Action):
         & (action.delta >= model.delta_min) & (action.delta <= model.delta_max)
         & (jnp.abs(action.rdot) <= model.rdot_max)
     )
+
+
+def in_motion_box(model: FallModel, delta, rdot):
+    """Whether delta and rdot lie in their ranges (False for NaN)."""
+    return (delta >= model.delta_min) & (delta <= model.delta_max) & (jnp.abs(rdot) <= model.rdot_max)
 
 
 def action_box(model: FallModel, c1, c2):
@@ -363,17 +370,20 @@ def phase(model: FallModel, state: FallState, c2, action: Action) -> tuple[FallS
     """
     c1, c2 = state.c1, jnp.asarray(c2, jnp.int32)
     rdot = action.rdot
-    a_priori = (
+    # The free phase depends on (state, c2, delta, rdot) only, and runs on their broadcast shape: a
+    # batch of theta2 candidates per delta (``repair``) shares one free phase.
+    motion = (
         jnp.where(model.successors[c1, c2], 0, NOT_AN_EDGE)
-        | jnp.where(in_action_box(model, c1, c2, action), 0, OUT_OF_BOX)
+        | jnp.where(in_motion_box(model, action.delta, rdot), 0, OUT_OF_BOX)
         | jnp.where(state.r1 + jnp.minimum(rdot, 0.0) * action.delta >= model.min_rod_length, 0, ROD_COLLAPSE)
     )
+    moves = motion == 0
+    end, in_stopped, in_failed, j_in_fail = free_phase(model, state, jnp.where(moves, action.delta, 0.0),
+                                                       jnp.where(moves, rdot, 0.0))
+    a_priori = motion | jnp.where(in_action_box(model, c1, c2, action), 0, OUT_OF_BOX)
     ok = a_priori == 0
-    safe_delta = jnp.where(ok, action.delta, 0.0)
-    safe_rdot = jnp.where(ok, rdot, 0.0)
-    end, in_stopped, in_failed, j_in_fail = free_phase(model, state, safe_delta, safe_rdot)
 
-    j, ydot2, th, dth, r2, dr, hits = impact(model, end.theta1, end.dtheta1, end.r1, safe_rdot, action.theta2)
+    j, ydot2, th, dth, r2, dr, hits = impact(model, end.theta1, end.dtheta1, end.r1, end.dr1, action.theta2)
     reachable = jnp.abs(wrap(action.theta2 - model.theta2_hat[c1, c2])) < (state.t + action.delta) * model.reach_rate
     at_impact = (
         jnp.where(hits, 0, NO_GROUND_HIT)
@@ -394,7 +404,7 @@ def phase(model: FallModel, state: FallState, c2, action: Action) -> tuple[FallS
     impulse = jnp.where(already, 0.0, jnp.where(feasible, jnp.where(landed, j, jnp.where(in_failed, j_in_fail, 0.0)), j_free))
     done = stopped | failed | ~feasible
 
-    landed_state = end.replace(c1=jnp.broadcast_to(c2, end.c1.shape), theta1=th, dtheta1=dth, r1=r2, dr1=dr)
+    landed_state = end.replace(c1=jnp.broadcast_to(c2, jnp.broadcast_shapes(jnp.shape(c2), end.c1.shape)), theta1=th, dtheta1=dth, r1=r2, dr1=dr)
     pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(landed, x, y), a, b)  # noqa: E731
     next_state = pick(landed_state, jax.tree.map(lambda x, y: jnp.where(feasible & ~already, x, y), end, state))
     return next_state, Transition(impulse=impulse, landed=landed, done=done, stopped=stopped, failed=failed, feasible=feasible | already, reasons=jnp.where(already, 0, reasons))

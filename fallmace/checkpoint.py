@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 
@@ -74,11 +75,40 @@ def export_policy(path: pathlib.Path, params: dict, spec, model, net) -> None:
         "features": {"n_parts": net.features.n_parts, "r_mid": net.features.r_mid, "r_half": net.features.r_half},
         "delta_range": [float(model.delta_min), float(model.delta_max)], "rdot_max": float(model.rdot_max),
         "layers": {"critic": ["shared", "hidden", "out"], "actor": ["hidden0", "hidden1", "hidden2", "out"]},
+        "model": {"mass": float(model.mass), "inertia": float(model.inertia), "gravity": float(model.gravity),
+                  "dt": model.dt, "integrator": model.integrator, "n_substeps": model.n_substeps,
+                  "reach_rate": float(model.reach_rate), "min_rod_length": float(model.min_rod_length)},
+        "repair": dataclasses.asdict(net.repair),
     }
-    arrays |= {"successors": np.asarray(model.successors), "theta2_lo": np.asarray(model.theta2_lo),
-               "theta2_hi": np.asarray(model.theta2_hi)}
+    arrays |= {k: np.asarray(getattr(model, k)) for k in ("successors", "theta2_lo", "theta2_hi", "theta2_hat", "edge_index",
+                                                          "occupancy", "table_lo", "table_hi")}
 
     def write(f):
         np.savez(f, __meta__=np.asarray(json.dumps(meta, sort_keys=True)), **arrays)
 
     atomic_write(path, write)
+
+
+def load_exported_params(path: pathlib.Path) -> tuple[dict, dict]:
+    """The network parameters and meta of a policy export (``export_policy``), as JAX-ready nested dicts."""
+    import re
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["__meta__"]))
+            arrays = {k: z[k] for k in z.files if k != "__meta__"}
+    except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
+        raise CheckpointError(f"policy export {path} is unreadable or corrupt ({type(e).__name__}: {e})") from e
+    if meta.get("format") != EXPORT_FORMAT:
+        raise CheckpointError(f"{path} is not a policy export of format {EXPORT_FORMAT} (format {meta.get('format')!r})")
+    params: dict = {"critic": {}, "actor": {}}
+    for name, value in arrays.items():
+        head = "critic" if name.startswith("critic[") else "actor" if name.startswith("actor[") else None
+        if head is None:
+            continue
+        node = params[head]
+        keys = re.findall(r"\['([^']+)'\]", name[len(head):])
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+        node[keys[-1]] = value
+    return params, meta

@@ -153,6 +153,34 @@ class DPConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class RepairConfig:
+    """The policy's action filter: an infeasible action becomes the nearest feasible one on a local grid.
+
+    The DP's best actions lie on the edge of the kinematic tables, where an
+    actor's small regression error makes a contact infeasible (the body then
+    falls on with no stopper). The filter tries a grid of (theta2, delta) around
+    the actor's action (rdot kept) and takes the feasible candidate nearest to it
+    in box-normalised distance; a feasible action is kept as it is.
+    """
+
+    window: float = 0.1
+    """Half-width of the candidate grid as a fraction of each action's range; 0 turns the filter off."""
+    n_theta2: int = 21
+    """theta2 candidates across the window (odd, so that the actor's own action is one)."""
+    n_delta: int = 11
+    """delta candidates across the window (odd)."""
+
+    def validate(self) -> "RepairConfig":
+        n = type(self).__name__
+        _check(n, "window", self.window, 0.0, 1.0)
+        for field in ("n_theta2", "n_delta"):
+            value = getattr(self, field)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1 or value > 201 or value % 2 == 0:
+                raise ValueError(f"{n}.{field} must be an odd integer in [1, 201]; got {value!r}")
+        return self
+
+
+@dataclasses.dataclass(frozen=True)
 class LearnerConfig:
     """MACE training (Kumar, Ha & Liu 2017, Algorithm 1; DESIGN.md section 4)."""
 

@@ -1,10 +1,13 @@
 """The exported MACE policy with numpy alone (no JAX): for deployment on a robot.
 
     policy = Policy.load("runs/<run>/policy.npz")
-    part, action = policy(c1, theta1, dtheta1, r1, dr1)   # scalars or arrays
+    part, action = policy(c1, theta1, dtheta1, r1, dr1, t)   # scalars or arrays
 
 ``part`` is the next contact body part (index into ``policy.parts``, -1 if c1
-has no successor) and ``action`` its (theta2 rad, delta s, rdot m/s).
+has no successor) and ``action`` its (theta2 rad, delta s, rdot m/s), after the
+action filter (``fallmace.deploy_filter``; ``repair=False`` gives the network's
+own action). ``t`` is the time since the fall began (s), used by the filter's
+reachability test; its default 0 is the strictest.
 """
 
 from __future__ import annotations
@@ -14,7 +17,9 @@ import pathlib
 
 import numpy as np
 
-EXPORT_FORMAT = "fallmace-policy-1"
+from fallmace.deploy_filter import ActionFilter
+
+EXPORT_FORMAT = "fallmace-policy-2"
 
 
 class Policy:
@@ -36,6 +41,7 @@ class Policy:
 
         self.critic = {n: layer("critic", n) for n in meta["layers"]["critic"]}
         self.actor = {n: layer("actor", n) for n in meta["layers"]["actor"]}
+        self.filter = ActionFilter(arrays, meta)
 
     @classmethod
     def load(cls, path: str | pathlib.Path) -> "Policy":
@@ -69,7 +75,8 @@ class Policy:
         k, b = self.actor["out"]
         return np.einsum("...ni,nio->...no", h, k) + b
 
-    def __call__(self, c1, theta1, dtheta1, r1, dr1=0.0):
+    def __call__(self, c1, theta1, dtheta1, r1, dr1=0.0, t=0.0, repair: bool = True):
+        """The next contact part (-1: no successor) and its action (..., 3) for states of any batch shape."""
         x = self.features(c1, theta1, dtheta1, r1, dr1)
         c1 = np.asarray(c1, int)
         mask = self.successors[c1][..., : self.n_experts]
@@ -78,4 +85,6 @@ class Policy:
         lo = np.stack(np.broadcast_arrays(self.theta2_lo[c1, part], self.delta_range[0], -self.rdot_max), -1)
         hi = np.stack(np.broadcast_arrays(self.theta2_hi[c1, part], self.delta_range[1], self.rdot_max), -1)
         action = lo + (np.tanh(raw) + 1.0) / 2.0 * (hi - lo)
+        if repair:
+            action = self.filter.repair(c1, theta1, dtheta1, r1, t, part, action)
         return np.where(mask.any(-1), part, -1), action

@@ -10,7 +10,8 @@ over the kinematic tables' r range, dr1 / 0.1 m/s, (dtheta1 - 2) / 2 rad/s.
 Critics: a shared Dense(32), then per critic Dense(32) and Dense(1); actors:
 per expert three Dense(128) and Dense(3); tanh everywhere; ordinary dense
 layers with biases. Actor outputs are squashed into the expert's action box
-for the current contact: lo + (tanh(z) + 1)/2 (hi - lo).
+for the current contact: lo + (tanh(z) + 1)/2 (hi - lo); the chosen expert's
+action then passes the action filter of ``fallmace.repair``.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ import numpy as np
 from flax import struct
 
 from fallmace.abstract import Action, FallModel, FallState, action_box
+from fallmace.config import RepairConfig
+from fallmace.repair import repair
 
 HIDDEN_CRITIC = 32
 HIDDEN_ACTOR = 128
@@ -97,6 +100,8 @@ class MACE:
 
     features: Features
     n_experts: int = struct.field(pytree_node=False)
+    repair: RepairConfig = struct.field(pytree_node=False, default=RepairConfig())
+    """The action filter applied to the chosen expert's action (``fallmace.repair``)."""
 
     @property
     def critics(self) -> Critics:
@@ -112,8 +117,8 @@ class MACE:
         return {"critic": self.critics.init(kc, x)["params"], "actor": self.actors.init(ka, x)["params"]}
 
 
-def make_mace(model: FallModel, n_experts: int) -> MACE:
-    return MACE(features=make_features(model), n_experts=n_experts)
+def make_mace(model: FallModel, n_experts: int, repair: RepairConfig = RepairConfig()) -> MACE:
+    return MACE(features=make_features(model), n_experts=n_experts, repair=repair.validate())
 
 
 def parameter_count(params) -> int:
@@ -161,6 +166,8 @@ def act(net: MACE, model: FallModel, params, state: FallState, key=None, tempera
     Greedy (``key`` None): the successor with the highest critic. Otherwise the
     expert is drawn with Boltzmann probabilities at ``temperature`` and Gaussian
     noise of ``noise`` x the range is added to its action, clipped to the box.
+    Then the action filter (``net.repair``) makes an infeasible action feasible
+    where a feasible one lies near it.
     Returns (part (...,) int32, -1 where c1 has no successor; Action; values (..., n)).
     """
     mask = successor_mask(model, net, state.c1)
@@ -176,5 +183,8 @@ def act(net: MACE, model: FallModel, params, state: FallState, key=None, tempera
     if key is not None and noise > 0:
         lo, hi = action_box(model, state.c1, part)
         chosen = jnp.clip(chosen + noise * (hi - lo) * jax.random.normal(k_noise, chosen.shape), lo, hi)
+    action = Action.from_array(chosen)
+    if net.repair.window > 0:
+        action, _ = repair(model, net.repair, state, part, action)
     part = jnp.where(mask.any(-1), part, -1).astype(jnp.int32)
-    return part, Action.from_array(chosen), v
+    return part, action, v

@@ -17,11 +17,12 @@ import numpy as np
 
 from fallmace import dp, learner, mace
 from fallmace.checkpoint import export_policy, load_checkpoint, save_checkpoint
-from fallmace.config import LearnerConfig
+from fallmace.config import LearnerConfig, RepairConfig
 from fallmace.initial import sample_initial_states
 from fallmace.planner import Planner, experience, save_experience
 
-EVAL_SEED = 2017  # evaluation states; training and the DP experience use the run's seed
+EVAL_SEED = 2017  # evaluation states of the training curve; training and the DP experience use the run's seed
+TEST_SEED = EVAL_SEED + 1  # held-out states of the final comparison (and of eval.py)
 CHECKPOINT = "checkpoint.npz"
 
 
@@ -56,11 +57,11 @@ def evaluation_states(run: Run, n: int):
 
 
 def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pathlib.Path, config_json: dict,
-          resume: bool = False, progress: bool = True, log=print) -> dict:
+          resume: bool = False, progress: bool = True, log=print, repair: RepairConfig = RepairConfig()) -> dict:
     """Train (or resume) in ``run_dir``; returns the final evaluation summary."""
     config.validate()
     run_dir.mkdir(parents=True, exist_ok=True)
-    net = mace.make_mace(run.model, run.spec.n_experts)
+    net = mace.make_mace(run.model, run.spec.n_experts, repair)
     depth = dp.longest_path(run.spec.successors) + 1
     exp_path = run_dir / "dp_experience.npz"
     if resume and exp_path.is_file():
@@ -75,6 +76,7 @@ def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pa
 
     key = jax.random.key(seed)
     state = learner.init_state(net, config, jax.random.fold_in(key, 10**9), tuples)
+    untrained = jax.tree.map(np.array, state.params)  # a copy: the iterations donate the state
     history, ckpt = [], run_dir / CHECKPOINT
     if resume:
         state, extra = load_checkpoint(ckpt, state, config_json)
@@ -134,17 +136,24 @@ def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pa
         h = np.asarray(history)
         training_curve(run_dir / "training_curve.png", h[:, 0], h[:, 1], dp_reward, f"{run.spec.name}: evaluation reward")
     return {"train_s": train_s, "first_iteration_s": compile_s, "dp_eval_reward": dp_reward, "params": state.params,
-            "net": net, "depth": depth, "evaluate": evaluate}
+            "untrained_params": untrained, "net": net, "depth": depth, "evaluate": evaluate}
 
 
-def compare(run: Run, result: dict, n: int, seed: int = EVAL_SEED) -> dict:
-    """Policy against DP on ``n`` states of N0 (held-out seed): mean reward, mean max impulse, win rate."""
-    states, _ = sample_initial_states(run.start, jax.random.key(seed + 1), (n,))
-    states = jax.tree.map(np.asarray, states)
+def test_states(run: Run, n: int):
+    """The held-out states of the final comparison (seed EVAL_SEED + 1; the training curve uses EVAL_SEED)."""
+    states, _ = sample_initial_states(run.start, jax.random.key(TEST_SEED), (n,))
+    return jax.tree.map(np.asarray, states)
+
+
+def compare(run: Run, result: dict, n: int) -> dict:
+    """Policy against DP (and the untrained policy) on ``n`` held-out states of N0: mean reward, mean max impulse, win rate."""
+    states = test_states(run, n)
     max_j, min_r = result["evaluate"](result["params"], states)
+    max_j0, min_r0 = result["evaluate"](result["untrained_params"], states)
     plan = run.planner.plan(states)
     d = run.planner.replay(states, plan)
     pol_r, dp_r = np.asarray(min_r), np.asarray(d.min_reward)
     return {"n_cases": n, "policy_mean_reward": float(pol_r.mean()), "dp_mean_reward": float(dp_r.mean()),
             "policy_mean_max_impulse": float(np.mean(max_j)), "dp_mean_max_impulse": float(np.mean(d.max_impulse)),
-            "policy_win_rate": float(np.mean(pol_r > dp_r + 1e-6))}
+            "policy_win_rate": float(np.mean(pol_r > dp_r + 1e-6)),
+            "untrained_mean_reward": float(np.mean(min_r0)), "untrained_mean_max_impulse": float(np.mean(max_j0))}

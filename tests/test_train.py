@@ -81,3 +81,16 @@ def test_mismatched_or_corrupt_checkpoint_is_refused(full_run, tmp_path):
     bad.write_bytes(b"\x00" * 100)
     with pytest.raises(CheckpointError, match="unreadable or corrupt"):
         load_checkpoint(bad, None, config.identity())
+
+
+def test_short_training_reaches_the_dp(tmp_path, table_cache):
+    """80 iterations on the quick preset (seeded with 500 DP tuples): on 100 held-out states the policy beats the
+    untrained one clearly and reaches 90% of the DP's mean reward with at most twice its mean max impulse."""
+    run_dir = train.main(train.parse_cli(["--preset", "quick", "--out-dir", str(tmp_path), "--run-name", "short",
+                                          "--cache-dir", str(table_cache), "--learner.iterations", "80",
+                                          "--learner.eval-every", "40", "--no-progress"]))
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["n_cases"] == 100
+    assert s["policy_mean_reward"] >= s["untrained_mean_reward"] + 0.1, s
+    assert s["policy_mean_reward"] >= 0.9 * s["dp_mean_reward"], s
+    assert s["policy_mean_max_impulse"] <= 2.0 * s["dp_mean_max_impulse"], s
