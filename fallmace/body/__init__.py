@@ -1,0 +1,1 @@
+"""The full-body side: the MJX scene, contact forces and the impulse metric, projection, IK, controllers, rollouts."""

@@ -1,0 +1,107 @@
+"""Batched pushed falls of the full robot in MJX: ``reset`` and ``step`` on a ``FallSim`` pytree, ``simulate`` over time.
+
+A fall starts from a stance's keyframe; a push of ``push`` N along the robot's
+forward axis acts at the push site on the torso for ``push_s`` seconds; a
+controller gives the position targets of the actuators at every step. The sim
+records the impulse metric (``contacts``), each body part's first floor contact
+and the peak head acceleration.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from mujoco import mjx
+
+from fallmace.body import contacts
+from fallmace.body.scene import Scene, push_wrench
+
+TOUCH_N = 0.05  # a part touches the floor when its vertical contact force exceeds this (N)
+GRAVITY = 9.81
+
+
+@struct.dataclass
+class FallSim:
+    data: mjx.Data
+    meter: contacts.ImpulseMeter
+    push: jax.Array
+    """Push force (N)."""
+    push_s: jax.Array
+    """Push duration (s)."""
+    touching0: jax.Array
+    """(P + 1,) parts on the floor at the start (the stance's support)."""
+    first_touch: jax.Array
+    """(P + 1,) time of each part's first floor contact after the start (s; inf if none)."""
+    contact: jax.Array
+    """Index of the current contact body part: the stance's pivot, then the last part to land."""
+    new_contact: jax.Array
+    """A part landed in this step."""
+    peak_accel_g: jax.Array
+    """Peak magnitude of the head accelerometer (G; 1 at rest)."""
+
+
+def reset(scene: Scene, stance, push, push_s=0.1) -> FallSim:
+    """A fall at rest in stance ``stance`` (index into the robot's stances), about to be pushed with ``push`` N."""
+    m = scene.mjx_model
+    d = mjx.make_data(m)
+    d = d.replace(qpos=jnp.asarray(scene.stance_qpos)[stance], ctrl=jnp.asarray(scene.stance_ctrl)[stance])
+    d = mjx.forward(m, d)
+    forces = contacts.part_forces(scene, d)
+    p = scene.n_parts
+    pivot = jnp.asarray([s.contact for s in scene.spec.stances], jnp.int32)[stance]
+    return FallSim(data=d, meter=contacts.meter_init(p, scene.dt), push=jnp.float32(push), push_s=jnp.float32(push_s),
+                   touching0=forces > TOUCH_N, first_touch=jnp.full(p + 1, jnp.inf), contact=pivot,
+                   new_contact=jnp.bool_(False), peak_accel_g=jnp.float32(0.0))
+
+
+def step(scene: Scene, sim: FallSim, targets) -> FallSim:
+    """One physics step with actuator position targets ``targets`` (nu,)."""
+    m, d = scene.mjx_model, sim.data
+    pushing = d.time < sim.push_s
+    xfrc = jnp.where(pushing, push_wrench(scene, d, sim.push), 0.0)
+    d = mjx.step(m, d.replace(ctrl=targets, xfrc_applied=xfrc))
+    forces = contacts.part_forces(scene, d)
+    meter = contacts.meter_update(sim.meter, forces, scene.mass, GRAVITY, scene.dt)
+    touch = forces > TOUCH_N
+    landed = touch & ~sim.touching0 & jnp.isinf(sim.first_touch)
+    landed = landed.at[-1].set(False)  # geoms of no part never become the contact
+    first = jnp.where(landed, d.time, sim.first_touch)
+    # The newest landing becomes the current contact (the lowest index if two land in one step).
+    new = landed.any()
+    contact = jnp.where(new, jnp.argmax(landed), sim.contact).astype(jnp.int32)
+    accel = jnp.linalg.norm(d.sensordata[scene.imu_adr: scene.imu_adr + 3]) / GRAVITY
+    return sim.replace(data=d, meter=meter, first_touch=first, contact=contact, new_contact=new,
+                       peak_accel_g=jnp.maximum(sim.peak_accel_g, accel))
+
+
+Controller = Callable[[Scene, FallSim, object], tuple[jax.Array, object]]
+"""(scene, sim, controller state) -> (actuator targets (nu,), new controller state)."""
+
+
+def simulate(scene: Scene, controller: Controller, sim: FallSim, ctrl_state, n_steps: int, trace: bool = False):
+    """Run ``n_steps`` steps of one fall (vmap it for a batch). Returns (sim, ctrl_state, trace or None).
+
+    The trace holds per step the time, the whole-body vertical floor force and
+    the per-part forces, for impulse-profile plots.
+    """
+
+    def body(carry, _):
+        sim, cs = carry
+        targets, cs = controller(scene, sim, cs)
+        sim = step(scene, sim, targets)
+        out = None
+        if trace:
+            f = contacts.part_forces(scene, sim.data)
+            out = {"time": sim.data.time, "force": f.sum(), "part_force": f, "window": sim.meter.ring.sum()}
+        return (sim, cs), out
+
+    (sim, ctrl_state), out = jax.lax.scan(body, (sim, ctrl_state), None, length=n_steps)
+    return sim, ctrl_state, out
+
+
+def unplanned(scene: Scene, sim: FallSim, state):
+    """The Unplanned controller: track the initial pose (``state`` holds its targets)."""
+    return state, state

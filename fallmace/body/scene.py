@@ -1,0 +1,98 @@
+"""The falling scene of a robot in MJX: the MuJoCo model, the indices the rollouts need, the push.
+
+Everything here is read from the robot's MJCF and ``robot.toml`` (through
+``RobotSpec``): which collision geom belongs to which contact body part, the
+body-part sites, the push site on the torso, the head accelerometer and the
+stances' keyframes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from fallmace.robot import RobotSpec
+
+PUSH_SITE = "site_push"
+IMU_SENSOR = "head_accel"
+FLOOR_GEOM = "floor"
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scene:
+    """A robot's MJX scene and its static indices (numpy; hashable by identity for jit)."""
+
+    spec: RobotSpec
+    mj_model: mujoco.MjModel
+    mjx_model: mjx.Model
+    geom_part: np.ndarray
+    """(ngeom,) int: contact body part of each collision geom, P for a geom of no part ("other"), -1 for the floor."""
+    part_sites: np.ndarray
+    """(P, S) int site ids of each part's points, padded by repeating the first."""
+    push_body: int
+    push_site: int
+    imu_adr: int
+    """Address of the head accelerometer's 3 values in sensordata."""
+    stance_qpos: np.ndarray
+    """(n_stances, nq) keyframe poses."""
+    stance_ctrl: np.ndarray
+    """(n_stances, nu) keyframe position targets."""
+    mass: float
+    forward: np.ndarray
+    up: np.ndarray
+    dt: float
+
+    @property
+    def n_parts(self) -> int:
+        return len(self.spec.parts)
+
+    @property
+    def timestep(self) -> float:
+        return self.dt
+
+
+def _id(model, kind, name: str) -> int:
+    i = mujoco.mj_name2id(model, kind, name)
+    if i < 0:
+        raise ValueError(f"the MJCF has no {kind.name[6:].lower()} named {name!r}")
+    return i
+
+
+def make_scene(spec: RobotSpec) -> Scene:
+    """The scene of ``spec``'s MJCF (contact parts from robot.toml; push site, IMU and floor by name)."""
+    m = spec.load_model()
+    geom_part = np.full(m.ngeom, -2, np.int32)
+    for g in range(m.ngeom):
+        if m.geom_contype[g] or m.geom_conaffinity[g]:
+            geom_part[g] = len(spec.parts)  # collides, but belongs to no part unless named below
+    for i, part in enumerate(spec.parts):
+        if part.pivot_only:
+            continue  # its geoms are other parts' (the toes are the two toe capsules)
+        for name in part.geoms:
+            geom_part[_id(m, mujoco.mjtObj.mjOBJ_GEOM, name)] = i
+    floor = _id(m, mujoco.mjtObj.mjOBJ_GEOM, FLOOR_GEOM)
+    geom_part[floor] = -1
+    geom_part[geom_part == -2] = len(spec.parts)  # visual-only geoms never touch; label them "other"
+    n_sites = max(len(p.sites) for p in spec.parts)
+    part_sites = np.asarray([[_id(m, mujoco.mjtObj.mjOBJ_SITE, p.sites[min(k, len(p.sites) - 1)]) for k in range(n_sites)]
+                             for p in spec.parts], np.int32)
+    push_site = _id(m, mujoco.mjtObj.mjOBJ_SITE, PUSH_SITE)
+    imu = _id(m, mujoco.mjtObj.mjOBJ_SENSOR, IMU_SENSOR)
+    keys = [_id(m, mujoco.mjtObj.mjOBJ_KEY, s.keyframe) for s in spec.stances]
+    return Scene(spec=spec, mj_model=m, mjx_model=mjx.put_model(m), geom_part=geom_part, part_sites=part_sites,
+                 push_body=int(m.site_bodyid[push_site]), push_site=push_site, imu_adr=int(m.sensor_adr[imu]),
+                 stance_qpos=np.asarray(m.key_qpos[keys]), stance_ctrl=np.asarray(m.key_ctrl[keys]),
+                 mass=float(m.body_mass.sum()), forward=np.asarray(spec.forward), up=np.asarray(spec.up), dt=float(m.opt.timestep))
+
+
+def push_wrench(scene: Scene, d: mjx.Data, force) -> jax.Array:
+    """xfrc_applied (nbody, 6) for a push of ``force`` N along the robot's forward axis at the push site."""
+    f = jnp.asarray(force) * jnp.asarray(scene.forward, jnp.float32)
+    arm = d.site_xpos[scene.push_site] - d.xipos[scene.push_body]
+    wrench = jnp.concatenate([f, jnp.cross(arm, f)])
+    return jnp.zeros((scene.mj_model.nbody, 6)).at[scene.push_body].set(wrench)

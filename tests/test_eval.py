@@ -1,0 +1,124 @@
+"""eval.py on a tiny trained run: every output, consistency with the per-case CSV, replay, refused inputs."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+import eval as eval_cli
+import train
+from fallmace.eval_run import load_run, read_cases
+from fallmace.evaluation import replay
+
+OUTPUTS = ("summary.json", "cases.csv", "reward_histogram.png", "impulse_vs_dtheta1.png", "strategies.csv", "report.md",
+           "sweep.csv", "sweep.png")
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory, table_cache):
+    out = tmp_path_factory.mktemp("eval")
+    run_dir = train.main(train.parse_cli(["--preset", "quick", "--out-dir", str(out), "--run-name", "tiny", "--cache-dir",
+                                          str(table_cache), "--learner.iterations", "3", "--learner.eval-every", "3",
+                                          "--learner.eval-states", "10", "--n-tuples", "100", "--n-test", "10", "--no-progress"]))
+    eval_dir = eval_cli.main(eval_cli.parse_cli([str(run_dir), "--n-cases", "40", "--sweep", "--sweep-dtheta1", "1.0", "3.0",
+                                                 "--sweep-states", "6", "--timing-repeats", "3", "--cache-dir", str(table_cache)]))
+    return run_dir, eval_dir, table_cache
+
+
+def test_every_output_is_written_and_the_summary_matches_the_cases(evaluated):
+    run_dir, eval_dir, _ = evaluated
+    assert eval_dir == run_dir / "eval"
+    for name in OUTPUTS:
+        assert (eval_dir / name).is_file() and (eval_dir / name).stat().st_size > 0, name
+    s = json.loads((eval_dir / "summary.json").read_text())
+    for key in ("n_cases", "policy_mean_reward", "dp_mean_reward", "policy_mean_max_impulse", "dp_mean_max_impulse",
+                "policy_win_rate", "different_sequence_wins", "policy_query_s", "dp_query_s", "dp_tables_s", "speedup", "device"):
+        assert key in s, key
+    with (eval_dir / "cases.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert s["n_cases"] == len(rows) == 40
+    col = lambda name: np.array([float(r[name]) for r in rows])  # noqa: E731
+    pr, dr = col("policy_min_reward"), col("dp_min_reward")
+    assert s["policy_mean_reward"] == pytest.approx(pr.mean(), abs=1e-6)
+    assert s["dp_mean_reward"] == pytest.approx(dr.mean(), abs=1e-6)
+    assert s["policy_mean_max_impulse"] == pytest.approx(col("policy_max_impulse").mean(), abs=1e-6)
+    assert s["dp_mean_max_impulse"] == pytest.approx(col("dp_max_impulse").mean(), abs=1e-6)
+    np.testing.assert_allclose(pr, 1 / (1 + col("policy_max_impulse")), rtol=1e-6)
+    wins = pr > dr + 1e-6
+    assert s["policy_win_rate"] == pytest.approx(wins.mean())
+    other = np.array([r["policy_sequence"] != r["dp_sequence"] for r in rows])
+    assert s["different_sequence_wins"] == int((wins & other).sum())
+    assert s["speedup"] == pytest.approx(s["dp_query_s"] / s["policy_query_s"])
+    assert s["dp_tables_s"] > 0 and s["policy_query_s"] > 0
+    with (eval_dir / "sweep.csv").open() as fh:
+        sweep = list(csv.DictReader(fh))
+    assert len(sweep) == 3 * 2 and {r["stance"] for r in sweep} == {"two_feet", "unbalanced", "one_foot"}
+    with (eval_dir / "strategies.csv").open() as fh:
+        strat = list(csv.DictReader(fh))
+    assert [(r["stance"], r["method"]) for r in strat][:2] == [("two_feet", "policy"), ("two_feet", "dp")] and len(strat) == 6
+    assert "| mean reward |" in (eval_dir / "report.md").read_text()
+
+
+def test_replaying_the_cases_reproduces_their_impulses(evaluated):
+    run_dir, eval_dir, cache = evaluated
+    run = load_run(run_dir, str(cache))
+    states, plans = read_cases(eval_dir / "cases.csv", run.spec.part_names)
+    for method, (parts, actions, max_impulse) in plans.items():
+        fall = replay(run.model, states, parts, actions)
+        np.testing.assert_allclose(np.asarray(fall.max_impulse), max_impulse, rtol=1e-5, atol=1e-6, err_msg=method)
+
+
+def test_dp_side_equals_the_planner(evaluated):
+    run_dir, eval_dir, cache = evaluated
+    run = load_run(run_dir, str(cache))
+    states, plans = read_cases(eval_dir / "cases.csv", run.spec.part_names)
+    own = run.planner.replay(states, run.planner.plan(states))
+    np.testing.assert_allclose(plans["dp"][2], np.asarray(own.max_impulse), rtol=1e-5, atol=1e-6)
+    k = run.planner.depth
+    np.testing.assert_array_equal(plans["dp"][0][:, :k], run.planner.plan(states).parts)
+
+
+def _write(path, **arrays):
+    np.savez(path, **arrays)
+    return path
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "missing field"), ("shape", "1-D array"), ("nan", "theta1 must be finite"), ("c1", "c1 must be finite and in"),
+    ("nofile", "no such file"), ("garbage", "not a readable"),
+])
+def test_malformed_states_are_refused(evaluated, tmp_path, case, message):
+    run_dir, _, cache = evaluated
+    ok = dict(c1=np.array([0, 1]), theta1=np.array([0.05, 0.1]), dtheta1=np.array([1.0, 2.0]), r1=np.array([0.19, 0.18]))
+    path = tmp_path / "states.npz"
+    if case == "missing":
+        _write(path, **{k: v for k, v in ok.items() if k != "r1"})
+    elif case == "shape":
+        _write(path, **ok | {"dtheta1": np.ones((2, 2))})
+    elif case == "nan":
+        _write(path, **ok | {"theta1": np.array([0.1, np.nan])})
+    elif case == "c1":
+        _write(path, **ok | {"c1": np.array([0, 99])})
+    elif case == "garbage":
+        path.write_bytes(b"not an npz")
+    else:
+        path = tmp_path / "absent.npz"
+    with pytest.raises(SystemExit, match=message):
+        eval_cli.main(eval_cli.parse_cli([str(run_dir), "--states", str(path), "--cache-dir", str(cache), "--no-time-tables",
+                                          "--timing-repeats", "1", "--out", str(tmp_path / "out")]))
+
+
+def test_given_states_are_evaluated(evaluated, tmp_path):
+    run_dir, _, cache = evaluated
+    path = _write(tmp_path / "s.npz", c1_name=np.array(["r_toe", "toes", "toes"]), theta1=np.array([0.09, -0.2, 0.0]),
+                  dtheta1=np.array([2.0, 3.0, 1.5]), r1=np.array([0.19, 0.18, 0.18]))
+    out = eval_cli.main(eval_cli.parse_cli([str(run_dir), "--states", str(path), "--cache-dir", str(cache), "--no-time-tables",
+                                            "--timing-repeats", "1", "--out", str(tmp_path / "out")]))
+    s = json.loads((out / "summary.json").read_text())
+    assert s["n_cases"] == 3 and s["dp_tables_s"] is None
+
+
+def test_unknown_run_directory_is_refused(tmp_path):
+    with pytest.raises(SystemExit, match="not a run directory"):
+        eval_cli.main(eval_cli.parse_cli([str(tmp_path / "nothing")]))
