@@ -18,7 +18,7 @@ from fallmace.checkpoint import load_exported_params
 from fallmace.cli import from_dict
 from fallmace.config import DPConfig, ModelConfig, RepairConfig, StartConfig, TableConfig
 from fallmace.feasibility import load_tables
-from fallmace.initial import StartDistribution, check_state, make_start_distribution, push_to_dtheta1, sample_initial_states
+from fallmace.initial import StartDistribution, check_state, make_start_distribution, push_to_dtheta1
 from fallmace.planner import Planner, load_planner
 from fallmace.robot import RobotSpec, load_robot
 

@@ -1,0 +1,96 @@
+"""Batched scenarios of pushed full-body falls: the push phase, the measured initial abstract state, each controller.
+
+A scenario is (stance, push force). Every controller sees the same push phase
+(the initial pose tracked while the push acts); at its end the robot state is
+projected to the abstract initial state, from which DP plans and the policy
+first acts. ``run`` then continues each fall under a controller. The batch
+axis is vmapped and the whole phase is one jitted call.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from fallmace.abstract import FallState
+from fallmace.body import ik, rollout
+from fallmace.body.controllers import make_dp_controller, make_policy_controller, triangle_state
+from fallmace.body.projection import project
+from fallmace.body.scene import Scene
+
+DURATION_S = 1.5  # a fall is over well before this (first impacts at 0.15-0.5 s)
+
+
+@struct.dataclass
+class FallSummary:
+    """Per fall (batched): the impulse figures, the contact order, the head's peak acceleration."""
+
+    max_impulse: jax.Array
+    """Largest 20 ms window of the whole body's impulse (N s)."""
+    part_impulse: jax.Array
+    """(P + 1,) largest window per body part (N s)."""
+    first_touch: jax.Array
+    """(P + 1,) time of each part's first floor contact (s; inf if none)."""
+    touching0: jax.Array
+    peak_accel_g: jax.Array
+
+
+def summarize(sim: rollout.FallSim) -> FallSummary:
+    return FallSummary(max_impulse=sim.meter.max_impulse, part_impulse=sim.meter.max_part, first_touch=sim.first_touch,
+                       touching0=sim.touching0, peak_accel_g=sim.peak_accel_g)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def push_phase(scene: Scene, stance, push, push_s: float = 0.1):
+    """(B,) scenarios -> (sims after the push, their measured abstract states): the pose held while pushed."""
+    n = int(round(push_s / scene.dt))
+
+    def one(st, f):
+        sim = rollout.reset(scene, st, f, push_s)
+        sim, _, _ = rollout.simulate(scene, rollout.unplanned, sim, jnp.asarray(scene.stance_ctrl)[st], n)
+        return sim, project(scene, sim.data, sim.contact)
+
+    return jax.vmap(one)(stance, push)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 4, 5))
+def _continue(scene, controller, sims, ctrl_states, n_steps: int, trace: bool):
+    return jax.vmap(lambda s, c: rollout.simulate(scene, controller, s, c, n_steps, trace))(sims, ctrl_states)
+
+
+def continue_falls(scene: Scene, controller, sims, ctrl_states, duration_s: float = DURATION_S, trace: bool = False):
+    """Run the pushed falls on under ``controller`` until ``duration_s`` after the start: (summaries, traces)."""
+    pushed = float(np.asarray(sims.data.time).max())
+    n = max(1, int(round((duration_s - pushed) / scene.dt)))
+    sims, _, tr = _continue(scene, controller, sims, ctrl_states, n, trace)
+    return summarize(sims), tr
+
+
+def unplanned_falls(scene: Scene, sims, stance, **kw):
+    return continue_falls(scene, rollout.unplanned, sims, jnp.asarray(scene.stance_ctrl)[jnp.asarray(stance)], **kw)
+
+
+def dp_falls(scene: Scene, kin: ik.Kinematics, planner, sims, s0: FallState, stance, **kw):
+    """DP: plans from the measured initial states, executed open loop through the joint-level policy."""
+    from fallmace.body.controllers import dp_targets
+    from fallmace.evaluation import dp_falls as plan_falls
+
+    s0 = jax.tree.map(np.asarray, s0)
+    plans = plan_falls(planner, s0, planner.depth + 1)
+    c1, c2, target = dp_targets(planner.model, s0, plans.parts, plans.actions)
+    base = jnp.asarray(scene.stance_qpos)[jnp.asarray(stance)]
+    cs = jax.vmap(lambda b, a, c, t: triangle_state(kin, b, a, c, t))(base, c1, c2, target)
+    return continue_falls(scene, make_dp_controller(kin), sims, cs, **kw), plans
+
+
+def policy_falls(scene: Scene, kin: ik.Kinematics, net, model, params, sims, stance, **kw):
+    """The policy: queried from the projected state after the push and at every new contact."""
+    base = jnp.asarray(scene.stance_qpos)[jnp.asarray(stance)]
+    n = base.shape[0]
+    cs = jax.vmap(lambda b: triangle_state(kin, b, jnp.zeros(1, jnp.int32), -jnp.ones(1, jnp.int32), jnp.zeros((1, 3))))(base)
+    assert cs.z.shape[0] == n
+    return continue_falls(scene, make_policy_controller(kin, net, model, params), sims, cs, **kw)

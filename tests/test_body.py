@@ -1,0 +1,156 @@
+"""The full-body side: projection, IK, the impulse metric, MJX against CPU MuJoCo, DP against Unplanned."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from fallmace.body import contacts, falls, ik, reference
+from fallmace.body.projection import project
+from fallmace.body.scene import make_scene
+
+
+@pytest.fixture(scope="module")
+def scene(spec):
+    return make_scene(spec)
+
+
+@pytest.fixture(scope="module")
+def kin(scene):
+    return ik.make_kinematics(scene)
+
+
+def _rotation(axis, angle):
+    q = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(q, np.asarray(axis, float), angle)
+    return q
+
+
+def test_scene_maps_geoms_to_parts(scene, spec):
+    names = {mujoco.mj_id2name(scene.mj_model, mujoco.mjtObj.mjOBJ_GEOM, g): p for g, p in enumerate(scene.geom_part)}
+    assert names["floor"] == -1
+    assert names["c_r_toe"] == spec.part_index("r_toe") and names["c_head"] == spec.part_index("head")
+    assert names["c_l_ankle"] == len(spec.parts)  # a collision geom of no part
+    assert scene.mass == pytest.approx(spec.mass)
+
+
+def test_projection_returns_the_pendulum_values(scene, spec):
+    """A stance pose turned rigidly about its pivot to theta1 and spinning at dtheta1 about it projects back to them."""
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    stance = spec.stance_index("one_foot")
+    pivot_part = spec.stances[stance].contact
+    d.qpos[:] = scene.stance_qpos[stance]
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    pivot = d.site_xpos[scene.part_sites[pivot_part]].mean(0)
+    lateral = np.cross(scene.up, scene.forward)  # turning about it by +a tips the body forward
+    rod = d.subtree_com[0] - pivot
+    theta_now = np.arctan2(rod @ scene.forward, rod @ scene.up)
+    theta1, dtheta1 = 0.4, 2.5
+    q_turn = _rotation(lateral, theta1 - theta_now)
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, q_turn)
+    rot = rot.reshape(3, 3)
+    root = d.qpos[:3] - pivot
+    d.qpos[:3] = pivot + rot @ root
+    quat = np.zeros(4)
+    mujoco.mju_mulQuat(quat, q_turn, scene.stance_qpos[stance][3:7])
+    d.qpos[3:7] = quat
+    omega = dtheta1 * lateral
+    d.qvel[:] = 0.0
+    d.qvel[:3] = np.cross(omega, d.qpos[:3] - pivot)
+    body_rot = np.zeros(9)
+    mujoco.mju_quat2Mat(body_rot, quat)
+    d.qvel[3:6] = body_rot.reshape(3, 3).T @ omega  # the free joint's angular velocity is in the body frame
+    from mujoco import mjx
+
+    dx = jax.jit(mjx.forward)(scene.mjx_model, mjx.put_data(m, d))
+    s = jax.jit(lambda x: project(scene, x, pivot_part))(dx)
+    assert float(s.theta1) == pytest.approx(theta1, abs=1e-4)
+    assert float(s.dtheta1) == pytest.approx(dtheta1, abs=1e-3)
+    assert float(s.r1) == pytest.approx(spec.stances[stance].r1, abs=1e-4)
+    assert float(s.dr1) == pytest.approx(0.0, abs=1e-4)
+    assert int(s.c1) == pivot_part
+
+
+def test_ik_reaches_reachable_targets_within_limits(scene, kin, spec):
+    base = jnp.asarray(scene.stance_qpos[spec.stance_index("one_foot")])
+    c1, c2 = spec.part_index("r_toe"), spec.part_index("hands")
+    rng = np.random.default_rng(0)
+    goals = jnp.asarray(rng.uniform(0.75 * kin.lo + 0.25 * kin.hi, 0.25 * kin.lo + 0.75 * kin.hi, (6, len(kin.lo))), jnp.float32)
+    targets = jax.vmap(lambda z: ik.triple(scene, kin, base, z, c1, c2))(goals)
+    z, reached, e = jax.jit(jax.vmap(lambda t: ik.solve(scene, kin, base, c1, c2, t)))(targets)
+    assert np.asarray(reached).all(), np.asarray(e)
+    got = jax.vmap(lambda x: ik.triple(scene, kin, base, x, c1, c2))(z)
+    np.testing.assert_array_less(np.abs(np.asarray(got - targets))[:, :2], ik.TOLERANCE[0])
+    assert (np.asarray(z) >= kin.lo - 1e-6).all() and (np.asarray(z) <= kin.hi + 1e-6).all()
+    # Unreachable: the closest pose, flagged, finite, inside the limits.
+    z, reached, e = jax.jit(lambda t: ik.solve(scene, kin, base, c1, c2, t))(jnp.asarray([0.6, 0.02, 1.0]))
+    assert not bool(reached) and np.isfinite(np.asarray(z)).all() and np.isfinite(np.asarray(e)).all()
+    assert (np.asarray(z) >= kin.lo - 1e-6).all() and (np.asarray(z) <= kin.hi + 1e-6).all()
+
+
+def test_impulse_metric_on_a_synthetic_force_trace():
+    dt, m, g = 0.001, 1.0, 9.81
+    trace = np.full(200, m * g)  # standing: no impulse
+    trace[50:55] = m * g + 40.0  # a 5 ms pulse: 0.2 N s
+    trace[60:70] = m * g + 10.0  # 10 ms later, within 20 ms of the first: 0.1 N s more
+    trace[150:152] = m * g + 100.0  # alone: 0.2 N s
+    trace[180:190] = 0.0  # airborne: never negative
+    meter = contacts.meter_init(0, dt)
+    for f in trace:
+        meter = contacts.meter_update(meter, jnp.asarray([f], jnp.float32), m, g, dt)
+    assert float(meter.max_impulse) == pytest.approx(0.3, rel=1e-4)
+    ref = contacts.windowed_impulse(trace, m, g, dt)
+    assert ref.max() == pytest.approx(0.3, rel=1e-9) and ref[151] == pytest.approx(0.2, rel=1e-9)
+    assert float(meter.max_part[0]) == pytest.approx(0.3, rel=1e-4)
+
+
+@pytest.fixture(scope="module")
+def one_foot_push(scene, spec):
+    stance = jnp.asarray([spec.stance_index("one_foot")])
+    sims, s0 = falls.push_phase(scene, stance, jnp.asarray([6.0]))
+    return stance, sims, s0
+
+
+def test_mjx_matches_cpu_mujoco_on_a_pushed_fall(scene, spec, one_foot_push):
+    """One-foot 6 N, Unplanned: the same contacts (set and first two in order up to 5 ms), max impulse within 15%.
+
+    The two agree to 1e-5 in qpos for the first 30 ms; balanced on one 5 mm toe capsule the pose then amplifies
+    float32 rounding (MJX) against float64 (CPU MuJoCo) to a few mm by the push's end, and the stiff impacts
+    amplify it further, which is why the tolerances are loose."""
+    stance, sims, _ = one_foot_push
+    un, _ = falls.unplanned_falls(scene, sims, stance, duration_s=1.0)
+    ref = reference.cpu_fall(scene, int(stance[0]), 6.0, duration_s=1.0)
+    mjx_touch, cpu_touch = np.asarray(un.first_touch[0]), ref["first_touch"]
+    np.testing.assert_array_equal(np.isfinite(mjx_touch), np.isfinite(cpu_touch))
+    both = np.isfinite(cpu_touch)
+    np.testing.assert_allclose(mjx_touch[both], cpu_touch[both], atol=0.03)
+    assert float(un.max_impulse[0]) == pytest.approx(ref["max_impulse"], rel=0.15)
+    # Before the first impact the two simulations stay close.
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = scene.stance_qpos[int(stance[0])]
+    d.ctrl[:] = scene.stance_ctrl[int(stance[0])]
+    mujoco.mj_forward(m, d)
+    f = scene.forward * 6.0
+    for _ in range(100):
+        arm = d.site_xpos[scene.push_site] - d.xipos[scene.push_body]
+        d.xfrc_applied[scene.push_body] = np.concatenate([f, np.cross(arm, f)])
+        mujoco.mj_step(m, d)
+    np.testing.assert_allclose(np.asarray(sims.data.qpos[0]), d.qpos, atol=1e-2)
+
+
+def test_dp_controller_beats_unplanned_on_one_foot_6n(scene, kin, spec, model, tables, table_cache, one_foot_push):
+    from fallmace.config import DPConfig, ModelConfig
+    from fallmace.planner import load_planner
+
+    stance, sims, s0 = one_foot_push
+    planner = load_planner(model, spec.successors, tables, ModelConfig(),
+                           DPConfig(n_rdot=5, n_theta2=11, n_theta1=32, n_dtheta1=31, n_r1=5), table_cache)
+    un, _ = falls.unplanned_falls(scene, sims, stance, duration_s=1.0)
+    (dp, _), plans = falls.dp_falls(scene, kin, planner, sims, s0, stance, duration_s=1.0)
+    assert (plans.parts[0] >= 0).sum() >= 1
+    assert float(dp.max_impulse[0]) < float(un.max_impulse[0])
