@@ -3,9 +3,12 @@
     python eval.py RUN_DIR                     # 1000 held-out states of N0
     python eval.py RUN_DIR --states cases.npz  # given states
     python eval.py RUN_DIR --sweep             # also stance x initial angular velocity
+    python eval.py RUN_DIR --full-body         # also the full robot in MJX (Table I, sweep, profiles)
 
 Writes RUN_DIR/eval/ (or --out): summary.json, cases.csv, reward_histogram.png,
-impulse_vs_dtheta1.png, strategies.csv, report.md (and sweep.csv, sweep.png).
+impulse_vs_dtheta1.png, strategies.csv, report.md (and sweep.csv, sweep.png;
+with --full-body, full_body/: table1.csv, full_body_sweep.csv, full_body.md,
+impulse_profiles.png, filmstrips).
 
 --states FILE.npz holds one row per case: 1-D arrays ``c1`` (int, index into
 the robot's body parts, or ``c1_name`` strings instead), ``theta1`` (rad),
@@ -39,6 +42,12 @@ class EvalConfig:
     """Initial angular velocities of the sweep (rad/s), a push-magnitude proxy."""
     sweep_states: int = 100
     """Falls per sweep cell (the stance's N0 spread in theta1 and r1 at a fixed angular velocity)."""
+    full_body: bool = False
+    """Also evaluate in MJX on the full robot: stance x push under Unplanned, DP and the policy (full_body/)."""
+    pushes: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
+    """Pushes of the full-body sweep (N, on the back of the torso for 0.1 s)."""
+    render: bool = True
+    """Render filmstrips of the 2017 cases (needs MUJOCO_GL=egl or osmesa; skipped with a message otherwise)."""
     timing_repeats: int = 50
     """Repeats of the single-state query timings (the median is reported)."""
     time_tables: bool = True
@@ -51,6 +60,8 @@ class EvalConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or not lo <= value <= 10_000_000:
                 raise ValueError(f"EvalConfig.{name} must be an integer in [{lo}, 10000000]; got {value!r}")
+        if not self.pushes or any(not 0 <= f <= 100 for f in self.pushes):
+            raise ValueError(f"EvalConfig.pushes must be forces in [0, 100] N; got {self.pushes!r}")
         if not self.sweep_dtheta1 or any(not 0 < w < 50 for w in self.sweep_dtheta1):
             raise ValueError(f"EvalConfig.sweep_dtheta1 must be values in (0, 50) rad/s; got {self.sweep_dtheta1!r}")
         return self

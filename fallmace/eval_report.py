@@ -40,14 +40,24 @@ def run_evaluation(run: LoadedRun, config, out: pathlib.Path, log=print) -> dict
     report.reward_histogram(out / "reward_histogram.png", falls["policy"].min_reward, falls["dp"].min_reward, title)
     report.impulse_vs_dtheta1(out / "impulse_vs_dtheta1.png", np.asarray(states.dtheta1), falls["policy"].max_impulse,
                               falls["dp"].max_impulse, title)
-    strat = strategies(run)
+    body = None
+    if config.full_body:
+        from fallmace.body.outputs import full_body
+
+        body = full_body(run, out / "full_body", config.pushes, config.render, log)
+    strat = strategies(run, body["push_mapping"] if body else None)
     write_csv(out / "strategies.csv", strat)
     sweep_rows = None
     if config.sweep:
         sweep_rows = sweep(run, config.sweep_dtheta1, config.sweep_states, config.seed)
         write_csv(out / "sweep.csv", sweep_rows)
         report.sweep_plot(out / "sweep.png", sweep_rows, f"{run.spec.name}: stance x initial angular velocity")
-    text = markdown(summary, strat, sweep_rows)
+    if body:
+        a = body["sweep"]["all"]
+        summary["full_body"] = {"mean_max_impulse": a["mean_max_impulse"], "policy_reduction_vs_unplanned": a["policy_reduction_vs_unplanned"],
+                                "n_falls": body["n_falls"]}
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    text = markdown(summary, strat, sweep_rows) + ("\nFull-body results: [full_body/full_body.md](full_body/full_body.md)\n" if body else "")
     (out / "report.md").write_text(text)
     log(terminal_table(summary, strat))
     log(f"outputs: {out}")
@@ -71,7 +81,7 @@ def markdown(summary: dict, strat: list[dict], sweep_rows: list[dict] | None) ->
     if s.get("dp_tables_s") is not None:
         lines.append(f"| DP tables build (s) | | {s['dp_tables_s']:.1f} | |")
     lines += ["", "![reward histogram](reward_histogram.png)", "", "![max impulse against initial angular velocity](impulse_vs_dtheta1.png)",
-              "", "## The 2017 cases (push estimate of DESIGN section 2)", "", "| stance | push (N) | θ̇1 (rad/s) | method | contacts (impulse N s) | max impulse |",
+              "", f"## The 2017 cases (initial states: {strat[0]['initial_state']})", "", "| stance | push (N) | θ̇1 (rad/s) | method | contacts (impulse N s) | max impulse |",
               "|---|---|---|---|---|---|"]
     lines += [f"| {r['stance']} | {r['push_N']:.0f} | {r['dtheta1']:.3f} | {r['method']} | {r['contacts']} | {r['max_impulse']:.3f} |" for r in strat]
     if sweep_rows:

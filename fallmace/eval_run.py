@@ -217,9 +217,23 @@ def sweep(run: LoadedRun, dtheta1: tuple[float, ...], n: int, seed: int) -> list
     return rows
 
 
-def strategies(run: LoadedRun) -> list[dict]:
-    """The three 2017 cases: each method's contact sequence with per-contact impulses and max impulse."""
+def strategies(run: LoadedRun, measured: list[dict] | None = None) -> list[dict]:
+    """The three 2017 cases: each method's contact sequence with per-contact impulses and max impulse.
+
+    The initial states come from DESIGN section 2's push formula, or from ``measured`` (the full-body push
+    mapping: rows with stance, push_N, theta1, dtheta1, r1, dr1) where given.
+    """
     rows, states = paper_case_states(run.spec)
+    if measured is not None:
+        by_case = {(m["stance"], m["push_N"]): m for m in measured}
+        ms = [by_case[(r["stance"], r["push_N"])] for r in rows]
+        states = states.replace(theta1=np.asarray([m["theta1"] for m in ms], np.float32),
+                                dtheta1=np.asarray([m["dtheta1"] for m in ms], np.float32),
+                                r1=np.asarray([m["r1"] for m in ms], np.float32), dr1=np.asarray([m["dr1"] for m in ms], np.float32),
+                                t=np.full(len(ms), 0.1, np.float32))
+        rows = [r | {"dtheta1": m["dtheta1"], "initial_state": "measured (full body)"} for r, m in zip(rows, ms)]
+    else:
+        rows = [r | {"initial_state": "push formula"} for r in rows]
     falls = evaluate_both(run, states)
     out = []
     for i, r in enumerate(rows):

@@ -69,9 +69,13 @@ def step(scene: Scene, sim: FallSim, targets) -> FallSim:
     landed = touch & ~sim.touching0 & jnp.isinf(sim.first_touch)
     landed = landed.at[-1].set(False)  # geoms of no part never become the contact
     first = jnp.where(landed, d.time, sim.first_touch)
-    # The newest landing becomes the current contact (the lowest index if two land in one step).
-    new = landed.any()
-    contact = jnp.where(new, jnp.argmax(landed), sim.contact).astype(jnp.int32)
+    # A landing part that is a successor of the current contact in the contact graph becomes the current
+    # contact (the lowest index if two land in one step); other touches (a heel coming down behind the
+    # hands) are recorded but do not move the pivot.
+    succ = jnp.asarray(scene.spec.successors)[sim.contact]
+    stopper = landed[:-1] & succ
+    new = stopper.any()
+    contact = jnp.where(new, jnp.argmax(stopper), sim.contact).astype(jnp.int32)
     accel = jnp.linalg.norm(d.sensordata[scene.imu_adr: scene.imu_adr + 3]) / GRAVITY
     return sim.replace(data=d, meter=meter, first_touch=first, contact=contact, new_contact=new,
                        peak_accel_g=jnp.maximum(sim.peak_accel_g, accel))
@@ -84,8 +88,8 @@ Controller = Callable[[Scene, FallSim, object], tuple[jax.Array, object]]
 def simulate(scene: Scene, controller: Controller, sim: FallSim, ctrl_state, n_steps: int, trace: bool = False):
     """Run ``n_steps`` steps of one fall (vmap it for a batch). Returns (sim, ctrl_state, trace or None).
 
-    The trace holds per step the time, the whole-body vertical floor force and
-    the per-part forces, for impulse-profile plots.
+    The trace holds per step the time, the whole-body vertical floor force, the
+    per-part forces, the 20 ms window and qpos, for impulse profiles and filmstrips.
     """
 
     def body(carry, _):
@@ -95,7 +99,8 @@ def simulate(scene: Scene, controller: Controller, sim: FallSim, ctrl_state, n_s
         out = None
         if trace:
             f = contacts.part_forces(scene, sim.data)
-            out = {"time": sim.data.time, "force": f.sum(), "part_force": f, "window": sim.meter.ring.sum()}
+            out = {"time": sim.data.time, "force": f.sum(), "part_force": f, "window": sim.meter.ring.sum(),
+                   "qpos": sim.data.qpos}
         return (sim, cs), out
 
     (sim, ctrl_state), out = jax.lax.scan(body, (sim, ctrl_state), None, length=n_steps)

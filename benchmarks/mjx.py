@@ -1,0 +1,146 @@
+"""Full-body benchmark: MJX physics steps per second of the falling scene against CPU MuJoCo; IK and policy query times.
+
+    python benchmarks/mjx.py [--batches 1024 4096 8192] [--steps 500] [--run RUN_DIR] [--out FILE.json]
+
+Throughput: pushed Unplanned falls (the scene, the contact-force readout and the
+impulse metric at every step), ``--steps`` steps in one jitted ``lax.scan``,
+vmapped over the batch; compile time is reported apart. The same with the
+policy's joint-level controller (projection, network, filter, one IK step per
+control step) at the largest batch when ``--run`` is given. CPU MuJoCo: one
+environment stepped in a Python loop (``mj_step`` alone, and with the same
+readout). IK: ``ik.solve`` (60 damped-least-squares iterations) for one target;
+policy query: projection + network + filter + the triangle + ``ik.solve``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from fallmace import mace
+from fallmace.body import contacts, falls, ik, rollout
+from fallmace.body.controllers import impact_triple, make_policy_controller, triangle_state
+from fallmace.body.projection import project
+from fallmace.body.scene import make_scene
+from fallmace.robot import load_robot
+from fallmace.runtime import enable_compilation_cache
+
+
+def _timed(fn, *args):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - t0
+
+
+def _median(fn, repeats=20):
+    jax.block_until_ready(fn())
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--batches", type=int, nargs="+", default=[1024, 4096, 8192])
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--cpu-steps", type=int, default=3000)
+    ap.add_argument("--run", default="", help="a trained run directory: also time the policy's controller")
+    ap.add_argument("--out", default="")
+    args = ap.parse_args()
+    enable_compilation_cache()
+    spec = load_robot("bioloidgp")
+    scene = make_scene(spec)
+    kin = ik.make_kinematics(scene)
+    report = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "steps": args.steps, "rows": []}
+
+    # CPU MuJoCo baseline (the same scene, one environment).
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = scene.stance_qpos[0]
+    d.ctrl[:] = scene.stance_ctrl[0]
+    t0 = time.perf_counter()
+    for _ in range(args.cpu_steps):
+        mujoco.mj_step(m, d)
+    report["cpu_mujoco_steps_per_s"] = args.cpu_steps / (time.perf_counter() - t0)
+    d.qpos[:] = scene.stance_qpos[0]
+    t0 = time.perf_counter()
+    for _ in range(args.cpu_steps):
+        mujoco.mj_step(m, d)
+        contacts.part_forces_cpu(scene, d)
+    report["cpu_mujoco_with_readout_steps_per_s"] = args.cpu_steps / (time.perf_counter() - t0)
+
+    def unplanned(sims, targets):
+        return jax.vmap(lambda s, c: rollout.simulate(scene, rollout.unplanned, s, c, args.steps)[0].meter.max_impulse)(sims, targets)
+
+    run_unplanned = jax.jit(unplanned)
+    for b in args.batches:
+        rng = np.random.default_rng(0)
+        stance = jnp.asarray(rng.integers(0, len(spec.stances), b), jnp.int32)
+        push = jnp.asarray(rng.uniform(1.0, 8.0, b), jnp.float32)
+        sims, _ = falls.push_phase(scene, stance, push)
+        sims = jax.device_put(sims)
+        targets = jax.device_put(jnp.asarray(scene.stance_ctrl)[stance])
+        _, first = _timed(run_unplanned, sims, targets)
+        _, again = _timed(run_unplanned, sims, targets)
+        row = {"batch": b, "controller": "unplanned", "first_call_s": first, "compile_s": first - again, "run_s": again,
+               "steps_per_s": b * args.steps / again}
+        report["rows"].append(row)
+        print(f"batch {b:5d} unplanned: {row['steps_per_s']:12.0f} steps/s (compile {row['compile_s']:.1f} s)", flush=True)
+
+    base = jnp.asarray(scene.stance_qpos[2])
+    c1, c2 = spec.part_index("r_toe"), spec.part_index("hands")
+    target = ik.triple(scene, kin, base, ik.group_values(kin, base) + 0.2, c1, c2)
+    solve = jax.jit(lambda t: ik.solve(scene, kin, base, c1, c2, t)[0])
+    report["ik_query_ms"] = 1e3 * _median(lambda: solve(target))
+    print(f"IK query (60 iterations, batch 1): {report['ik_query_ms']:.2f} ms (paper 25 ms)")
+
+    if args.run:
+        from fallmace.eval_run import load_run
+
+        run = load_run(args.run)
+        sims1, _ = falls.push_phase(scene, jnp.asarray([2]), jnp.asarray([6.0]))
+        d1 = jax.tree.map(lambda x: x[0], sims1.data)
+
+        def query(data):
+            s = project(scene, data, jnp.int32(spec.stances[2].contact))
+            part, action, _ = mace.act(run.net, run.model, run.params, jax.tree.map(lambda x: x[None], s))
+            tri = impact_triple(run.model, s, jax.tree.map(lambda x: x[0], action))
+            return ik.solve(scene, kin, base, s.c1, jnp.maximum(part[0], 0), tri)[0]
+
+        q = jax.jit(query)
+        report["policy_query_with_ik_ms"] = 1e3 * _median(lambda: q(d1))
+        print(f"policy query with IK (batch 1): {report['policy_query_with_ik_ms']:.2f} ms (paper 25.8 ms)")
+        b = max(args.batches)
+        rng = np.random.default_rng(0)
+        stance = jnp.asarray(rng.integers(0, len(spec.stances), b), jnp.int32)
+        sims, _ = falls.push_phase(scene, stance, jnp.asarray(rng.uniform(1.0, 8.0, b), jnp.float32))
+        cs = jax.vmap(lambda x: triangle_state(kin, x, jnp.zeros(1, jnp.int32), -jnp.ones(1, jnp.int32), jnp.zeros((1, 3))))(
+            jnp.asarray(scene.stance_qpos)[stance])
+        control = make_policy_controller(kin, run.net, run.model, run.params)
+        run_policy = jax.jit(lambda s, c: jax.vmap(lambda a, b_: rollout.simulate(scene, control, a, b_, args.steps)[0].meter.max_impulse)(s, c))
+        _, first = _timed(run_policy, sims, cs)
+        _, again = _timed(run_policy, sims, cs)
+        row = {"batch": b, "controller": "policy", "first_call_s": first, "compile_s": first - again, "run_s": again,
+               "steps_per_s": b * args.steps / again}
+        report["rows"].append(row)
+        print(f"batch {b:5d} policy:    {row['steps_per_s']:12.0f} steps/s (compile {row['compile_s']:.1f} s)")
+    print(f"CPU MuJoCo, one env: {report['cpu_mujoco_steps_per_s']:.0f} steps/s ({report['cpu_mujoco_with_readout_steps_per_s']:.0f} with the readout)")
+    best = max(r["steps_per_s"] for r in report["rows"] if r["controller"] == "unplanned")
+    print(f"best MJX unplanned throughput / CPU MuJoCo: {best / report['cpu_mujoco_steps_per_s']:.1f}x")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(report, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

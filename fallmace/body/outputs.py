@@ -1,0 +1,92 @@
+"""``eval.py --full-body``: the sweep and the 2017 cases in MJX, written as CSV, Markdown, plots and filmstrips."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+
+from fallmace.body import evaluate, pictures
+from fallmace.eval_run import write_csv
+
+PAPER_CASES = (("two_feet", 3.0), ("unbalanced", 5.0), ("one_foot", 6.0))
+
+
+def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = True, log=print) -> dict:
+    """Run the full-body evaluation of ``run`` into ``out``; returns its summary (also ``full_body.json``)."""
+    out.mkdir(parents=True, exist_ok=True)
+    body = evaluate.make_body_run(run)
+    spec = run.spec
+    # The sweep: every stance x push, one batch per controller.
+    stance = np.repeat(np.arange(len(spec.stances)), len(pushes))
+    push = np.tile(np.asarray(pushes, np.float32), len(spec.stances))
+    results, _, s0, _ = evaluate.run_scenarios(body, stance, push)
+    rows = evaluate.scenario_rows(body, stance, push, results, s0)
+    write_csv(out / "full_body_sweep.csv", rows)
+    summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(rows)}
+    # The 2017 cases with traces: Table I, impulse profiles, filmstrips.
+    cs = np.asarray([spec.stance_index(s) for s, _ in PAPER_CASES])
+    cp = np.asarray([f for _, f in PAPER_CASES], np.float32)
+    res, traces, s0c, _ = evaluate.run_scenarios(body, cs, cp, trace=True)
+    table = evaluate.scenario_rows(body, cs, cp, res, s0c)
+    for r in table:
+        paper = evaluate.PAPER_TABLE.get((r["stance"], r["push_N"]))
+        r["paper_max_impulse"] = paper[evaluate.CONTROLLERS.index(r["controller"])] if paper else None
+    write_csv(out / "table1.csv", table)
+    summary["table1"] = table
+    summary["push_mapping"] = [{"stance": s, "push_N": f, "theta1": float(s0c.theta1[i]), "dtheta1": float(s0c.dtheta1[i]),
+                                "r1": float(s0c.r1[i]), "dr1": float(s0c.dr1[i])} for i, (s, f) in enumerate(PAPER_CASES)]
+    labels = [f"{s} {f:.0f} N" for s, f in PAPER_CASES]
+    tr = {c: {k: np.asarray(v) for k, v in t.items()} for c, t in traces.items()}
+    pictures.impulse_profiles(out / "impulse_profiles.png", labels, tr)
+    summary["filmstrips"] = []
+    if render:
+        ok, why = pictures.gl_available()
+        if ok:
+            for c, t in tr.items():
+                for i, (s, f) in enumerate(PAPER_CASES):
+                    name = f"filmstrip_{s}_{f:.0f}N_{c}.png"
+                    pictures.filmstrip(out / name, body.scene.mj_model, t["qpos"][i], t["time"][i])
+                    summary["filmstrips"].append(name)
+        else:
+            log(f"filmstrips skipped: {why}")
+            summary["filmstrips_skipped"] = why
+    (out / "full_body.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    (out / "full_body.md").write_text(markdown(summary))
+    log(terminal(summary))
+    return summary
+
+
+def markdown(summary: dict) -> str:
+    lines = ["# Full-body falls (MJX)", "", "## The 2017 cases (Table I)", "",
+             "| initial pose | push (N) | controller | contact sequence (impulse N s) | max impulse (N s) | paper | head peak (G) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in summary["table1"]:
+        paper = "" if r["paper_max_impulse"] is None else f"{r['paper_max_impulse']:.2f}"
+        lines.append(f"| {r['stance']} | {r['push_N']:.0f} | {r['controller']} | {r['contacts']} | {r['max_impulse']:.3f} | {paper} | "
+                     f"{r['head_peak_g']:.1f} |")
+    lines += ["", "Measured push mapping (abstract state at the push's end):", "", "| stance | push (N) | θ1 | θ̇1 (rad/s) | r1 (m) |",
+              "|---|---|---|---|---|"]
+    lines += [f"| {p['stance']} | {p['push_N']:.0f} | {p['theta1']:.3f} | {p['dtheta1']:.3f} | {p['r1']:.3f} |" for p in summary["push_mapping"]]
+    lines += ["", "![impulse profiles](impulse_profiles.png)", "", f"## Sweep ({summary['n_falls']} falls, pushes {summary['pushes_N']} N)", "",
+              "| stance | Unplanned | DP | policy | policy vs Unplanned | head G (U / DP / policy) |", "|---|---|---|---|---|---|"]
+    for st, v in summary["sweep"].items():
+        m, h = v["mean_max_impulse"], v["mean_head_peak_g"]
+        lines.append(f"| {st} | {m['unplanned']:.3f} | {m['dp']:.3f} | {m['policy']:.3f} | {100 * v['policy_reduction_vs_unplanned']:+.0f}% "
+                     f"| {h['unplanned']:.1f} / {h['dp']:.1f} / {h['policy']:.1f} |")
+    lines += [""] + [f"![{f}]({f})" for f in summary.get("filmstrips", [])]
+    if summary.get("filmstrips_skipped"):
+        lines += ["", f"Filmstrips skipped: {summary['filmstrips_skipped']}."]
+    return "\n".join(lines) + "\n"
+
+
+def terminal(summary: dict) -> str:
+    lines = ["full body (MJX), the 2017 cases:"]
+    lines += [f"  {r['stance']:10} {r['push_N']:3.0f} N {r['controller']:9} {r['max_impulse']:6.3f} N s  {r['head_peak_g']:5.1f} G  "
+              f"{r['contacts']}" for r in summary["table1"]]
+    a = summary["sweep"]["all"]
+    m = a["mean_max_impulse"]
+    lines.append(f"  sweep mean max impulse: Unplanned {m['unplanned']:.3f}, DP {m['dp']:.3f}, policy {m['policy']:.3f} "
+                 f"({100 * a['policy_reduction_vs_unplanned']:+.0f}% against Unplanned)")
+    return "\n".join(lines)

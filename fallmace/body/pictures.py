@@ -1,0 +1,70 @@
+"""Pictures of full-body falls: impulse profiles (matplotlib) and filmstrips (MuJoCo's renderer, headless)."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import mujoco
+import numpy as np
+
+CONTROLLER_COLORS = {"unplanned": "C3", "dp": "C1", "policy": "C0"}
+
+
+def impulse_profiles(path: pathlib.Path, cases: list[str], traces: dict, window_traces: bool = True) -> None:
+    """One panel per case: whole-body vertical floor force and the 20 ms impulse window over time, per controller.
+
+    ``traces[controller]`` holds batched arrays (B, T) 'time', 'force', 'window' with B = len(cases).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(cases), figsize=(4.2 * len(cases), 5.2), dpi=110, sharex=True, squeeze=False)
+    for j, case in enumerate(cases):
+        for c, tr in traces.items():
+            t = np.asarray(tr["time"][j])
+            axes[0, j].plot(t, np.asarray(tr["force"][j]), lw=0.8, color=CONTROLLER_COLORS.get(c), label=c)
+            axes[1, j].plot(t, np.asarray(tr["window"][j]), lw=1.0, color=CONTROLLER_COLORS.get(c), label=c)
+        axes[0, j].set_title(case)
+        axes[0, j].set_ylabel("vertical floor force (N)")
+        axes[1, j].set_ylabel("impulse, 20 ms window (N s)")
+        axes[1, j].set_xlabel("time since the push began (s)")
+        for ax in axes[:, j]:
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def gl_available() -> tuple[bool, str]:
+    """Whether MuJoCo can render headless here (MUJOCO_GL=egl or osmesa), and why not."""
+    if os.environ.get("MUJOCO_GL", "") not in ("egl", "osmesa"):
+        return False, "set MUJOCO_GL=egl (GPU) or MUJOCO_GL=osmesa (software) to render filmstrips"
+    try:
+        m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1' type='plane'/></worldbody></mujoco>")
+        with mujoco.Renderer(m, 16, 16) as r:
+            r.update_scene(mujoco.MjData(m))
+            r.render()
+    except Exception as e:  # noqa: BLE001 - any GL failure means no rendering
+        return False, f"MuJoCo cannot render with MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {type(e).__name__}: {e}"
+    return True, ""
+
+
+def filmstrip(path: pathlib.Path, model: mujoco.MjModel, qpos: np.ndarray, times: np.ndarray, every_s: float = 0.1,
+              size=(240, 200), camera: str = "side") -> None:
+    """Frames of a fall every ``every_s`` seconds, side by side, into one PNG."""
+    from PIL import Image  # matplotlib's dependency
+
+    d = mujoco.MjData(model)
+    picks = [int(np.argmin(np.abs(times - t))) for t in np.arange(times[0], times[-1] + 1e-9, every_s)]
+    frames = []
+    with mujoco.Renderer(model, size[1], size[0]) as r:
+        for k in picks:
+            d.qpos[:] = qpos[k]
+            mujoco.mj_forward(model, d)
+            r.update_scene(d, camera=camera)
+            frames.append(r.render())
+    Image.fromarray(np.concatenate(frames, 1)).save(path)
