@@ -9,6 +9,8 @@ checks it against the JAX model.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 HALF_PI = np.pi / 2
@@ -46,24 +48,65 @@ class ActionFilter:
         return tuple(a + h / 6 * (p + 2 * q + 2 * s + u) for a, p, q, s, u in zip(y, k1, k2, k3, k4))
 
     def free_phase(self, theta, dtheta, r, delta, rdot):
-        """(theta1, dtheta1, r1) after ``delta`` s, and whether the fall stopped or failed on the way."""
-        shape = np.broadcast_shapes(np.shape(theta), np.shape(delta), np.shape(rdot))
+        """(theta1, dtheta1, r1) after ``delta`` s, and whether the fall stopped or failed on the way.
+
+        Whole steps of dt, then the remainder, freezing at the first stop or
+        failure (as ``abstract.free_phase``). The trajectory depends on the state
+        and rdot only, so it is integrated once, as far as the longest delta,
+        and each delta reads its whole-step state from it.
+        """
+        shape = np.broadcast_shapes(np.shape(theta), np.shape(dtheta), np.shape(r), np.shape(rdot))
         y = tuple(np.broadcast_to(np.asarray(x, np.float64), shape).copy() for x in (theta, dtheta, r))
         stopped, failed = y[1] <= 0, np.zeros(shape, bool)
-        n_whole = np.floor(delta / self.dt + 1e-4)
+        delta = np.asarray(delta, np.float64)
+        n_whole = np.minimum(np.floor(delta / self.dt + 1e-4), self.n_substeps).astype(np.int64)
         rest = np.maximum(delta - n_whole * self.dt, 0.0)
         rest = np.where(rest > 1e-4 * self.dt, rest, 0.0)
-        for k in range(self.n_substeps):
-            h = np.where(k < n_whole, self.dt, np.where(k == n_whole, rest, 0.0))
-            active = ~stopped & ~failed & (h > 0)
-            if not active.any():
-                break
-            new = self._integrate(y, rdot, h)
-            now_failed = active & (np.abs(new[0]) > HALF_PI)
-            now_stopped = active & ~now_failed & (new[1] <= 0)
-            y = tuple(np.where(active, n, o) for n, o in zip(new, y))
-            stopped, failed = stopped | now_stopped, failed | now_failed
-        return y, stopped, failed
+        n_max = int(n_whole.max(initial=0))
+        out_shape = np.broadcast_shapes(shape, delta.shape)
+        idx = np.broadcast_to(n_whole, out_shape)
+        if y[0].size == 1:  # one state (a robot's query): the trajectory in Python floats, far cheaper per step
+            traj, flags = self._scalar_trajectory(*(float(x.reshape(-1)[0]) for x in y), float(np.reshape(rdot, -1)[0]), n_max)
+            y = tuple(np.asarray(traj)[idx, i] for i in range(3))
+            stopped, failed = (np.asarray(flags)[idx, i] for i in range(2))
+        else:
+            traj, flags = [y], [(stopped, failed)]
+            for _ in range(n_max):
+                active = ~stopped & ~failed
+                if active.any():
+                    new = self._integrate(y, rdot, self.dt)
+                    now_failed = active & (np.abs(new[0]) > HALF_PI)
+                    now_stopped = active & ~now_failed & (new[1] <= 0)
+                    y = tuple(np.where(active, n, o) for n, o in zip(new, y))
+                    stopped, failed = stopped | now_stopped, failed | now_failed
+                traj.append(y)
+                flags.append((stopped, failed))
+            pick = lambda seq: np.take_along_axis(np.stack([np.broadcast_to(x, out_shape) for x in seq]), idx[None], 0)[0]  # noqa: E731
+            y = tuple(pick([t[i] for t in traj]) for i in range(3))
+            stopped, failed = pick([f[0] for f in flags]), pick([f[1] for f in flags])
+        active = ~stopped & ~failed & (rest > 0)
+        new = self._integrate(y, np.broadcast_to(rdot, out_shape), rest)
+        now_failed = active & (np.abs(new[0]) > HALF_PI)
+        now_stopped = active & ~now_failed & (new[1] <= 0)
+        y = tuple(np.where(active, n, o) for n, o in zip(new, y))
+        return y, stopped | now_stopped, failed | now_failed
+
+    def _scalar_trajectory(self, theta, dtheta, r, rdot, n):
+        """The free phase's whole-step states of one state: n + 1 (theta, dtheta, r) and (stopped, failed)."""
+        g, dt = self.gravity, self.dt
+        stopped, failed = dtheta <= 0, False
+        traj, flags = [(theta, dtheta, r)], [(stopped, failed)]
+        for _ in range(n):
+            if not (stopped or failed):
+                if self.integrator == "euler":
+                    theta, dtheta, r = theta + dt * dtheta, dtheta + dt * (g * math.sin(theta) - 2.0 * rdot * dtheta) / r, r + dt * rdot
+                else:
+                    theta, dtheta, r = (float(v) for v in self._integrate((theta, dtheta, r), rdot, dt))
+                failed = abs(theta) > HALF_PI
+                stopped = not failed and dtheta <= 0
+            traj.append((theta, dtheta, r))
+            flags.append((stopped, failed))
+        return traj, flags
 
     def _in_table(self, c1, c2, r1, r2, theta2):
         _, n_r, _, n_t = self.occupancy.shape
@@ -82,7 +125,10 @@ class ActionFilter:
         moves = (self.successors[c1, c2] & (delta >= self.delta_min) & (delta <= self.delta_max)
                  & (np.abs(rdot) <= self.rdot_max) & (r1 + np.minimum(rdot, 0.0) * delta >= self.min_rod_length))
         in_box = (theta2 >= self.theta2_lo[c1, c2]) & (theta2 <= self.theta2_hi[c1, c2])
-        (th, dth, r), stopped, failed = self.free_phase(theta1, dtheta1, r1, np.where(moves, delta, 0.0), np.where(moves, rdot, 0.0))
+        # Candidates that do not move are infeasible whatever the phase gives; rdot is masked on its own
+        # shape so that one state's trajectory serves every delta.
+        safe_rdot = np.where(np.abs(rdot) <= self.rdot_max, rdot, 0.0)
+        (th, dth, r), stopped, failed = self.free_phase(theta1, dtheta1, r1, np.where(moves, delta, 0.0), safe_rdot)
         phi_s = np.sin(th) * np.cos(theta2) + np.cos(th) * np.sin(theta2)
         phi_c = np.cos(th) * np.cos(theta2) - np.sin(th) * np.sin(theta2)
         y1 = r * np.cos(th)

@@ -35,3 +35,15 @@ def model(spec, tables):
     from fallmace.abstract import make_model
 
     return make_model(spec, tables)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory, table_cache):
+    """A 4-iteration train.py run on the quick preset: (run directory, its parent), shared by the training and eval tests."""
+    import train
+
+    out = tmp_path_factory.mktemp("runs")
+    args = ["--preset", "quick", "--out-dir", str(out), "--run-name", "full", "--cache-dir", str(table_cache),
+            "--learner.iterations", "4", "--learner.eval-every", "2", "--learner.eval-states", "10",
+            "--learner.checkpoint-every", "3", "--n-tuples", "100", "--n-test", "20", "--no-progress"]
+    return train.main(train.parse_cli(args)), out

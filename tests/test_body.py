@@ -154,3 +154,26 @@ def test_dp_controller_beats_unplanned_on_one_foot_6n(scene, kin, spec, model, t
     (dp, _), plans = falls.dp_falls(scene, kin, planner, sims, s0, stance, duration_s=1.0)
     assert (plans.parts[0] >= 0).sum() >= 1
     assert float(dp.max_impulse[0]) < float(un.max_impulse[0])
+
+
+def test_full_body_tables_from_synthetic_falls():
+    """The contact-sequence text, the sweep's means and reductions and the report, on hand-made falls."""
+    from fallmace.body import evaluate, outputs
+
+    names = ("r_toe", "hands", "head")
+    inf = np.inf
+    s = falls.FallSummary(max_impulse=np.array([0.8]), part_impulse=np.array([[0.1, 0.6, 0.8, 0.0]]),
+                          first_touch=np.array([[inf, 0.3, 0.5, 0.2]]), touching0=np.array([[True, False, False, False]]),
+                          peak_accel_g=np.array([5.0]))
+    assert evaluate.sequence_text(names, s, 0) == "hands 0.60 > head 0.80"  # the last bucket (no part) is left out
+    rows = [{"stance": st, "controller": c, "max_impulse": j, "head_peak_g": g, "push_N": 3.0, "contacts": "hands 0.50"}
+            for st, c, j, g in (("a", "unplanned", 1.0, 6.0), ("a", "dp", 0.5, 4.0), ("a", "policy", 0.4, 3.0),
+                                ("b", "unplanned", 2.0, 8.0), ("b", "dp", 1.0, 5.0), ("b", "policy", 1.6, 4.0))]
+    summary = evaluate.sweep_summary(rows)
+    assert summary["a"]["policy_reduction_vs_unplanned"] == pytest.approx(0.6)
+    assert summary["all"]["mean_max_impulse"]["policy"] == pytest.approx(1.0)
+    assert summary["all"]["policy_reduction_vs_unplanned"] == pytest.approx(1 - 1.0 / 1.5)
+    table = [r | {"paper_max_impulse": 0.5, "theta1_0": 0.1, "dtheta1_0": 2.0, "r1_0": 0.18} for r in rows[:3]]
+    md = outputs.markdown({"table1": table, "sweep": summary, "n_falls": 6, "pushes_N": [3.0],
+                           "push_mapping": [{"stance": "a", "push_N": 3.0, "theta1": 0.1, "dtheta1": 2.0, "r1": 0.18}]})
+    assert "| a | 3 | policy | hands 0.50 | 0.400 | 0.50 | 3.0 |" in md and "+60%" in md

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 import eval as eval_cli
-import train
 from fallmace.eval_run import load_run, read_cases
 from fallmace.evaluation import replay
 
@@ -16,11 +15,8 @@ OUTPUTS = ("summary.json", "cases.csv", "reward_histogram.png", "impulse_vs_dthe
 
 
 @pytest.fixture(scope="module")
-def evaluated(tmp_path_factory, table_cache):
-    out = tmp_path_factory.mktemp("eval")
-    run_dir = train.main(train.parse_cli(["--preset", "quick", "--out-dir", str(out), "--run-name", "tiny", "--cache-dir",
-                                          str(table_cache), "--learner.iterations", "3", "--learner.eval-every", "3",
-                                          "--learner.eval-states", "10", "--n-tuples", "100", "--n-test", "10", "--no-progress"]))
+def evaluated(tiny_run, table_cache):
+    run_dir, _ = tiny_run
     eval_dir = eval_cli.main(eval_cli.parse_cli([str(run_dir), "--n-cases", "40", "--sweep", "--sweep-dtheta1", "1.0", "3.0",
                                                  "--sweep-states", "6", "--timing-repeats", "3", "--cache-dir", str(table_cache)]))
     return run_dir, eval_dir, table_cache

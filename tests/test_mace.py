@@ -47,8 +47,9 @@ def test_shapes_and_parameter_count(net, params, spec, model):
 def test_masking_never_chooses_a_non_successor(net, params, spec, model):
     s = random_states(spec, 500, seed=3)
     succ = np.asarray(spec.successors)
+    act = jax.jit(mace.act, static_argnums=(0, 6))
     for key in (None, jax.random.key(1)):
-        part, _, _ = mace.act(net, model, params, s, key, temperature=5.0, noise=0.2)
+        part, _, _ = act(net, model, params, s, key, 5.0, 0.2)
         part, c1 = np.asarray(part), np.asarray(s.c1)
         has = succ[c1, : spec.n_experts].any(1)
         assert (part[~has] == -1).all()

@@ -5,9 +5,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fallmace.abstract import Action, FallState, action_box, phase
+from fallmace.abstract import Action, FallState, action_box
+from fallmace.abstract import phase as _phase
 from fallmace.config import RepairConfig
-from fallmace.repair import candidates, offsets, repair
+from fallmace.repair import candidates, offsets
+from fallmace.repair import repair as _repair
+
+# Jitted once per shape: eager dispatch of the phases' scans would dominate the test time.
+phase = jax.jit(_phase)
+repair = jax.jit(_repair, static_argnums=(1,))
 
 CONFIG = RepairConfig(window=0.1, n_theta2=7, n_delta=5)
 

@@ -11,6 +11,7 @@ from fallmace.checkpoint import CheckpointError, load_checkpoint
 
 
 def tiny(tmp_path, cache, name, *extra):
+    # The same settings as conftest.tiny_run: the resume test compares against that run.
     return train.parse_cli(["--preset", "quick", "--out-dir", str(tmp_path), "--run-name", name, "--cache-dir", str(cache),
                             "--learner.iterations", "4", "--learner.eval-every", "2", "--learner.eval-states", "10",
                             "--learner.checkpoint-every", "3", "--n-tuples", "100", "--n-test", "20", "--no-progress", *extra])
@@ -22,9 +23,8 @@ def leaves(path):
 
 
 @pytest.fixture(scope="module")
-def full_run(tmp_path_factory, table_cache):
-    out = tmp_path_factory.mktemp("runs")
-    return train.main(tiny(out, table_cache, "full")), out
+def full_run(tiny_run):
+    return tiny_run
 
 
 def test_run_directory_holds_everything(full_run):
