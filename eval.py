@@ -86,7 +86,7 @@ def main(config: EvalConfig) -> pathlib.Path:
 def parse_cli(args=None) -> EvalConfig:
     import tyro
 
-    return tyro.cli(EvalConfig, args=args, description=__doc__.split("\n\n")[0])
+    return tyro.cli(EvalConfig, args=args, description=__doc__)
 
 
 if __name__ == "__main__":
