@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import time
 
 import jax
@@ -29,6 +28,7 @@ from fallmace.body import contacts, falls, ik, rollout
 from fallmace.body.controllers import impact_triple, make_policy_controller, triangle_state
 from fallmace.body.projection import project
 from fallmace.body.scene import make_scene
+from fallmace.evaluation import median_time
 from fallmace.robot import load_robot
 from fallmace.runtime import enable_compilation_cache
 
@@ -37,16 +37,6 @@ def _timed(fn, *args):
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     return out, time.perf_counter() - t0
-
-
-def _median(fn, repeats=20):
-    jax.block_until_ready(fn())
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
 
 
 def main() -> None:
@@ -101,7 +91,7 @@ def main() -> None:
     c1, c2 = spec.part_index("r_toe"), spec.part_index("hands")
     target = ik.triple(scene, kin, base, ik.group_values(kin, base) + 0.2, c1, c2)
     solve = jax.jit(lambda t: ik.solve(scene, kin, base, c1, c2, t)[0])
-    report["ik_query_ms"] = 1e3 * _median(lambda: solve(target))
+    report["ik_query_ms"] = 1e3 * median_time(lambda: solve(target), 20)
     print(f"IK query (60 iterations, batch 1): {report['ik_query_ms']:.2f} ms (paper 25 ms)")
 
     if args.run:
@@ -118,7 +108,7 @@ def main() -> None:
             return ik.solve(scene, kin, base, s.c1, jnp.maximum(part[0], 0), tri)[0]
 
         q = jax.jit(query)
-        report["policy_query_with_ik_ms"] = 1e3 * _median(lambda: q(d1))
+        report["policy_query_with_ik_ms"] = 1e3 * median_time(lambda: q(d1), 20)
         print(f"policy query with IK (batch 1): {report['policy_query_with_ik_ms']:.2f} ms (paper 25.8 ms)")
         b = max(args.batches)
         rng = np.random.default_rng(0)

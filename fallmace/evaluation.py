@@ -116,7 +116,8 @@ def most_frequent(items: list[str]) -> tuple[str, float]:
 # ----------------------------------------------------------------------------- timings
 
 
-def _median_time(fn, repeats: int) -> float:
+def median_time(fn, repeats: int) -> float:
+    """Median seconds of ``fn()`` over ``repeats`` calls after one warm-up (compilation) call."""
     jax.block_until_ready(fn())  # compile
     times = []
     for _ in range(repeats):
@@ -132,6 +133,6 @@ def query_times(net, model, params, planner: Planner, state: FallState, repeats:
     s = jax.tree.map(jnp.asarray, state)
     act = jax.jit(lambda p, x: mace.act(net, model, p, x)[:2])
     search = jax.jit(lambda x: dp.search(planner.model, planner.tables, x, planner.succ_lists[x.c1], planner.config))
-    policy_s = _median_time(lambda: act(params, s), repeats)
-    dp_s = _median_time(lambda: search(s), repeats)
+    policy_s = median_time(lambda: act(params, s), repeats)
+    dp_s = median_time(lambda: search(s), repeats)
     return {"policy_query_s": policy_s, "dp_query_s": dp_s, "speedup": dp_s / policy_s}

@@ -36,58 +36,49 @@ def _pyplot():
     return plt
 
 
+def _axes():
+    plt = _pyplot()
+    return plt.subplots(figsize=(6, 3.6), dpi=120)
+
+
+def _finish(path: pathlib.Path, fig, ax, xlabel: str, ylabel: str, title: str, legend: dict) -> None:
+    """Labels, legend, grid, title; save and close."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.legend(**legend)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    _pyplot().close(fig)
+
+
 def reward_histogram(path: pathlib.Path, policy_reward, dp_reward, title: str = "") -> None:
     """Histogram of the minimal reward per fall for both methods (the paper's reward-distribution figure)."""
     import numpy as np
 
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
+    fig, ax = _axes()
     bins = np.linspace(0, 1, 41)
     ax.hist(dp_reward, bins=bins, alpha=0.6, color="C3", label=f"DP (mean {np.mean(dp_reward):.3f})")
     ax.hist(policy_reward, bins=bins, alpha=0.6, color="C0", label=f"MACE policy (mean {np.mean(policy_reward):.3f})")
-    ax.set_xlabel("reward 1/(1 + max impulse)")
-    ax.set_ylabel("falls")
-    ax.legend(loc="upper left")
-    ax.grid(alpha=0.3)
-    if title:
-        ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _finish(path, fig, ax, "reward 1/(1 + max impulse)", "falls", title, {"loc": "upper left"})
 
 
 def impulse_vs_dtheta1(path: pathlib.Path, dtheta1, policy_impulse, dp_impulse, title: str = "") -> None:
     """Max impulse of each fall against its initial angular velocity, both methods."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
+    fig, ax = _axes()
     ax.scatter(dtheta1, dp_impulse, s=6, alpha=0.6, color="C3", label="DP")
     ax.scatter(dtheta1, policy_impulse, s=6, alpha=0.6, color="C0", label="MACE policy")
-    ax.set_xlabel("initial angular velocity θ̇1 (rad/s)")
-    ax.set_ylabel("max impulse (N s)")
-    ax.legend(loc="upper left")
-    ax.grid(alpha=0.3)
-    if title:
-        ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _finish(path, fig, ax, "initial angular velocity θ̇1 (rad/s)", "max impulse (N s)", title, {"loc": "upper left"})
 
 
 def sweep_plot(path: pathlib.Path, rows: list[dict], title: str = "") -> None:
     """Mean max impulse against initial angular velocity per stance, both methods (rows of ``eval.py --sweep``)."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
+    fig, ax = _axes()
     for i, stance in enumerate(dict.fromkeys(r["stance"] for r in rows)):
         sub = [r for r in rows if r["stance"] == stance]
         x = [r["dtheta1"] for r in sub]
         ax.plot(x, [r["dp_mean_max_impulse"] for r in sub], ls="--", color=f"C{i}", label=f"{stance}: DP")
         ax.plot(x, [r["policy_mean_max_impulse"] for r in sub], marker="o", ms=3, color=f"C{i}", label=f"{stance}: policy")
-    ax.set_xlabel("initial angular velocity θ̇1 (rad/s)")
-    ax.set_ylabel("mean max impulse (N s)")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    if title:
-        ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _finish(path, fig, ax, "initial angular velocity θ̇1 (rad/s)", "mean max impulse (N s)", title, {"fontsize": 7})

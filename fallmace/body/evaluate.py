@@ -19,9 +19,10 @@ from fallmace.body import falls, ik
 from fallmace.body.scene import Scene, make_scene
 
 CONTROLLERS = ("unplanned", "dp", "policy")
-# The 2017 paper's Table I (max impulse, N s) and hardware head accelerations (G), for the report.
+# The 2017 paper's Table I (max impulse, N s; Unplanned, DP, policy), for the report. Its hardware head
+# accelerations (Unplanned against policy: 5.7 / 2.9 G at 3 N from two feet, 6.4 / 2.3 G at 5 N from one
+# foot) came from the real robot; the simulated peaks here are the counterpart, not a reproduction.
 PAPER_TABLE = {("two_feet", 3.0): (0.90, 0.58, 0.53), ("unbalanced", 5.0): (2.50, 0.53, 0.45), ("one_foot", 6.0): (2.10, 0.45, 0.43)}
-PAPER_HEAD_G = {("two_feet", 3.0): (5.7, None, 2.9), ("one_foot", 5.0): (6.4, None, 2.3)}
 
 
 @dataclasses.dataclass

@@ -90,7 +90,5 @@ def dp_falls(scene: Scene, kin: ik.Kinematics, planner, sims, s0: FallState, sta
 def policy_falls(scene: Scene, kin: ik.Kinematics, net, model, params, sims, stance, **kw):
     """The policy: queried from the projected state after the push and at every new contact."""
     base = jnp.asarray(scene.stance_qpos)[jnp.asarray(stance)]
-    n = base.shape[0]
     cs = jax.vmap(lambda b: triangle_state(kin, b, jnp.zeros(1, jnp.int32), -jnp.ones(1, jnp.int32), jnp.zeros((1, 3))))(base)
-    assert cs.z.shape[0] == n
     return continue_falls(scene, make_policy_controller(kin, net, model, params), sims, cs, **kw)

@@ -70,7 +70,7 @@ def markdown(summary: dict) -> str:
               "|---|---|---|---|---|"]
     lines += [f"| {p['stance']} | {p['push_N']:.0f} | {p['theta1']:.3f} | {p['dtheta1']:.3f} | {p['r1']:.3f} |" for p in summary["push_mapping"]]
     lines += ["", "![impulse profiles](impulse_profiles.png)", "", f"## Sweep ({summary['n_falls']} falls, pushes {summary['pushes_N']} N)", "",
-              "| stance | Unplanned | DP | policy | policy vs Unplanned | head G (U / DP / policy) |", "|---|---|---|---|---|---|"]
+              "| stance | Unplanned | DP | policy | policy's reduction against Unplanned | head G (U / DP / policy) |", "|---|---|---|---|---|---|"]
     for st, v in summary["sweep"].items():
         m, h = v["mean_max_impulse"], v["mean_head_peak_g"]
         lines.append(f"| {st} | {m['unplanned']:.3f} | {m['dp']:.3f} | {m['policy']:.3f} | {100 * v['policy_reduction_vs_unplanned']:+.0f}% "

@@ -51,10 +51,6 @@ class Scene:
     def n_parts(self) -> int:
         return len(self.spec.parts)
 
-    @property
-    def timestep(self) -> float:
-        return self.dt
-
 
 def _id(model, kind, name: str) -> int:
     i = mujoco.mj_name2id(model, kind, name)
