@@ -23,10 +23,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from fallmace import mace
 from fallmace.body import contacts, falls, ik, rollout
-from fallmace.body.controllers import impact_triple, make_policy_controller, triangle_state
-from fallmace.body.projection import project
+from fallmace.body.controllers import make_policy_controller, policy_triangle, triangle_state
 from fallmace.body.scene import make_scene
 from fallmace.evaluation import median_time
 from fallmace.robot import load_robot
@@ -102,10 +100,8 @@ def main() -> None:
         d1 = jax.tree.map(lambda x: x[0], sims1.data)
 
         def query(data):
-            s = project(scene, data, jnp.int32(spec.stances[2].contact))
-            part, action, _ = mace.act(run.net, run.model, run.params, jax.tree.map(lambda x: x[None], s))
-            tri = impact_triple(run.model, s, jax.tree.map(lambda x: x[0], action))
-            return ik.solve(scene, kin, base, s.c1, jnp.maximum(part[0], 0), tri)[0]
+            s, part, tri = policy_triangle(scene, run.net, run.model, run.params, data, jnp.int32(spec.stances[2].contact))
+            return ik.solve(scene, kin, base, s.c1, jnp.maximum(part, 0), tri)[0]
 
         q = jax.jit(query)
         report["policy_query_with_ik_ms"] = 1e3 * median_time(lambda: q(d1), 20)

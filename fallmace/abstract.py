@@ -282,11 +282,8 @@ def fall_without_stopper(model: FallModel, state: FallState):
 
 def in_action_box(model: FallModel, c1, c2, action: Action):
     """Whether the action lies in the box of the edge c1 -> c2 (False for NaN)."""
-    return (
-        (action.theta2 >= model.theta2_lo[c1, c2]) & (action.theta2 <= model.theta2_hi[c1, c2])
-        & (action.delta >= model.delta_min) & (action.delta <= model.delta_max)
-        & (jnp.abs(action.rdot) <= model.rdot_max)
-    )
+    return ((action.theta2 >= model.theta2_lo[c1, c2]) & (action.theta2 <= model.theta2_hi[c1, c2])
+            & in_motion_box(model, action.delta, action.rdot))
 
 
 def in_motion_box(model: FallModel, delta, rdot):

@@ -16,6 +16,12 @@ import numpy as np
 HALF_PI = np.pi / 2
 
 
+def offsets(n: int, window: float) -> np.ndarray:
+    """n odd offsets evenly over [-window, window], the middle one exactly 0 (the candidate grid's axes)."""
+    half = n // 2
+    return (np.arange(n) - half) / max(half, 1) * window
+
+
 class ActionFilter:
     """Feasibility of abstract actions and the nearest feasible action, from a policy export's arrays and meta."""
 
@@ -151,8 +157,7 @@ class ActionFilter:
         c1, c2 = np.asarray(c1, np.int64), np.asarray(c2, np.int64)
         lo_t, hi_t = self.theta2_lo[c1, c2], self.theta2_hi[c1, c2]
         span_t, span_d = np.maximum(hi_t - lo_t, 1e-12), self.delta_max - self.delta_min
-        off_t = (np.arange(self.n_theta2) - self.n_theta2 // 2) / max(self.n_theta2 // 2, 1) * self.window
-        off_d = (np.arange(self.n_delta) - self.n_delta // 2) / max(self.n_delta // 2, 1) * self.window
+        off_t, off_d = offsets(self.n_theta2, self.window), offsets(self.n_delta, self.window)
         a_t, a_d, a_r = action[..., 0], action[..., 1], action[..., 2]
         g = lambda x: np.asarray(x)[..., None, None]  # noqa: E731
         theta2 = np.clip(g(a_t) + off_t * g(span_t), g(lo_t), g(hi_t))  # (..., 1, n_theta2)

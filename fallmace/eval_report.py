@@ -33,8 +33,6 @@ def run_evaluation(run: LoadedRun, config, out: pathlib.Path, log=print) -> dict
     summary["dp_tables_s"] = dp_tables_seconds(run) if config.time_tables else None
     summary |= {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "states": source,
                 "run_dir": str(run.run_dir)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-
     write_cases(out / "cases.csv", names, states, falls)
     title = f"{run.spec.name}: {summary['n_cases']} falls"
     report.reward_histogram(out / "reward_histogram.png", falls["policy"].min_reward, falls["dp"].min_reward, title)
@@ -56,7 +54,7 @@ def run_evaluation(run: LoadedRun, config, out: pathlib.Path, log=print) -> dict
         a = body["sweep"]["all"]
         summary["full_body"] = {"mean_max_impulse": a["mean_max_impulse"], "policy_reduction_vs_unplanned": a["policy_reduction_vs_unplanned"],
                                 "n_falls": body["n_falls"]}
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     text = markdown(summary, strat, sweep_rows) + ("\nFull-body results: [full_body/full_body.md](full_body/full_body.md)\n" if body else "")
     (out / "report.md").write_text(text)
     log(terminal_table(summary, strat))

@@ -17,7 +17,7 @@ from fallmace.abstract import FallModel, FallState, make_model
 from fallmace.checkpoint import load_exported_params
 from fallmace.cli import from_dict
 from fallmace.config import DPConfig, ModelConfig, RepairConfig, StartConfig, TableConfig
-from fallmace.feasibility import load_tables
+from fallmace.feasibility import KinematicTables, load_tables
 from fallmace.initial import StartDistribution, check_state, make_start_distribution, push_to_dtheta1
 from fallmace.planner import Planner, load_planner
 from fallmace.robot import RobotSpec, load_robot
@@ -40,6 +40,9 @@ class LoadedRun:
     params: dict
     depth: int
     cache_dir: str | None
+    kin: KinematicTables
+    model_config: ModelConfig
+    dp_config: DPConfig
 
 
 def load_run(run_dir: pathlib.Path, cache_dir: str | None = None) -> LoadedRun:
@@ -55,7 +58,8 @@ def load_run(run_dir: pathlib.Path, cache_dir: str | None = None) -> LoadedRun:
     spec = load_robot(config["robot"])
     kin = load_tables(spec, part(TableConfig, "tables"), cache_dir)
     model = make_model(spec, kin, model_config)
-    planner = load_planner(model, spec.successors, kin, model_config, part(DPConfig, "dp"), cache_dir, name=spec.name)
+    dp_config = part(DPConfig, "dp")
+    planner = load_planner(model, spec.successors, kin, model_config, dp_config, cache_dir, name=spec.name)
     params, meta = load_exported_params(run_dir / "policy.npz")
     if meta["robot"] != spec.name or meta["parts"] != list(spec.part_names):
         raise ValueError(f"{run_dir}/policy.npz was exported for robot {meta['robot']!r} with parts {meta['parts']}, "
@@ -63,7 +67,8 @@ def load_run(run_dir: pathlib.Path, cache_dir: str | None = None) -> LoadedRun:
     net = mace.make_mace(model, spec.n_experts, RepairConfig(**meta["repair"]))
     return LoadedRun(run_dir=run_dir, config=config, spec=spec, model=model, start=make_start_distribution(spec, part(StartConfig, "start")),
                      planner=planner, net=net, params=jax.tree.map(jax.numpy.asarray, params),
-                     depth=dp.longest_path(spec.successors) + 1, cache_dir=cache_dir)
+                     depth=dp.longest_path(spec.successors) + 1, cache_dir=cache_dir, kin=kin, model_config=model_config,
+                     dp_config=dp_config)
 
 
 def read_states(path: str | pathlib.Path, spec: RobotSpec) -> FallState:
@@ -245,14 +250,9 @@ def strategies(run: LoadedRun, measured: list[dict] | None = None) -> list[dict]
 
 def dp_tables_seconds(run: LoadedRun) -> float:
     """Seconds to build the run's DP value tables from scratch (an empty cache; compilation included)."""
-    from fallmace.feasibility import load_tables as kin_tables
-
-    cfg = run.config
-    model_config = from_dict(ModelConfig, cfg.get("model", {}))
-    kin = kin_tables(run.spec, from_dict(TableConfig, cfg.get("tables", {})), run.cache_dir)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        load_planner(run.model, run.spec.successors, kin, model_config, from_dict(DPConfig, cfg.get("dp", {})), tmp, name=run.spec.name)
+        load_planner(run.model, run.spec.successors, run.kin, run.model_config, run.dp_config, tmp, name=run.spec.name)
         return time.perf_counter() - t0
 
 

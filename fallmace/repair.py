@@ -13,16 +13,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from fallmace.abstract import Action, FallModel, FallState, action_box, phase
 from fallmace.config import RepairConfig
-
-
-def offsets(n: int, window: float) -> np.ndarray:
-    """n odd offsets evenly over [-window, window], the middle one exactly 0."""
-    half = n // 2
-    return (np.arange(n) - half) / max(half, 1) * window
+from fallmace.deploy_filter import offsets
 
 
 def candidates(model: FallModel, config: RepairConfig, c1, c2, action: Action):

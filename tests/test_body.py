@@ -135,10 +135,8 @@ def test_mjx_matches_cpu_mujoco_on_a_pushed_fall(scene, spec, one_foot_push):
     d.qpos[:] = scene.stance_qpos[int(stance[0])]
     d.ctrl[:] = scene.stance_ctrl[int(stance[0])]
     mujoco.mj_forward(m, d)
-    f = scene.forward * 6.0
     for _ in range(100):
-        arm = d.site_xpos[scene.push_site] - d.xipos[scene.push_body]
-        d.xfrc_applied[scene.push_body] = np.concatenate([f, np.cross(arm, f)])
+        reference.push_cpu(scene, d, 6.0)
         mujoco.mj_step(m, d)
     np.testing.assert_allclose(np.asarray(sims.data.qpos[0]), d.qpos, atol=1e-2)
 

@@ -88,9 +88,18 @@ def meter_update(meter: ImpulseMeter, forces, mass: float, gravity: float, dt: f
                         max_part=jnp.maximum(meter.max_part, ring_part.sum(0)))
 
 
+def step_impulses(forces_total: np.ndarray, mass: float, gravity: float, dt: float) -> np.ndarray:
+    """Per-step whole-body impulses max(0, (F - m g) dt) of a force trace (T,) N -> (T,) N s."""
+    return np.maximum(0.0, (np.asarray(forces_total) - mass * gravity) * dt)
+
+
+def window_sums(j: np.ndarray, dt: float) -> np.ndarray:
+    """Sums of (T, ...) per-step values over the sliding 20 ms window ending at each step."""
+    j = np.asarray(j)
+    c = np.concatenate([np.zeros((1, *j.shape[1:])), np.cumsum(j, 0)])
+    return c[1:] - c[np.maximum(np.arange(1, len(j) + 1) - window_steps(dt), 0)]
+
+
 def windowed_impulse(forces_total: np.ndarray, mass: float, gravity: float, dt: float) -> np.ndarray:
     """Reference: the 20 ms sliding-window impulse of a whole-body vertical force trace (T,) N -> (T,) N s."""
-    j = np.maximum(0.0, (np.asarray(forces_total) - mass * gravity) * dt)
-    w = window_steps(dt)
-    c = np.concatenate([[0.0], np.cumsum(j)])
-    return c[1:] - c[np.maximum(np.arange(1, len(j) + 1) - w, 0)]
+    return window_sums(step_impulses(forces_total, mass, gravity, dt), dt)

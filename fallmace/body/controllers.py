@@ -79,16 +79,21 @@ def make_dp_controller(kin: ik.Kinematics):
     return control
 
 
-def dp_targets(model: FallModel, states: FallState, parts: np.ndarray, actions: np.ndarray):
-    """Per fall the planned contacts' (c1 (B, K), c2 (B, K), target triangles (B, K, 3)) from replayed DP plans."""
-    from fallmace.fall import simulate_fall
-
-    s0 = jax.tree.map(jnp.asarray, states)
-    fall = simulate_fall(model, s0, jnp.asarray(parts).T, Action.from_array(jnp.swapaxes(jnp.asarray(actions), 0, 1)))
-    before = jax.tree.map(lambda x: x[:-1], fall.states)  # (K, B) the state before each contact
-    tri = impact_triple(model, before, Action.from_array(jnp.swapaxes(jnp.asarray(actions), 0, 1)))
-    c2 = np.where(np.asarray(fall.taken & fall.feasible).T, parts, -1)
+def dp_targets(model: FallModel, plans) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per fall the planned contacts' (c1 (B, K), c2 (B, K), target triangles (B, K, 3)) from replayed DP plans
+    (``evaluation.MethodFalls``: the states before each contact come from its replay)."""
+    fall = plans.fall
+    before = jax.tree.map(lambda x: jnp.asarray(x[:-1]), fall.states)  # (K, B) the state before each contact
+    tri = impact_triple(model, before, Action.from_array(jnp.swapaxes(jnp.asarray(plans.actions), 0, 1)))
+    c2 = np.where(np.asarray(fall.taken & fall.feasible).T, plans.parts, -1)
     return np.asarray(before.c1).T, c2, np.swapaxes(np.asarray(tri), 0, 1)
+
+
+def policy_triangle(scene: Scene, net: mace.MACE, model: FallModel, params, d, contact):
+    """The policy's query from a robot state pivoting on ``contact``: (abstract state, next part (-1: none), triangle (3,))."""
+    s = project(scene, d, contact)
+    part, action, _ = mace.act(net, model, params, jax.tree.map(lambda x: x[None], s))
+    return s, part[0], impact_triple(model, s, jax.tree.map(lambda x: x[0], action))
 
 
 def make_policy_controller(kin: ik.Kinematics, net: mace.MACE, model: FallModel, params):
@@ -96,10 +101,7 @@ def make_policy_controller(kin: ik.Kinematics, net: mace.MACE, model: FallModel,
 
     def control(scene: Scene, sim: FallSim, cs: TriangleState):
         query = cs.fresh | sim.new_contact
-        s = project(scene, sim.data, sim.contact)
-        part, action, _ = mace.act(net, model, params, jax.tree.map(lambda x: x[None], s))
-        tri = impact_triple(model, s, jax.tree.map(lambda x: x[0], action))
-        c2 = jnp.where(part[0] >= 0, part[0], -1)
+        s, c2, tri = policy_triangle(scene, net, model, params, sim.data, sim.contact)
         cs = cs.replace(c1=jnp.where(query, s.c1[None], cs.c1), c2=jnp.where(query, c2[None], cs.c2),
                         target=jnp.where(query, tri[None], cs.target), fresh=jnp.bool_(False))
         return _track(scene, kin, cs)

@@ -81,7 +81,7 @@ def dp_falls(scene: Scene, kin: ik.Kinematics, planner, sims, s0: FallState, sta
 
     s0 = jax.tree.map(np.asarray, s0)
     plans = plan_falls(planner, s0, planner.depth + 1)
-    c1, c2, target = dp_targets(planner.model, s0, plans.parts, plans.actions)
+    c1, c2, target = dp_targets(planner.model, plans)
     base = jnp.asarray(scene.stance_qpos)[jnp.asarray(stance)]
     cs = jax.vmap(lambda b, a, c, t: triangle_state(kin, b, a, c, t))(base, c1, c2, target)
     return continue_falls(scene, make_dp_controller(kin), sims, cs, **kw), plans

@@ -8,9 +8,7 @@ import pathlib
 import numpy as np
 
 from fallmace.body import evaluate, pictures
-from fallmace.eval_run import write_csv
-
-PAPER_CASES = (("two_feet", 3.0), ("unbalanced", 5.0), ("one_foot", 6.0))
+from fallmace.eval_run import PAPER_CASES, write_csv
 
 
 def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = True, log=print) -> dict:

@@ -41,6 +41,8 @@ class FallSim:
     """A part landed in this step."""
     peak_accel_g: jax.Array
     """Peak magnitude of the head accelerometer (G; 1 at rest)."""
+    forces: jax.Array
+    """(P + 1,) vertical floor force per part after the last step (N)."""
 
 
 def reset(scene: Scene, stance, push, push_s=0.1) -> FallSim:
@@ -54,7 +56,7 @@ def reset(scene: Scene, stance, push, push_s=0.1) -> FallSim:
     pivot = jnp.asarray([s.contact for s in scene.spec.stances], jnp.int32)[stance]
     return FallSim(data=d, meter=contacts.meter_init(p, scene.dt), push=jnp.float32(push), push_s=jnp.float32(push_s),
                    touching0=forces > TOUCH_N, first_touch=jnp.full(p + 1, jnp.inf), contact=pivot,
-                   new_contact=jnp.bool_(False), peak_accel_g=jnp.float32(0.0))
+                   new_contact=jnp.bool_(False), peak_accel_g=jnp.float32(0.0), forces=forces)
 
 
 def step(scene: Scene, sim: FallSim, targets) -> FallSim:
@@ -78,7 +80,7 @@ def step(scene: Scene, sim: FallSim, targets) -> FallSim:
     contact = jnp.where(new, jnp.argmax(stopper), sim.contact).astype(jnp.int32)
     accel = jnp.linalg.norm(d.sensordata[scene.imu_adr: scene.imu_adr + 3]) / GRAVITY
     return sim.replace(data=d, meter=meter, first_touch=first, contact=contact, new_contact=new,
-                       peak_accel_g=jnp.maximum(sim.peak_accel_g, accel))
+                       peak_accel_g=jnp.maximum(sim.peak_accel_g, accel), forces=forces)
 
 
 Controller = Callable[[Scene, FallSim, object], tuple[jax.Array, object]]
@@ -98,7 +100,7 @@ def simulate(scene: Scene, controller: Controller, sim: FallSim, ctrl_state, n_s
         sim = step(scene, sim, targets)
         out = None
         if trace:
-            f = contacts.part_forces(scene, sim.data)
+            f = sim.forces
             out = {"time": sim.data.time, "force": f.sum(), "part_force": f, "window": sim.meter.ring.sum(),
                    "qpos": sim.data.qpos}
         return (sim, cs), out
