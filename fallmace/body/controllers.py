@@ -19,11 +19,20 @@ import numpy as np
 from flax import struct
 
 from fallmace import mace
-from fallmace.abstract import Action, FallModel, FallState, free_phase, stopper_geometry
+from fallmace.abstract import Action, FallModel, FallState, free_phase, phase, stopper_geometry
 from fallmace.body import ik
 from fallmace.body.projection import project
 from fallmace.body.rollout import FallSim
 from fallmace.body.scene import Scene
+
+GRAVITY = 9.81
+
+
+def is_falling(state: FallState) -> jax.Array:
+    """The pendulum topples forward: moving forward and past the vertical, or with the energy to pass it
+    (``dtheta1 > sqrt(2 g (1 - cos theta1) / r1)``, DESIGN section 2)."""
+    energy = 0.5 * state.dtheta1**2 > GRAVITY * (1.0 - jnp.cos(state.theta1)) / state.r1
+    return (state.dtheta1 > 0) & ((state.theta1 >= 0) | energy)
 
 
 def impact_triple(model: FallModel, state: FallState, action: Action) -> jax.Array:
@@ -50,14 +59,16 @@ class TriangleState:
     k: jax.Array
     """Index of the contact being prepared."""
     fresh: jax.Array
-    """The policy must be queried at this step (the first step, or a new contact)."""
+    """The policy is still to be queried for the first time (it is, once the robot falls)."""
+    final: jax.Array
+    """The abstract model ends the fall at the prepared contact: at the next contact the pose is held."""
 
 
 def triangle_state(kin: ik.Kinematics, base_qpos, c1, c2, target) -> TriangleState:
     base_qpos = jnp.asarray(base_qpos, jnp.float32)
     return TriangleState(z=ik.group_values(kin, base_qpos), base_qpos=base_qpos, c1=jnp.asarray(c1, jnp.int32),
                          c2=jnp.asarray(c2, jnp.int32), target=jnp.asarray(target, jnp.float32), k=jnp.int32(0),
-                         fresh=jnp.bool_(True))
+                         fresh=jnp.bool_(True), final=jnp.bool_(False))
 
 
 def _track(scene: Scene, kin: ik.Kinematics, cs: TriangleState) -> tuple[jax.Array, TriangleState]:
@@ -90,20 +101,28 @@ def dp_targets(model: FallModel, plans) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 
 def policy_triangle(scene: Scene, net: mace.MACE, model: FallModel, params, d, contact):
-    """The policy's query from a robot state pivoting on ``contact``: (abstract state, next part (-1: none), triangle (3,))."""
+    """The policy's query from a robot state pivoting on ``contact``: (abstract state, next part (-1: none),
+    triangle (3,), whether the abstract model ends the fall at that contact)."""
     s = project(scene, d, contact)
     part, action, _ = mace.act(net, model, params, jax.tree.map(lambda x: x[None], s))
-    return s, part[0], impact_triple(model, s, jax.tree.map(lambda x: x[0], action))
+    part, action = part[0], jax.tree.map(lambda x: x[0], action)
+    _, tr = phase(model, s, jnp.maximum(part, 0), action)
+    return s, part, impact_triple(model, s, action), tr.done | (part < 0)
 
 
 def make_policy_controller(kin: ik.Kinematics, net: mace.MACE, model: FallModel, params):
-    """The MACE policy, queried from the projected state at the start and at every new floor contact."""
+    """The MACE policy, closed loop: queried from the projected state once the robot falls (``is_falling``; until
+    then the stance is held) and again at every new floor contact, unless the abstract model ended the fall at
+    the contact just made (its transition is ``done``: the fall stops there), after which the pose is held."""
 
     def control(scene: Scene, sim: FallSim, cs: TriangleState):
-        query = cs.fresh | sim.new_contact
-        s, c2, tri = policy_triangle(scene, net, model, params, sim.data, sim.contact)
-        cs = cs.replace(c1=jnp.where(query, s.c1[None], cs.c1), c2=jnp.where(query, c2[None], cs.c2),
-                        target=jnp.where(query, tri[None], cs.target), fresh=jnp.bool_(False))
+        s, c2, tri, final = policy_triangle(scene, net, model, params, sim.data, sim.contact)
+        first = cs.fresh & is_falling(s)
+        query = first | (sim.new_contact & ~cs.fresh & ~cs.final)
+        hold = sim.new_contact & ~cs.fresh & cs.final
+        c2 = jnp.where(hold, -1, jnp.where(query, c2, cs.c2[0]))
+        cs = cs.replace(c1=jnp.where(query, s.c1[None], cs.c1), c2=c2[None], target=jnp.where(query, tri[None], cs.target),
+                        fresh=cs.fresh & ~first, final=jnp.where(query, final, cs.final))
         return _track(scene, kin, cs)
 
     return control

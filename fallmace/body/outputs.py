@@ -10,6 +10,26 @@ import numpy as np
 from fallmace.body import evaluate, pictures
 from fallmace.eval_run import PAPER_CASES, write_csv
 
+TRACES = "traces_2017.npz"
+"""The 2017 cases' traces (per controller: qpos (3, T, nq), time (3, T)), for filmstrips and replays."""
+
+
+def write_traces(path: pathlib.Path, labels: list[str], traces: dict) -> None:
+    arrays = {f"{c}_{k}": np.asarray(t[k], np.float32) for c, t in traces.items() for k in ("qpos", "time")}
+    np.savez_compressed(path, cases=np.asarray(labels), controllers=np.asarray(list(traces)), **arrays)
+
+
+def render_filmstrips(out: pathlib.Path, mj_model) -> list[str]:
+    """Filmstrip PNGs of the 2017 cases from ``out/traces_2017.npz`` (needs GL); returns their file names."""
+    names = []
+    with np.load(out / TRACES) as z:
+        for c in z["controllers"]:
+            for i, label in enumerate(z["cases"]):
+                name = f"filmstrip_{str(label).replace(' ', '_')}_{c}.png"
+                pictures.filmstrip(out / name, mj_model, z[f"{c}_qpos"][i], z[f"{c}_time"][i])
+                names.append(name)
+    return names
+
 
 def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = True, log=print) -> dict:
     """Run the full-body evaluation of ``run`` into ``out``; returns its summary (also ``full_body.json``)."""
@@ -19,14 +39,14 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     # The sweep: every stance x push, one batch per controller.
     stance = np.repeat(np.arange(len(spec.stances)), len(pushes))
     push = np.tile(np.asarray(pushes, np.float32), len(spec.stances))
-    results, _, s0, _ = evaluate.run_scenarios(body, stance, push)
+    results, _, s0 = evaluate.run_scenarios(body, stance, push)
     rows = evaluate.scenario_rows(body, stance, push, results, s0)
     write_csv(out / "full_body_sweep.csv", rows)
     summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(rows)}
     # The 2017 cases with traces: Table I, impulse profiles, filmstrips.
     cs = np.asarray([spec.stance_index(s) for s, _ in PAPER_CASES])
     cp = np.asarray([f for _, f in PAPER_CASES], np.float32)
-    res, traces, s0c, _ = evaluate.run_scenarios(body, cs, cp, trace=True)
+    res, traces, s0c = evaluate.run_scenarios(body, cs, cp, trace=True)
     table = evaluate.scenario_rows(body, cs, cp, res, s0c)
     for r in table:
         paper = evaluate.PAPER_TABLE.get((r["stance"], r["push_N"]))
@@ -35,20 +55,17 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     summary["table1"] = table
     summary["push_mapping"] = [{"stance": s, "push_N": f, "theta1": float(s0c.theta1[i]), "dtheta1": float(s0c.dtheta1[i]),
                                 "r1": float(s0c.r1[i]), "dr1": float(s0c.dr1[i])} for i, (s, f) in enumerate(PAPER_CASES)]
-    labels = [f"{s} {f:.0f} N" for s, f in PAPER_CASES]
+    labels = [f"{s} {f:.0f}N" for s, f in PAPER_CASES]
     tr = {c: {k: np.asarray(v) for k, v in t.items()} for c, t in traces.items()}
     pictures.impulse_profiles(out / "impulse_profiles.png", labels, tr)
+    write_traces(out / TRACES, labels, tr)
     summary["filmstrips"] = []
     if render:
         ok, why = pictures.gl_available()
         if ok:
-            for c, t in tr.items():
-                for i, (s, f) in enumerate(PAPER_CASES):
-                    name = f"filmstrip_{s}_{f:.0f}N_{c}.png"
-                    pictures.filmstrip(out / name, body.scene.mj_model, t["qpos"][i], t["time"][i])
-                    summary["filmstrips"].append(name)
+            summary["filmstrips"] = render_filmstrips(out, body.scene.mj_model)
         else:
-            log(f"filmstrips skipped: {why}")
+            log(f"filmstrips skipped: {why} (render them later where GL works: python -m fallmace.body.outputs {out})")
             summary["filmstrips_skipped"] = why
     (out / "full_body.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     (out / "full_body.md").write_text(markdown(summary))
@@ -88,3 +105,34 @@ def terminal(summary: dict) -> str:
     lines.append(f"  sweep mean max impulse: Unplanned {m['unplanned']:.3f}, DP {m['dp']:.3f}, policy {m['policy']:.3f} "
                  f"({100 * a['policy_reduction_vs_unplanned']:+.0f}% against Unplanned)")
     return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    """``python -m fallmace.body.outputs FULL_BODY_DIR [ROBOT]``: render the filmstrips of an earlier
+    ``eval.py --full-body`` (its traces file) on a machine with GL (MUJOCO_GL=egl or osmesa)."""
+    import sys
+
+    from fallmace.body.scene import make_scene
+    from fallmace.robot import load_robot
+
+    args = sys.argv[1:] if argv is None else argv
+    if not args or args[0] in ("-h", "--help"):
+        raise SystemExit(main.__doc__)
+    out = pathlib.Path(args[0])
+    if not (out / TRACES).is_file():
+        raise SystemExit(f"no {TRACES} in {out}: run eval.py RUN_DIR --full-body first")
+    ok, why = pictures.gl_available()
+    if not ok:
+        raise SystemExit(f"cannot render: {why}")
+    names = render_filmstrips(out, make_scene(load_robot(args[1] if len(args) > 1 else "bioloidgp")).mj_model)
+    summary_path = out / "full_body.json"
+    if summary_path.is_file():
+        summary = json.loads(summary_path.read_text())
+        summary["filmstrips"], _ = names, summary.pop("filmstrips_skipped", None)
+        summary_path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+        (out / "full_body.md").write_text(markdown(summary))
+    print("\n".join(str(out / n) for n in names))
+
+
+if __name__ == "__main__":
+    main()
