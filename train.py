@@ -5,7 +5,9 @@ buffer with DP experience, trains the MACE network, and writes a run directory:
 config.json, dp_experience.npz, metrics.jsonl, training_curve.png,
 checkpoint.npz, policy.npz (numpy deployment export) and summary.json (policy
 against DP on 1000 held-out states). ``python train.py --preset quick`` is a
-smoke run; ``--resume RUN_DIR`` continues a run from its last checkpoint.
+smoke run; ``--resume RUN_DIR`` continues a run from its last checkpoint;
+``--seeds N`` trains N independent policies at once. Several hosts: set
+FALLMACE_COORDINATOR, FALLMACE_NUM_PROCESSES and FALLMACE_PROCESS_ID (docs/scale.md).
 """
 
 from __future__ import annotations
@@ -24,6 +26,9 @@ class TrainConfig:
     """Robot: a folder name under robots/ or a path to a robot folder."""
     seed: int = 0
     """Seed of the run (initial states, DP experience, network, exploration)."""
+    seeds: int = 1
+    """Independent policies trained in one vmapped run (seeds seed, seed+1, ...; they share the DP experience).
+    policy.npz is the first; policy_seed{S}.npz each; summary.json reports their spread."""
     n_tuples: int = 5000
     """DP transition tuples (s, a, s', r, c, done) seeding the replay buffer (the paper: 5000)."""
     n_test: int = 1000
@@ -46,10 +51,10 @@ class TrainConfig:
     start: StartConfig = StartConfig()
 
     def validate(self) -> "TrainConfig":
-        for name, lo in (("n_tuples", 1), ("n_test", 1)):
+        for name, lo, hi in (("n_tuples", 1, 10_000_000), ("n_test", 1, 10_000_000), ("seeds", 1, 4096)):
             value = getattr(self, name)
-            if not isinstance(value, int) or not lo <= value <= 10_000_000:
-                raise ValueError(f"TrainConfig.{name} must be an integer in [{lo}, 10000000]; got {value!r}")
+            if not isinstance(value, int) or not lo <= value <= hi:
+                raise ValueError(f"TrainConfig.{name} must be an integer in [{lo}, {hi}]; got {value!r}")
         self.learner.validate(), self.repair.validate(), self.dp.validate(), self.model.validate(), self.tables.validate(), self.start.validate()
         return self
 
@@ -72,6 +77,15 @@ PRESETS = {
 
 def main(config: TrainConfig) -> pathlib.Path:
 
+    from fallmace.distributed import initialize_from_env
+
+    try:
+        initialize_from_env()
+    except ValueError as e:
+        raise SystemExit(f"train.py: {e}") from None
+
+    import jax
+
     from fallmace.abstract import make_model
     from fallmace.cli import from_dict, write_config
     from fallmace.describe import describe_robot
@@ -81,7 +95,10 @@ def main(config: TrainConfig) -> pathlib.Path:
     from fallmace.planner import load_planner
     from fallmace.robot import load_robot
     from fallmace.runtime import enable_compilation_cache
-    from fallmace.training import Run, compare, train
+    from fallmace.training import Run, compare, is_writer, train
+
+    writer = is_writer()
+    log = print if writer else (lambda *a, **k: None)
 
     if config.resume:
         run_dir = pathlib.Path(config.resume)
@@ -95,28 +112,33 @@ def main(config: TrainConfig) -> pathlib.Path:
         run_dir = config.out_dir / (config.run_name or datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
         if (run_dir / "checkpoint.npz").exists():
             raise SystemExit(f"{run_dir} already holds a run; pass --resume {run_dir} or another --run-name")
-        write_config(config, run_dir / "config.json")
+        if writer:
+            write_config(config, run_dir / "config.json")
 
     spec = load_robot(config.robot)
     kin = load_tables(spec, config.tables, config.cache_dir or None)
     model = make_model(spec, kin, config.model)
-    print(describe_robot(spec, kin), flush=True)
+    log(describe_robot(spec, kin), flush=True)
     planner = load_planner(model, spec.successors, kin, config.model, config.dp, config.cache_dir or None,
-                           progress=lambda c, i, n: print(f"DP table {i}/{n} ({spec.part_names[c]})", flush=True), name=spec.name)
+                           progress=lambda c, i, n: log(f"DP table {i}/{n} ({spec.part_names[c]})", flush=True), name=spec.name)
     run = Run(spec=spec, model=model, start=make_start_distribution(spec, config.start), planner=planner)
     result = train(run, config.learner, config.seed, config.n_tuples, run_dir, config.identity(),
-                   resume=bool(config.resume), progress=config.progress, repair=config.repair)
+                   resume=bool(config.resume), progress=config.progress, log=log, repair=config.repair, seeds=config.seeds)
     summary = compare(run, result, config.n_test)
     summary |= {"train_s": result["train_s"], "first_iteration_s": result["first_iteration_s"],
-                "parameters": parameter_count(result["params"]), "iterations": config.learner.iterations,
-                "device": __import__("jax").devices()[0].device_kind}
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"\n{'':24}{'policy':>10}{'DP':>10}")
-    print(f"{'mean reward':24}{summary['policy_mean_reward']:10.4f}{summary['dp_mean_reward']:10.4f}")
-    print(f"{'mean max impulse (N s)':24}{summary['policy_mean_max_impulse']:10.4f}{summary['dp_mean_max_impulse']:10.4f}")
-    print(f"policy wins {100 * summary['policy_win_rate']:.1f}% of {summary['n_cases']} held-out states; "
-          f"training {summary['train_s']:.0f} s ({summary['parameters']} parameters)")
-    print(f"run directory: {run_dir}")
+                "parameters": parameter_count(result["params"]) // config.seeds, "seeds_trained": config.seeds, "iterations": config.learner.iterations,
+                "device": jax.devices()[0].device_kind, "devices": jax.device_count(), "processes": jax.process_count()}
+    if writer:
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    log(f"\n{'':24}{'policy':>10}{'DP':>10}")
+    log(f"{'mean reward':24}{summary['policy_mean_reward']:10.4f}{summary['dp_mean_reward']:10.4f}")
+    log(f"{'mean max impulse (N s)':24}{summary['policy_mean_max_impulse']:10.4f}{summary['dp_mean_max_impulse']:10.4f}")
+    log(f"policy wins {100 * summary['policy_win_rate']:.1f}% of {summary['n_cases']} held-out states; "
+        f"training {summary['train_s']:.0f} s ({summary['parameters']} parameters)")
+    if "seeds" in summary:
+        sd = summary["seeds"]
+        log(f"{len(sd['seeds'])} seeds: mean reward {sd['mean']:.4f} +- {sd['std']:.4f} (min {sd['min']:.4f}, max {sd['max']:.4f})")
+    log(f"run directory: {run_dir}")
     return run_dir
 
 

@@ -6,7 +6,7 @@ Throughput: pushed Unplanned falls (the scene, the contact-force readout and the
 impulse metric at every step), ``--steps`` steps in one jitted ``lax.scan``,
 vmapped over the batch; compile time is reported apart. The same with the
 policy's joint-level controller (projection, network, filter, one IK step per
-control step) at the largest batch when ``--run`` is given. CPU MuJoCo: one
+control step) at ``--policy-batch`` (default the largest) when ``--run`` is given. CPU MuJoCo: one
 environment stepped in a Python loop (``mj_step`` alone, and with the same
 readout). IK: ``ik.solve`` (60 damped-least-squares iterations) for one target;
 policy query: projection + network + filter + the triangle + ``ik.solve``.
@@ -43,6 +43,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--cpu-steps", type=int, default=3000)
     ap.add_argument("--run", default="", help="a trained run directory: also time the policy's controller")
+    ap.add_argument("--policy-batch", type=int, default=0, help="batch of the policy controller's row (default: the largest)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     enable_compilation_cache()
@@ -106,7 +107,7 @@ def main() -> None:
         q = jax.jit(query)
         report["policy_query_with_ik_ms"] = 1e3 * median_time(lambda: q(d1), 20)
         print(f"policy query with IK (batch 1): {report['policy_query_with_ik_ms']:.2f} ms (paper 25.8 ms)")
-        b = max(args.batches)
+        b = args.policy_batch or max(args.batches)
         rng = np.random.default_rng(0)
         stance = jnp.asarray(rng.integers(0, len(spec.stances), b), jnp.int32)
         sims, _ = falls.push_phase(scene, stance, jnp.asarray(rng.uniform(1.0, 8.0, b), jnp.float32))

@@ -33,6 +33,7 @@ from flax import struct
 from fallmace.abstract import (
     HALF_PI, Action, FallModel, FallState, advance, fall_without_stopper, impact, in_table, phase, wrap,
 )
+from fallmace import sharding
 from fallmace.config import DPConfig
 from fallmace.robot import topological_order
 
@@ -326,28 +327,30 @@ def search_and_step(model, tables, state, succ_lists, config):
     return res, nxt, tr
 
 
-def map_batches(fn, state: FallState, batch: int):
+def map_batches(fn, state: FallState, batch: int, mesh=None):
     """Apply ``fn`` to chunks of a (N,) host-side state batch and concatenate the (N, ...) results.
 
     Chunks have ``batch`` rows; a smaller remainder is padded (with copies of its
-    first row) to the next of 1, 8, 64, ... below ``batch``, so that few shapes compile.
+    first row) to the next of 1, 8, 64, ... below ``batch``, so that few shapes
+    compile. Each chunk is laid batch-sharded over ``mesh`` (default: all of this
+    process's devices), its size rounded up to a multiple of the device count;
+    the padding is dropped from the results.
     """
+    mesh = sharding.make_mesh() if mesh is None else mesh
     n = int(np.shape(state.theta1)[0])
-    sizes = sorted({b for b in (1, 8, 64, 512) if b < batch} | {batch})
+    sizes = sorted({sharding.padded_size(b, mesh) for b in (1, 8, 64, 512) if b < batch} | {sharding.padded_size(batch, mesh)})
     outs = []
     for start in range(0, n, batch):
         chunk = jax.tree.map(lambda x: np.asarray(x)[start : start + batch], state)
         m = int(chunk.theta1.shape[0])
         size = next(b for b in sizes if b >= m)
-        if m < size:
-            chunk = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[:1], size - m, 0)]), chunk)
-        out = fn(jax.device_put(chunk))
+        out = fn(jax.device_put(sharding.pad_batch(chunk, size), sharding.batch_sharding(mesh)))
         outs.append(jax.tree.map(lambda x: np.asarray(x)[:m], out))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
 
 
 def build_value_tables(model: FallModel, successors: np.ndarray, config: DPConfig, r_lo: float, r_hi: float,
-                       progress=None) -> ValueTables:
+                       progress=None, mesh=None) -> ValueTables:
     """Fill the value tables, one sweep per contact in reverse topological order.
 
     For each contact c1 with a table: first its landing table W_c1 (the best
@@ -355,9 +358,10 @@ def build_value_tables(model: FallModel, successors: np.ndarray, config: DPConfi
     then V_c1 at each grid state: the best over rod speeds and phase durations of
     landing (W_c1 interpolated along the exactly integrated phase), rotating back,
     lying flat, or falling with no stopper. ``progress(part, done, total)`` is
-    called after each contact.
+    called after each contact. The grid states are sharded over ``mesh`` (``map_batches``).
     """
     config.validate()
+    mesh = sharding.make_mesh() if mesh is None else mesh
     n = len(successors)
     order = topological_order(successors)
     if order is None:
@@ -376,13 +380,13 @@ def build_value_tables(model: FallModel, successors: np.ndarray, config: DPConfi
         states = FallState(c1=np.full(len(grid), c, np.int32), theta1=grid[:, 0], dtheta1=grid[:, 1], r1=grid[:, 2],
                            dr1=zeros, t=zeros)
         width = int(successors[c].sum())
-        succ = jnp.asarray(np.broadcast_to(succ_lists[c, :width], (min(config.batch, len(grid)), width)))
+        succ = jnp.asarray(np.broadcast_to(succ_lists[c, :width], (sharding.padded_size(config.batch, mesh), width)))
         if config.table_method == "exact":
-            v = map_batches(lambda s: _search_jit(model, tables, s, succ[: len(s.c1)], config).value, states, config.batch)
+            v = map_batches(lambda s: _search_jit(model, tables, s, succ[: len(s.c1)], config).value, states, config.batch, mesh)
         else:
-            landing = map_batches(lambda s: _landing_jit(model, tables, s.c1, succ[: len(s.c1)], s, config), states, config.batch)
+            landing = map_batches(lambda s: _landing_jit(model, tables, s.c1, succ[: len(s.c1)], s, config), states, config.batch, mesh)
             landing_flat = jnp.asarray(landing.reshape(-1))
-            v = map_batches(lambda s: _sweep_jit(model, tables, landing_flat, grid_shape, s, config), states, config.batch)
+            v = map_batches(lambda s: _sweep_jit(model, tables, landing_flat, grid_shape, s, config), states, config.batch, mesh)
         values[c] = v.reshape(grid_shape)
         if progress is not None:
             progress(c, done + 1, total)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from fallmace import mace
+from fallmace import mace, sharding
 from fallmace.abstract import FallModel, FallState, action_box, fall_without_stopper, phase, reward
 from fallmace.config import LearnerConfig
 from fallmace.initial import StartDistribution, sample_initial_states
@@ -159,48 +159,69 @@ def td_target(net, model, config: LearnerConfig, target_critic, rew, nxt: FallSt
     return jnp.where(done | ~jnp.isfinite(best), rew, jnp.minimum(rew, config.discount * best))
 
 
-def critic_loss(critic_params, net, model, config, target_critic, batch):
+def critic_loss(critic_params, net, model, config, target_critic, batch, weight=None):
+    """Mean squared TD error over the minibatch (``weight`` (M,) is 1 for real rows, 0 for padding)."""
     s, a, c, r, nxt, done = batch
     y = td_target(net, model, config, target_critic, r, nxt, done)
     v = jnp.take_along_axis(mace.values(net, critic_params, s), c[:, None], -1)[:, 0]
-    return jnp.mean((v - y) ** 2)
+    if weight is None:
+        return jnp.mean((v - y) ** 2)
+    return jnp.sum(weight * (v - y) ** 2) / jnp.sum(weight)
 
 
-def actor_loss(actor_params, net, model, config, params, target_critic, batch):
+def actor_loss(actor_params, net, model, config, params, target_critic, batch, weight=None):
     """CACLA: regress the chosen expert's action toward the taken one where y > max_{succ(c1)} V(s)."""
     s, a, c, r, nxt, done = batch
     y = td_target(net, model, config, target_critic, r, nxt, done)
     positive = y > mace.masked_values(model, net, params["critic"], s).max(-1)
+    if weight is not None:
+        positive = positive & (weight > 0)
     raw = net.actors.apply({"params": actor_params}, net.features(s))
     raw_c = jnp.take_along_axis(raw, c[:, None, None], -2)[:, 0]
     lo, hi = action_box(model, s.c1, c)
     u_pred = (jnp.tanh(raw_c) + 1.0) / 2.0
     u_taken = jnp.clip((a - lo) / jnp.maximum(hi - lo, 1e-9), 0.0, 1.0)
     per = 0.5 * ((u_pred - u_taken) ** 2).sum(-1)
-    return jnp.sum(jnp.where(positive, per, 0.0)) / jnp.maximum(positive.sum(), 1), positive.mean()
+    share = positive.mean() if weight is None else positive.sum() / jnp.sum(weight)
+    return jnp.sum(jnp.where(positive, per, 0.0)) / jnp.maximum(positive.sum(), 1), share
 
 
-def sample(buf: Buffer, key, n: int):
+def sample(buf: Buffer, key, n: int, mesh=None):
+    """A minibatch of ``n`` transitions: (batch, weight). With a ``mesh`` the batch is padded to a multiple of its
+    devices (weight 0 on the padding) and sharded over it."""
     idx = jax.random.randint(key, (n,), 0, jnp.maximum(buf.size, 1))
+    weight = jnp.ones(n, jnp.float32)
+    if mesh is not None:
+        size = sharding.padded_size(n, mesh)
+        idx, weight = sharding.pad_batch(idx, size), jnp.concatenate([weight, jnp.zeros(size - n, jnp.float32)])
+        idx, weight = sharding.constrain_batch((idx, weight), mesh)
     take = lambda x: x[idx]  # noqa: E731
-    return (jax.tree.map(take, buf.s), buf.action[idx], buf.part[idx], buf.reward[idx], jax.tree.map(take, buf.next), buf.done[idx])
+    batch = (jax.tree.map(take, buf.s), buf.action[idx], buf.part[idx], buf.reward[idx], jax.tree.map(take, buf.next), buf.done[idx])
+    return (batch if mesh is None else sharding.constrain_batch(batch, mesh)), weight
 
 
-def iteration(net, model: FallModel, start: StartDistribution, config: LearnerConfig, depth: int, ts: TrainState, key):
-    """One training iteration: K rollouts, then critic and actor updates. Returns (state, metrics)."""
+def iteration(net, model: FallModel, start: StartDistribution, config: LearnerConfig, depth: int, mesh, ts: TrainState, key):
+    """One training iteration: K rollouts, then critic and actor updates. Returns (state, metrics).
+
+    The K rollouts and each minibatch are sharded over ``mesh`` (padded to a multiple of its devices; padded
+    rollouts never enter the buffer, padded minibatch rows have weight 0); everything else is replicated.
+    """
     k_start, k_roll, k_critic, k_actor = jax.random.split(key, 4)
     temp = temperature(config, ts.iteration)
-    states, _ = sample_initial_states(start, k_start, (config.rollouts,))
+    k = config.rollouts
+    states, _ = sample_initial_states(start, k_start, (k,))
+    states = sharding.constrain_batch(sharding.pad_batch(states, sharding.padded_size(k, mesh)), mesh)
     out, _, min_reward = policy_fall(net, model, ts.params, states, depth, k_roll, temp, config.action_noise)
+    real = jnp.arange(states.c1.shape[0]) < k  # (K_padded,) rows that are not padding
     flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
     buf = insert(ts.buffer, jax.tree.map(flat, out["s"]), flat(out["action"]), flat(out["part"]), flat(out["reward"]),
-                 jax.tree.map(flat, out["next"]), flat(out["done"]), flat(out["valid"]))
+                 jax.tree.map(flat, out["next"]), flat(out["done"]), flat(out["valid"] & real[None]))
     opt = optimizer(config)
 
     def critic_step(i, carry):
         params, target, opt_state, steps, loss_sum = carry
-        batch = sample(buf, jax.random.fold_in(k_critic, i), config.minibatch)
-        loss, grad = jax.value_and_grad(critic_loss)(params, net, model, config, target, batch)
+        batch, weight = sample(buf, jax.random.fold_in(k_critic, i), config.minibatch, mesh)
+        loss, grad = jax.value_and_grad(critic_loss)(params, net, model, config, target, batch, weight)
         updates, opt_state = opt.update(grad, opt_state, params)
         params = optax.apply_updates(params, updates)
         steps = steps + 1
@@ -213,31 +234,35 @@ def iteration(net, model: FallModel, start: StartDistribution, config: LearnerCo
 
     def actor_step(i, carry):
         actor, opt_state, loss_sum, pos_sum = carry
-        batch = sample(buf, jax.random.fold_in(k_actor, i), config.minibatch)
-        (loss, pos), grad = jax.value_and_grad(actor_loss, has_aux=True)(actor, net, model, config, params, target, batch)
+        batch, weight = sample(buf, jax.random.fold_in(k_actor, i), config.minibatch, mesh)
+        (loss, pos), grad = jax.value_and_grad(actor_loss, has_aux=True)(actor, net, model, config, params, target, batch, weight)
         updates, opt_state = opt.update(grad, opt_state, actor)
         return optax.apply_updates(actor, updates), opt_state, loss_sum + loss, pos_sum + pos
 
     actor, a_opt, a_loss, pos = jax.lax.fori_loop(0, config.actor_updates, actor_step, (ts.params["actor"], ts.actor_opt, 0.0, 0.0))
     new = TrainState(params={"critic": critic, "actor": actor}, target_critic=target, critic_opt=c_opt, actor_opt=a_opt,
                      buffer=buf, critic_steps=steps, iteration=ts.iteration + 1)
-    metrics = {"temperature": temp, "rollout_reward": min_reward.mean(), "critic_loss": c_loss / max(config.critic_updates, 1),
+    metrics = {"temperature": temp, "rollout_reward": min_reward[:k].mean(), "critic_loss": c_loss / max(config.critic_updates, 1),
                "actor_loss": a_loss / max(config.actor_updates, 1), "positive_td": pos / max(config.actor_updates, 1),
                "buffer_size": buf.size}
     return new, metrics
 
 
-def make_iteration(net, model, start, config: LearnerConfig, depth: int):
-    """The jitted iteration: (TrainState, key) -> (TrainState, metrics)."""
-    return jax.jit(functools.partial(iteration, net, model, start, config, depth), donate_argnums=(0,))
+def make_iteration(net, model, start, config: LearnerConfig, depth: int, mesh=None, seeds: int = 0):
+    """The jitted iteration: (TrainState, key) -> (TrainState, metrics), sharded over ``mesh`` (default: every
+    device of every process). With ``seeds`` > 0 it is vmapped over a leading axis of that many independent
+    training states and keys (the PureJaxRL pattern)."""
+    mesh = sharding.global_mesh() if mesh is None else mesh
+    fn = functools.partial(iteration, net, model, start, config, depth, mesh)
+    return jax.jit(jax.vmap(fn) if seeds else fn, donate_argnums=(0,), out_shardings=sharding.replicated(mesh))
 
 
-def make_evaluate(net, model, depth: int):
-    """Jitted greedy evaluation: (params, states) -> (max impulse (B,), min reward (B,))."""
+def make_evaluate(net, model, depth: int, seeds: bool = False):
+    """Jitted greedy evaluation: (params, states) -> (max impulse (B,), min reward (B,)); with ``seeds``, params
+    carry a leading seed axis and so do the results."""
 
-    @jax.jit
     def evaluate(params, states):
         _, max_j, min_r = policy_fall(net, model, params, states, depth)
         return max_j, min_r
 
-    return evaluate
+    return jax.jit(jax.vmap(evaluate, in_axes=(0, None)) if seeds else evaluate)

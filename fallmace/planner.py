@@ -32,6 +32,8 @@ class Planner:
     depth: int
     """Contacts per plan: the longest path of the contact graph."""
     from_cache: bool = False
+    mesh: object = None
+    """The ``jax.sharding.Mesh`` plans are sharded over (None: all of this process's devices)."""
 
     def plan(self, state: FallState) -> dp.Plan:
         """Plan a (B,) batch of states: at each contact a first-level search from the simulated state.
@@ -52,7 +54,7 @@ class Planner:
                 break
             sub = jax.tree.map(lambda x: x[idx], s)
             res, nxt, tr = dp.map_batches(
-                lambda c: dp.search_and_step(self.model, self.tables, c, self.succ_lists, self.config), sub, self.config.batch)
+                lambda c: dp.search_and_step(self.model, self.tables, c, self.succ_lists, self.config), sub, self.config.batch, self.mesh)
             if level == 0:
                 first_value[idx] = res.value
             lands = res.kind != dp.NO_STOPPER
@@ -88,8 +90,9 @@ def tables_key(kin: KinematicTables, model_config: ModelConfig, config: DPConfig
 
 
 def load_planner(model: FallModel, successors: np.ndarray, kin: KinematicTables, model_config: ModelConfig,
-                 config: DPConfig = DPConfig(), cache_dir=None, progress=None, name: str = "robot") -> Planner:
-    """The planner of a model: value tables from the cache when the key matches, else built and cached."""
+                 config: DPConfig = DPConfig(), cache_dir=None, progress=None, name: str = "robot", mesh=None) -> Planner:
+    """The planner of a model: value tables from the cache when the key matches, else built (sharded over
+    ``mesh``, default all of this process's devices) and cached."""
     config.validate()
     if dp.topological_order(successors) is None:
         raise ValueError("the contact graph has a cycle; the DP needs an acyclic graph")
@@ -104,10 +107,10 @@ def load_planner(model: FallModel, successors: np.ndarray, kin: KinematicTables,
     if from_cache:
         tables = dp.make_value_tables(cached["values"], terminal, config, r_lo, r_hi)
     else:
-        tables = dp.build_value_tables(model, successors, config, r_lo, r_hi, progress)
+        tables = dp.build_value_tables(model, successors, config, r_lo, r_hi, progress, mesh)
         atomic_savez(path, key=np.asarray(key), values=np.asarray(tables.values))
     return Planner(model=model, tables=tables, succ_lists=jnp.asarray(dp.successor_lists(successors)), config=config,
-                   depth=dp.longest_path(successors), from_cache=from_cache)
+                   depth=dp.longest_path(successors), from_cache=from_cache, mesh=mesh)
 
 
 def experience(planner: Planner, states: FallState, n_tuples: int | None = None) -> dict[str, np.ndarray]:

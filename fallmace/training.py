@@ -13,9 +13,10 @@ import pathlib
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from fallmace import dp, learner, mace
+from fallmace import dp, learner, mace, sharding
 from fallmace.checkpoint import export_policy, load_checkpoint, save_checkpoint
 from fallmace.config import LearnerConfig, RepairConfig
 from fallmace.initial import sample_initial_states
@@ -56,10 +57,28 @@ def evaluation_states(run: Run, n: int):
     return jax.tree.map(np.asarray, states)
 
 
+def is_writer() -> bool:
+    """Only process 0 of a ``jax.distributed`` run writes files (one process: always)."""
+    return jax.process_index() == 0
+
+
+def seed_keys(seed: int, seeds: int) -> jax.Array:
+    """The run keys: one for ``seeds`` = 1, else a (seeds,) stack of keys of seed, seed + 1, ..."""
+    if seeds == 1:
+        return jax.random.key(seed)
+    return jnp.stack([jax.random.key(seed + i) for i in range(seeds)])
+
+
 def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pathlib.Path, config_json: dict,
-          resume: bool = False, progress: bool = True, log=print, repair: RepairConfig = RepairConfig()) -> dict:
-    """Train (or resume) in ``run_dir``; returns the final evaluation summary."""
+          resume: bool = False, progress: bool = True, log=print, repair: RepairConfig = RepairConfig(), seeds: int = 1) -> dict:
+    """Train (or resume) in ``run_dir``; returns the final evaluation summary.
+
+    With ``seeds`` > 1, that many independent policies (seeds ``seed``, ``seed + 1``, ...; network, exploration
+    and rollouts differ, the DP experience is the run's) train in one vmapped run; every state leaf then has a
+    leading seed axis. The rollouts and minibatches are sharded over every device (``learner.make_iteration``).
+    """
     config.validate()
+    writer = is_writer()
     run_dir.mkdir(parents=True, exist_ok=True)
     net = mace.make_mace(run.model, run.spec.n_experts, repair)
     depth = dp.longest_path(run.spec.successors) + 1
@@ -71,19 +90,26 @@ def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pa
     else:
         t0 = time.perf_counter()
         tuples = dp_tuples(run, seed, n_tuples)
-        save_experience(exp_path, tuples, {"seed": seed, "n_tuples": n_tuples})
+        if writer:
+            save_experience(exp_path, tuples, {"seed": seed, "n_tuples": n_tuples})
         log(f"DP experience: {len(tuples['reward'])} tuples in {time.perf_counter() - t0:.1f} s -> {exp_path}")
 
-    key = jax.random.key(seed)
-    state = learner.init_state(net, config, jax.random.fold_in(key, 10**9), tuples)
+    stacked = seeds > 1
+    key = seed_keys(seed, seeds)
+    init = lambda k: learner.init_state(net, config, jax.random.fold_in(k, 10**9), tuples)  # noqa: E731
+    state = jax.vmap(init)(key) if stacked else init(key)
     untrained = jax.tree.map(np.array, state.params)  # a copy: the iterations donate the state
     history, ckpt = [], run_dir / CHECKPOINT
     if resume:
         state, extra = load_checkpoint(ckpt, state, config_json)
         history = extra.get("history", [])
-        log(f"resumed from {ckpt} at iteration {int(state.iteration)}")
-    step = learner.make_iteration(net, run.model, run.start, config, depth)
-    evaluate = learner.make_evaluate(net, run.model, depth)
+        log(f"resumed from {ckpt} at iteration {int(np.max(state.iteration))}")
+    mesh = sharding.global_mesh()
+    state = sharding.replicate(state, mesh)
+    step = learner.make_iteration(net, run.model, run.start, config, depth, mesh, seeds=seeds if stacked else 0)
+    evaluate_on_mesh = learner.make_evaluate(net, run.model, depth, seeds=stacked)
+    evaluate = lambda params, states: evaluate_on_mesh(*sharding.replicate((params, states), mesh))  # noqa: E731
+    fold = jax.vmap(jax.random.fold_in, in_axes=(0, None)) if stacked else jax.random.fold_in
     eval_states = evaluation_states(run, config.eval_states)
     dp_plan = run.planner.plan(eval_states)
     dp_eval = run.planner.replay(eval_states, dp_plan)
@@ -91,29 +117,34 @@ def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pa
     metrics_path = run_dir / "metrics.jsonl"
 
     def checkpoint():
-        save_checkpoint(ckpt, state, config_json, {"history": history})
+        if writer:
+            save_checkpoint(ckpt, state, config_json, {"history": history})
 
     bar = None
-    if progress:
+    if progress and writer:
         from tqdm import tqdm
 
-        bar = tqdm(total=config.iterations, initial=int(state.iteration), desc="train", unit="it", dynamic_ncols=True)
+        bar = tqdm(total=config.iterations, initial=iteration_of(state), desc="train", unit="it", dynamic_ncols=True)
     t_start, compile_s = time.perf_counter(), None
     try:
-        while int(state.iteration) < config.iterations:
-            it = int(state.iteration)
+        while iteration_of(state) < config.iterations:
+            it = iteration_of(state)
             t0 = time.perf_counter()
-            state, m = step(state, jax.random.fold_in(key, it))
-            m = {k: float(v) for k, v in m.items()}
+            state, m = step(state, sharding.replicate_key(fold(key, it), mesh))
+            m = {k: float(np.mean(v)) for k, v in m.items()}  # the mean over seeds
             if compile_s is None:
                 compile_s = time.perf_counter() - t0
             row = {"iteration": it + 1, **m}
             if (it + 1) % config.eval_every == 0 or it == 0 or it + 1 == config.iterations:
                 max_j, min_r = evaluate(state.params, eval_states)
-                row |= {"eval_reward": float(np.mean(min_r)), "eval_max_impulse": float(np.mean(max_j))}
+                per_seed = np.mean(np.asarray(min_r), -1)
+                row |= {"eval_reward": float(np.mean(per_seed)), "eval_max_impulse": float(np.mean(max_j))}
+                if stacked:
+                    row["eval_reward_seeds"] = [float(v) for v in per_seed]
                 history.append([it + 1, row["eval_reward"]])
-            with metrics_path.open("a") as f:
-                f.write(json.dumps(row) + "\n")
+            if writer:
+                with metrics_path.open("a") as f:
+                    f.write(json.dumps(row) + "\n")
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(T=f"{m['temperature']:.2f}", eval=f"{history[-1][1]:.3f}" if history else "-", dp=f"{dp_reward:.3f}")
@@ -121,22 +152,33 @@ def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pa
                 checkpoint()
     except KeyboardInterrupt:
         checkpoint()
-        log(f"\ninterrupted: checkpoint at iteration {int(state.iteration)} in {ckpt}; continue with --resume {run_dir}")
+        log(f"\ninterrupted: checkpoint at iteration {iteration_of(state)} in {ckpt}; continue with --resume {run_dir}")
         raise
     finally:
         if bar is not None:
             bar.close()
     checkpoint()
     train_s = time.perf_counter() - t_start
-    export_policy(run_dir / "policy.npz", jax.tree.map(np.asarray, state.params), run.spec, run.model, net)
+    params = jax.tree.map(np.asarray, state.params)
+    if writer:
+        if stacked:
+            for i in range(seeds):
+                export_policy(run_dir / f"policy_seed{seed + i}.npz", jax.tree.map(lambda x: x[i], params), run.spec, run.model, net)
+        export_policy(run_dir / "policy.npz", jax.tree.map(lambda x: x[0], params) if stacked else params, run.spec, run.model, net)
 
-    from fallmace.report import training_curve
+        from fallmace.report import training_curve
 
-    if history:
-        h = np.asarray(history)
-        training_curve(run_dir / "training_curve.png", h[:, 0], h[:, 1], dp_reward, f"{run.spec.name}: evaluation reward")
+        if history:
+            h = np.asarray(history)
+            label = f"{run.spec.name}: evaluation reward" + (f" (mean of {seeds} seeds)" if stacked else "")
+            training_curve(run_dir / "training_curve.png", h[:, 0], h[:, 1], dp_reward, label)
     return {"train_s": train_s, "first_iteration_s": compile_s, "dp_eval_reward": dp_reward, "params": state.params,
-            "untrained_params": untrained, "net": net, "depth": depth, "evaluate": evaluate}
+            "untrained_params": untrained, "net": net, "depth": depth, "evaluate": evaluate, "seeds": seeds, "seed": seed}
+
+
+def iteration_of(state) -> int:
+    """The iteration a (possibly seed-stacked) training state has reached."""
+    return int(np.max(np.asarray(state.iteration)))
 
 
 def test_states(run: Run, n: int):
@@ -146,14 +188,26 @@ def test_states(run: Run, n: int):
 
 
 def compare(run: Run, result: dict, n: int) -> dict:
-    """Policy against DP (and the untrained policy) on ``n`` held-out states of N0: mean reward, mean max impulse, win rate."""
+    """Policy against DP (and the untrained policy) on ``n`` held-out states of N0: mean reward, mean max impulse,
+    win rate. With several seeds the headline figures are the first seed's; ``seeds`` gives every seed's reward
+    and their spread."""
     states = test_states(run, n)
-    max_j, min_r = result["evaluate"](result["params"], states)
-    max_j0, min_r0 = result["evaluate"](result["untrained_params"], states)
+    max_j, min_r = (np.asarray(x) for x in result["evaluate"](result["params"], states))
+    max_j0, min_r0 = (np.asarray(x) for x in result["evaluate"](result["untrained_params"], states))
     plan = run.planner.plan(states)
     d = run.planner.replay(states, plan)
-    pol_r, dp_r = np.asarray(min_r), np.asarray(d.min_reward)
-    return {"n_cases": n, "policy_mean_reward": float(pol_r.mean()), "dp_mean_reward": float(dp_r.mean()),
-            "policy_mean_max_impulse": float(np.mean(max_j)), "dp_mean_max_impulse": float(np.mean(d.max_impulse)),
-            "policy_win_rate": float(np.mean(pol_r > dp_r + 1e-6)),
-            "untrained_mean_reward": float(np.mean(min_r0)), "untrained_mean_max_impulse": float(np.mean(max_j0))}
+    dp_r = np.asarray(d.min_reward)
+    stacked = min_r.ndim == 2
+    first = (lambda x: x[0]) if stacked else (lambda x: x)  # noqa: E731
+    pol_r = first(min_r)
+    out = {"n_cases": n, "policy_mean_reward": float(pol_r.mean()), "dp_mean_reward": float(dp_r.mean()),
+           "policy_mean_max_impulse": float(np.mean(first(max_j))), "dp_mean_max_impulse": float(np.mean(d.max_impulse)),
+           "policy_win_rate": float(np.mean(pol_r > dp_r + 1e-6)),
+           "untrained_mean_reward": float(np.mean(first(min_r0))), "untrained_mean_max_impulse": float(np.mean(first(max_j0)))}
+    if stacked:
+        per = min_r.mean(-1)
+        out["seeds"] = {"seeds": [result["seed"] + i for i in range(len(per))], "policy_mean_reward": [float(v) for v in per],
+                        "policy_mean_max_impulse": [float(v) for v in max_j.mean(-1)],
+                        "policy_win_rate": [float(v) for v in np.mean(min_r > dp_r + 1e-6, -1)],
+                        "mean": float(per.mean()), "std": float(per.std(ddof=1)), "min": float(per.min()), "max": float(per.max())}
+    return out

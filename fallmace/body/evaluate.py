@@ -12,9 +12,9 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from fallmace import sharding
 from fallmace.body import falls, ik
 from fallmace.body.scene import Scene, make_scene
 
@@ -39,17 +39,24 @@ def make_body_run(run) -> BodyRun:
     return BodyRun(scene=scene, kin=ik.make_kinematics(scene), run=run)
 
 
-def run_scenarios(body: BodyRun, stance: np.ndarray, push: np.ndarray, duration_s: float = falls.DURATION_S, trace: bool = False):
-    """(B,) scenarios under the three controllers: ({controller: FallSummary}, {controller: trace}, measured s0, DP plans)."""
-    stance, push = jnp.asarray(stance, jnp.int32), jnp.asarray(push, jnp.float32)
+def run_scenarios(body: BodyRun, stance: np.ndarray, push: np.ndarray, duration_s: float = falls.DURATION_S, trace: bool = False,
+                  mesh=None):
+    """(B,) scenarios under the three controllers: ({controller: FallSummary}, {controller: trace}, measured s0).
+
+    The scenarios are sharded over ``mesh`` (default: all of this process's devices), padded to a multiple of
+    its devices; the padding is dropped from every result.
+    """
+    mesh = sharding.make_mesh() if mesh is None else mesh
+    (stance, push), n = sharding.put_batch((np.asarray(stance, np.int32), np.asarray(push, np.float32)), mesh)
     sims, s0 = falls.push_phase(body.scene, stance, push)
     r = body.run
     out, traces = {}, {}
     out["unplanned"], traces["unplanned"] = falls.unplanned_falls(body.scene, sims, stance, duration_s=duration_s, trace=trace)
-    (out["dp"], traces["dp"]), plans = falls.dp_falls(body.scene, body.kin, r.planner, sims, s0, stance, duration_s=duration_s, trace=trace)
+    (out["dp"], traces["dp"]), _ = falls.dp_falls(body.scene, body.kin, r.planner, sims, s0, stance, duration_s=duration_s, trace=trace)
     out["policy"], traces["policy"] = falls.policy_falls(body.scene, body.kin, r.net, r.model, r.params, sims, stance,
                                                          duration_s=duration_s, trace=trace)
-    return jax.tree.map(np.asarray, out), traces, jax.tree.map(np.asarray, s0), plans
+    real = lambda tree: jax.tree.map(lambda x: np.asarray(x)[:n], tree)  # noqa: E731
+    return real(out), (real(traces) if trace else traces), real(s0)
 
 
 def sequence_text(names, summary, i: int) -> str:

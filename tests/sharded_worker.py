@@ -1,0 +1,104 @@
+"""Run by ``test_scale.py`` in a process with two forced host devices: each workload on a 1-device mesh and on the
+2-device mesh, printed as one JSON line of differences. Not a test module itself (JAX's device count is fixed when
+JAX starts, so this needs its own process)."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def max_diff(a, b) -> float:
+    import jax
+
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)), initial=0.0)) for x, y in zip(la, lb))
+
+
+def main(cache_dir: str) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from fallmace import learner, mace, sharding
+    from fallmace.abstract import make_model
+    from fallmace.body import falls
+    from fallmace.body.scene import make_scene
+    from fallmace.config import DPConfig, LearnerConfig, ModelConfig, RepairConfig
+    from fallmace.feasibility import load_tables
+    from fallmace.initial import make_start_distribution, sample_initial_states
+    from fallmace.planner import experience, load_planner
+    from fallmace.robot import load_robot
+    from fallmace.runtime import enable_compilation_cache
+
+    enable_compilation_cache()
+    out = {"devices": jax.device_count(), "seconds": {}}
+    clock = [time.perf_counter()]
+
+    def lap(name):
+        now = time.perf_counter()
+        out["seconds"][name] = round(now - clock[0], 1)
+        clock[0] = now
+
+    one, two = sharding.make_mesh(jax.devices()[:1]), sharding.make_mesh()
+    spec = load_robot("bioloidgp")
+    kin = load_tables(spec, cache_dir=cache_dir)
+    model = make_model(spec, kin)
+    start = make_start_distribution(spec)
+
+    # DP: value tables (grid sweeps) and plans, 5 states (padded to 6 on two devices), and a batch of 3.
+    cfg = DPConfig(n_theta1=8, n_dtheta1=7, n_r1=3, n_rdot=3, n_theta2=5, batch=16)
+    with tempfile.TemporaryDirectory() as t1, tempfile.TemporaryDirectory() as t2:
+        p1 = load_planner(model, spec.successors, kin, ModelConfig(), cfg, t1, mesh=one)
+        p2 = load_planner(model, spec.successors, kin, ModelConfig(), cfg, t2, mesh=two)
+    out["dp_tables"] = max_diff(p1.tables.values, p2.tables.values)
+    states, _ = sample_initial_states(start, jax.random.key(3), (5,))
+    states = jax.tree.map(np.asarray, states)
+    a, b = p1.plan(states), p2.plan(states)
+    out["dp_parts_equal"] = bool(np.array_equal(a.parts, b.parts))
+    out["dp_actions"] = max_diff(a.actions, b.actions)
+    three = jax.tree.map(lambda x: x[:3], states)
+    c = p2.plan(three)
+    out["padding_parts_equal"] = bool(np.array_equal(c.parts, a.parts[:3]))
+    out["padding_actions"] = max_diff(c.actions, jax.tree.map(lambda x: x[:3], a.actions))
+    lap("dp")
+
+    # One training iteration: K = 3 rollouts (padded to 4), minibatches of 5 (padded to 6).
+    config = LearnerConfig(rollouts=3, minibatch=5, critic_updates=3, actor_updates=3, buffer_size=1000)
+    tuples = experience(p1, states)
+    net = mace.make_mace(model, spec.n_experts, RepairConfig())
+    ts = learner.init_state(net, config, jax.random.key(0), tuples)
+    depth = int(p1.depth) + 1
+    key = jax.random.key(7)
+    r1, m1 = learner.make_iteration(net, model, start, config, depth, one)(jax.tree.map(jnp.copy, ts), key)
+    r2, m2 = learner.make_iteration(net, model, start, config, depth, two)(sharding.replicate(ts, two), sharding.replicate_key(key, two))
+    out["train_buffer"] = max_diff(r1.buffer, r2.buffer)
+    out["train_buffer_size"] = [int(r1.buffer.size), int(r2.buffer.size), len(tuples["reward"])]
+    out["train_params"] = max_diff(r1.params, r2.params)
+    out["train_param_scale"] = max(float(np.max(np.abs(np.asarray(x)))) for x in jax.tree.leaves(r1.params))
+    out["train_update"] = max_diff(r1.params, ts.params)
+    out["train_metrics"] = max_diff(m1, m2)
+    lap("train")
+
+    # A small MJX sweep: the push phase of 3 scenarios (padded to 4 on two devices).
+    scene = make_scene(spec)
+    stance, push = np.asarray([0, 1, 2], np.int32), np.asarray([3.0, 5.0, 6.0], np.float32)
+    res = []
+    for mesh in (one, two):
+        (st, f), n = sharding.put_batch((stance, push), mesh)
+        sims, s0 = falls.push_phase(scene, st, f)
+        res.append(jax.tree.map(lambda x: np.asarray(x)[:n], (s0, sims.meter.max_impulse, sims.data.qpos)))
+    out["mjx_state"] = max_diff(res[0][0], res[1][0])
+    out["mjx_impulse"] = max_diff(res[0][1], res[1][1])
+    out["mjx_qpos"] = max_diff(res[0][2], res[1][2])
+    lap("mjx")
+    return out
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+    print("RESULT " + json.dumps(main(sys.argv[1])))

@@ -1,0 +1,108 @@
+"""Scale-out: sharded runs equal unsharded ones (two forced host devices), padding, seeds, and two jax.distributed
+processes training one tiny run."""
+
+import json
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fallmace import distributed, sharding
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def env_with(**extra) -> dict:
+    env = dict(os.environ)
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".cache" / "jax"))
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    env.update(extra)
+    return env
+
+
+def test_padding_helpers():
+    import jax
+
+    mesh = sharding.make_mesh(jax.devices()[:1])
+    assert sharding.padded_size(3, mesh) == 3 and sharding.padded_size(0, mesh) == 1
+    x = {"a": np.arange(3.0), "b": np.arange(6).reshape(3, 2)}
+    p = sharding.pad_batch(x, 5)
+    np.testing.assert_array_equal(p["a"], [0, 1, 2, 0, 0])
+    np.testing.assert_array_equal(p["b"][3:], [[0, 1], [0, 1]])
+    placed, n = sharding.put_batch(x, mesh)
+    assert n == 3 and placed["a"].shape == (3,)
+
+
+def test_sharded_runs_equal_unsharded(table_cache, tables):
+    """DP tables and plans, one training iteration and an MJX push sweep on 1 and on 2 devices (XLA's forced host
+    devices). Tolerances: DP values 1e-5 N s, plans identical; the training step's parameters 1e-6 (its update is
+    about 3e-4; the sharded gradient sums in another order), buffer identical; MJX abstract state 1e-4, impulse
+    1e-5 N s, qpos 1e-5. A batch of 3 on 2 devices (padded to 4) gives the same 3 plans as on 1."""
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "sharded_worker.py"), str(table_cache)], capture_output=True,
+                          text=True, env=env_with(XLA_FLAGS=flags), timeout=900)
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
+    assert proc.returncode == 0 and lines, proc.stderr[-3000:]
+    r = json.loads(lines[-1][len("RESULT "):])
+    assert r["devices"] == 2
+    assert r["dp_tables"] < 1e-5 and r["dp_parts_equal"] and r["dp_actions"] < 1e-6
+    assert r["padding_parts_equal"] and r["padding_actions"] < 1e-6
+    assert r["train_buffer"] == 0.0 and r["train_buffer_size"][0] == r["train_buffer_size"][1] == r["train_buffer_size"][2] + 3
+    assert r["train_update"] > 1e-5 and r["train_params"] < 1e-6 and r["train_metrics"] < 1e-5
+    assert r["mjx_state"] < 1e-4 and r["mjx_impulse"] < 1e-5 and r["mjx_qpos"] < 1e-5
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_train_one_run_with_seeds(tmp_path, table_cache, tiny_run):
+    """Two jax.distributed CPU processes (one device each) train a tiny 2-seed run; only process 0 writes, once."""
+    port = free_port()
+    args = ["--preset", "quick", "--run-name", "dist", "--cache-dir", str(table_cache), "--seeds", "2",
+            "--learner.iterations", "4", "--learner.eval-every", "2", "--learner.eval-states", "10",
+            "--learner.checkpoint-every", "3", "--n-tuples", "100", "--n-test", "20", "--no-progress"]
+    procs = []
+    for pid in range(2):
+        env = env_with(FALLMACE_COORDINATOR=f"127.0.0.1:{port}", FALLMACE_NUM_PROCESSES="2", FALLMACE_PROCESS_ID=str(pid))
+        procs.append(subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args, "--out-dir", str(tmp_path / f"p{pid}")],
+                                      env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    logs = [p.communicate(timeout=900)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), "\n----\n".join(log[-3000:] for log in logs)
+    run0, run1 = tmp_path / "p0" / "dist", tmp_path / "p1" / "dist"
+    for name in ("config.json", "checkpoint.npz", "policy.npz", "policy_seed0.npz", "policy_seed1.npz", "summary.json", "metrics.jsonl"):
+        assert (run0 / name).is_file(), name
+    assert not run1.exists() or not any(run1.iterdir()), sorted(p.name for p in run1.iterdir())
+    summary = json.loads((run0 / "summary.json").read_text())
+    assert summary["processes"] == 2 and summary["devices"] == 2
+    seeds = summary["seeds"]
+    assert seeds["seeds"] == [0, 1] and len(seeds["policy_mean_reward"]) == 2 and seeds["std"] >= 0
+    assert seeds["policy_mean_reward"][0] == pytest.approx(summary["policy_mean_reward"])
+    assert summary["parameters"] == 290_784
+    rows = [json.loads(line) for line in (run0 / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4] and len(rows[1]["eval_reward_seeds"]) == 2
+    # Seed 0 of the 2-seed run is the same training as the single-seed tiny run (the same seed and settings).
+    single = json.loads((tiny_run[0] / "summary.json").read_text())
+    assert seeds["policy_mean_reward"][0] == pytest.approx(single["policy_mean_reward"], abs=2e-3)
+
+
+@pytest.mark.parametrize("env, message", [
+    ({"FALLMACE_NUM_PROCESSES": "two"}, "FALLMACE_NUM_PROCESSES must be an integer"),
+    ({"FALLMACE_NUM_PROCESSES": "0"}, "FALLMACE_NUM_PROCESSES must be an integer >= 1"),
+    ({"FALLMACE_NUM_PROCESSES": "2", "FALLMACE_PROCESS_ID": "0"}, "FALLMACE_COORDINATOR must be host:port"),
+    ({"FALLMACE_NUM_PROCESSES": "2", "FALLMACE_COORDINATOR": "h:1", "FALLMACE_PROCESS_ID": "2"}, r"FALLMACE_PROCESS_ID must be an integer in \[0, 1\]"),
+])
+def test_bad_distributed_settings_are_named(env, message):
+    with pytest.raises(ValueError, match=message):
+        distributed.settings_from_env(env)
+
+
+def test_no_distributed_settings_is_one_process():
+    assert distributed.settings_from_env({}) is None and distributed.settings_from_env({"FALLMACE_NUM_PROCESSES": "1"}) is None
+    assert distributed.settings_from_env({"FALLMACE_NUM_PROCESSES": "2", "FALLMACE_COORDINATOR": "h:1", "FALLMACE_PROCESS_ID": "1"}) == ("h:1", 2, 1)
