@@ -11,6 +11,33 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 enable_compilation_cache(os.environ.get("JAX_COMPILATION_CACHE_DIR") or ROOT / ".cache" / "jax")
 
 
+def pytest_collection_finish(session):
+    """Start the scale tests' subprocesses now, if they are selected: they compile while the other tests run."""
+    import tempfile
+
+    import scale_jobs
+
+    names = {item.name for item in session.items}
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="fallmace-scale-"))
+    session.config.scale_jobs = (tmp, {n: start(tmp / n) for n, start in scale_jobs.STARTERS.items() if n in names})
+
+
+def pytest_unconfigure(config):
+    import shutil
+
+    tmp, jobs = getattr(config, "scale_jobs", (None, {}))
+    for job in jobs.values():
+        job.kill()
+    if tmp is not None:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+@pytest.fixture
+def scale_job(request):
+    """The background job of the requesting test (``scale_jobs.STARTERS``)."""
+    return request.config.scale_jobs[1][request.node.name]
+
+
 @pytest.fixture(scope="session")
 def spec():
     from fallmace.robot import load_robot

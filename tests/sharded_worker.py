@@ -28,7 +28,7 @@ def main(cache_dir: str) -> dict:
     from fallmace.abstract import make_model
     from fallmace.body import falls
     from fallmace.body.scene import make_scene
-    from fallmace.config import DPConfig, LearnerConfig, ModelConfig, RepairConfig
+    from fallmace.config import DPConfig, LearnerConfig, ModelConfig, RepairConfig, TableConfig
     from fallmace.feasibility import load_tables
     from fallmace.initial import make_start_distribution, sample_initial_states
     from fallmace.planner import experience, load_planner
@@ -46,7 +46,7 @@ def main(cache_dir: str) -> dict:
 
     one, two = sharding.make_mesh(jax.devices()[:1]), sharding.make_mesh()
     spec = load_robot("bioloidgp")
-    kin = load_tables(spec, cache_dir=cache_dir)
+    kin = load_tables(spec, TableConfig(n_samples=2000), cache_dir=cache_dir)  # the quick preset's tables
     model = make_model(spec, kin)
     start = make_start_distribution(spec)
 

@@ -1,27 +1,13 @@
 """Scale-out: sharded runs equal unsharded ones (two forced host devices), padding, seeds, and two jax.distributed
-processes training one tiny run."""
+processes training one tiny run. The subprocesses start when the tests are collected (``conftest``,
+``scale_jobs.py``) and run alongside the rest of the suite."""
 
 import json
-import os
-import pathlib
-import socket
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from fallmace import distributed, sharding
-
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-
-
-def env_with(**extra) -> dict:
-    env = dict(os.environ)
-    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".cache" / "jax"))
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
-    env.update(extra)
-    return env
 
 
 def test_padding_helpers():
@@ -37,16 +23,14 @@ def test_padding_helpers():
     assert n == 3 and placed["a"].shape == (3,)
 
 
-def test_sharded_runs_equal_unsharded(table_cache, tables):
+def test_sharded_runs_equal_unsharded(scale_job):
     """DP tables and plans, one training iteration and an MJX push sweep on 1 and on 2 devices (XLA's forced host
-    devices). Tolerances: DP values 1e-5 N s, plans identical; the training step's parameters 1e-6 (its update is
-    about 3e-4; the sharded gradient sums in another order), buffer identical; MJX abstract state 1e-4, impulse
-    1e-5 N s, qpos 1e-5. A batch of 3 on 2 devices (padded to 4) gives the same 3 plans as on 1."""
-    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "sharded_worker.py"), str(table_cache)], capture_output=True,
-                          text=True, env=env_with(XLA_FLAGS=flags), timeout=900)
-    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
-    assert proc.returncode == 0 and lines, proc.stderr[-3000:]
+    devices; ``sharded_worker.py``). Tolerances: DP values 1e-5 N s, plans identical; the training step's parameters
+    1e-6 (its update is about 3e-4; the sharded gradient sums in another order), buffer identical; MJX abstract state
+    1e-4, impulse 1e-5 N s, qpos 1e-5. A batch of 3 on 2 devices (padded to 4) gives the same 3 plans as on 1."""
+    [(rc, log)] = scale_job.wait()
+    lines = [line for line in log.splitlines() if line.startswith("RESULT ")]
+    assert rc == 0 and lines, log[-3000:]
     r = json.loads(lines[-1][len("RESULT "):])
     assert r["devices"] == 2
     assert r["dp_tables"] < 1e-5 and r["dp_parts_equal"] and r["dp_actions"] < 1e-6
@@ -56,26 +40,11 @@ def test_sharded_runs_equal_unsharded(table_cache, tables):
     assert r["mjx_state"] < 1e-4 and r["mjx_impulse"] < 1e-5 and r["mjx_qpos"] < 1e-5
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_two_processes_train_one_run_with_seeds(tmp_path, table_cache, tiny_run):
+def test_two_processes_train_one_run_with_seeds(scale_job, tiny_run):
     """Two jax.distributed CPU processes (one device each) train a tiny 2-seed run; only process 0 writes, once."""
-    port = free_port()
-    args = ["--preset", "quick", "--run-name", "dist", "--cache-dir", str(table_cache), "--seeds", "2",
-            "--learner.iterations", "4", "--learner.eval-every", "2", "--learner.eval-states", "10",
-            "--learner.checkpoint-every", "3", "--n-tuples", "100", "--n-test", "20", "--no-progress"]
-    procs = []
-    for pid in range(2):
-        env = env_with(FALLMACE_COORDINATOR=f"127.0.0.1:{port}", FALLMACE_NUM_PROCESSES="2", FALLMACE_PROCESS_ID=str(pid))
-        procs.append(subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args, "--out-dir", str(tmp_path / f"p{pid}")],
-                                      env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
-    logs = [p.communicate(timeout=900)[0] for p in procs]
-    assert all(p.returncode == 0 for p in procs), "\n----\n".join(log[-3000:] for log in logs)
-    run0, run1 = tmp_path / "p0" / "dist", tmp_path / "p1" / "dist"
+    results = scale_job.wait()
+    assert all(rc == 0 for rc, _ in results), "\n----\n".join(log[-3000:] for _, log in results)
+    run0, run1 = scale_job.workdir / "p0" / "dist", scale_job.workdir / "p1" / "dist"
     for name in ("config.json", "checkpoint.npz", "policy.npz", "policy_seed0.npz", "policy_seed1.npz", "summary.json", "metrics.jsonl"):
         assert (run0 / name).is_file(), name
     assert not run1.exists() or not any(run1.iterdir()), sorted(p.name for p in run1.iterdir())
