@@ -19,7 +19,9 @@ def pytest_collection_finish(session):
 
     names = {item.name for item in session.items}
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="fallmace-scale-"))
-    session.config.scale_jobs = (tmp, {n: start(tmp / n) for n, start in scale_jobs.STARTERS.items() if n in names})
+    jobs = {scale_jobs.SHARDED: scale_jobs.start_sharded(tmp / scale_jobs.SHARDED)} if scale_jobs.SHARDED in names else {}
+    session.config.scale_jobs = (tmp, jobs)
+    session.config.scale_selected = names
 
 
 def pytest_unconfigure(config):
@@ -65,12 +67,16 @@ def model(spec, tables):
 
 
 @pytest.fixture(scope="session")
-def tiny_run(tmp_path_factory, table_cache):
-    """A 4-iteration train.py run on the quick preset: (run directory, its parent), shared by the training and eval tests."""
+def tiny_run(tmp_path_factory, table_cache, request):
+    """A 4-iteration train.py run on the quick preset: (run directory, its parent), shared by the training and eval
+    tests. Once it has cached the quick preset's tables, the two-process scale test's job starts on them."""
+    import scale_jobs
     import train
 
     out = tmp_path_factory.mktemp("runs")
-    args = ["--preset", "quick", "--out-dir", str(out), "--run-name", "full", "--cache-dir", str(table_cache),
-            "--learner.iterations", "4", "--learner.eval-every", "2", "--learner.eval-states", "10",
-            "--learner.checkpoint-every", "3", "--n-tuples", "100", "--n-test", "20", "--no-progress"]
-    return train.main(train.parse_cli(args)), out
+    args = [*scale_jobs.TINY, "--out-dir", str(out), "--run-name", "full", "--cache-dir", str(table_cache)]
+    run_dir = train.main(train.parse_cli(args))
+    if scale_jobs.DISTRIBUTED in getattr(request.config, "scale_selected", ()):
+        tmp, jobs = request.config.scale_jobs
+        jobs[scale_jobs.DISTRIBUTED] = scale_jobs.start_distributed(tmp / scale_jobs.DISTRIBUTED, table_cache)
+    return run_dir, out

@@ -1,5 +1,6 @@
-"""The scale tests' subprocesses, started in the background when the session's tests are collected (``conftest``),
-so that their compilation overlaps the rest of the suite; the tests wait for them."""
+"""The scale tests' subprocesses, started in the background (``conftest``: the sharded worker when the tests are
+collected, the two training processes once the tiny run has cached its tables), so that their compilation overlaps
+the rest of the suite; the tests wait for them."""
 
 from __future__ import annotations
 
@@ -57,17 +58,19 @@ def start_sharded(workdir: pathlib.Path) -> Job:
     return Job(workdir, [(cmd, env_with(XLA_FLAGS=flags))])
 
 
-def start_distributed(workdir: pathlib.Path) -> Job:
-    """Two ``jax.distributed`` CPU processes training one tiny 2-seed run, each told its own --out-dir."""
+def start_distributed(workdir: pathlib.Path, cache_dir: pathlib.Path) -> Job:
+    """Two ``jax.distributed`` CPU processes training one tiny 2-seed run, each told its own --out-dir; ``cache_dir``
+    holds the quick preset's tables already (``conftest.tiny_run`` starts this job)."""
     workdir.mkdir(parents=True)
     port = free_port()
     commands = []
     for pid in range(2):
         env = env_with(FALLMACE_COORDINATOR=f"127.0.0.1:{port}", FALLMACE_NUM_PROCESSES="2", FALLMACE_PROCESS_ID=str(pid))
         cmd = [sys.executable, str(ROOT / "train.py"), *TINY, "--run-name", "dist", "--seeds", "2",
-               "--cache-dir", str(workdir / "cache"), "--out-dir", str(workdir / f"p{pid}")]
+               "--cache-dir", str(cache_dir), "--out-dir", str(workdir / f"p{pid}")]
         commands.append((cmd, env))
     return Job(workdir, commands)
 
 
-STARTERS = {"test_sharded_runs_equal_unsharded": start_sharded, "test_two_processes_train_one_run_with_seeds": start_distributed}
+SHARDED = "test_sharded_runs_equal_unsharded"
+DISTRIBUTED = "test_two_processes_train_one_run_with_seeds"

@@ -50,16 +50,23 @@ def main(cache_dir: str) -> dict:
     model = make_model(spec, kin)
     start = make_start_distribution(spec)
 
-    # DP: value tables (grid sweeps) and plans, 5 states (padded to 6 on two devices), and a batch of 3.
+    # DP: value tables (grid sweeps) and plans, 5 states (padded to 6 on two devices), and a batch of 3. A
+    # two-level graph (one-foot pivot -> left heel -> left toe): one value table, few shapes to compile.
+    succ = np.zeros((len(spec.parts),) * 2, bool)
+    succ[spec.part_index("r_toe"), spec.part_index("l_heel")] = succ[spec.part_index("l_heel"), spec.part_index("l_toe")] = True
     cfg = DPConfig(n_theta1=8, n_dtheta1=7, n_r1=3, n_rdot=3, n_theta2=5, batch=16)
     with tempfile.TemporaryDirectory() as t1, tempfile.TemporaryDirectory() as t2:
-        p1 = load_planner(model, spec.successors, kin, ModelConfig(), cfg, t1, mesh=one)
-        p2 = load_planner(model, spec.successors, kin, ModelConfig(), cfg, t2, mesh=two)
+        p1 = load_planner(model, succ, kin, ModelConfig(), cfg, t1, mesh=one)
+        p2 = load_planner(model, succ, kin, ModelConfig(), cfg, t2, mesh=two)
     out["dp_tables"] = max_diff(p1.tables.values, p2.tables.values)
+    out["dp_table_cells"] = int(np.count_nonzero(np.asarray(p1.tables.values)))
+    stance = spec.stance_index("one_foot")
     states, _ = sample_initial_states(start, jax.random.key(3), (5,))
     states = jax.tree.map(np.asarray, states)
+    states = states.replace(c1=np.full(5, spec.stances[stance].contact, np.int32))  # all pivot on the one-foot toe
     a, b = p1.plan(states), p2.plan(states)
     out["dp_parts_equal"] = bool(np.array_equal(a.parts, b.parts))
+    out["dp_landed"] = int(np.count_nonzero(a.parts >= 0))
     out["dp_actions"] = max_diff(a.actions, b.actions)
     three = jax.tree.map(lambda x: x[:3], states)
     c = p2.plan(three)

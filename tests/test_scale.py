@@ -24,7 +24,7 @@ def test_padding_helpers():
 
 
 def test_sharded_runs_equal_unsharded(scale_job):
-    """DP tables and plans, one training iteration and an MJX push sweep on 1 and on 2 devices (XLA's forced host
+    """DP tables (a two-level graph) and plans, one training iteration and an MJX push sweep on 1 and on 2 devices (XLA's forced host
     devices; ``sharded_worker.py``). Tolerances: DP values 1e-5 N s, plans identical; the training step's parameters
     1e-6 (its update is about 3e-4; the sharded gradient sums in another order), buffer identical; MJX abstract state
     1e-4, impulse 1e-5 N s, qpos 1e-5. A batch of 3 on 2 devices (padded to 4) gives the same 3 plans as on 1."""
@@ -33,6 +33,7 @@ def test_sharded_runs_equal_unsharded(scale_job):
     assert rc == 0 and lines, log[-3000:]
     r = json.loads(lines[-1][len("RESULT "):])
     assert r["devices"] == 2
+    assert r["dp_table_cells"] > 0 and r["dp_landed"] > 0  # the comparison is not between empty results
     assert r["dp_tables"] < 1e-5 and r["dp_parts_equal"] and r["dp_actions"] < 1e-6
     assert r["padding_parts_equal"] and r["padding_actions"] < 1e-6
     assert r["train_buffer"] == 0.0 and r["train_buffer_size"][0] == r["train_buffer_size"][1] == r["train_buffer_size"][2] + 3

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+import scale_jobs
 import train
 from fallmace import learner
 from fallmace.checkpoint import CheckpointError, load_checkpoint
@@ -12,9 +13,7 @@ from fallmace.checkpoint import CheckpointError, load_checkpoint
 
 def tiny(tmp_path, cache, name, *extra):
     # The same settings as conftest.tiny_run: the resume test compares against that run.
-    return train.parse_cli(["--preset", "quick", "--out-dir", str(tmp_path), "--run-name", name, "--cache-dir", str(cache),
-                            "--learner.iterations", "4", "--learner.eval-every", "2", "--learner.eval-states", "10",
-                            "--learner.checkpoint-every", "3", "--n-tuples", "100", "--n-test", "20", "--no-progress", *extra])
+    return train.parse_cli([*scale_jobs.TINY, "--out-dir", str(tmp_path), "--run-name", name, "--cache-dir", str(cache), *extra])
 
 
 def leaves(path):

@@ -19,14 +19,14 @@ def write_traces(path: pathlib.Path, labels: list[str], traces: dict) -> None:
     np.savez_compressed(path, cases=np.asarray(labels), controllers=np.asarray(list(traces)), **arrays)
 
 
-def render_filmstrips(out: pathlib.Path, mj_model) -> list[str]:
+def render_filmstrips(out: pathlib.Path, mj_model, forward=(0.0, -1.0, 0.0)) -> list[str]:
     """Filmstrip PNGs of the 2017 cases from ``out/traces_2017.npz`` (needs GL); returns their file names."""
     names = []
     with np.load(out / TRACES) as z:
         for c in z["controllers"]:
             for i, label in enumerate(z["cases"]):
                 name = f"filmstrip_{str(label).replace(' ', '_')}_{c}.png"
-                pictures.filmstrip(out / name, mj_model, z[f"{c}_qpos"][i], z[f"{c}_time"][i])
+                pictures.filmstrip(out / name, mj_model, z[f"{c}_qpos"][i], z[f"{c}_time"][i], forward)
                 names.append(name)
     return names
 
@@ -63,7 +63,7 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     if render:
         ok, why = pictures.gl_available()
         if ok:
-            summary["filmstrips"] = render_filmstrips(out, body.scene.mj_model)
+            summary["filmstrips"] = render_filmstrips(out, body.scene.mj_model, body.scene.forward)
         else:
             log(f"filmstrips skipped: {why} (render them later where GL works: python -m fallmace.body.outputs {out})")
             summary["filmstrips_skipped"] = why
@@ -124,7 +124,8 @@ def main(argv=None) -> None:
     ok, why = pictures.gl_available()
     if not ok:
         raise SystemExit(f"cannot render: {why}")
-    names = render_filmstrips(out, make_scene(load_robot(args[1] if len(args) > 1 else "bioloidgp")).mj_model)
+    scene = make_scene(load_robot(args[1] if len(args) > 1 else "bioloidgp"))
+    names = render_filmstrips(out, scene.mj_model, scene.forward)
     summary_path = out / "full_body.json"
     if summary_path.is_file():
         summary = json.loads(summary_path.read_text())

@@ -44,7 +44,7 @@ def gl_available() -> tuple[bool, str]:
     if os.environ.get("MUJOCO_GL", "") not in ("egl", "osmesa"):
         return False, "set MUJOCO_GL=egl (GPU) or MUJOCO_GL=osmesa (software) to render filmstrips"
     try:
-        m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1' type='plane'/></worldbody></mujoco>")
+        m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1 1 0.1' type='plane'/></worldbody></mujoco>")
         with mujoco.Renderer(m, 16, 16) as r:
             r.update_scene(mujoco.MjData(m))
             r.render()
@@ -53,18 +53,29 @@ def gl_available() -> tuple[bool, str]:
     return True, ""
 
 
-def filmstrip(path: pathlib.Path, model: mujoco.MjModel, qpos: np.ndarray, times: np.ndarray, every_s: float = 0.1,
-              size=(240, 200), camera: str = "side") -> None:
-    """Frames of a fall every ``every_s`` seconds, side by side, into one PNG."""
+def filmstrip(path: pathlib.Path, model: mujoco.MjModel, qpos: np.ndarray, times: np.ndarray, forward=(0.0, -1.0, 0.0),
+              every_s: float = 0.1, until_s: float = 1.0, size=(260, 240), distance: float = 0.6) -> None:
+    """Frames of a fall every ``every_s`` seconds up to ``until_s``, side by side, into one PNG.
+
+    A side camera (looking along the lateral axis, square to ``forward``, which points to the right) at
+    ``distance`` metres from the COM's ground track 12 cm above the floor, following the COM along the floor.
+    """
     from PIL import Image  # matplotlib's dependency
 
     d = mujoco.MjData(model)
-    picks = [int(np.argmin(np.abs(times - t))) for t in np.arange(times[0], times[-1] + 1e-9, every_s)]
+    fw = np.asarray(forward, float)
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    lateral = np.cross([0.0, 0.0, 1.0], fw)  # the camera looks along -lateral: forward points to the right
+    cam.azimuth = float(np.degrees(np.arctan2(-lateral[1], -lateral[0])))
+    cam.elevation, cam.distance = -12.0, distance
+    picks = [int(np.argmin(np.abs(times - t))) for t in np.arange(times[0], min(times[-1], until_s) + 1e-9, every_s)]
     frames = []
     with mujoco.Renderer(model, size[1], size[0]) as r:
         for k in picks:
             d.qpos[:] = qpos[k]
             mujoco.mj_forward(model, d)
-            r.update_scene(d, camera=camera)
+            cam.lookat[:] = (d.subtree_com[0][0], d.subtree_com[0][1], 0.12)
+            r.update_scene(d, camera=cam)
             frames.append(r.render())
     Image.fromarray(np.concatenate(frames, 1)).save(path)
