@@ -8,7 +8,8 @@
 Writes RUN_DIR/eval/ (or --out): summary.json, cases.csv, reward_histogram.png,
 impulse_vs_dtheta1.png, strategies.csv, report.md (and sweep.csv, sweep.png;
 with --full-body, full_body/: table1.csv, full_body_sweep.csv, full_body.md,
-impulse_profiles.png, filmstrips).
+impulse_profiles.png, traces_2017.npz and filmstrips; where no GL is available,
+render them later with ``python -m fallmace.body.outputs RUN_DIR/eval/full_body``).
 
 --states FILE.npz holds one row per case: 1-D arrays ``c1`` (int, index into
 the robot's body parts, or ``c1_name`` strings instead), ``theta1`` (rad),

@@ -175,3 +175,38 @@ def test_full_body_tables_from_synthetic_falls():
     md = outputs.markdown({"table1": table, "sweep": summary, "n_falls": 6, "pushes_N": [3.0],
                            "push_mapping": [{"stance": "a", "push_N": 3.0, "theta1": 0.1, "dtheta1": 2.0, "r1": 0.18}]})
     assert "| a | 3 | policy | hands 0.50 | 0.400 | 0.50 | 3.0 |" in md and "+60%" in md
+
+
+def test_fall_detection_is_the_energy_test():
+    """The policy engages only when the pendulum passes the vertical: dtheta1^2 > 2 g (1 - cos theta1) / r1."""
+    from fallmace.abstract import FallState
+    from fallmace.body.controllers import is_falling
+
+    th, r = -0.118, 0.181
+    w_min = np.sqrt(2 * 9.81 * (1 - np.cos(th)) / r)
+    z = np.zeros(5, np.float32)
+    s = FallState(c1=z.astype(np.int32), theta1=np.array([th, th, 0.1, 0.1, th], np.float32),
+                  dtheta1=np.array([0.99 * w_min, 1.01 * w_min, 0.01, -0.5, -3.0], np.float32), r1=z + r, dr1=z, t=z)
+    np.testing.assert_array_equal(np.asarray(is_falling(s)), [False, True, True, False, False])
+
+
+def test_traces_file_and_the_filmstrip_command(tmp_path, scene):
+    """traces_2017.npz round-trips; the renderer refuses a directory without traces or without GL, and renders
+    one PNG per case and controller where GL works."""
+    from fallmace.body import outputs, pictures
+
+    T, nq = 30, scene.mj_model.nq
+    qpos = np.repeat(np.asarray(scene.stance_qpos)[:, None], T, 1)  # (3 stances, T, nq): standing still
+    times = np.repeat(np.linspace(0.0, 0.29, T)[None], 3, 0)
+    outputs.write_traces(tmp_path / outputs.TRACES, ["a 1N", "b 2N", "c 3N"], {"dp": {"qpos": qpos, "time": times}})
+    with np.load(tmp_path / outputs.TRACES) as z:
+        assert list(z["cases"]) == ["a 1N", "b 2N", "c 3N"] and z["dp_qpos"].shape == (3, T, nq)
+    with pytest.raises(SystemExit, match="no traces_2017.npz"):
+        outputs.main([str(tmp_path / "elsewhere")])
+    ok, why = pictures.gl_available()
+    if not ok:
+        with pytest.raises(SystemExit, match="cannot render"):
+            outputs.main([str(tmp_path)])
+        return
+    outputs.main([str(tmp_path)])
+    assert sorted(p.name for p in tmp_path.glob("filmstrip_*.png")) == ["filmstrip_a_1N_dp.png", "filmstrip_b_2N_dp.png", "filmstrip_c_3N_dp.png"]
