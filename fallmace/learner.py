@@ -257,12 +257,13 @@ def make_iteration(net, model, start, config: LearnerConfig, depth: int, mesh=No
     return jax.jit(jax.vmap(fn) if seeds else fn, donate_argnums=(0,), out_shardings=sharding.replicated(mesh))
 
 
-def make_evaluate(net, model, depth: int, seeds: bool = False):
+def make_evaluate(net, model, depth: int, seeds: bool = False, mesh=None):
     """Jitted greedy evaluation: (params, states) -> (max impulse (B,), min reward (B,)); with ``seeds``, params
-    carry a leading seed axis and so do the results."""
+    carry a leading seed axis and so do the results. Results are replicated over ``mesh`` (default: all devices)."""
+    mesh = sharding.global_mesh() if mesh is None else mesh
 
     def evaluate(params, states):
         _, max_j, min_r = policy_fall(net, model, params, states, depth)
         return max_j, min_r
 
-    return jax.jit(jax.vmap(evaluate, in_axes=(0, None)) if seeds else evaluate)
+    return jax.jit(jax.vmap(evaluate, in_axes=(0, None)) if seeds else evaluate, out_shardings=sharding.replicated(mesh))

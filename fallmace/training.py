@@ -79,7 +79,8 @@ def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pa
     """
     config.validate()
     writer = is_writer()
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if writer:
+        run_dir.mkdir(parents=True, exist_ok=True)
     net = mace.make_mace(run.model, run.spec.n_experts, repair)
     depth = dp.longest_path(run.spec.successors) + 1
     exp_path = run_dir / "dp_experience.npz"
@@ -107,7 +108,7 @@ def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pa
     mesh = sharding.global_mesh()
     state = sharding.replicate(state, mesh)
     step = learner.make_iteration(net, run.model, run.start, config, depth, mesh, seeds=seeds if stacked else 0)
-    evaluate_on_mesh = learner.make_evaluate(net, run.model, depth, seeds=stacked)
+    evaluate_on_mesh = learner.make_evaluate(net, run.model, depth, seeds=stacked, mesh=mesh)
     evaluate = lambda params, states: evaluate_on_mesh(*sharding.replicate((params, states), mesh))  # noqa: E731
     fold = jax.vmap(jax.random.fold_in, in_axes=(0, None)) if stacked else jax.random.fold_in
     eval_states = evaluation_states(run, config.eval_states)

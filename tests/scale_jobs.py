@@ -9,6 +9,7 @@ import pathlib
 import socket
 import subprocess
 import sys
+import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 TINY = ["--preset", "quick", "--learner.iterations", "4", "--learner.eval-every", "2", "--learner.eval-states", "10",
@@ -27,8 +28,16 @@ class Job:
             with log.open("w") as f:
                 self.procs.append(subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT))
 
-    def wait(self, timeout: float = 1200) -> list[tuple[int, str]]:
-        return [(p.wait(timeout), log.read_text()) for p, log in zip(self.procs, self.logs)]
+    def wait(self, timeout: float = 1200) -> list[tuple[int | None, str]]:
+        """(return code, output) of each process once all have ended; on the first failure or past ``timeout``
+        seconds the others are killed (a lone jax.distributed process would wait for its peer)."""
+        deadline = time.monotonic() + timeout
+        while any(p.poll() is None for p in self.procs) and time.monotonic() < deadline:
+            if any(p.poll() not in (None, 0) for p in self.procs):
+                break
+            time.sleep(0.5)
+        self.kill()
+        return [(p.wait(), log.read_text()) for p, log in zip(self.procs, self.logs)]
 
     def kill(self) -> None:
         for p in self.procs:

@@ -50,11 +50,12 @@ def main(cache_dir: str) -> dict:
     model = make_model(spec, kin)
     start = make_start_distribution(spec)
 
-    # DP: value tables (grid sweeps) and plans, 5 states (padded to 6 on two devices), and a batch of 3. A
+    # DP: value tables (grid sweeps) and plans of 5 states (chunks of 3 and 2, the 3 padded to 4 on two devices)
+    # and a batch of 3. A
     # two-level graph (one-foot pivot -> left heel -> left toe): one value table, few shapes to compile.
     succ = np.zeros((len(spec.parts),) * 2, bool)
     succ[spec.part_index("r_toe"), spec.part_index("l_heel")] = succ[spec.part_index("l_heel"), spec.part_index("l_toe")] = True
-    cfg = DPConfig(n_theta1=8, n_dtheta1=7, n_r1=3, n_rdot=3, n_theta2=5, batch=16)
+    cfg = DPConfig(n_theta1=8, n_dtheta1=7, n_r1=3, n_rdot=3, n_theta2=5, batch=3)  # chunks of 3: padded to 4 on two devices
     with tempfile.TemporaryDirectory() as t1, tempfile.TemporaryDirectory() as t2:
         p1 = load_planner(model, succ, kin, ModelConfig(), cfg, t1, mesh=one)
         p2 = load_planner(model, succ, kin, ModelConfig(), cfg, t2, mesh=two)

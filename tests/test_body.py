@@ -198,9 +198,9 @@ def test_traces_file_and_the_filmstrip_command(tmp_path, scene):
     T, nq = 30, scene.mj_model.nq
     qpos = np.repeat(np.asarray(scene.stance_qpos)[:, None], T, 1)  # (3 stances, T, nq): standing still
     times = np.repeat(np.linspace(0.0, 0.29, T)[None], 3, 0)
-    outputs.write_traces(tmp_path / outputs.TRACES, ["a 1N", "b 2N", "c 3N"], {"dp": {"qpos": qpos, "time": times}})
+    outputs.write_traces(tmp_path / outputs.TRACES, ["a 1N", "b 2N", "c 3N"], {"dp": {"qpos": qpos, "time": times}}, "bioloidgp")
     with np.load(tmp_path / outputs.TRACES) as z:
-        assert list(z["cases"]) == ["a 1N", "b 2N", "c 3N"] and z["dp_qpos"].shape == (3, T, nq)
+        assert list(z["cases"]) == ["a 1N", "b 2N", "c 3N"] and z["dp_qpos"].shape == (3, T, nq) and str(z["robot"]) == "bioloidgp"
     with pytest.raises(SystemExit, match="no traces_2017.npz"):
         outputs.main([str(tmp_path / "elsewhere")])
     ok, why = pictures.gl_available()

@@ -45,10 +45,10 @@ def test_two_processes_train_one_run_with_seeds(scale_job, tiny_run):
     """Two jax.distributed CPU processes (one device each) train a tiny 2-seed run; only process 0 writes, once."""
     results = scale_job.wait()
     assert all(rc == 0 for rc, _ in results), "\n----\n".join(log[-3000:] for _, log in results)
-    run0, run1 = scale_job.workdir / "p0" / "dist", scale_job.workdir / "p1" / "dist"
+    run0 = scale_job.workdir / "p0" / "dist"
     for name in ("config.json", "checkpoint.npz", "policy.npz", "policy_seed0.npz", "policy_seed1.npz", "summary.json", "metrics.jsonl"):
         assert (run0 / name).is_file(), name
-    assert not run1.exists() or not any(run1.iterdir()), sorted(p.name for p in run1.iterdir())
+    assert not (scale_job.workdir / "p1").exists()  # process 1 writes nothing, not even the directory
     summary = json.loads((run0 / "summary.json").read_text())
     assert summary["processes"] == 2 and summary["devices"] == 2
     seeds = summary["seeds"]
@@ -57,9 +57,16 @@ def test_two_processes_train_one_run_with_seeds(scale_job, tiny_run):
     assert summary["parameters"] == 290_784
     rows = [json.loads(line) for line in (run0 / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4] and len(rows[1]["eval_reward_seeds"]) == 2
-    # Seed 0 of the 2-seed run is the same training as the single-seed tiny run (the same seed and settings).
+    # Seed 0 of the 2-seed run is the same training as the single-seed tiny run (the same seed and settings): its
+    # exported parameters agree leaf by leaf to 1e-4 (4 iterations of 200 updates move them by up to ~0.05; vmapped
+    # and sharded over two processes, the sums run in another order), and so does its held-out reward.
+    with np.load(run0 / "policy_seed0.npz") as a, np.load(tiny_run[0] / "policy.npz") as b:
+        leaves = [k for k in b.files if k.startswith(("critic", "actor"))]
+        assert len(leaves) == 14
+        for k in leaves:
+            np.testing.assert_allclose(a[k], b[k], atol=1e-4, err_msg=k)
     single = json.loads((tiny_run[0] / "summary.json").read_text())
-    assert seeds["policy_mean_reward"][0] == pytest.approx(single["policy_mean_reward"], abs=2e-3)
+    assert seeds["policy_mean_reward"][0] == pytest.approx(single["policy_mean_reward"], abs=1e-3)
 
 
 @pytest.mark.parametrize("env, message", [

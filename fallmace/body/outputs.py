@@ -14,9 +14,9 @@ TRACES = "traces_2017.npz"
 """The 2017 cases' traces (per controller: qpos (3, T, nq), time (3, T)), for filmstrips and replays."""
 
 
-def write_traces(path: pathlib.Path, labels: list[str], traces: dict) -> None:
+def write_traces(path: pathlib.Path, labels: list[str], traces: dict, robot: str) -> None:
     arrays = {f"{c}_{k}": np.asarray(t[k], np.float32) for c, t in traces.items() for k in ("qpos", "time")}
-    np.savez_compressed(path, cases=np.asarray(labels), controllers=np.asarray(list(traces)), **arrays)
+    np.savez_compressed(path, cases=np.asarray(labels), controllers=np.asarray(list(traces)), robot=np.asarray(robot), **arrays)
 
 
 def render_filmstrips(out: pathlib.Path, mj_model, forward=(0.0, -1.0, 0.0)) -> list[str]:
@@ -58,7 +58,7 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     labels = [f"{s} {f:.0f}N" for s, f in PAPER_CASES]
     tr = {c: {k: np.asarray(v) for k, v in t.items()} for c, t in traces.items()}
     pictures.impulse_profiles(out / "impulse_profiles.png", labels, tr)
-    write_traces(out / TRACES, labels, tr)
+    write_traces(out / TRACES, labels, tr, str(run.config["robot"]))
     summary["filmstrips"] = []
     if render:
         ok, why = pictures.gl_available()
@@ -108,8 +108,8 @@ def terminal(summary: dict) -> str:
 
 
 def main(argv=None) -> None:
-    """``python -m fallmace.body.outputs FULL_BODY_DIR [ROBOT]``: render the filmstrips of an earlier
-    ``eval.py --full-body`` (its traces file) on a machine with GL (MUJOCO_GL=egl or osmesa)."""
+    """``python -m fallmace.body.outputs FULL_BODY_DIR``: render the filmstrips of an earlier ``eval.py --full-body``
+    (its traces file, which names the robot) on a machine with GL (MUJOCO_GL=egl or osmesa)."""
     import sys
 
     from fallmace.body.scene import make_scene
@@ -124,7 +124,9 @@ def main(argv=None) -> None:
     ok, why = pictures.gl_available()
     if not ok:
         raise SystemExit(f"cannot render: {why}")
-    scene = make_scene(load_robot(args[1] if len(args) > 1 else "bioloidgp"))
+    with np.load(out / TRACES) as z:
+        robot = str(z["robot"])
+    scene = make_scene(load_robot(robot))
     names = render_filmstrips(out, scene.mj_model, scene.forward)
     summary_path = out / "full_body.json"
     if summary_path.is_file():
