@@ -80,16 +80,18 @@ def test_ik_reaches_reachable_targets_within_limits(scene, kin, spec):
     c1, c2 = spec.part_index("r_toe"), spec.part_index("hands")
     rng = np.random.default_rng(0)
     goals = jnp.asarray(rng.uniform(0.75 * kin.lo + 0.25 * kin.hi, 0.25 * kin.lo + 0.75 * kin.hi, (6, len(kin.lo))), jnp.float32)
-    targets = jax.vmap(lambda z: ik.triple(scene, kin, base, z, c1, c2))(goals)
-    z, reached, e = jax.jit(jax.vmap(lambda t: ik.solve(scene, kin, base, c1, c2, t)))(targets)
-    assert np.asarray(reached).all(), np.asarray(e)
-    got = jax.vmap(lambda x: ik.triple(scene, kin, base, x, c1, c2))(z)
+    triples = jax.jit(jax.vmap(lambda z: ik.triple(scene, kin, base, z, c1, c2)))
+    targets = triples(goals)
+    # Six reachable targets and an unreachable one, solved in one batch.
+    z, reached, e = jax.jit(jax.vmap(lambda t: ik.solve(scene, kin, base, c1, c2, t)))(
+        jnp.concatenate([targets, jnp.asarray([[0.6, 0.02, 1.0]], jnp.float32)]))
+    z, reached, e = np.asarray(z), np.asarray(reached), np.asarray(e)
+    assert reached[:6].all(), e[:6]
+    got = triples(jnp.asarray(z[:6]))
     np.testing.assert_array_less(np.abs(np.asarray(got - targets))[:, :2], ik.TOLERANCE[0])
-    assert (np.asarray(z) >= kin.lo - 1e-6).all() and (np.asarray(z) <= kin.hi + 1e-6).all()
-    # Unreachable: the closest pose, flagged, finite, inside the limits.
-    z, reached, e = jax.jit(lambda t: ik.solve(scene, kin, base, c1, c2, t))(jnp.asarray([0.6, 0.02, 1.0]))
-    assert not bool(reached) and np.isfinite(np.asarray(z)).all() and np.isfinite(np.asarray(e)).all()
-    assert (np.asarray(z) >= kin.lo - 1e-6).all() and (np.asarray(z) <= kin.hi + 1e-6).all()
+    assert (z >= kin.lo - 1e-6).all() and (z <= kin.hi + 1e-6).all()  # all seven inside the limits
+    # Unreachable: the closest pose, flagged, finite.
+    assert not reached[6] and np.isfinite(z[6]).all() and np.isfinite(e[6]).all()
 
 
 def test_impulse_metric_on_a_synthetic_force_trace():
