@@ -37,6 +37,16 @@ def _timed(fn, *args):
     return out, time.perf_counter() - t0
 
 
+def throughput_row(controller: str, batch: int, steps: int, fn, *args) -> dict:
+    """Time ``fn(*args)`` twice (the first call compiles) and print its steps per second."""
+    _, first = _timed(fn, *args)
+    _, again = _timed(fn, *args)
+    row = {"batch": batch, "controller": controller, "first_call_s": first, "compile_s": first - again, "run_s": again,
+           "steps_per_s": batch * steps / again}
+    print(f"batch {batch:5d} {controller + ':':10} {row['steps_per_s']:12.0f} steps/s (compile {row['compile_s']:.1f} s)", flush=True)
+    return row
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--batches", type=int, nargs="+", default=[1024, 4096, 8192])
@@ -68,10 +78,9 @@ def main() -> None:
         contacts.part_forces_cpu(scene, d)
     report["cpu_mujoco_with_readout_steps_per_s"] = args.cpu_steps / (time.perf_counter() - t0)
 
-    def unplanned(sims, targets):
-        return jax.vmap(lambda s, c: rollout.simulate(scene, rollout.unplanned, s, c, args.steps)[0].meter.max_impulse)(sims, targets)
+    def run_unplanned(sims, targets):
+        return falls.max_impulses(scene, rollout.unplanned, sims, targets, args.steps)
 
-    run_unplanned = jax.jit(unplanned)
     for b in args.batches:
         rng = np.random.default_rng(0)
         stance = jnp.asarray(rng.integers(0, len(spec.stances), b), jnp.int32)
@@ -79,12 +88,7 @@ def main() -> None:
         sims, _ = falls.push_phase(scene, stance, push)
         sims = jax.device_put(sims)
         targets = jax.device_put(jnp.asarray(scene.stance_ctrl)[stance])
-        _, first = _timed(run_unplanned, sims, targets)
-        _, again = _timed(run_unplanned, sims, targets)
-        row = {"batch": b, "controller": "unplanned", "first_call_s": first, "compile_s": first - again, "run_s": again,
-               "steps_per_s": b * args.steps / again}
-        report["rows"].append(row)
-        print(f"batch {b:5d} unplanned: {row['steps_per_s']:12.0f} steps/s (compile {row['compile_s']:.1f} s)", flush=True)
+        report["rows"].append(throughput_row("unplanned", b, args.steps, run_unplanned, sims, targets))
 
     base = jnp.asarray(scene.stance_qpos[2])
     c1, c2 = spec.part_index("r_toe"), spec.part_index("hands")
@@ -114,13 +118,8 @@ def main() -> None:
         cs = jax.vmap(lambda x: triangle_state(kin, x, jnp.zeros(1, jnp.int32), -jnp.ones(1, jnp.int32), jnp.zeros((1, 3))))(
             jnp.asarray(scene.stance_qpos)[stance])
         control = make_policy_controller(kin, run.net, run.model, run.params)
-        run_policy = jax.jit(lambda s, c: jax.vmap(lambda a, b_: rollout.simulate(scene, control, a, b_, args.steps)[0].meter.max_impulse)(s, c))
-        _, first = _timed(run_policy, sims, cs)
-        _, again = _timed(run_policy, sims, cs)
-        row = {"batch": b, "controller": "policy", "first_call_s": first, "compile_s": first - again, "run_s": again,
-               "steps_per_s": b * args.steps / again}
-        report["rows"].append(row)
-        print(f"batch {b:5d} policy:    {row['steps_per_s']:12.0f} steps/s (compile {row['compile_s']:.1f} s)")
+        run_policy = lambda s, c: falls.max_impulses(scene, control, s, c, args.steps)  # noqa: E731
+        report["rows"].append(throughput_row("policy", b, args.steps, run_policy, sims, cs))
     print(f"CPU MuJoCo, one env: {report['cpu_mujoco_steps_per_s']:.0f} steps/s ({report['cpu_mujoco_with_readout_steps_per_s']:.0f} with the readout)")
     best = max(r["steps_per_s"] for r in report["rows"] if r["controller"] == "unplanned")
     print(f"best MJX unplanned throughput / CPU MuJoCo: {best / report['cpu_mujoco_steps_per_s']:.1f}x")

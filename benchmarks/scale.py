@@ -34,7 +34,7 @@ from fallmace.initial import make_start_distribution, sample_initial_states
 from fallmace.planner import load_planner
 from fallmace.robot import load_robot
 from fallmace.runtime import enable_compilation_cache
-from fallmace.training import Run, dp_tuples, seed_keys
+from fallmace.training import Run, dp_tuples, initial_state, iteration_key, seed_keys
 
 
 def timed(fn, repeats: int) -> tuple[float, float]:
@@ -58,13 +58,11 @@ def dp_workload(planner, states, mesh):
 def train_workload(run, net, tuples, config, depth, mesh, seeds: int = 0):
     step = learner.make_iteration(net, run.model, run.start, config, depth, mesh, seeds=seeds)
     keys = seed_keys(0, max(seeds, 1))
-    init = lambda k: learner.init_state(net, config, k, tuples)  # noqa: E731
-    state = [sharding.replicate(jax.vmap(init)(keys) if seeds else init(keys), mesh)]
-    fold = jax.vmap(jax.random.fold_in, in_axes=(0, None)) if seeds else jax.random.fold_in
+    state = [sharding.replicate(initial_state(net, config, tuples, keys, bool(seeds)), mesh)]
     it = [0]
 
     def go():
-        state[0], m = step(state[0], sharding.replicate_key(fold(keys, it[0]), mesh))
+        state[0], m = step(state[0], sharding.replicate_key(iteration_key(keys, it[0], bool(seeds)), mesh))
         it[0] += 1
         jax.block_until_ready(m)
 
@@ -77,8 +75,7 @@ def mjx_workload(scene, stance, push, steps, mesh):
     (st, f), _ = sharding.put_batch((stance, push), mesh)
     sims, _ = falls.push_phase(scene, st, f)
     targets = jnp.asarray(scene.stance_ctrl)[st]
-    run = jax.jit(lambda s, c: jax.vmap(lambda a, b: rollout.simulate(scene, rollout.unplanned, a, b, steps)[0].meter.max_impulse)(s, c))
-    return lambda: jax.block_until_ready(run(sims, targets))
+    return lambda: jax.block_until_ready(falls.max_impulses(scene, rollout.unplanned, sims, targets, steps))
 
 
 def main() -> None:

@@ -186,18 +186,16 @@ def actor_loss(actor_params, net, model, config, params, target_critic, batch, w
     return jnp.sum(jnp.where(positive, per, 0.0)) / jnp.maximum(positive.sum(), 1), share
 
 
-def sample(buf: Buffer, key, n: int, mesh=None):
-    """A minibatch of ``n`` transitions: (batch, weight). With a ``mesh`` the batch is padded to a multiple of its
-    devices (weight 0 on the padding) and sharded over it."""
+def sample(buf: Buffer, key, n: int, mesh):
+    """A minibatch of ``n`` transitions, padded to a multiple of the mesh's devices and sharded over it:
+    (batch, weight (1 for the ``n`` drawn rows, 0 on the padding))."""
     idx = jax.random.randint(key, (n,), 0, jnp.maximum(buf.size, 1))
-    weight = jnp.ones(n, jnp.float32)
-    if mesh is not None:
-        size = sharding.padded_size(n, mesh)
-        idx, weight = sharding.pad_batch(idx, size), jnp.concatenate([weight, jnp.zeros(size - n, jnp.float32)])
-        idx, weight = sharding.constrain_batch((idx, weight), mesh)
+    size = sharding.padded_size(n, mesh)
+    weight = jnp.concatenate([jnp.ones(n, jnp.float32), jnp.zeros(size - n, jnp.float32)])
+    idx, weight = sharding.constrain_batch((sharding.pad_batch(idx, size), weight), mesh)
     take = lambda x: x[idx]  # noqa: E731
     batch = (jax.tree.map(take, buf.s), buf.action[idx], buf.part[idx], buf.reward[idx], jax.tree.map(take, buf.next), buf.done[idx])
-    return (batch if mesh is None else sharding.constrain_batch(batch, mesh)), weight
+    return sharding.constrain_batch(batch, mesh), weight
 
 
 def iteration(net, model: FallModel, start: StartDistribution, config: LearnerConfig, depth: int, mesh, ts: TrainState, key):

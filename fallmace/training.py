@@ -69,6 +69,18 @@ def seed_keys(seed: int, seeds: int) -> jax.Array:
     return jnp.stack([jax.random.key(seed + i) for i in range(seeds)])
 
 
+def initial_state(net, config: LearnerConfig, tuples: dict, key, stacked: bool):
+    """The untrained training state of the run key (or, ``stacked``, of each key of a stack: a leading seed axis)."""
+    init = lambda k: learner.init_state(net, config, jax.random.fold_in(k, 10**9), tuples)  # noqa: E731
+    return jax.vmap(init)(key) if stacked else init(key)
+
+
+def iteration_key(key, iteration: int, stacked: bool):
+    """The key of one iteration: ``fold_in(key, iteration)``, per seed when ``stacked``."""
+    fold = jax.vmap(jax.random.fold_in, in_axes=(0, None)) if stacked else jax.random.fold_in
+    return fold(key, iteration)
+
+
 def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pathlib.Path, config_json: dict,
           resume: bool = False, progress: bool = True, log=print, repair: RepairConfig = RepairConfig(), seeds: int = 1) -> dict:
     """Train (or resume) in ``run_dir``; returns the final evaluation summary.
@@ -97,8 +109,7 @@ def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pa
 
     stacked = seeds > 1
     key = seed_keys(seed, seeds)
-    init = lambda k: learner.init_state(net, config, jax.random.fold_in(k, 10**9), tuples)  # noqa: E731
-    state = jax.vmap(init)(key) if stacked else init(key)
+    state = initial_state(net, config, tuples, key, stacked)
     untrained = jax.tree.map(np.array, state.params)  # a copy: the iterations donate the state
     history, ckpt = [], run_dir / CHECKPOINT
     if resume:
@@ -110,7 +121,6 @@ def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pa
     step = learner.make_iteration(net, run.model, run.start, config, depth, mesh, seeds=seeds if stacked else 0)
     evaluate_on_mesh = learner.make_evaluate(net, run.model, depth, seeds=stacked, mesh=mesh)
     evaluate = lambda params, states: evaluate_on_mesh(*sharding.replicate((params, states), mesh))  # noqa: E731
-    fold = jax.vmap(jax.random.fold_in, in_axes=(0, None)) if stacked else jax.random.fold_in
     eval_states = evaluation_states(run, config.eval_states)
     dp_plan = run.planner.plan(eval_states)
     dp_eval = run.planner.replay(eval_states, dp_plan)
@@ -131,7 +141,7 @@ def train(run: Run, config: LearnerConfig, seed: int, n_tuples: int, run_dir: pa
         while iteration_of(state) < config.iterations:
             it = iteration_of(state)
             t0 = time.perf_counter()
-            state, m = step(state, sharding.replicate_key(fold(key, it), mesh))
+            state, m = step(state, sharding.replicate_key(iteration_key(key, it, stacked), mesh))
             m = {k: float(np.mean(v)) for k, v in m.items()}  # the mean over seeds
             if compile_s is None:
                 compile_s = time.perf_counter() - t0

@@ -62,6 +62,12 @@ def _continue(scene, controller, sims, ctrl_states, n_steps: int, trace: bool):
     return jax.vmap(lambda s, c: rollout.simulate(scene, controller, s, c, n_steps, trace))(sims, ctrl_states)
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 4))
+def max_impulses(scene, controller, sims, ctrl_states, n_steps: int):
+    """(B,) max impulse after ``n_steps`` steps of ``controller``: only that figure comes back (benchmarks)."""
+    return jax.vmap(lambda s, c: rollout.simulate(scene, controller, s, c, n_steps)[0].meter.max_impulse)(sims, ctrl_states)
+
+
 def continue_falls(scene: Scene, controller, sims, ctrl_states, duration_s: float = DURATION_S, trace: bool = False):
     """Run the pushed falls on under ``controller`` until ``duration_s`` after the start: (summaries, traces)."""
     pushed = float(np.asarray(sims.data.time).max())
