@@ -19,13 +19,13 @@ import time
 import jax
 import numpy as np
 
-from fallmace.abstract import make_model
+from fallmace.model.abstract import make_model
 from fallmace.config import DPConfig, ModelConfig
-from fallmace.feasibility import load_tables
-from fallmace.initial import make_start_distribution, sample_initial_states
-from fallmace.planner import load_planner
-from fallmace.robot import load_robot
-from fallmace.runtime import enable_compilation_cache
+from fallmace.model.feasibility import load_tables
+from fallmace.model.initial import make_start_distribution, sample_initial_states
+from fallmace.planning.planner import load_planner
+from fallmace.model.robot import load_robot
+from fallmace.infra.runtime import enable_compilation_cache
 
 HELD_OUT_SEED = 2017  # the test states' seed; training uses others
 RESOLUTIONS = {"2015": DPConfig(), "fine": DPConfig(n_rdot=41, n_theta2=41)}

@@ -15,11 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fallmace.abstract import NOT_IN_TABLE, UNREACHABLE, Action, FallState, action_box, make_model, phase
-from fallmace.feasibility import load_tables
-from fallmace.learner import STATE_FIELDS
-from fallmace.planner import load_experience
-from fallmace.robot import load_robot
+from fallmace.model.abstract import NOT_IN_TABLE, UNREACHABLE, Action, FallState, action_box, make_model, phase
+from fallmace.model.feasibility import load_tables
+from fallmace.learning.learner import STATE_FIELDS
+from fallmace.planning.planner import load_experience
+from fallmace.model.robot import load_robot
 
 
 def main() -> None:

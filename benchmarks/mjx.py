@@ -23,12 +23,15 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from fallmace.body import contacts, falls, ik, rollout
+from fallmace.body import contacts
+from fallmace.body import falls
+from fallmace.body import ik
+from fallmace.body import rollout
 from fallmace.body.controllers import make_policy_controller, policy_triangle, triangle_state
 from fallmace.body.scene import make_scene
-from fallmace.evaluation import median_time
-from fallmace.robot import load_robot
-from fallmace.runtime import enable_compilation_cache
+from fallmace.evaluation.compare import median_time
+from fallmace.model.robot import load_robot
+from fallmace.infra.runtime import enable_compilation_cache
 
 
 def _timed(fn, *args):
@@ -98,7 +101,7 @@ def main() -> None:
     print(f"IK query (60 iterations, batch 1): {report['ik_query_ms']:.2f} ms (paper 25 ms)")
 
     if args.run:
-        from fallmace.eval_run import load_run
+        from fallmace.evaluation.cases import load_run
 
         run = load_run(args.run)
         sims1, _ = falls.push_phase(scene, jnp.asarray([2]), jnp.asarray([6.0]))

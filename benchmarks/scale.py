@@ -26,15 +26,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fallmace import dp, learner, mace, sharding
-from fallmace.abstract import make_model
+from fallmace.planning import dp
+from fallmace.learning import learner
+from fallmace.learning import mace
+from fallmace.infra import sharding
+from fallmace.model.abstract import make_model
 from fallmace.config import DPConfig, LearnerConfig, ModelConfig
-from fallmace.feasibility import load_tables
-from fallmace.initial import make_start_distribution, sample_initial_states
-from fallmace.planner import load_planner
-from fallmace.robot import load_robot
-from fallmace.runtime import enable_compilation_cache
-from fallmace.training import Run, dp_tuples, initial_state, iteration_key, seed_keys
+from fallmace.model.feasibility import load_tables
+from fallmace.model.initial import make_start_distribution, sample_initial_states
+from fallmace.planning.planner import load_planner
+from fallmace.model.robot import load_robot
+from fallmace.infra.runtime import enable_compilation_cache
+from fallmace.learning.training import Run, dp_tuples, initial_state, iteration_key, seed_keys
 
 
 def timed(fn, repeats: int) -> tuple[float, float]:
@@ -70,7 +73,8 @@ def train_workload(run, net, tuples, config, depth, mesh, seeds: int = 0):
 
 
 def mjx_workload(scene, stance, push, steps, mesh):
-    from fallmace.body import falls, rollout
+    from fallmace.body import falls
+    from fallmace.body import rollout
 
     (st, f), _ = sharding.put_batch((stance, push), mesh)
     sims, _ = falls.push_phase(scene, st, f)

@@ -20,17 +20,19 @@ import time
 import jax
 import numpy as np
 
-from fallmace import dp, learner, mace
-from fallmace.abstract import make_model
-from fallmace.checkpoint import export_policy
+from fallmace.planning import dp
+from fallmace.learning import learner
+from fallmace.learning import mace
+from fallmace.model.abstract import make_model
+from fallmace.learning.checkpoint import export_policy
 from fallmace.config import DPConfig, LearnerConfig, ModelConfig
-from fallmace.deploy import Policy
-from fallmace.feasibility import load_tables
-from fallmace.initial import make_start_distribution
-from fallmace.planner import load_planner
-from fallmace.robot import load_robot
-from fallmace.runtime import enable_compilation_cache
-from fallmace.training import Run, dp_tuples
+from fallmace.deploy.policy import Policy
+from fallmace.model.feasibility import load_tables
+from fallmace.model.initial import make_start_distribution
+from fallmace.planning.planner import load_planner
+from fallmace.model.robot import load_robot
+from fallmace.infra.runtime import enable_compilation_cache
+from fallmace.learning.training import Run, dp_tuples
 
 
 def time_training(run, net, tuples, config: LearnerConfig, seed: int = 0) -> dict:

@@ -1,14 +1,21 @@
-"""Frozen configuration dataclasses. Defaults are the papers' settings (DESIGN.md).
+"""Frozen configuration dataclasses. Defaults are the papers' settings (``docs/model.md``, ``docs/training.md``).
 
-Each field's docstring is its ``--help`` text. ``validate()`` refuses values
-outside their allowed range with a message that names the field.
+Each field's docstring is its ``--help`` text. A config validates when it is
+built (``__post_init__`` calls ``validate()``): a value outside its allowed
+range is refused with a message that names the field and the range.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import pathlib
 from typing import Literal
+
+from tyro.conf import Positional
+
+from fallmace import paper
 
 
 def _check(cls_name: str, field: str, value: float, lo: float, hi: float, *, lo_open=False, hi_open=False) -> None:
@@ -24,7 +31,7 @@ def _check(cls_name: str, field: str, value: float, lo: float, hi: float, *, lo_
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """The abstract pendulum-and-stopper model (Ha & Liu 2015, DESIGN.md section 2)."""
+    """The abstract pendulum-and-stopper model (Ha & Liu 2015; ``docs/model.md``)."""
 
     gravity: float = 9.8
     """Gravitational acceleration g (m/s^2)."""
@@ -42,6 +49,9 @@ class ModelConfig:
     """Reachability: |theta2 - theta2_hat| must stay below (t + delta) * reach_rate (rad/s)."""
     min_rod_length: float = 0.02
     """A phase whose rod would shrink below this length (m) is infeasible."""
+
+    def __post_init__(self):
+        self.validate()
 
     def validate(self) -> "ModelConfig":
         n = type(self).__name__
@@ -81,6 +91,9 @@ class TableConfig:
     """Cells by which each table's occupied set is grown along every axis (0: the raw samples, as in 2015).
     10 000 poses leave holes between reachable cells; a continuous policy cannot steer around them."""
 
+    def __post_init__(self):
+        self.validate()
+
     def validate(self) -> "TableConfig":
         n = type(self).__name__
         _check(n, "n_samples", self.n_samples, 1, 10_000_000)
@@ -106,6 +119,9 @@ class StartConfig:
     """Mean initial angular velocity (rad/s), before clipping to the stance's range."""
     dtheta1_std: float = 1.0
     """Standard deviation of the initial angular velocity (rad/s)."""
+
+    def __post_init__(self):
+        self.validate()
 
     def validate(self) -> "StartConfig":
         n = type(self).__name__
@@ -139,6 +155,9 @@ class DPConfig:
     points, slow on a CPU); 'landing' first tabulates the best landing at each grid state and rod
     speed, then interpolates it along each phase (much faster, slightly less exact)."""
 
+    def __post_init__(self):
+        self.validate()
+
     def validate(self) -> "DPConfig":
         n = type(self).__name__
         for field, lo in (("n_rdot", 1), ("n_theta2", 1), ("n_theta1", 2), ("n_dtheta1", 2), ("n_r1", 2), ("batch", 1)):
@@ -170,6 +189,9 @@ class RepairConfig:
     n_delta: int = 11
     """delta candidates across the window (odd)."""
 
+    def __post_init__(self):
+        self.validate()
+
     def validate(self) -> "RepairConfig":
         n = type(self).__name__
         _check(n, "window", self.window, 0.0, 1.0)
@@ -182,7 +204,7 @@ class RepairConfig:
 
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig:
-    """MACE training (Kumar, Ha & Liu 2017, Algorithm 1; DESIGN.md section 4)."""
+    """MACE training (Kumar, Ha & Liu 2017, Algorithm 1; ``docs/training.md``)."""
 
     iterations: int = 1000
     """Training iterations."""
@@ -217,6 +239,9 @@ class LearnerConfig:
     checkpoint_every: int = 100
     """Iterations between checkpoints (one is always written at the end)."""
 
+    def __post_init__(self):
+        self.validate()
+
     def validate(self) -> "LearnerConfig":
         n = type(self).__name__
         for field in ("iterations", "rollouts", "critic_updates", "actor_updates", "minibatch", "buffer_size",
@@ -230,4 +255,112 @@ class LearnerConfig:
         _check(n, "temperature_start", self.temperature_start, 0.0, 1e6, lo_open=True)
         _check(n, "temperature_floor", self.temperature_floor, 0.0, self.temperature_start, lo_open=True)
         _check(n, "action_noise", self.action_noise, 0.0, 10.0)
+        return self
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """A whole training run: the robot, the seeds, the sizes of the fixed sets, every section above, where it writes."""
+
+    robot: str = "bioloidgp"
+    """Robot: a folder name under fallmace/robots/ or a path to a robot folder."""
+    seed: int = 0
+    """Seed of the run (initial states, DP experience, network, exploration)."""
+    seeds: int = 1
+    """Independent policies trained in one vmapped run (seeds seed, seed+1, ...; they share the DP experience).
+    policy.npz is the first; policy_seed{S}.npz each; summary.json reports their spread."""
+    n_tuples: int = 5000
+    """DP transition tuples (s, a, s', r, c, done) seeding the replay buffer (the paper: 5000)."""
+    n_test: int = 1000
+    """Held-out states of N0 for the final policy-against-DP comparison."""
+    out_dir: pathlib.Path = pathlib.Path("runs")
+    """Parent directory of the run directories."""
+    run_name: str = ""
+    """Run directory name under out_dir (default: a timestamp)."""
+    resume: str = ""
+    """A run directory to continue from its last checkpoint (its config.json is used; other flags are ignored)."""
+    cache_dir: str = ""
+    """Cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)."""
+    progress: bool = True
+    """Show a progress bar."""
+    learner: LearnerConfig = LearnerConfig()
+    repair: RepairConfig = RepairConfig()
+    dp: DPConfig = DPConfig()
+    model: ModelConfig = ModelConfig()
+    tables: TableConfig = TableConfig()
+    start: StartConfig = StartConfig()
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> "TrainConfig":
+        for name, lo, hi in (("n_tuples", 1, 10_000_000), ("n_test", 1, 10_000_000), ("seeds", 1, 4096), ("seed", 0, 2**31 - 1)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
+                raise ValueError(f"TrainConfig.{name} must be an integer in [{lo}, {hi}]; got {value!r}")
+        return self
+
+    def identity(self) -> dict:
+        """The fields a checkpoint must share to be resumed (not paths, progress or the resume flag)."""
+        d = dataclasses.asdict(self)
+        for k in ("out_dir", "run_name", "resume", "cache_dir", "progress"):
+            d.pop(k)
+        return json.loads(json.dumps(d, default=str))
+
+
+PRESETS = {
+    "paper": ("the papers' settings (default)", TrainConfig()),
+    "quick": ("a smoke run: coarse DP, 500 tuples, 20 iterations, 100 test states",
+              TrainConfig(n_tuples=500, n_test=100, tables=TableConfig(n_samples=2000),
+                          dp=DPConfig(n_rdot=5, n_theta2=7, n_theta1=16, n_dtheta1=15, n_r1=5, batch=128),
+                          learner=LearnerConfig(iterations=20, eval_every=10, eval_states=50, checkpoint_every=10))),
+}
+"""train.py's ``--preset`` choices: (description, config)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """eval.py: what to evaluate of a finished run, and where to write it."""
+
+    run_dir: Positional[pathlib.Path]
+    """A run directory written by train.py (config.json and policy.npz)."""
+    out: str = ""
+    """Output directory (default: RUN_DIR/eval)."""
+    states: str = ""
+    """An .npz of initial states to evaluate instead of N0 (format in the description above)."""
+    n_cases: int = 1000
+    """Held-out states drawn from N0 when no --states file is given."""
+    seed: int = paper.TEST_SEED
+    """Seed of the held-out states (train.py's final comparison uses 2018, its training curve 2017)."""
+    sweep: bool = False
+    """Also sweep stance x initial angular velocity (sweep.csv, sweep.png)."""
+    sweep_dtheta1: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0)
+    """Initial angular velocities of the sweep (rad/s), a push-magnitude proxy."""
+    sweep_states: int = 100
+    """Falls per sweep cell (the stance's N0 spread in theta1 and r1 at a fixed angular velocity)."""
+    full_body: bool = False
+    """Also evaluate in MJX on the full robot: stance x push under Unplanned, DP and the policy (full_body/)."""
+    pushes: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
+    """Pushes of the full-body sweep (N, on the back of the torso for 0.1 s)."""
+    render: bool = True
+    """Render filmstrips of the 2017 cases (needs MUJOCO_GL=egl or osmesa; skipped with a message otherwise)."""
+    timing_repeats: int = 50
+    """Repeats of the single-state query timings (the median is reported)."""
+    time_tables: bool = True
+    """Rebuild the DP tables once, uncached, to report dp_tables_s."""
+    cache_dir: str = ""
+    """Cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)."""
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> "EvalConfig":
+        for name, lo in (("n_cases", 1), ("sweep_states", 1), ("timing_repeats", 1)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or not lo <= value <= 10_000_000:
+                raise ValueError(f"EvalConfig.{name} must be an integer in [{lo}, 10000000]; got {value!r}")
+        if not self.pushes or any(not 0 <= f <= 100 for f in self.pushes):
+            raise ValueError(f"EvalConfig.pushes must be forces in [0, 100] N; got {self.pushes!r}")
+        if not self.sweep_dtheta1 or any(not 0 < w < 50 for w in self.sweep_dtheta1):
+            raise ValueError(f"EvalConfig.sweep_dtheta1 must be values in (0, 50) rad/s; got {self.sweep_dtheta1!r}")
         return self

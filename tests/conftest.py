@@ -5,7 +5,7 @@ import pathlib
 
 import pytest
 
-from fallmace.runtime import enable_compilation_cache
+from fallmace.infra.runtime import enable_compilation_cache
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 enable_compilation_cache(os.environ.get("JAX_COMPILATION_CACHE_DIR") or ROOT / ".cache" / "jax")
@@ -42,7 +42,7 @@ def scale_job(request):
 
 @pytest.fixture(scope="session")
 def spec():
-    from fallmace.robot import load_robot
+    from fallmace.model.robot import load_robot
 
     return load_robot("bioloidgp")
 
@@ -54,14 +54,14 @@ def table_cache(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tables(spec, table_cache):
-    from fallmace.feasibility import load_tables
+    from fallmace.model.feasibility import load_tables
 
     return load_tables(spec, cache_dir=table_cache)
 
 
 @pytest.fixture(scope="session")
 def model(spec, tables):
-    from fallmace.abstract import make_model
+    from fallmace.model.abstract import make_model
 
     return make_model(spec, tables)
 

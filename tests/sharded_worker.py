@@ -24,16 +24,18 @@ def main(cache_dir: str) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from fallmace import learner, mace, sharding
-    from fallmace.abstract import make_model
+    from fallmace.learning import learner
+    from fallmace.learning import mace
+    from fallmace.infra import sharding
+    from fallmace.model.abstract import make_model
     from fallmace.body import falls
     from fallmace.body.scene import make_scene
     from fallmace.config import DPConfig, LearnerConfig, ModelConfig, RepairConfig, TableConfig
-    from fallmace.feasibility import load_tables
-    from fallmace.initial import make_start_distribution, sample_initial_states
-    from fallmace.planner import experience, load_planner
-    from fallmace.robot import load_robot
-    from fallmace.runtime import enable_compilation_cache
+    from fallmace.model.feasibility import load_tables
+    from fallmace.model.initial import make_start_distribution, sample_initial_states
+    from fallmace.planning.planner import experience, load_planner
+    from fallmace.model.robot import load_robot
+    from fallmace.infra.runtime import enable_compilation_cache
 
     enable_compilation_cache()
     out = {"devices": jax.device_count(), "seconds": {}}

@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fallmace import abstract as ab
-from fallmace.abstract import Action, FallState, fall_without_stopper, free_phase, impact, phase
-from fallmace.fall import simulate_fall
-from fallmace.initial import check_state, stance_state
+from fallmace.model import abstract as ab
+from fallmace.model.abstract import Action, FallState, fall_without_stopper, free_phase, impact, phase
+from fallmace.model.fall import simulate_fall
+from fallmace.model.initial import check_state, stance_state
 
 G = 9.8
 

@@ -6,7 +6,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from fallmace.body import contacts, falls, ik, reference
+from fallmace.body import contacts
+from fallmace.body import falls
+from fallmace.body import ik
+from fallmace.body import reference
 from fallmace.body.projection import project
 from fallmace.body.scene import make_scene
 
@@ -145,7 +148,7 @@ def test_mjx_matches_cpu_mujoco_on_a_pushed_fall(scene, spec, one_foot_push):
 
 def test_dp_controller_beats_unplanned_on_one_foot_6n(scene, kin, spec, model, tables, table_cache, one_foot_push):
     from fallmace.config import DPConfig, ModelConfig
-    from fallmace.planner import load_planner
+    from fallmace.planning.planner import load_planner
 
     stance, sims, s0 = one_foot_push
     planner = load_planner(model, spec.successors, tables, ModelConfig(),
@@ -158,7 +161,8 @@ def test_dp_controller_beats_unplanned_on_one_foot_6n(scene, kin, spec, model, t
 
 def test_full_body_tables_from_synthetic_falls():
     """The contact-sequence text, the sweep's means and reductions and the report, on hand-made falls."""
-    from fallmace.body import evaluate, outputs
+    from fallmace.evaluation import full_body as evaluate
+    from fallmace.evaluation import full_body_report as outputs
 
     names = ("r_toe", "hands", "head")
     inf = np.inf
@@ -181,7 +185,7 @@ def test_full_body_tables_from_synthetic_falls():
 
 def test_fall_detection_is_the_energy_test():
     """The policy engages only when the pendulum passes the vertical: dtheta1^2 > 2 g (1 - cos theta1) / r1."""
-    from fallmace.abstract import FallState
+    from fallmace.model.abstract import FallState
     from fallmace.body.controllers import is_falling
 
     th, r = -0.118, 0.181
@@ -195,7 +199,8 @@ def test_fall_detection_is_the_energy_test():
 def test_traces_file_and_the_filmstrip_command(tmp_path, scene):
     """traces_2017.npz round-trips; the renderer refuses a directory without traces or without GL, and renders
     one PNG per case and controller where GL works."""
-    from fallmace.body import outputs, pictures
+    from fallmace.evaluation import full_body_report as outputs
+    from fallmace.body import pictures
 
     T, nq = 30, scene.mj_model.nq
     qpos = np.repeat(np.asarray(scene.stance_qpos)[:, None], T, 1)  # (3 stances, T, nq): standing still

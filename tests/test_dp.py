@@ -7,10 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fallmace import dp
+from fallmace.planning import dp
 from fallmace.config import DPConfig, ModelConfig
-from fallmace.initial import stance_state
-from fallmace.planner import experience, load_experience, load_planner, save_experience
+from fallmace.model.initial import stance_state
+from fallmace.planning.planner import experience, load_experience, load_planner, save_experience
 
 COARSE = DPConfig(n_rdot=3, n_theta2=5, n_theta1=12, n_dtheta1=11, n_r1=4, batch=64, table_method="exact")
 DT = 0.02  # a coarse integrator step keeps the brute force small
@@ -157,7 +157,7 @@ def test_two_levels_within_tolerance_and_never_below(spec, tables, coarse_model,
 
 def test_plans_replay_to_their_impulses(spec, tables, model, tmp_path):
     planner = load_planner(model, spec.successors, tables, ModelConfig(), COARSE, tmp_path, name="full")
-    from fallmace.initial import make_start_distribution, sample_initial_states
+    from fallmace.model.initial import make_start_distribution, sample_initial_states
 
     s, _ = sample_initial_states(make_start_distribution(spec), jax.random.key(5), (40,))
     s = jax.tree.map(np.asarray, s)
@@ -168,7 +168,7 @@ def test_plans_replay_to_their_impulses(spec, tables, model, tmp_path):
     taken = np.asarray(a.taken) & (np.asarray(p.parts).T >= 0)
     assert np.asarray(a.feasible)[taken].all()  # every planned contact is feasible in the simulator
     # Each planned contact's impulse, recomputed phase by phase.
-    from fallmace.abstract import Action, phase
+    from fallmace.model.abstract import Action, phase
 
     for i in range(0, 40, 7):
         cur = jax.tree.map(lambda x: jnp.asarray(x[i]), s)
@@ -207,7 +207,7 @@ def test_one_foot_stepping_then_more_contacts(spec, tables, model, tmp_path):
 
 def test_experience_tuples(spec, tables, model, tmp_path):
     planner = load_planner(model, spec.successors, tables, ModelConfig(), COARSE, tmp_path, name="full")
-    from fallmace.initial import make_start_distribution, sample_initial_states
+    from fallmace.model.initial import make_start_distribution, sample_initial_states
 
     s, _ = sample_initial_states(make_start_distribution(spec), jax.random.key(9), (30,))
     tuples = experience(planner, s, n_tuples=25)

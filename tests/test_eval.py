@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import eval as eval_cli
-from fallmace.eval_run import load_run, read_cases
-from fallmace.evaluation import replay
+from fallmace.evaluation.cases import load_run, read_cases
+from fallmace.evaluation.compare import replay
 
 OUTPUTS = ("summary.json", "cases.csv", "reward_histogram.png", "impulse_vs_dtheta1.png", "strategies.csv", "report.md",
            "sweep.csv", "sweep.png")

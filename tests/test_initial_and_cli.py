@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fallmace.config import ModelConfig, StartConfig, TableConfig
-from fallmace.initial import make_start_distribution, push_to_dtheta1, sample_initial_states
+from fallmace.model.initial import make_start_distribution, push_to_dtheta1, sample_initial_states
 
 
 def test_n0_matches_its_definition(spec):
@@ -31,7 +31,7 @@ def test_n0_matches_its_definition(spec):
 
 
 def test_push_estimate_scale(spec):
-    # DESIGN: about 0.5 F rad/s (with a 0.25 m lever); the head is 0.32 m above the toes here.
+    # The rounded estimate of docs/model.md: about 0.5 F rad/s (a 0.25 m lever); the head is 0.32 m above the toes here.
     w = push_to_dtheta1(spec, "two_feet", 1.0)
     assert 0.4 < w < 0.8
     assert push_to_dtheta1(spec, "two_feet", 6.0) == pytest.approx(6 * w)

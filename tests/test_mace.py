@@ -8,10 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fallmace import learner, mace
-from fallmace.abstract import action_box
+from fallmace.learning import learner
+from fallmace.learning import mace
+from fallmace.model.abstract import action_box
 from fallmace.config import LearnerConfig
-from fallmace.initial import make_start_distribution, sample_initial_states
+from fallmace.model.initial import make_start_distribution, sample_initial_states
 
 
 @pytest.fixture(scope="module")
@@ -122,9 +123,9 @@ def test_export_parity_and_numpy_only(net, params, spec, model, tmp_path):
     """The numpy policy equals the JAX one: the network's choices and actions exactly (< 1e-5); after the
     action filter too, but for the rare state where a candidate sits within float32 rounding of a table
     cell's edge (float64 in numpy), at most 1 in 200 here."""
-    from fallmace.checkpoint import export_policy
+    from fallmace.learning.checkpoint import export_policy
     from fallmace.config import RepairConfig
-    from fallmace.deploy import Policy
+    from fallmace.deploy.policy import Policy
 
     path = tmp_path / "policy.npz"
     export_policy(path, jax.tree.map(np.asarray, params), spec, model, net)
@@ -150,5 +151,5 @@ def test_export_parity_and_numpy_only(net, params, spec, model, tmp_path):
 
     one_part, one_action = policy(int(s.c1[0]), float(s.theta1[0]), float(s.dtheta1[0]), float(s.r1[0]), float(s.dr1[0]), float(s.t[0]))
     assert int(one_part) == int(part[0]) and one_action.shape == (3,)
-    code = f"import sys; from fallmace.deploy import Policy; Policy.load({str(path)!r})(0, 0.1, 2.0, 0.19); assert 'jax' not in sys.modules"
+    code = f"import sys; from fallmace.deploy.policy import Policy; Policy.load({str(path)!r})(0, 0.1, 2.0, 0.19); assert 'jax' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -5,7 +5,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from fallmace.robot import ROBOTS_DIR
+from fallmace.model.robot import ROBOTS_DIR
 
 MJCF = ROBOTS_DIR / "bioloidgp" / "bioloidgp.xml"
 

@@ -5,11 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fallmace.abstract import Action, FallState, action_box
-from fallmace.abstract import phase as _phase
+from fallmace.model.abstract import Action, FallState, action_box
+from fallmace.model.abstract import phase as _phase
 from fallmace.config import RepairConfig
-from fallmace.repair import candidates, offsets
-from fallmace.repair import repair as _repair
+from fallmace.learning.action_filter import candidates, offsets
+from fallmace.learning.action_filter import repair as _repair
 
 # Jitted once per shape: eager dispatch of the phases' scans would dominate the test time.
 phase = jax.jit(_phase)
@@ -81,9 +81,9 @@ def test_window_zero_is_no_filter(spec, model):
 def test_numpy_feasibility_matches_the_model(spec, model, tmp_path):
     """The deployment's numpy feasibility test agrees with ``abstract.phase`` (float64 against float32:
     an action within rounding of a table cell's edge may differ, so a few per thousand are allowed)."""
-    from fallmace import mace
-    from fallmace.checkpoint import export_policy
-    from fallmace.deploy import Policy
+    from fallmace.learning import mace
+    from fallmace.learning.checkpoint import export_policy
+    from fallmace.deploy.policy import Policy
 
     net = mace.make_mace(model, spec.n_experts)
     export_policy(tmp_path / "p.npz", jax.tree.map(np.asarray, net.init(jax.random.key(0))), spec, model, net)

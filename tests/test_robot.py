@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from fallmace.config import TableConfig
-from fallmace.feasibility import build_tables, load_tables
-from fallmace.robot import ROBOTS_DIR, RobotSpecError, load_robot
+from fallmace.model.feasibility import build_tables, load_tables
+from fallmace.model.robot import ROBOTS_DIR, RobotSpecError, load_robot
 
 
 def test_mass_and_inertia_match_design(spec):

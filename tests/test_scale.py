@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from fallmace import distributed, sharding
+from fallmace.infra import distributed
+from fallmace.infra import sharding
 
 
 def test_padding_helpers():

@@ -7,8 +7,8 @@ import pytest
 
 import scale_jobs
 import train
-from fallmace import learner
-from fallmace.checkpoint import CheckpointError, load_checkpoint
+from fallmace.learning import learner
+from fallmace.learning.checkpoint import CheckpointError, load_checkpoint
 
 
 def tiny(tmp_path, cache, name, *extra):
@@ -69,7 +69,7 @@ def test_interrupted_and_resumed_equals_uninterrupted(full_run, table_cache, mon
 def test_mismatched_or_corrupt_checkpoint_is_refused(full_run, tmp_path):
     run_dir, _ = full_run
     template_config = json.loads((run_dir / "config.json").read_text())
-    from fallmace.cli import from_dict
+    from fallmace.infra.cli import from_dict
 
     config = from_dict(train.TrainConfig, template_config)
     other = json.loads(json.dumps(config.identity()))

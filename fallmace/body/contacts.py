@@ -1,4 +1,4 @@
-"""Floor contact forces per body part and the impulse metric of the 2015 code (DESIGN section 5).
+"""Floor contact forces per body part and the impulse metric of the 2015 code (docs/body.md).
 
 Per step, the whole body's impulse is ``max(0, (sum of vertical contact forces - m g) dt)``,
 summed over a sliding 20 ms window; a fall's figure is the largest window over

@@ -2,7 +2,7 @@
 
 All three track position targets through the robot's position actuators.
 Unplanned holds the initial pose. DP and the policy use the joint-level policy
-of DESIGN section 5: the abstract action of the next contact gives the
+of Kumar, Ha & Liu 2017 (docs/body.md): the abstract action of the next contact gives the
 stopper triangle at impact, (r1, r2, theta2), and one damped-least-squares IK
 step per control step moves the pose toward it (``ik.ik_step``; the PD servos
 track the iterate). DP executes its plan from the initial abstract state open
@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace import mace
-from fallmace.abstract import Action, FallModel, FallState, free_phase, phase, stopper_geometry
+from fallmace.learning import mace
+from fallmace.model.abstract import Action, FallModel, FallState, free_phase, phase, stopper_geometry
 from fallmace.body import ik
 from fallmace.body.projection import project
 from fallmace.body.rollout import FallSim
@@ -30,7 +30,7 @@ GRAVITY = 9.81
 
 def is_falling(state: FallState) -> jax.Array:
     """The pendulum topples forward: moving forward and past the vertical, or with the energy to pass it
-    (``dtheta1 > sqrt(2 g (1 - cos theta1) / r1)``, DESIGN section 2)."""
+    (``dtheta1 > sqrt(2 g (1 - cos theta1) / r1)``, docs/model.md)."""
     energy = 0.5 * state.dtheta1**2 > GRAVITY * (1.0 - jnp.cos(state.theta1)) / state.r1
     return (state.dtheta1 > 0) & ((state.theta1 >= 0) | energy)
 
@@ -92,7 +92,7 @@ def make_dp_controller(kin: ik.Kinematics):
 
 def dp_targets(model: FallModel, plans) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per fall the planned contacts' (c1 (B, K), c2 (B, K), target triangles (B, K, 3)) from replayed DP plans
-    (``evaluation.MethodFalls``: the states before each contact come from its replay)."""
+    (``fall.PlannedFalls``: the states before each contact come from its replay)."""
     fall = plans.fall
     before = jax.tree.map(lambda x: jnp.asarray(x[:-1]), fall.states)  # (K, B) the state before each contact
     tri = impact_triple(model, before, Action.from_array(jnp.swapaxes(jnp.asarray(plans.actions), 0, 1)))

@@ -16,8 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace.abstract import FallState
-from fallmace.body import ik, rollout
+from fallmace.model.abstract import FallState
+from fallmace.body import ik
+from fallmace.body import rollout
 from fallmace.body.controllers import make_dp_controller, make_policy_controller, triangle_state
 from fallmace.body.projection import project
 from fallmace.body.scene import Scene
@@ -83,10 +84,9 @@ def unplanned_falls(scene: Scene, sims, stance, **kw):
 def dp_falls(scene: Scene, kin: ik.Kinematics, planner, sims, s0: FallState, stance, **kw):
     """DP: plans from the measured initial states, executed open loop through the joint-level policy."""
     from fallmace.body.controllers import dp_targets
-    from fallmace.evaluation import dp_falls as plan_falls
 
     s0 = jax.tree.map(np.asarray, s0)
-    plans = plan_falls(planner, s0, planner.depth + 1)
+    plans = planner.falls(s0, planner.depth + 1)
     c1, c2, target = dp_targets(planner.model, plans)
     base = jnp.asarray(scene.stance_qpos)[jnp.asarray(stance)]
     cs = jax.vmap(lambda b, a, c, t: triangle_state(kin, b, a, c, t))(base, c1, c2, target)

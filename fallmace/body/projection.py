@@ -1,4 +1,4 @@
-"""Robot state -> abstract state (DESIGN section 5): the COM about the current contact's point, in the sagittal plane.
+"""Robot state -> abstract state (docs/body.md): the COM about the current contact's point, in the sagittal plane.
 
 With ``x = p . forward`` and ``y = p . up`` and the rod ``v = COM - pivot``:
 ``r1 = |v|``, ``theta1 = atan2(v_x, v_y)`` (from the vertical, forward positive),
@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from fallmace.abstract import FallState
+from fallmace.model.abstract import FallState
 from fallmace.body.scene import Scene
 
 

@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from fallmace.robot import RobotSpec
+from fallmace.model.robot import RobotSpec
 
 PUSH_SITE = "site_push"
 IMU_SENSOR = "head_accel"

@@ -1,0 +1,115 @@
+"""A trained policy against the DP planner on the same initial states: plans, falls, summary, sweeps, timings.
+
+Both methods are scored the same way: their contact plans (parts and actions,
+``-1`` after the end) are recorded as ``fall.PlannedFalls`` and replayed by
+``fall.replay``, so every figure comes from the same simulator and any row of
+the per-case CSV can be replayed. ``train.py``'s summary and ``eval.py``'s are
+both ``summarize`` of ``evaluate_both``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import statistics
+import time
+from collections import Counter
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fallmace.planning import dp
+from fallmace.learning import learner
+from fallmace.learning import mace
+from fallmace.model.abstract import Action, FallModel, FallState
+from fallmace.model.fall import PlannedFalls
+from fallmace import paper
+from fallmace.model.initial import fixed_states
+from fallmace.planning.planner import Planner
+
+METHODS = ("policy", "dp")
+STATE_FIELDS = learner.STATE_FIELDS
+
+
+def evaluate_both(exp, params, states: FallState) -> dict[str, PlannedFalls]:
+    """The policy's greedy falls and the DP's falls from the same (B,) states (``exp``: an ``experiment.Experiment``)."""
+    return {"policy": learner.greedy_falls(exp.net, exp.model, params, states, exp.depth),
+            "dp": exp.planner.falls(states, exp.depth)}
+
+
+def sequences(part_names, falls: PlannedFalls) -> list[str]:
+    """Each fall's contact sequence: the stoppers that landed, then 'torso' if it ended lying flat;
+    '(stopped)' for a fall that stopped before any contact."""
+    landed = np.asarray(falls.fall.landed).T
+    failed = np.asarray(falls.fall.failed)
+    out = []
+    for i in range(len(falls.parts)):
+        seq = [part_names[p] for p, ok in zip(falls.parts[i], landed[i]) if ok]
+        if failed[i]:
+            seq.append("torso")
+        out.append(" > ".join(seq) if seq else "(stopped)")
+    return out
+
+
+def summarize(part_names, policy: PlannedFalls, dp_: PlannedFalls) -> dict:
+    """The comparison's figures: means, win rate (strictly higher minimal reward), wins with another sequence."""
+    pr, dr = policy.min_reward, dp_.min_reward
+    wins = pr > dr + 1e-6
+    other = np.array([a != b for a, b in zip(sequences(part_names, policy), sequences(part_names, dp_))])
+    return {"n_cases": int(len(pr)), "policy_mean_reward": float(pr.mean()), "dp_mean_reward": float(dr.mean()),
+            "policy_mean_max_impulse": float(policy.max_impulse.mean()), "dp_mean_max_impulse": float(dp_.max_impulse.mean()),
+            "policy_win_rate": float(wins.mean()), "different_sequence_wins": int((wins & other).sum()),
+            "ties": float(np.mean(np.abs(pr - dr) <= 1e-6))}
+
+
+def training_summary(exp, result, n: int) -> dict:
+    """train.py's summary: ``summarize`` of the first seed's policy against the DP on ``n`` held-out states
+    (``paper.TEST_SEED``, eval.py's default), the untrained policy's figures, and with several seeds each seed's
+    reward, impulse and win rate with their spread. ``result`` is a ``training.TrainResult``."""
+    states = fixed_states(exp.start, paper.TEST_SEED, n)
+    falls = evaluate_both(exp, result.seed_params(0), states)
+    out = summarize(exp.spec.part_names, falls["policy"], falls["dp"])
+    untrained = learner.greedy_falls(exp.net, exp.model, result.seed_params(0, untrained=True), states, exp.depth)
+    out |= {"untrained_mean_reward": float(untrained.min_reward.mean()),
+            "untrained_mean_max_impulse": float(untrained.max_impulse.mean())}
+    if result.seeds > 1:
+        dp_r = falls["dp"].min_reward
+        each = [learner.greedy_falls(exp.net, exp.model, result.seed_params(i), states, exp.depth) for i in range(result.seeds)]
+        per = np.asarray([f.min_reward.mean() for f in each])
+        out["seeds"] = {"seeds": [result.seed + i for i in range(result.seeds)], "policy_mean_reward": [float(v) for v in per],
+                        "policy_mean_max_impulse": [float(f.max_impulse.mean()) for f in each],
+                        "policy_win_rate": [float(np.mean(f.min_reward > dp_r + 1e-6)) for f in each],
+                        "mean": float(per.mean()), "std": float(per.std(ddof=1)), "min": float(per.min()), "max": float(per.max())}
+    return out
+
+
+def most_frequent(items: list[str]) -> tuple[str, float]:
+    """The most frequent item and its share."""
+    item, n = Counter(items).most_common(1)[0]
+    return item, n / len(items)
+
+
+# ----------------------------------------------------------------------------- timings
+
+
+def median_time(fn, repeats: int) -> float:
+    """Median seconds of ``fn()`` over ``repeats`` calls after one warm-up (compilation) call."""
+    jax.block_until_ready(fn())  # compile
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def query_times(net, model, params, planner: Planner, state: FallState, repeats: int) -> dict:
+    """Median seconds of one single-state decision: the policy's forward pass, selection and filter; the DP's
+    first-level search (tables built). ``state`` is one state (batch shape (1,))."""
+    s = jax.tree.map(jnp.asarray, state)
+    act = jax.jit(lambda p, x: mace.act(net, model, p, x)[:2])
+    search = jax.jit(lambda x: dp.search(planner.model, planner.tables, x, planner.succ_lists[x.c1], planner.config))
+    policy_s = median_time(lambda: act(params, s), repeats)
+    dp_s = median_time(lambda: search(s), repeats)
+    return {"policy_query_s": policy_s, "dp_query_s": dp_s, "speedup": dp_s / policy_s}

@@ -1,0 +1,76 @@
+"""Full-body evaluation: stance x push scenarios under Unplanned, DP and the policy, the 2017 cases, profiles, filmstrips.
+
+Every controller gets the same push phase; the abstract initial state measured
+at its end (``falls.push_phase``) is the push mapping that replaces the push
+estimate of docs/model.md. Figures per fall: the max 20 ms impulse (N s), the
+contact sequence (parts in order of first floor contact, each with its own
+largest window) and the head accelerometer's peak (G).
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from fallmace.infra import sharding
+from fallmace.body import falls
+
+CONTROLLERS = ("unplanned", "dp", "policy")
+
+
+def run_scenarios(run, stance: np.ndarray, push: np.ndarray, duration_s: float = falls.DURATION_S, trace: bool = False,
+                  mesh=None):
+    """(B,) scenarios of ``run`` (an ``experiment.TrainedRun``) under the three controllers: ({controller: FallSummary}, {controller: trace}, measured s0).
+
+    The scenarios are sharded over ``mesh`` (default: all of this process's devices), padded to a multiple of
+    its devices; the padding is dropped from every result.
+    """
+    mesh = sharding.make_mesh() if mesh is None else mesh
+    (stance, push), n = sharding.put_batch((np.asarray(stance, np.int32), np.asarray(push, np.float32)), mesh)
+    exp = run.experiment
+    body = exp.body
+    sims, s0 = falls.push_phase(body.scene, stance, push)
+    out, traces = {}, {}
+    out["unplanned"], traces["unplanned"] = falls.unplanned_falls(body.scene, sims, stance, duration_s=duration_s, trace=trace)
+    (out["dp"], traces["dp"]), _ = falls.dp_falls(body.scene, body.kin, exp.planner, sims, s0, stance, duration_s=duration_s, trace=trace)
+    out["policy"], traces["policy"] = falls.policy_falls(body.scene, body.kin, exp.net, exp.model, run.params, sims, stance,
+                                                         duration_s=duration_s, trace=trace)
+    real = lambda tree: jax.tree.map(lambda x: np.asarray(x)[:n], tree)  # noqa: E731
+    return real(out), (real(traces) if trace else traces), real(s0)
+
+
+def sequence_text(names, summary, i: int) -> str:
+    """'hands 0.56 > head 0.54': parts in order of first floor contact (not the initial support), with their impulses."""
+    ft = summary.first_touch[i]
+    order = [k for k in np.argsort(ft) if np.isfinite(ft[k]) and k < len(names)]
+    items = [f"{names[k]} {summary.part_impulse[i][k]:.2f}" for k in order]
+    return " > ".join(items) if items else "(no new contact)"
+
+
+def scenario_rows(spec, stance, push, results, s0) -> list[dict]:
+    """One row per scenario and controller: stance, push, the measured initial state, contacts, figures."""
+    names = spec.part_names
+    stances = spec.stances
+    rows = []
+    for i in range(len(stance)):
+        base = {"stance": stances[int(stance[i])].name, "push_N": float(push[i]), "theta1_0": float(s0.theta1[i]),
+                "dtheta1_0": float(s0.dtheta1[i]), "r1_0": float(s0.r1[i])}
+        for c in CONTROLLERS:
+            s = results[c]
+            rows.append(base | {"controller": c, "contacts": sequence_text(names, s, i), "max_impulse": float(s.max_impulse[i]),
+                                "head_peak_g": float(s.peak_accel_g[i])})
+    return rows
+
+
+def sweep_summary(rows: list[dict]) -> dict:
+    """Mean max impulse per controller and stance, and the policy's and DP's reduction against Unplanned."""
+    out = {}
+    stances = list(dict.fromkeys(r["stance"] for r in rows))
+    for st in stances + ["all"]:
+        sub = [r for r in rows if st == "all" or r["stance"] == st]
+        mean = {c: float(np.mean([r["max_impulse"] for r in sub if r["controller"] == c])) for c in CONTROLLERS}
+        head = {c: float(np.mean([r["head_peak_g"] for r in sub if r["controller"] == c])) for c in CONTROLLERS}
+        out[st] = {"mean_max_impulse": mean, "mean_head_peak_g": head,
+                   "policy_reduction_vs_unplanned": 1 - mean["policy"] / mean["unplanned"],
+                   "dp_reduction_vs_unplanned": 1 - mean["dp"] / mean["unplanned"]}
+    return out

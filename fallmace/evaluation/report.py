@@ -1,0 +1,104 @@
+"""``eval.py``'s outputs: the evaluation in order, then summary.json, CSVs, plots, report.md and the terminal table."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import jax
+import numpy as np
+
+from fallmace import paper
+from fallmace.evaluation import compare as evaluation
+from fallmace.infra import plots as report
+from fallmace.experiment import TrainedRun
+from fallmace.evaluation.cases import dp_tables_seconds, evaluate_both, read_states, strategies, sweep, write_cases, write_csv
+from fallmace.model.initial import fixed_states
+
+def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dict:
+    """Evaluate ``run`` as ``config`` (an ``EvalConfig``) says and write everything into ``out``; returns the summary."""
+    out.mkdir(parents=True, exist_ok=True)
+    if config.states:
+        states = read_states(config.states, run.experiment.spec)
+        source = f"states from {config.states}"
+    else:
+        states = fixed_states(run.experiment.start, config.seed, config.n_cases)
+        source = f"{config.n_cases} states of N0, seed {config.seed}"
+    names = run.experiment.spec.part_names
+    falls = evaluate_both(run, states)
+    summary = evaluation.summarize(names, falls["policy"], falls["dp"])
+    one = jax.tree.map(lambda x: np.asarray(x)[:1], states)
+    summary |= evaluation.query_times(run.experiment.net, run.experiment.model, run.params, run.experiment.planner, one, config.timing_repeats)
+    summary["dp_tables_s"] = dp_tables_seconds(run) if config.time_tables else None
+    summary |= {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "states": source,
+                "run_dir": str(run.run_dir)}
+    write_cases(out / "cases.csv", names, states, falls)
+    title = f"{run.experiment.spec.name}: {summary['n_cases']} falls"
+    report.reward_histogram(out / "reward_histogram.png", falls["policy"].min_reward, falls["dp"].min_reward, title)
+    report.impulse_vs_dtheta1(out / "impulse_vs_dtheta1.png", np.asarray(states.dtheta1), falls["policy"].max_impulse,
+                              falls["dp"].max_impulse, title)
+    body = None
+    if config.full_body:
+        from fallmace.evaluation.full_body_report import full_body
+
+        body = full_body(run, out / "full_body", config.pushes, config.render, log)
+    strat = strategies(run, body["push_mapping"] if body else None)
+    write_csv(out / "strategies.csv", strat)
+    sweep_rows = None
+    if config.sweep:
+        sweep_rows = sweep(run, config.sweep_dtheta1, config.sweep_states, config.seed)
+        write_csv(out / "sweep.csv", sweep_rows)
+        report.sweep_plot(out / "sweep.png", sweep_rows, f"{run.experiment.spec.name}: stance x initial angular velocity")
+    if body:
+        a = body["sweep"]["all"]
+        summary["full_body"] = {"mean_max_impulse": a["mean_max_impulse"], "policy_reduction_vs_unplanned": a["policy_reduction_vs_unplanned"],
+                                "n_falls": body["n_falls"]}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    text = markdown(summary, strat, sweep_rows) + ("\nFull-body results: [full_body/full_body.md](full_body/full_body.md)\n" if body else "")
+    (out / "report.md").write_text(text)
+    log(terminal_table(summary, strat))
+    log(f"outputs: {out}")
+    return summary
+
+
+def _fmt(v) -> str:
+    return f"{v:.4f}" if isinstance(v, float) else str(v)
+
+
+def markdown(summary: dict, strat: list[dict], sweep_rows: list[dict] | None) -> str:
+    s, P = summary, paper.ABSTRACT_RESULTS
+    lines = [f"# Policy against DP ({s['n_cases']} falls, {s['device']})", "", f"States: {s['states']}. Run: `{s['run_dir']}`.", "",
+             "| | MACE policy | DP | paper (policy / DP) |", "|---|---|---|---|",
+             f"| mean reward | {s['policy_mean_reward']:.4f} | {s['dp_mean_reward']:.4f} | {P['policy_mean_reward']} / {P['dp_mean_reward']} |",
+             f"| mean max impulse (N s) | {s['policy_mean_max_impulse']:.4f} | {s['dp_mean_max_impulse']:.4f} | "
+             f"{P['policy_mean_max_impulse']} / {P['dp_mean_max_impulse']} |",
+             f"| policy wins (strictly higher reward) | {100 * s['policy_win_rate']:.1f}% | | {100 * P['policy_win_rate']:.1f}% |",
+             f"| wins with another contact sequence | {s['different_sequence_wins']} | | |",
+             f"| single-state query (ms) | {1e3 * s['policy_query_s']:.3f} | {1e3 * s['dp_query_s']:.3f} | 0.8 / 1000-10000 (2015 DP) |",
+             f"| speedup of the policy | {s['speedup']:.0f}x | | 50-400x |"]
+    if s.get("dp_tables_s") is not None:
+        lines.append(f"| DP tables build (s) | | {s['dp_tables_s']:.1f} | |")
+    lines += ["", "![reward histogram](reward_histogram.png)", "", "![max impulse against initial angular velocity](impulse_vs_dtheta1.png)",
+              "", f"## The 2017 cases (initial states: {strat[0]['initial_state']})", "", "| stance | push (N) | θ̇1 (rad/s) | method | contacts (impulse N s) | max impulse |",
+              "|---|---|---|---|---|---|"]
+    lines += [f"| {r['stance']} | {r['push_N']:.0f} | {r['dtheta1']:.3f} | {r['method']} | {r['contacts']} | {r['max_impulse']:.3f} |" for r in strat]
+    if sweep_rows:
+        lines += ["", "## Sweep: stance x initial angular velocity", "", "![sweep](sweep.png)", "",
+                  "| stance | θ̇1 | push est. (N) | policy max j | DP max j | policy sequence | DP sequence |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['stance']} | {r['dtheta1']:.2f} | {r['push_N_estimate']:.1f} | {r['policy_mean_max_impulse']:.3f} | "
+                  f"{r['dp_mean_max_impulse']:.3f} | {r['policy_top_sequence']} ({100 * r['policy_top_share']:.0f}%) | "
+                  f"{r['dp_top_sequence']} ({100 * r['dp_top_share']:.0f}%) |" for r in sweep_rows]
+    return "\n".join(lines) + "\n"
+
+
+def terminal_table(summary: dict, strat: list[dict]) -> str:
+    s = summary
+    rows = [("", "policy", "DP"), ("mean reward", s["policy_mean_reward"], s["dp_mean_reward"]),
+            ("mean max impulse (N s)", s["policy_mean_max_impulse"], s["dp_mean_max_impulse"]),
+            ("query (ms)", 1e3 * s["policy_query_s"], 1e3 * s["dp_query_s"])]
+    lines = [f"{a:26}{_fmt(b):>12}{_fmt(c):>12}" for a, b, c in rows]
+    lines.append(f"policy wins {100 * s['policy_win_rate']:.1f}% of {s['n_cases']} ({s['different_sequence_wins']} with another "
+                 f"sequence); policy query {s['speedup']:.0f}x faster on {s['device']}")
+    lines.append("the 2017 cases:")
+    lines += [f"  {r['stance']:10} {r['push_N']:3.0f} N  {r['method']:6} {r['contacts']}" for r in strat]
+    return "\n".join(lines)

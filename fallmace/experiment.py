@@ -1,0 +1,130 @@
+"""One experiment from one config: the only place that wires robot -> kinematic tables -> abstract model -> planner
+-> network (-> the MJX scene), and the one reader of a run directory.
+
+    exp = build_experiment(TrainConfig())          # what a run needs, from its config alone
+    run = load_run("runs/<run>")                   # a finished run: its experiment and trained parameters
+
+``train.py``, ``eval.py``, the benchmarks and the test workers all build through here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import pathlib
+from typing import Callable
+
+import jax
+import numpy as np
+
+from fallmace.config import TrainConfig
+from fallmace.infra.cli import from_dict
+from fallmace.learning import mace
+from fallmace.learning.checkpoint import load_exported_params
+from fallmace.model.abstract import FallModel, make_model
+from fallmace.model.feasibility import KinematicTables, load_tables
+from fallmace.model.initial import StartDistribution, make_start_distribution
+from fallmace.model.robot import RobotSpec, load_robot
+from fallmace.planning.dp import longest_path
+from fallmace.planning.planner import Planner, load_planner
+
+CONFIG_FILE = "config.json"
+POLICY_FILE = "policy.npz"
+
+
+@dataclasses.dataclass(frozen=True)
+class FullBody:
+    """The full robot in MJX: the scene and the kinematics the IK works on."""
+
+    scene: object
+    """``body.scene.Scene``."""
+    kin: object
+    """``body.ik.Kinematics``."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Experiment:
+    """Everything a run needs besides its trained parameters, built from its config (``build_experiment``)."""
+
+    config: TrainConfig
+    spec: RobotSpec
+    tables: KinematicTables
+    """The kinematic feasibility tables."""
+    model: FallModel
+    start: StartDistribution
+    """N0, the initial-state distribution."""
+    planner: Planner
+    net: mace.MACE
+
+    @property
+    def depth(self) -> int:
+        """Contacts of a policy fall: the contact graph's longest path, plus the no-stopper end."""
+        return longest_path(self.spec.successors) + 1
+
+    @functools.cached_property
+    def body(self) -> FullBody:
+        """The MJX scene of the robot and its IK kinematics (built on first use)."""
+        from fallmace.body import ik
+        from fallmace.body.scene import make_scene
+
+        scene = make_scene(self.spec)
+        return FullBody(scene=scene, kin=ik.make_kinematics(scene))
+
+
+def build_experiment(config: TrainConfig, table_progress: Callable[[str, int, int], None] | None = None, mesh=None) -> Experiment:
+    """The robot spec, its kinematic tables, the abstract model, N0, the DP planner and the MACE network of ``config``.
+
+    Derived tables come from the cache (``config.cache_dir``) when their keys match, else they are built and cached;
+    ``table_progress(part_name, i, n)`` reports each DP value table built; ``mesh`` shards the DP sweeps.
+    """
+    cache = config.cache_dir or None
+    spec = load_robot(config.robot)
+    tables = load_tables(spec, config.tables, cache)
+    model = make_model(spec, tables, config.model)
+    progress = None if table_progress is None else (lambda c, i, n: table_progress(spec.part_names[c], i, n))
+    planner = load_planner(model, tables, config.dp, cache, progress=progress, name=spec.name, mesh=mesh)
+    return Experiment(config=config, spec=spec, tables=tables, model=model, start=make_start_distribution(spec, config.start),
+                      planner=planner, net=mace.make_mace(model, spec.n_experts, config.repair))
+
+
+def read_config(run_dir: str | pathlib.Path) -> TrainConfig:
+    """The ``TrainConfig`` a run directory was written with; refused with the reason if missing or unreadable."""
+    path = pathlib.Path(run_dir) / CONFIG_FILE
+    if not path.is_file():
+        raise ValueError(f"{run_dir} is not a run directory (no {CONFIG_FILE}); train one with train.py")
+    try:
+        data = json.loads(path.read_text())
+        return from_dict(TrainConfig, data)
+    except (json.JSONDecodeError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not a valid run config ({e})") from None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TrainedRun:
+    """A finished run: its directory, its experiment and the policy's parameters (``policy.npz``)."""
+
+    run_dir: pathlib.Path
+    experiment: Experiment
+    params: dict
+
+
+def load_run(run_dir: str | pathlib.Path, cache_dir: str | None = None) -> TrainedRun:
+    """Rebuild a finished run from ``config.json`` and ``policy.npz``; refuse a directory that is not one, or a policy
+    exported for another robot or another action filter. ``cache_dir`` overrides the run's cache of derived data."""
+    run_dir = pathlib.Path(run_dir)
+    config = read_config(run_dir)
+    if not (run_dir / POLICY_FILE).is_file():
+        raise ValueError(f"{run_dir} holds no {POLICY_FILE} (the run has not finished; continue it with train.py --resume {run_dir})")
+    if cache_dir is not None:
+        config = dataclasses.replace(config, cache_dir=cache_dir)
+    exp = build_experiment(config)
+    params, meta = load_exported_params(run_dir / POLICY_FILE)
+    if meta["robot"] != exp.spec.name or meta["parts"] != list(exp.spec.part_names):
+        raise ValueError(f"{run_dir}/{POLICY_FILE} was exported for robot {meta['robot']!r} with parts {meta['parts']}, "
+                         f"not {exp.spec.name!r} with {list(exp.spec.part_names)}")
+    if meta["repair"] != dataclasses.asdict(config.repair):
+        raise ValueError(f"{run_dir}/{POLICY_FILE} was exported with action filter {meta['repair']}, but {CONFIG_FILE} says "
+                         f"{dataclasses.asdict(config.repair)}")
+    return TrainedRun(run_dir=run_dir, experiment=exp, params=jax.tree.map(jax.numpy.asarray, params))
+

@@ -1,0 +1,65 @@
+"""Command lines over frozen config dataclasses: field docstrings are the ``--help``."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import sys
+from typing import Sequence, TypeVar
+
+import tyro
+
+T = TypeVar("T")
+
+
+def parse(cls: type[T], presets: dict[str, tuple[str, T]], default: str, args: Sequence[str] | None = None,
+          description: str = "", prog: str | None = None) -> T:
+    """Parse ``[--preset NAME] [--field value ...]``: the preset gives the defaults, flags override them.
+
+    A value the config refuses (its ``validate``) exits with one line that names the field and its range."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", choices=list(presets), default=default)
+    known, rest = pre.parse_known_args(sys.argv[1:] if args is None else list(args))
+    listing = "; ".join(f"{name}: {text}" for name, (text, _) in presets.items())
+    text = f"{description}\n\n--preset {{{','.join(presets)}}} picks the defaults below (now: {known.preset}). {listing}."
+    try:
+        return tyro.cli(cls, default=presets[known.preset][1], args=rest, description=text.strip(), prog=prog)
+    except ValueError as e:
+        raise SystemExit(f"{prog or cls.__name__}: {e}") from None
+
+
+def write_config(config, path: pathlib.Path) -> None:
+    """Write the resolved config as JSON (nested dataclasses become objects)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(dataclasses.asdict(config), indent=2, default=str) + "\n")
+
+
+def from_dict(cls, data: dict, where: str = ""):
+    """Rebuild a (nested) config dataclass from ``dataclasses.asdict``-style JSON.
+
+    Every field must be present and no other: a missing or unknown one is refused with its dotted name (a config
+    must never fall back to defaults silently)."""
+    import typing
+
+    where = where or cls.__name__
+    if not isinstance(data, dict):
+        raise ValueError(f"{where} must be an object; got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    missing, unknown = sorted(names - set(data)), sorted(set(data) - names)
+    if missing or unknown:
+        raise ValueError(f"{where}: " + "; ".join(([f"missing {', '.join(missing)}"] if missing else [])
+                                                   + ([f"unknown {', '.join(unknown)}"] if unknown else [])))
+    kwargs = {}
+    for field in dataclasses.fields(cls):
+        value, kind = data[field.name], hints[field.name]
+        if dataclasses.is_dataclass(kind):
+            value = from_dict(kind, value, f"{where}.{field.name}")
+        elif kind is pathlib.Path:
+            value = pathlib.Path(value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[field.name] = value
+    return cls(**kwargs)

@@ -1,0 +1,53 @@
+"""The policy's action filter: replace an infeasible action by the nearest feasible one (``RepairConfig``).
+
+A grid of n_delta x n_theta2 candidates spans +-window of each range around
+the action (clipped to the box; rdot kept). One free phase per delta candidate
+serves all its theta2 candidates (``abstract.phase`` runs the free phase on the
+broadcast shape of the state, delta and rdot only). Among the feasible
+candidates the one nearest to the action in box-normalised (theta2, delta)
+wins; the action itself is a candidate (odd grid counts), so a feasible action
+is returned unchanged. Where no candidate is feasible the action is returned.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from fallmace.model.abstract import Action, FallModel, FallState, action_box, phase
+from fallmace.config import RepairConfig
+from fallmace.infra.export_format import offsets
+
+
+def candidates(model: FallModel, config: RepairConfig, c1, c2, action: Action):
+    """(theta2 (..., 1, n_theta2), delta (..., n_delta, 1)) candidates around ``action``, inside the box."""
+    lo, hi = action_box(model, c1, c2)
+    span = jnp.maximum(hi - lo, 1e-12)  # 0 on non-edges, where nothing is feasible
+    off_t = offsets(config.n_theta2, config.window)
+    off_d = offsets(config.n_delta, config.window)
+    theta2 = jnp.clip(action.theta2[..., None] + off_t * span[..., :1], lo[..., :1], hi[..., :1])[..., None, :]
+    delta = jnp.clip(action.delta[..., None] + off_d * span[..., 1:2], lo[..., 1:2], hi[..., 1:2])[..., :, None]
+    return theta2, delta, span
+
+
+def repair(model: FallModel, config: RepairConfig, state: FallState, c2, action: Action) -> tuple[Action, jax.Array]:
+    """The nearest feasible action to ``action`` for contact ``c2`` from ``state`` (any batch shape).
+
+    Returns (action, feasible): the repaired action (the given one where it is
+    feasible or nothing near it is) and whether the returned action is feasible.
+    """
+    c2 = jnp.asarray(c2, jnp.int32)
+    if config.window == 0:
+        _, tr = phase(model, state, c2, action)
+        return action, tr.feasible
+    theta2, delta, span = candidates(model, config, state.c1, c2, action)
+    grid = lambda x: jnp.asarray(x)[..., None, None]  # noqa: E731
+    _, tr = phase(model, jax.tree.map(grid, state), grid(c2), Action(theta2, delta, grid(action.rdot)))
+    dist = ((theta2 - grid(action.theta2)) / grid(span[..., 0])) ** 2 + ((delta - grid(action.delta)) / grid(span[..., 1])) ** 2
+    dist = jnp.where(tr.feasible, dist, jnp.inf).reshape(*dist.shape[:-2], -1)
+    best = jnp.argmin(dist, -1)
+    found = jnp.isfinite(jnp.min(dist, -1))
+    pick_t = jnp.take_along_axis(jnp.broadcast_to(theta2, tr.feasible.shape).reshape(dist.shape), best[..., None], -1)[..., 0]
+    pick_d = jnp.take_along_axis(jnp.broadcast_to(delta, tr.feasible.shape).reshape(dist.shape), best[..., None], -1)[..., 0]
+    out = Action(theta2=jnp.where(found, pick_t, action.theta2), delta=jnp.where(found, pick_d, action.delta), rdot=action.rdot)
+    return out, found

@@ -1,0 +1,190 @@
+"""The MACE network (Peng et al. 2016, as used by Kumar, Ha & Liu 2017): n actor-critic experts.
+
+Expert i is body part i (the first ``n_experts`` parts of the robot spec): its
+critic V_i(s) estimates the return of using part i as the next contact, its
+actor Pi_i(s) gives the action (theta2, delta, rdot) for it.
+
+Input features (fixed from the robot spec, not learned): a one-hot of the
+current contact c1 over all P parts, then theta1 / (pi/2), (r1 - r_mid) / r_half
+over the kinematic tables' r range, dr1 / 0.1 m/s, (dtheta1 - 2) / 2 rad/s.
+Critics: a shared Dense(32), then per critic Dense(32) and Dense(1); actors:
+per expert three Dense(128) and Dense(3); tanh everywhere; ordinary dense
+layers with biases. Actor outputs are squashed into the expert's action box
+for the current contact: lo + (tanh(z) + 1)/2 (hi - lo); the chosen expert's
+action then passes the action filter of ``fallmace.learning.action_filter``.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from fallmace.model.abstract import Action, FallModel, FallState, action_box
+from fallmace.config import RepairConfig
+from fallmace.learning.action_filter import repair
+
+HIDDEN_CRITIC = 32
+HIDDEN_ACTOR = 128
+ACTOR_LAYERS = 3
+
+
+@struct.dataclass
+class Features:
+    """Fixed input normalisation of the network."""
+
+    n_parts: int = struct.field(pytree_node=False)
+    r_mid: float = struct.field(pytree_node=False)
+    r_half: float = struct.field(pytree_node=False)
+
+    @property
+    def size(self) -> int:
+        return self.n_parts + 4
+
+    def __call__(self, s: FallState) -> jax.Array:
+        onehot = jax.nn.one_hot(s.c1, self.n_parts)
+        cont = jnp.stack([s.theta1 / (jnp.pi / 2), (s.r1 - self.r_mid) / self.r_half, s.dr1 / 0.1, (s.dtheta1 - 2.0) / 2.0], -1)
+        return jnp.concatenate([onehot, cont], -1)
+
+
+def make_features(model: FallModel) -> Features:
+    lo, hi = float(model.table_lo[0]), float(model.table_hi[0])
+    return Features(n_parts=model.n_parts, r_mid=(lo + hi) / 2, r_half=(hi - lo) / 2)
+
+
+class ExpertDense(nn.Module):
+    """n independent dense layers applied at once: (..., n, d_in) -> (..., n, d_out)."""
+
+    n: int
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        d_in = x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(batch_axis=(0,)), (self.n, d_in, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.n, self.features))
+        return jnp.einsum("...ni,nio->...no", x, kernel) + bias
+
+
+class Critics(nn.Module):
+    """(..., d) features -> (..., n) values."""
+
+    n: int
+
+    @nn.compact
+    def __call__(self, x):
+        h = jnp.tanh(nn.Dense(HIDDEN_CRITIC, name="shared")(x))
+        h = jnp.broadcast_to(h[..., None, :], (*h.shape[:-1], self.n, HIDDEN_CRITIC))
+        h = jnp.tanh(ExpertDense(self.n, HIDDEN_CRITIC, name="hidden")(h))
+        return ExpertDense(self.n, 1, name="out")(h)[..., 0]
+
+
+class Actors(nn.Module):
+    """(..., d) features -> (..., n, 3) unsquashed actions."""
+
+    n: int
+
+    @nn.compact
+    def __call__(self, x):
+        h = jnp.broadcast_to(x[..., None, :], (*x.shape[:-1], self.n, x.shape[-1]))
+        for i in range(ACTOR_LAYERS):
+            h = jnp.tanh(ExpertDense(self.n, HIDDEN_ACTOR, name=f"hidden{i}")(h))
+        return ExpertDense(self.n, 3, name="out")(h)
+
+
+@struct.dataclass
+class MACE:
+    """The network's fixed parts: features, the experts' boxes, and the graph mask."""
+
+    features: Features
+    n_experts: int = struct.field(pytree_node=False)
+    repair: RepairConfig = struct.field(pytree_node=False, default=RepairConfig())
+    """The action filter applied to the chosen expert's action (``fallmace.learning.action_filter``)."""
+
+    @property
+    def critics(self) -> Critics:
+        return Critics(self.n_experts)
+
+    @property
+    def actors(self) -> Actors:
+        return Actors(self.n_experts)
+
+    def init(self, key) -> dict:
+        x = jnp.zeros((1, self.features.size))
+        kc, ka = jax.random.split(key)
+        return {"critic": self.critics.init(kc, x)["params"], "actor": self.actors.init(ka, x)["params"]}
+
+
+def make_mace(model: FallModel, n_experts: int, repair: RepairConfig = RepairConfig()) -> MACE:
+    return MACE(features=make_features(model), n_experts=n_experts, repair=repair.validate())
+
+
+def parameter_count(params) -> int:
+    return int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
+
+
+def values(net: MACE, critic_params, state: FallState) -> jax.Array:
+    """(..., n) critic values V_i(s)."""
+    return net.critics.apply({"params": critic_params}, net.features(state))
+
+
+def successor_mask(model: FallModel, net: MACE, c1) -> jax.Array:
+    """(..., n) bool: expert i's body part is a successor of c1 in the contact graph."""
+    return model.successors[c1][..., : net.n_experts]
+
+
+def masked_values(model, net, critic_params, state):
+    """Values with non-successors at -inf."""
+    return jnp.where(successor_mask(model, net, state.c1), values(net, critic_params, state), -jnp.inf)
+
+
+def squash(model: FallModel, net: MACE, c1, raw):
+    """Unsquashed actor outputs (..., n, 3) -> actions in each expert's box for c1: (..., n, 3)."""
+    lo, hi = action_box(model, c1[..., None], jnp.arange(net.n_experts))
+    return lo + (jnp.tanh(raw) + 1.0) / 2.0 * (hi - lo)
+
+
+def actions(net: MACE, model: FallModel, actor_params, state: FallState) -> jax.Array:
+    """(..., n, 3) every expert's action (theta2, delta, rdot), inside its box."""
+    raw = net.actors.apply({"params": actor_params}, net.features(state))
+    return squash(model, net, state.c1, raw)
+
+
+def boltzmann_probabilities(v, mask, temperature):
+    """P_i proportional to exp((V_i - V_max) / T) over the masked experts; zeros where masked out."""
+    v = jnp.where(mask, v, -jnp.inf)
+    top = jnp.max(jnp.where(mask, v, -1e30), -1, keepdims=True)
+    w = jnp.where(mask, jnp.exp((v - top) / temperature), 0.0)
+    return w / jnp.maximum(w.sum(-1, keepdims=True), 1e-30)
+
+
+def act(net: MACE, model: FallModel, params, state: FallState, key=None, temperature=None, noise: float = 0.0):
+    """Choose the next body part and action of each state.
+
+    Greedy (``key`` None): the successor with the highest critic. Otherwise the
+    expert is drawn with Boltzmann probabilities at ``temperature`` and Gaussian
+    noise of ``noise`` x the range is added to its action, clipped to the box.
+    Then the action filter (``net.repair``) makes an infeasible action feasible
+    where a feasible one lies near it.
+    Returns (part (...,) int32, -1 where c1 has no successor; Action; values (..., n)).
+    """
+    mask = successor_mask(model, net, state.c1)
+    v = values(net, params["critic"], state)
+    acts = actions(net, model, params["actor"], state)
+    if key is None:
+        part = jnp.argmax(jnp.where(mask, v, -jnp.inf), -1)
+    else:
+        k_sel, k_noise = jax.random.split(key)
+        probs = boltzmann_probabilities(v, mask, temperature)
+        part = jax.random.categorical(k_sel, jnp.log(jnp.maximum(probs, 1e-30)), -1)
+    chosen = jnp.take_along_axis(acts, part[..., None, None], -2)[..., 0, :]
+    if key is not None and noise > 0:
+        lo, hi = action_box(model, state.c1, part)
+        chosen = jnp.clip(chosen + noise * (hi - lo) * jax.random.normal(k_noise, chosen.shape), lo, hi)
+    action = Action.from_array(chosen)
+    if net.repair.window > 0:
+        action, _ = repair(model, net.repair, state, part, action)
+    part = jnp.where(mask.any(-1), part, -1).astype(jnp.int32)
+    return part, action, v

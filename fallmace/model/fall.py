@@ -1,0 +1,136 @@
+"""A whole fall of the abstract model under a given contact plan, and the one record of planned falls.
+
+Every abstract rollout that is scored (the DP's plans, the policy's greedy falls, the full-body DP targets) is
+recorded as a ``PlannedFalls``: batch-major plans ((B, K) parts, (B, K, 3) actions) and the time-major
+``FallResult`` that ``replay`` gives for them. Any row of it can be replayed alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from fallmace.model.abstract import Action, FallModel, FallState, fall_without_stopper, phase, reward
+
+
+@struct.dataclass
+class FallResult:
+    """A fall under a plan of K contacts (leading axis K on the per-contact fields)."""
+
+    impulses: jax.Array
+    """(K, ...) impulse of each planned contact (N s); 0 where the fall was already over."""
+    taken: jax.Array
+    """(K, ...) bool: the planned contact was executed (the fall was not over before it)."""
+    landed: jax.Array
+    """(K, ...) bool: the contact's stopper landed."""
+    feasible: jax.Array
+    """(K, ...) bool: the executed action was feasible (True where not taken)."""
+    reasons: jax.Array
+    """(K, ...) int32 infeasibility bit flags (``abstract.REASONS``)."""
+    ends_fall: jax.Array
+    """(K, ...) bool: the fall was over after this contact (it stopped, failed, or was infeasible)."""
+    states: FallState
+    """States with leading axis K + 1: the state before each contact, then the last one."""
+    terminal_impulse: jax.Array
+    """Torso impulse after the plan ran out with the fall still going (N s), else 0."""
+    max_impulse: jax.Array
+    """Largest impulse of the fall, terminal impulse included (N s); 0 if it stopped before any."""
+    stopped: jax.Array
+    """The fall ended by rotating back (success)."""
+    failed: jax.Array
+    """The fall ended lying flat (torso impact)."""
+
+    @property
+    def min_reward(self) -> jax.Array:
+        """Minimal reward 1 / (1 + max impulse) over the fall."""
+        return reward(self.max_impulse)
+
+    @property
+    def n_contacts(self) -> jax.Array:
+        """Stoppers that landed."""
+        return self.landed.sum(0)
+
+
+def simulate_fall(model: FallModel, state: FallState, parts, actions: Action) -> FallResult:
+    """Roll a fall forward from ``state`` under K planned (body part, action) pairs.
+
+    ``parts`` is (K, ...) int, ``actions`` an Action of (K, ...) arrays, with the
+    batch shape ``...`` of the state. Contacts after the fall is over are ignored;
+    a negative part ends the plan there. If the plan ends before the fall is over,
+    the body falls on with no stopper (``fall_without_stopper``), the same rule as
+    an infeasible action.
+    """
+
+    def step(carry, plan):
+        s, over, ended, stopped, failed, max_j = carry
+        c2, a = plan
+        nxt, tr = phase(model, s, jnp.maximum(c2, 0), a)
+        ended = ended | (c2 < 0)
+        taken = ~over & ~ended
+        keep = lambda new, old: jnp.where(taken, new, old)  # noqa: E731
+        j = keep(tr.impulse, 0.0)
+        out = (s, j, taken, taken & tr.landed, keep(tr.feasible, True), keep(tr.reasons, 0), taken & tr.done)
+        carry = (jax.tree.map(keep, nxt, s), over | (taken & tr.done), ended, stopped | (taken & tr.stopped),
+                 failed | (taken & tr.failed), jnp.maximum(max_j, j))
+        return carry, out
+
+    no = jnp.zeros_like(state.theta1, bool)
+    carry0 = (state, no, no, no, no, jnp.zeros_like(state.theta1))
+    (last, over, _, stopped, failed, max_j), (before, impulses, taken, landed, feasible, reasons, ends_fall) = jax.lax.scan(
+        step, carry0, (jnp.asarray(parts, jnp.int32), actions)
+    )
+    j_end, end_stopped = fall_without_stopper(model, last)
+    terminal = jnp.where(over, 0.0, j_end)
+    states = jax.tree.map(lambda b, x: jnp.concatenate([b, x[None]], 0), before, last)
+    return FallResult(
+        impulses=impulses, taken=taken, landed=landed, feasible=feasible, reasons=reasons, ends_fall=ends_fall, states=states,
+        terminal_impulse=terminal, max_impulse=jnp.maximum(max_j, terminal),
+        stopped=stopped | (~over & end_stopped), failed=failed | (~over & ~end_stopped),
+    )
+
+
+@jax.jit
+def _replay_jit(model, state, parts, actions):
+    return simulate_fall(model, state, parts.T, Action.from_array(jnp.swapaxes(actions, 0, 1)))
+
+
+def replay(model: FallModel, state: FallState, parts, actions) -> FallResult:
+    """Replay batch-major plans ((B, K) int parts, -1 after a plan's end; (B, K, 3) actions) in the simulator:
+    the falls with time-major per-contact fields, as numpy arrays."""
+    return jax.tree.map(np.asarray, _replay_jit(model, jax.tree.map(jnp.asarray, state), jnp.asarray(parts, jnp.int32),
+                                                jnp.asarray(actions, jnp.float32)))
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannedFalls:
+    """A (B,) batch of falls as plans and their replay, numpy arrays (``record``)."""
+
+    parts: np.ndarray
+    """(B, K) int planned/taken body parts; -1 after the plan's end."""
+    actions: np.ndarray
+    """(B, K, 3) actions (theta2 rad, delta s, rdot m/s); zeros after the end."""
+    fall: FallResult
+    """The replayed falls (per-contact fields with leading axis K)."""
+
+    @property
+    def max_impulse(self) -> np.ndarray:
+        return np.asarray(self.fall.max_impulse)
+
+    @property
+    def min_reward(self) -> np.ndarray:
+        return np.asarray(self.fall.min_reward)
+
+
+def record(model: FallModel, state: FallState, parts, actions, depth: int | None = None) -> PlannedFalls:
+    """Plans padded to ``depth`` contacts (default: as given), zero actions after each end, and their replay."""
+    parts, actions = np.asarray(parts, np.int32), np.asarray(actions, np.float32)
+    b, k = parts.shape
+    depth = k if depth is None else depth
+    p = np.full((b, depth), -1, np.int32)
+    a = np.zeros((b, depth, 3), np.float32)
+    p[:, :k], a[:, :k] = parts, np.where(parts[..., None] >= 0, actions, 0.0)
+    return PlannedFalls(parts=p, actions=a, fall=replay(model, state, p, a))
