@@ -53,7 +53,7 @@ class ModelConfig:
     def __post_init__(self):
         self.validate()
 
-    def validate(self) -> "ModelConfig":
+    def validate(self) -> ModelConfig:
         n = type(self).__name__
         _check(n, "gravity", self.gravity, 0.0, 100.0, lo_open=True)
         _check(n, "dt", self.dt, 0.0, 0.1, lo_open=True)
@@ -94,7 +94,7 @@ class TableConfig:
     def __post_init__(self):
         self.validate()
 
-    def validate(self) -> "TableConfig":
+    def validate(self) -> TableConfig:
         n = type(self).__name__
         _check(n, "n_samples", self.n_samples, 1, 10_000_000)
         _check(n, "r_min", self.r_min, 0.0, self.r_max, hi_open=True)
@@ -123,7 +123,7 @@ class StartConfig:
     def __post_init__(self):
         self.validate()
 
-    def validate(self) -> "StartConfig":
+    def validate(self) -> StartConfig:
         n = type(self).__name__
         _check(n, "theta1_std", self.theta1_std, 0.0, 1.0)
         _check(n, "r1_std", self.r1_std, 0.0, 0.1)
@@ -158,7 +158,7 @@ class DPConfig:
     def __post_init__(self):
         self.validate()
 
-    def validate(self) -> "DPConfig":
+    def validate(self) -> DPConfig:
         n = type(self).__name__
         for field, lo in (("n_rdot", 1), ("n_theta2", 1), ("n_theta1", 2), ("n_dtheta1", 2), ("n_r1", 2), ("batch", 1)):
             value = getattr(self, field)
@@ -192,7 +192,7 @@ class RepairConfig:
     def __post_init__(self):
         self.validate()
 
-    def validate(self) -> "RepairConfig":
+    def validate(self) -> RepairConfig:
         n = type(self).__name__
         _check(n, "window", self.window, 0.0, 1.0)
         for field in ("n_theta2", "n_delta"):
@@ -242,7 +242,7 @@ class LearnerConfig:
     def __post_init__(self):
         self.validate()
 
-    def validate(self) -> "LearnerConfig":
+    def validate(self) -> LearnerConfig:
         n = type(self).__name__
         for field in ("iterations", "rollouts", "critic_updates", "actor_updates", "minibatch", "buffer_size",
                       "target_every", "anneal_iterations", "eval_every", "eval_states", "checkpoint_every"):
@@ -293,7 +293,7 @@ class TrainConfig:
     def __post_init__(self):
         self.validate()
 
-    def validate(self) -> "TrainConfig":
+    def validate(self) -> TrainConfig:
         for name, lo, hi in (("n_tuples", 1, 10_000_000), ("n_test", 1, 10_000_000), ("seeds", 1, 4096), ("seed", 0, 2**31 - 1)):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
@@ -354,7 +354,7 @@ class EvalConfig:
     def __post_init__(self):
         self.validate()
 
-    def validate(self) -> "EvalConfig":
+    def validate(self) -> EvalConfig:
         for name, lo in (("n_cases", 1), ("sweep_states", 1), ("timing_repeats", 1)):
             value = getattr(self, name)
             if not isinstance(value, int) or not lo <= value <= 10_000_000:

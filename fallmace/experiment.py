@@ -13,10 +13,9 @@ import dataclasses
 import functools
 import json
 import pathlib
-from typing import Callable
+from collections.abc import Callable
 
 import jax
-import numpy as np
 
 from fallmace.config import TrainConfig
 from fallmace.infra.cli import from_dict
@@ -115,7 +114,8 @@ def load_run(run_dir: str | pathlib.Path, cache_dir: str | None = None) -> Train
     run_dir = pathlib.Path(run_dir)
     config = read_config(run_dir)
     if not (run_dir / POLICY_FILE).is_file():
-        raise ValueError(f"{run_dir} holds no {POLICY_FILE} (the run has not finished; continue it with train.py --resume {run_dir})")
+        raise ValueError(f"{run_dir} holds no {POLICY_FILE} "
+                         f"(the run has not finished; continue it with train.py --resume {run_dir})")
     if cache_dir is not None:
         config = dataclasses.replace(config, cache_dir=cache_dir)
     exp = build_experiment(config)

@@ -74,7 +74,8 @@ def main(config: TrainConfig) -> pathlib.Path:
         f"training {summary['train_s']:.0f} s ({summary['parameters']} parameters)")
     if "seeds" in summary:
         sd = summary["seeds"]
-        log(f"{len(sd['seeds'])} seeds: mean reward {sd['mean']:.4f} +- {sd['std']:.4f} (min {sd['min']:.4f}, max {sd['max']:.4f})")
+        log(f"{len(sd['seeds'])} seeds: mean reward {sd['mean']:.4f} +- {sd['std']:.4f} "
+            f"(min {sd['min']:.4f}, max {sd['max']:.4f})")
     log(f"run directory: {run_dir}")
     return run_dir
 

@@ -18,20 +18,19 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace.learning import mace
-from fallmace.model.abstract import Action, FallModel, FallState, free_phase, phase, stopper_geometry
 from fallmace.body import ik
 from fallmace.body.projection import project
 from fallmace.body.rollout import FallSim
 from fallmace.body.scene import Scene
+from fallmace.learning import mace
+from fallmace.model.abstract import Action, FallModel, FallState, free_phase, phase, stopper_geometry
 
-GRAVITY = 9.81
 
-
-def is_falling(state: FallState) -> jax.Array:
+def is_falling(state: FallState, gravity) -> jax.Array:
     """The pendulum topples forward: moving forward and past the vertical, or with the energy to pass it
-    (``dtheta1 > sqrt(2 g (1 - cos theta1) / r1)``, docs/model.md)."""
-    energy = 0.5 * state.dtheta1**2 > GRAVITY * (1.0 - jnp.cos(state.theta1)) / state.r1
+    (``dtheta1 > sqrt(2 g (1 - cos theta1) / r1)``, docs/model.md). ``gravity`` is the abstract model's g (m/s^2),
+    the same g that the projected state is judged by everywhere else."""
+    energy = 0.5 * state.dtheta1**2 > gravity * (1.0 - jnp.cos(state.theta1)) / state.r1
     return (state.dtheta1 > 0) & ((state.theta1 >= 0) | energy)
 
 
@@ -80,14 +79,17 @@ def _track(scene: Scene, kin: ik.Kinematics, cs: TriangleState) -> tuple[jax.Arr
     return ik.actuator_targets(kin, cs.base_qpos, z), cs.replace(z=z)
 
 
-def make_dp_controller(kin: ik.Kinematics):
+@struct.dataclass
+class DPInputs:
+    """What the DP controller reads besides its state: the IK's kinematics (static)."""
+
+    kin: ik.Kinematics = struct.field(pytree_node=False)
+
+
+def dp_control(scene: Scene, sim: FallSim, cs: TriangleState, inputs: DPInputs):
     """DP: the planned contacts in order; the next one at each new floor contact."""
-
-    def control(scene: Scene, sim: FallSim, cs: TriangleState):
-        cs = cs.replace(k=cs.k + sim.new_contact.astype(jnp.int32))
-        return _track(scene, kin, cs)
-
-    return control
+    cs = cs.replace(k=cs.k + sim.new_contact.astype(jnp.int32))
+    return _track(scene, inputs.kin, cs)
 
 
 def dp_targets(model: FallModel, plans) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -110,19 +112,26 @@ def policy_triangle(scene: Scene, net: mace.MACE, model: FallModel, params, d, c
     return s, part, impact_triple(model, s, action), tr.done | (part < 0)
 
 
-def make_policy_controller(kin: ik.Kinematics, net: mace.MACE, model: FallModel, params):
+@struct.dataclass
+class PolicyInputs:
+    """What the policy controller reads besides its state: the weights and the abstract model are traced inputs, so
+    another policy of the same shape (each seed, each checkpoint) reuses the compiled MJX rollout."""
+
+    net: mace.MACE
+    model: FallModel
+    params: dict
+    kin: ik.Kinematics = struct.field(pytree_node=False)
+
+
+def policy_control(scene: Scene, sim: FallSim, cs: TriangleState, inputs: PolicyInputs):
     """The MACE policy, closed loop: queried from the projected state once the robot falls (``is_falling``; until
     then the stance is held) and again at every new floor contact, unless the abstract model ended the fall at
     the contact just made (its transition is ``done``: the fall stops there), after which the pose is held."""
-
-    def control(scene: Scene, sim: FallSim, cs: TriangleState):
-        s, c2, tri, final = policy_triangle(scene, net, model, params, sim.data, sim.contact)
-        first = cs.fresh & is_falling(s)
-        query = first | (sim.new_contact & ~cs.fresh & ~cs.final)
-        hold = sim.new_contact & ~cs.fresh & cs.final
-        c2 = jnp.where(hold, -1, jnp.where(query, c2, cs.c2[0]))
-        cs = cs.replace(c1=jnp.where(query, s.c1[None], cs.c1), c2=c2[None], target=jnp.where(query, tri[None], cs.target),
-                        fresh=cs.fresh & ~first, final=jnp.where(query, final, cs.final))
-        return _track(scene, kin, cs)
-
-    return control
+    s, c2, tri, final = policy_triangle(scene, inputs.net, inputs.model, inputs.params, sim.data, sim.contact)
+    first = cs.fresh & is_falling(s, inputs.model.gravity)
+    query = first | (sim.new_contact & ~cs.fresh & ~cs.final)
+    hold = sim.new_contact & ~cs.fresh & cs.final
+    c2 = jnp.where(hold, -1, jnp.where(query, c2, cs.c2[0]))
+    cs = cs.replace(c1=jnp.where(query, s.c1[None], cs.c1), c2=c2[None], target=jnp.where(query, tri[None], cs.target),
+                    fresh=cs.fresh & ~first, final=jnp.where(query, final, cs.final))
+    return _track(scene, inputs.kin, cs)

@@ -16,12 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace.model.abstract import FallState
-from fallmace.body import ik
-from fallmace.body import rollout
-from fallmace.body.controllers import make_dp_controller, make_policy_controller, triangle_state
+from fallmace.body import ik, rollout
+from fallmace.body.controllers import DPInputs, PolicyInputs, dp_control, policy_control, triangle_state
 from fallmace.body.projection import project
 from fallmace.body.scene import Scene
+from fallmace.model.abstract import FallState
 
 DURATION_S = 1.5  # a fall is over well before this (first impacts at 0.15-0.5 s)
 
@@ -40,7 +39,8 @@ class FallSummary:
     peak_accel_g: jax.Array
 
 
-def summarize(sim: rollout.FallSim) -> FallSummary:
+def fall_summary(sim: rollout.FallSim) -> FallSummary:
+    """The figures of (a batch of) finished full-body falls."""
     return FallSummary(max_impulse=sim.meter.max_impulse, part_impulse=sim.meter.max_part, first_touch=sim.first_touch,
                        touching0=sim.touching0, peak_accel_g=sim.peak_accel_g)
 
@@ -59,22 +59,26 @@ def push_phase(scene: Scene, stance, push, push_s: float = 0.1):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 4, 5))
-def _continue(scene, controller, sims, ctrl_states, n_steps: int, trace: bool):
-    return jax.vmap(lambda s, c: rollout.simulate(scene, controller, s, c, n_steps, trace))(sims, ctrl_states)
+def _continue(scene, controller, sims, ctrl_states, n_steps: int, trace: bool, inputs):
+    run = lambda s, c: rollout.simulate(scene, controller, s, c, n_steps, trace, inputs)  # noqa: E731
+    return jax.vmap(run)(sims, ctrl_states)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 4))
-def max_impulses(scene, controller, sims, ctrl_states, n_steps: int):
+def max_impulses(scene, controller, sims, ctrl_states, n_steps: int, inputs=None):
     """(B,) max impulse after ``n_steps`` steps of ``controller``: only that figure comes back (benchmarks)."""
-    return jax.vmap(lambda s, c: rollout.simulate(scene, controller, s, c, n_steps)[0].meter.max_impulse)(sims, ctrl_states)
+    run = lambda s, c: rollout.simulate(scene, controller, s, c, n_steps, inputs=inputs)[0].meter.max_impulse  # noqa: E731
+    return jax.vmap(run)(sims, ctrl_states)
 
 
-def continue_falls(scene: Scene, controller, sims, ctrl_states, duration_s: float = DURATION_S, trace: bool = False):
-    """Run the pushed falls on under ``controller`` until ``duration_s`` after the start: (summaries, traces)."""
+def continue_falls(scene: Scene, controller, sims, ctrl_states, duration_s: float = DURATION_S, trace: bool = False,
+                   inputs=None):
+    """Run the pushed falls on under ``controller`` (reading ``inputs``) until ``duration_s`` after the start:
+    (summaries, traces)."""
     pushed = float(np.asarray(sims.data.time).max())
     n = max(1, int(round((duration_s - pushed) / scene.dt)))
-    sims, _, tr = _continue(scene, controller, sims, ctrl_states, n, trace)
-    return summarize(sims), tr
+    sims, _, tr = _continue(scene, controller, sims, ctrl_states, n, trace, inputs)
+    return fall_summary(sims), tr
 
 
 def unplanned_falls(scene: Scene, sims, stance, **kw):
@@ -90,11 +94,12 @@ def dp_falls(scene: Scene, kin: ik.Kinematics, planner, sims, s0: FallState, sta
     c1, c2, target = dp_targets(planner.model, plans)
     base = jnp.asarray(scene.stance_qpos)[jnp.asarray(stance)]
     cs = jax.vmap(lambda b, a, c, t: triangle_state(kin, b, a, c, t))(base, c1, c2, target)
-    return continue_falls(scene, make_dp_controller(kin), sims, cs, **kw), plans
+    return continue_falls(scene, dp_control, sims, cs, inputs=DPInputs(kin=kin), **kw), plans
 
 
 def policy_falls(scene: Scene, kin: ik.Kinematics, net, model, params, sims, stance, **kw):
     """The policy: queried from the projected state after the push and at every new contact."""
     base = jnp.asarray(scene.stance_qpos)[jnp.asarray(stance)]
     cs = jax.vmap(lambda b: triangle_state(kin, b, jnp.zeros(1, jnp.int32), -jnp.ones(1, jnp.int32), jnp.zeros((1, 3))))(base)
-    return continue_falls(scene, make_policy_controller(kin, net, model, params), sims, cs, **kw)
+    inputs = PolicyInputs(net=net, model=model, params=params, kin=kin)
+    return continue_falls(scene, policy_control, sims, cs, inputs=inputs, **kw)

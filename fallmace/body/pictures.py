@@ -69,7 +69,8 @@ def filmstrip(path: pathlib.Path, model: mujoco.MjModel, qpos: np.ndarray, times
     lateral = np.cross([0.0, 0.0, 1.0], fw)  # the camera looks along +lateral: forward points to the right
     cam.azimuth = float(np.degrees(np.arctan2(lateral[1], lateral[0])))
     cam.elevation, cam.distance = -12.0, distance
-    picks = [int(np.argmin(np.abs(times - t))) for t in np.arange(times[0], max(times[0], min(times[-1], until_s)) + 1e-9, every_s)]
+    picks = [int(np.argmin(np.abs(times - t)))
+             for t in np.arange(times[0], max(times[0], min(times[-1], until_s)) + 1e-9, every_s)]
     frames = []
     with mujoco.Renderer(model, size[1], size[0]) as r:
         for k in picks:

@@ -12,8 +12,8 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from fallmace.model.abstract import FallState
 from fallmace.body.scene import Scene
+from fallmace.model.abstract import FallState
 
 
 def part_point(scene: Scene, d: mjx.Data, part) -> jax.Array:

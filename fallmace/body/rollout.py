@@ -9,7 +9,7 @@ and the peak head acceleration.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -83,11 +83,15 @@ def step(scene: Scene, sim: FallSim, targets) -> FallSim:
                        peak_accel_g=jnp.maximum(sim.peak_accel_g, accel), forces=forces)
 
 
-Controller = Callable[[Scene, FallSim, object], tuple[jax.Array, object]]
-"""(scene, sim, controller state) -> (actuator targets (nu,), new controller state)."""
+Controller = Callable[[Scene, FallSim, object, object], tuple[jax.Array, object]]
+"""(scene, sim, controller state, inputs) -> (actuator targets (nu,), new controller state).
+
+A controller is a module-level function (stable under jit's static-argument cache); everything it reads that can
+change between calls (a policy's weights, the abstract model) comes in ``inputs``, a traced pytree shared by the
+batch, so a second policy of the same shape reuses the compiled rollout."""
 
 
-def simulate(scene: Scene, controller: Controller, sim: FallSim, ctrl_state, n_steps: int, trace: bool = False):
+def simulate(scene: Scene, controller: Controller, sim: FallSim, ctrl_state, n_steps: int, trace: bool = False, inputs=None):
     """Run ``n_steps`` steps of one fall (vmap it for a batch). Returns (sim, ctrl_state, trace or None).
 
     The trace holds per step the time, the whole-body vertical floor force, the
@@ -96,7 +100,7 @@ def simulate(scene: Scene, controller: Controller, sim: FallSim, ctrl_state, n_s
 
     def body(carry, _):
         sim, cs = carry
-        targets, cs = controller(scene, sim, cs)
+        targets, cs = controller(scene, sim, cs, inputs)
         sim = step(scene, sim, targets)
         out = None
         if trace:
@@ -109,6 +113,6 @@ def simulate(scene: Scene, controller: Controller, sim: FallSim, ctrl_state, n_s
     return sim, ctrl_state, out
 
 
-def unplanned(scene: Scene, sim: FallSim, state):
-    """The Unplanned controller: track the initial pose (``state`` holds its targets)."""
+def unplanned(scene: Scene, sim: FallSim, state, inputs=None):
+    """The Unplanned controller: track the initial pose (``state`` holds its targets; no inputs)."""
     return state, state

@@ -83,7 +83,8 @@ def make_scene(spec: RobotSpec) -> Scene:
     return Scene(spec=spec, mj_model=m, mjx_model=mjx.put_model(m), geom_part=geom_part, part_sites=part_sites,
                  push_body=int(m.site_bodyid[push_site]), push_site=push_site, imu_adr=int(m.sensor_adr[imu]),
                  stance_qpos=np.asarray(m.key_qpos[keys]), stance_ctrl=np.asarray(m.key_ctrl[keys]),
-                 mass=float(m.body_mass.sum()), forward=np.asarray(spec.forward), up=np.asarray(spec.up), dt=float(m.opt.timestep))
+                 mass=float(m.body_mass.sum()), forward=np.asarray(spec.forward), up=np.asarray(spec.up),
+                 dt=float(m.opt.timestep))
 
 
 def push_wrench(scene: Scene, d: mjx.Data, force) -> jax.Array:

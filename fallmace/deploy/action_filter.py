@@ -101,7 +101,8 @@ class ActionFilter:
         for _ in range(n):
             if not (stopped or failed):
                 if self.integrator == "euler":
-                    theta, dtheta, r = theta + dt * dtheta, dtheta + dt * (g * math.sin(theta) - 2.0 * rdot * dtheta) / r, r + dt * rdot
+                    theta, dtheta, r = (theta + dt * dtheta, dtheta + dt * (g * math.sin(theta) - 2.0 * rdot * dtheta) / r,
+                                        r + dt * rdot)
                 else:
                     theta, dtheta, r = (float(v) for v in self._integrate((theta, dtheta, r), rdot, dt))
                 failed = abs(theta) > HALF_PI

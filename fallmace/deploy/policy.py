@@ -33,17 +33,21 @@ class Policy:
         self.delta_range = meta["delta_range"]
         self.rdot_max = meta["rdot_max"]
         f = meta["features"]
-        self.n_parts, self.r_mid, self.r_half = f["n_parts"], f["r_mid"], f["r_half"]
+        self.n_parts = f["n_parts"]
+        self.norm = np.asarray([[0.0, f["theta1_half"]], [f["r_mid"], f["r_half"]], [0.0, f["dr1_half"]],
+                                [f["dtheta1_mid"], f["dtheta1_half"]]])
+        """(4, 2) (mid, half) of theta1, r1, dr1, dtheta1: the network's input normalisation, from the export."""
 
         def layer(prefix, name):
-            return (arrays[f"{prefix}['{name}']['kernel']"].astype(np.float64), arrays[f"{prefix}['{name}']['bias']"].astype(np.float64))
+            return (arrays[f"{prefix}['{name}']['kernel']"].astype(np.float64),
+                    arrays[f"{prefix}['{name}']['bias']"].astype(np.float64))
 
         self.critic = {n: layer("critic", n) for n in meta["layers"]["critic"]}
         self.actor = {n: layer("actor", n) for n in meta["layers"]["actor"]}
         self.filter = ActionFilter(arrays, meta)
 
     @classmethod
-    def load(cls, path: str | pathlib.Path) -> "Policy":
+    def load(cls, path: str | pathlib.Path) -> Policy:
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(str(z["__meta__"]))
             arrays = {k: z[k] for k in z.files if k != "__meta__"}
@@ -52,8 +56,9 @@ class Policy:
     def features(self, c1, theta1, dtheta1, r1, dr1) -> np.ndarray:
         c1 = np.asarray(c1, int)
         onehot = np.eye(self.n_parts)[c1]
-        cont = np.stack(np.broadcast_arrays(np.asarray(theta1) / (np.pi / 2), (np.asarray(r1) - self.r_mid) / self.r_half,
-                                            np.asarray(dr1) / 0.1, (np.asarray(dtheta1) - 2.0) / 2.0), -1)
+        (t_mid, t_half), (r_mid, r_half), (v_mid, v_half), (w_mid, w_half) = self.norm
+        cont = np.stack(np.broadcast_arrays((np.asarray(theta1) - t_mid) / t_half, (np.asarray(r1) - r_mid) / r_half,
+                                            (np.asarray(dr1) - v_mid) / v_half, (np.asarray(dtheta1) - w_mid) / w_half), -1)
         return np.concatenate([onehot, cont], -1)
 
     def values(self, x: np.ndarray) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""``eval.py``'s work on a loaded run: read or draw the states, evaluate both methods, write the per-case CSV, the sweep, the 2017 cases."""
+"""``eval.py``'s work on a loaded run: read or draw the states, evaluate both methods, write the per-case CSV, the sweep,
+the 2017 cases."""
 
 from __future__ import annotations
 
@@ -122,15 +123,18 @@ def write_cases(path: pathlib.Path, part_names, states: FallState, falls: dict[s
         w = csv.writer(fh)
         w.writerow(head)
         for i in range(n):
-            row = [i, part_names[int(states.c1[i])], *(f"{float(getattr(states, f)[i]):.9g}" for f in evaluation.STATE_FIELDS[1:])]
+            row = [i, part_names[int(states.c1[i])],
+                   *(f"{float(getattr(states, f)[i]):.9g}" for f in evaluation.STATE_FIELDS[1:])]
             for m in evaluation.METHODS:
                 mf = falls[m]
                 row.append(seqs[m][i])
                 for k in range(depth):
                     p = int(mf.parts[i, k])
                     a = mf.actions[i, k]
-                    row += [part_names[p] if p >= 0 else "", *(f"{float(x):.9g}" for x in a), f"{float(mf.fall.impulses[k, i]):.9g}"]
-                row += [f"{float(mf.fall.terminal_impulse[i]):.9g}", f"{float(mf.max_impulse[i]):.9g}", f"{float(mf.min_reward[i]):.9g}"]
+                    row += [part_names[p] if p >= 0 else "", *(f"{float(x):.9g}" for x in a),
+                            f"{float(mf.fall.impulses[k, i]):.9g}"]
+                row += [f"{float(mf.fall.terminal_impulse[i]):.9g}", f"{float(mf.max_impulse[i]):.9g}",
+                        f"{float(mf.min_reward[i]):.9g}"]
             w.writerow(row)
 
 
@@ -141,10 +145,12 @@ def read_cases(path: pathlib.Path, part_names) -> tuple[FallState, dict[str, tup
     depth = sum(1 for k in rows[0] if k.startswith("policy_part"))
     col = lambda name, dtype=np.float32: np.asarray([r[name] for r in rows], dtype)  # noqa: E731
     index = {n: i for i, n in enumerate(part_names)}
-    states = FallState(c1=np.asarray([index[r["c1"]] for r in rows], np.int32), **{f: col(f) for f in evaluation.STATE_FIELDS[1:]})
+    states = FallState(c1=np.asarray([index[r["c1"]] for r in rows], np.int32),
+                       **{f: col(f) for f in evaluation.STATE_FIELDS[1:]})
     plans = {}
     for m in evaluation.METHODS:
-        parts = np.asarray([[index[r[f"{m}_part{k}"]] if r[f"{m}_part{k}"] else -1 for k in range(depth)] for r in rows], np.int32)
+        parts = np.asarray([[index[r[f"{m}_part{k}"]] if r[f"{m}_part{k}"] else -1 for k in range(depth)] for r in rows],
+                           np.int32)
         actions = np.stack([np.stack([col(f"{m}_{a}_{k}") for a in ("theta2", "delta", "rdot")], -1) for k in range(depth)], 1)
         plans[m] = (parts, actions, col(f"{m}_max_impulse"))
     return states, plans
@@ -183,8 +189,8 @@ def strategies(run: TrainedRun, measured: list[dict] | None = None) -> list[dict
         ms = [by_case[(r["stance"], r["push_N"])] for r in rows]
         states = states.replace(theta1=np.asarray([m["theta1"] for m in ms], np.float32),
                                 dtheta1=np.asarray([m["dtheta1"] for m in ms], np.float32),
-                                r1=np.asarray([m["r1"] for m in ms], np.float32), dr1=np.asarray([m["dr1"] for m in ms], np.float32),
-                                t=np.full(len(ms), 0.1, np.float32))
+                                r1=np.asarray([m["r1"] for m in ms], np.float32),
+                                dr1=np.asarray([m["dr1"] for m in ms], np.float32), t=np.full(len(ms), 0.1, np.float32))
         rows = [r | {"dtheta1": m["dtheta1"], "initial_state": "measured (full body)"} for r, m in zip(rows, ms)]
     else:
         rows = [r | {"initial_state": "push formula"} for r in rows]

@@ -9,8 +9,6 @@ both ``summarize`` of ``evaluate_both``.
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import statistics
 import time
 from collections import Counter
@@ -19,13 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fallmace.planning import dp
-from fallmace.learning import learner
-from fallmace.learning import mace
-from fallmace.model.abstract import Action, FallModel, FallState
-from fallmace.model.fall import PlannedFalls
 from fallmace import paper
+from fallmace.learning import learner, mace
+from fallmace.model.abstract import FallState
+from fallmace.model.fall import PlannedFalls
 from fallmace.model.initial import fixed_states
+from fallmace.planning import dp
 from fallmace.planning.planner import Planner
 
 METHODS = ("policy", "dp")
@@ -80,7 +77,8 @@ def training_summary(exp, result, n: int) -> dict:
         out["seeds"] = {"seeds": [result.seed + i for i in range(result.seeds)], "policy_mean_reward": [float(v) for v in per],
                         "policy_mean_max_impulse": [float(f.max_impulse.mean()) for f in each],
                         "policy_win_rate": [float(np.mean(f.min_reward > dp_r + 1e-6)) for f in each],
-                        "mean": float(per.mean()), "std": float(per.std(ddof=1)), "min": float(per.min()), "max": float(per.max())}
+                        "mean": float(per.mean()), "std": float(per.std(ddof=1)),
+                        "min": float(per.min()), "max": float(per.max())}
     return out
 
 

@@ -12,15 +12,16 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from fallmace.infra import sharding
 from fallmace.body import falls
+from fallmace.infra import sharding
 
 CONTROLLERS = ("unplanned", "dp", "policy")
 
 
 def run_scenarios(run, stance: np.ndarray, push: np.ndarray, duration_s: float = falls.DURATION_S, trace: bool = False,
                   mesh=None):
-    """(B,) scenarios of ``run`` (an ``experiment.TrainedRun``) under the three controllers: ({controller: FallSummary}, {controller: trace}, measured s0).
+    """(B,) scenarios of ``run`` (an ``experiment.TrainedRun``) under the three controllers:
+    ({controller: FallSummary}, {controller: trace}, measured s0).
 
     The scenarios are sharded over ``mesh`` (default: all of this process's devices), padded to a multiple of
     its devices; the padding is dropped from every result.
@@ -32,7 +33,8 @@ def run_scenarios(run, stance: np.ndarray, push: np.ndarray, duration_s: float =
     sims, s0 = falls.push_phase(body.scene, stance, push)
     out, traces = {}, {}
     out["unplanned"], traces["unplanned"] = falls.unplanned_falls(body.scene, sims, stance, duration_s=duration_s, trace=trace)
-    (out["dp"], traces["dp"]), _ = falls.dp_falls(body.scene, body.kin, exp.planner, sims, s0, stance, duration_s=duration_s, trace=trace)
+    (out["dp"], traces["dp"]), _ = falls.dp_falls(body.scene, body.kin, exp.planner, sims, s0, stance,
+                                                  duration_s=duration_s, trace=trace)
     out["policy"], traces["policy"] = falls.policy_falls(body.scene, body.kin, exp.net, exp.model, run.params, sims, stance,
                                                          duration_s=duration_s, trace=trace)
     real = lambda tree: jax.tree.map(lambda x: np.asarray(x)[:n], tree)  # noqa: E731

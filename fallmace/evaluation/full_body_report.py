@@ -7,9 +7,9 @@ import pathlib
 
 import numpy as np
 
-from fallmace.evaluation import full_body as evaluate
-from fallmace.body import pictures
 from fallmace import paper
+from fallmace.body import pictures
+from fallmace.evaluation import full_body as evaluate
 from fallmace.evaluation.cases import write_csv
 
 TRACES = "traces_2017.npz"
@@ -67,7 +67,8 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
         if ok:
             summary["filmstrips"] = render_filmstrips(out, body.scene.mj_model, body.scene.forward)
         else:
-            log(f"filmstrips skipped: {why} (render them later where GL works: python -m fallmace.evaluation.full_body_report {out})")
+            log(f"filmstrips skipped: {why} "
+                f"(render them later where GL works: python -m fallmace.evaluation.full_body_report {out})")
             summary["filmstrips_skipped"] = why
     (out / "full_body.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     (out / "full_body.md").write_text(markdown(summary))
@@ -77,20 +78,25 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
 
 def markdown(summary: dict) -> str:
     lines = ["# Full-body falls (MJX)", "", "## The 2017 cases (Table I)", "",
-             "| initial pose | push (N) | controller | contact sequence (impulse N s) | max impulse (N s) | paper | head peak (G) |",
+             "| initial pose | push (N) | controller | contact sequence (impulse N s) | max impulse (N s) | paper "
+             "| head peak (G) |",
              "|---|---|---|---|---|---|---|"]
     for r in summary["table1"]:
         paper = "" if r["paper_max_impulse"] is None else f"{r['paper_max_impulse']:.2f}"
-        lines.append(f"| {r['stance']} | {r['push_N']:.0f} | {r['controller']} | {r['contacts']} | {r['max_impulse']:.3f} | {paper} | "
-                     f"{r['head_peak_g']:.1f} |")
-    lines += ["", "Measured push mapping (abstract state at the push's end):", "", "| stance | push (N) | θ1 | θ̇1 (rad/s) | r1 (m) |",
-              "|---|---|---|---|---|"]
-    lines += [f"| {p['stance']} | {p['push_N']:.0f} | {p['theta1']:.3f} | {p['dtheta1']:.3f} | {p['r1']:.3f} |" for p in summary["push_mapping"]]
-    lines += ["", "![impulse profiles](impulse_profiles.png)", "", f"## Sweep ({summary['n_falls']} falls, pushes {summary['pushes_N']} N)", "",
-              "| stance | Unplanned | DP | policy | policy's reduction against Unplanned | head G (U / DP / policy) |", "|---|---|---|---|---|---|"]
+        lines.append(f"| {r['stance']} | {r['push_N']:.0f} | {r['controller']} | {r['contacts']} | "
+                     f"{r['max_impulse']:.3f} | {paper} | {r['head_peak_g']:.1f} |")
+    lines += ["", "Measured push mapping (abstract state at the push's end):", "",
+              "| stance | push (N) | θ1 | θ̇1 (rad/s) | r1 (m) |", "|---|---|---|---|---|"]
+    lines += [f"| {p['stance']} | {p['push_N']:.0f} | {p['theta1']:.3f} | {p['dtheta1']:.3f} | {p['r1']:.3f} |"
+              for p in summary["push_mapping"]]
+    lines += ["", "![impulse profiles](impulse_profiles.png)", "",
+              f"## Sweep ({summary['n_falls']} falls, pushes {summary['pushes_N']} N)", "",
+              "| stance | Unplanned | DP | policy | policy's reduction against Unplanned | head G (U / DP / policy) |",
+              "|---|---|---|---|---|---|"]
     for st, v in summary["sweep"].items():
         m, h = v["mean_max_impulse"], v["mean_head_peak_g"]
-        lines.append(f"| {st} | {m['unplanned']:.3f} | {m['dp']:.3f} | {m['policy']:.3f} | {100 * v['policy_reduction_vs_unplanned']:+.0f}% "
+        lines.append(f"| {st} | {m['unplanned']:.3f} | {m['dp']:.3f} | {m['policy']:.3f} | "
+                     f"{100 * v['policy_reduction_vs_unplanned']:+.0f}% "
                      f"| {h['unplanned']:.1f} / {h['dp']:.1f} / {h['policy']:.1f} |")
     lines += [""] + [f"![{f}]({f})" for f in summary.get("filmstrips", [])]
     if summary.get("filmstrips_skipped"):
@@ -100,8 +106,8 @@ def markdown(summary: dict) -> str:
 
 def terminal(summary: dict) -> str:
     lines = ["full body (MJX), the 2017 cases:"]
-    lines += [f"  {r['stance']:10} {r['push_N']:3.0f} N {r['controller']:9} {r['max_impulse']:6.3f} N s  {r['head_peak_g']:5.1f} G  "
-              f"{r['contacts']}" for r in summary["table1"]]
+    lines += [f"  {r['stance']:10} {r['push_N']:3.0f} N {r['controller']:9} {r['max_impulse']:6.3f} N s  "
+              f"{r['head_peak_g']:5.1f} G  {r['contacts']}" for r in summary["table1"]]
     a = summary["sweep"]["all"]
     m = a["mean_max_impulse"]
     lines.append(f"  sweep mean max impulse: Unplanned {m['unplanned']:.3f}, DP {m['dp']:.3f}, policy {m['policy']:.3f} "
@@ -110,8 +116,8 @@ def terminal(summary: dict) -> str:
 
 
 def main(argv=None) -> None:
-    """``python -m fallmace.evaluation.full_body_report FULL_BODY_DIR``: render the filmstrips of an earlier ``eval.py --full-body``
-    (its traces file, which names the robot) on a machine with GL (MUJOCO_GL=egl or osmesa)."""
+    """``python -m fallmace.evaluation.full_body_report FULL_BODY_DIR``: render the filmstrips of an earlier
+    ``eval.py --full-body`` (its traces file, which names the robot) on a machine with GL (MUJOCO_GL=egl or osmesa)."""
     import sys
 
     from fallmace.body.scene import make_scene

@@ -10,10 +10,11 @@ import numpy as np
 
 from fallmace import paper
 from fallmace.evaluation import compare as evaluation
-from fallmace.infra import plots as report
-from fallmace.experiment import TrainedRun
 from fallmace.evaluation.cases import dp_tables_seconds, evaluate_both, read_states, strategies, sweep, write_cases, write_csv
+from fallmace.experiment import TrainedRun
+from fallmace.infra import plots as report
 from fallmace.model.initial import fixed_states
+
 
 def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dict:
     """Evaluate ``run`` as ``config`` (an ``EvalConfig``) says and write everything into ``out``; returns the summary."""
@@ -28,7 +29,8 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
     falls = evaluate_both(run, states)
     summary = evaluation.summarize(names, falls["policy"], falls["dp"])
     one = jax.tree.map(lambda x: np.asarray(x)[:1], states)
-    summary |= evaluation.query_times(run.experiment.net, run.experiment.model, run.params, run.experiment.planner, one, config.timing_repeats)
+    summary |= evaluation.query_times(run.experiment.net, run.experiment.model, run.params, run.experiment.planner, one,
+                                      config.timing_repeats)
     summary["dp_tables_s"] = dp_tables_seconds(run) if config.time_tables else None
     summary |= {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "states": source,
                 "run_dir": str(run.run_dir)}
@@ -51,10 +53,11 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
         report.sweep_plot(out / "sweep.png", sweep_rows, f"{run.experiment.spec.name}: stance x initial angular velocity")
     if body:
         a = body["sweep"]["all"]
-        summary["full_body"] = {"mean_max_impulse": a["mean_max_impulse"], "policy_reduction_vs_unplanned": a["policy_reduction_vs_unplanned"],
-                                "n_falls": body["n_falls"]}
+        summary["full_body"] = {"mean_max_impulse": a["mean_max_impulse"],
+                                "policy_reduction_vs_unplanned": a["policy_reduction_vs_unplanned"], "n_falls": body["n_falls"]}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    text = markdown(summary, strat, sweep_rows) + ("\nFull-body results: [full_body/full_body.md](full_body/full_body.md)\n" if body else "")
+    text = (markdown(summary, strat, sweep_rows)
+            + ("\nFull-body results: [full_body/full_body.md](full_body/full_body.md)\n" if body else ""))
     (out / "report.md").write_text(text)
     log(terminal_table(summary, strat))
     log(f"outputs: {out}")
@@ -67,24 +70,31 @@ def _fmt(v) -> str:
 
 def markdown(summary: dict, strat: list[dict], sweep_rows: list[dict] | None) -> str:
     s, P = summary, paper.ABSTRACT_RESULTS
-    lines = [f"# Policy against DP ({s['n_cases']} falls, {s['device']})", "", f"States: {s['states']}. Run: `{s['run_dir']}`.", "",
+    lines = [f"# Policy against DP ({s['n_cases']} falls, {s['device']})", "",
+             f"States: {s['states']}. Run: `{s['run_dir']}`.", "",
              "| | MACE policy | DP | paper (policy / DP) |", "|---|---|---|---|",
-             f"| mean reward | {s['policy_mean_reward']:.4f} | {s['dp_mean_reward']:.4f} | {P['policy_mean_reward']} / {P['dp_mean_reward']} |",
+             f"| mean reward | {s['policy_mean_reward']:.4f} | {s['dp_mean_reward']:.4f} | "
+             f"{P['policy_mean_reward']} / {P['dp_mean_reward']} |",
              f"| mean max impulse (N s) | {s['policy_mean_max_impulse']:.4f} | {s['dp_mean_max_impulse']:.4f} | "
              f"{P['policy_mean_max_impulse']} / {P['dp_mean_max_impulse']} |",
-             f"| policy wins (strictly higher reward) | {100 * s['policy_win_rate']:.1f}% | | {100 * P['policy_win_rate']:.1f}% |",
+             f"| policy wins (strictly higher reward) | {100 * s['policy_win_rate']:.1f}% | | "
+             f"{100 * P['policy_win_rate']:.1f}% |",
              f"| wins with another contact sequence | {s['different_sequence_wins']} | | |",
-             f"| single-state query (ms) | {1e3 * s['policy_query_s']:.3f} | {1e3 * s['dp_query_s']:.3f} | 0.8 / 1000-10000 (2015 DP) |",
+             f"| single-state query (ms) | {1e3 * s['policy_query_s']:.3f} | {1e3 * s['dp_query_s']:.3f} | "
+             "0.8 / 1000-10000 (2015 DP) |",
              f"| speedup of the policy | {s['speedup']:.0f}x | | 50-400x |"]
     if s.get("dp_tables_s") is not None:
         lines.append(f"| DP tables build (s) | | {s['dp_tables_s']:.1f} | |")
-    lines += ["", "![reward histogram](reward_histogram.png)", "", "![max impulse against initial angular velocity](impulse_vs_dtheta1.png)",
-              "", f"## The 2017 cases (initial states: {strat[0]['initial_state']})", "", "| stance | push (N) | θ̇1 (rad/s) | method | contacts (impulse N s) | max impulse |",
-              "|---|---|---|---|---|---|"]
-    lines += [f"| {r['stance']} | {r['push_N']:.0f} | {r['dtheta1']:.3f} | {r['method']} | {r['contacts']} | {r['max_impulse']:.3f} |" for r in strat]
+    lines += ["", "![reward histogram](reward_histogram.png)", "",
+              "![max impulse against initial angular velocity](impulse_vs_dtheta1.png)", "",
+              f"## The 2017 cases (initial states: {strat[0]['initial_state']})", "",
+              "| stance | push (N) | θ̇1 (rad/s) | method | contacts (impulse N s) | max impulse |", "|---|---|---|---|---|---|"]
+    lines += [f"| {r['stance']} | {r['push_N']:.0f} | {r['dtheta1']:.3f} | {r['method']} | {r['contacts']} | "
+              f"{r['max_impulse']:.3f} |" for r in strat]
     if sweep_rows:
         lines += ["", "## Sweep: stance x initial angular velocity", "", "![sweep](sweep.png)", "",
-                  "| stance | θ̇1 | push est. (N) | policy max j | DP max j | policy sequence | DP sequence |", "|---|---|---|---|---|---|---|"]
+                  "| stance | θ̇1 | push est. (N) | policy max j | DP max j | policy sequence | DP sequence |",
+                  "|---|---|---|---|---|---|---|"]
         lines += [f"| {r['stance']} | {r['dtheta1']:.2f} | {r['push_N_estimate']:.1f} | {r['policy_mean_max_impulse']:.3f} | "
                   f"{r['dp_mean_max_impulse']:.3f} | {r['policy_top_sequence']} ({100 * r['policy_top_share']:.0f}%) | "
                   f"{r['dp_top_sequence']} ({100 * r['dp_top_share']:.0f}%) |" for r in sweep_rows]

@@ -7,7 +7,8 @@ import dataclasses
 import json
 import pathlib
 import sys
-from typing import Sequence, TypeVar
+from collections.abc import Sequence
+from typing import TypeVar
 
 import tyro
 

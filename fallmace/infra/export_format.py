@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-EXPORT_FORMAT = "fallmace-policy-2"
-"""``meta["format"]`` of a ``policy.npz``; a file with another tag is refused."""
+EXPORT_FORMAT = "fallmace-policy-3"
+"""``meta["format"]`` of a ``policy.npz``; a file with another tag is refused (3: the whole input normalisation is saved)."""
 
 
 def offsets(n: int, window: float) -> np.ndarray:

@@ -10,7 +10,8 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> pathlib.P
     """Turn on JAX's persistent compilation cache (``$JAX_COMPILATION_CACHE_DIR`` or ``path``)."""
     import jax
 
-    target = pathlib.Path(os.environ.get("JAX_COMPILATION_CACHE_DIR") or path or pathlib.Path.home() / ".cache" / "fallmace" / "jax")
+    target = pathlib.Path(os.environ.get("JAX_COMPILATION_CACHE_DIR") or path
+                          or pathlib.Path.home() / ".cache" / "fallmace" / "jax")
     target.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(target))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -14,9 +14,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from fallmace.model.abstract import Action, FallModel, FallState, action_box, phase
 from fallmace.config import RepairConfig
 from fallmace.infra.export_format import offsets
+from fallmace.model.abstract import Action, FallModel, FallState, action_box, phase
 
 
 def candidates(model: FallModel, config: RepairConfig, c1, c2, action: Action):

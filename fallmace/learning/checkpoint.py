@@ -61,7 +61,8 @@ def load_checkpoint(path: pathlib.Path, template, config: dict, ignore: tuple[st
         raise CheckpointError(f"checkpoint {path} does not match this training state's structure")
     for (name, want), got in zip(expected.items(), arrays):
         if want.shape != got.shape or want.dtype != got.dtype:
-            raise CheckpointError(f"checkpoint {path}: {name} is {got.dtype}{list(got.shape)}, expected {want.dtype}{list(want.shape)}")
+            raise CheckpointError(f"checkpoint {path}: {name} is {got.dtype}{list(got.shape)}, "
+                                  f"expected {want.dtype}{list(want.shape)}")
     treedef = jax.tree_util.tree_structure(template)
     return jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(a) for a in arrays]), meta["extra"]
 
@@ -72,7 +73,7 @@ def export_policy(path: pathlib.Path, params: dict, spec, model, net) -> None:
     arrays |= {f"actor{k}": v for k, v in _leaves(params["actor"]).items()}
     meta = {
         "format": EXPORT_FORMAT, "robot": spec.name, "parts": list(spec.part_names), "n_experts": net.n_experts,
-        "features": {"n_parts": net.features.n_parts, "r_mid": net.features.r_mid, "r_half": net.features.r_half},
+        "features": net.features.as_dict(),
         "delta_range": [float(model.delta_min), float(model.delta_max)], "rdot_max": float(model.rdot_max),
         "layers": {"critic": ["shared", "hidden", "out"], "actor": ["hidden0", "hidden1", "hidden2", "out"]},
         "model": {"mass": float(model.mass), "inertia": float(model.inertia), "gravity": float(model.gravity),

@@ -17,10 +17,10 @@ import numpy as np
 import optax
 from flax import struct
 
-from fallmace.learning import mace
-from fallmace.infra import sharding
-from fallmace.model.abstract import FallModel, FallState, action_box, fall_without_stopper, phase, reward
 from fallmace.config import LearnerConfig
+from fallmace.infra import sharding
+from fallmace.learning import mace
+from fallmace.model.abstract import FallModel, FallState, action_box, fall_without_stopper, phase, reward
 from fallmace.model.fall import PlannedFalls, record
 from fallmace.model.initial import StartDistribution, sample_initial_states
 
@@ -96,8 +96,9 @@ def optimizer(config: LearnerConfig) -> optax.GradientTransformation:
 def init_state(net: mace.MACE, config: LearnerConfig, key, seed_tuples: dict) -> TrainState:
     params = net.init(key)
     opt = optimizer(config)
-    return TrainState(params=params, target_critic=jax.tree.map(jnp.copy, params["critic"]), critic_opt=opt.init(params["critic"]),
-                      actor_opt=opt.init(params["actor"]), buffer=buffer_from_tuples(seed_tuples, config.buffer_size),
+    return TrainState(params=params, target_critic=jax.tree.map(jnp.copy, params["critic"]),
+                      critic_opt=opt.init(params["critic"]), actor_opt=opt.init(params["actor"]),
+                      buffer=buffer_from_tuples(seed_tuples, config.buffer_size),
                       critic_steps=jnp.int32(0), iteration=jnp.int32(0))
 
 
@@ -210,7 +211,8 @@ def sample(buf: Buffer, key, n: int, mesh):
     weight = jnp.concatenate([jnp.ones(n, jnp.float32), jnp.zeros(size - n, jnp.float32)])
     idx, weight = sharding.constrain_batch((sharding.pad_batch(idx, size), weight), mesh)
     take = lambda x: x[idx]  # noqa: E731
-    batch = (jax.tree.map(take, buf.s), buf.action[idx], buf.part[idx], buf.reward[idx], jax.tree.map(take, buf.next), buf.done[idx])
+    batch = (jax.tree.map(take, buf.s), buf.action[idx], buf.part[idx], buf.reward[idx], jax.tree.map(take, buf.next),
+             buf.done[idx])
     return sharding.constrain_batch(batch, mesh), weight
 
 
@@ -253,12 +255,13 @@ def iteration(net, model: FallModel, start: StartDistribution, config: LearnerCo
         updates, opt_state = opt.update(grad, opt_state, actor)
         return optax.apply_updates(actor, updates), opt_state, loss_sum + loss, pos_sum + pos
 
-    actor, a_opt, a_loss, pos = jax.lax.fori_loop(0, config.actor_updates, actor_step, (ts.params["actor"], ts.actor_opt, 0.0, 0.0))
+    actor, a_opt, a_loss, pos = jax.lax.fori_loop(0, config.actor_updates, actor_step,
+                                                  (ts.params["actor"], ts.actor_opt, 0.0, 0.0))
     new = TrainState(params={"critic": critic, "actor": actor}, target_critic=target, critic_opt=c_opt, actor_opt=a_opt,
                      buffer=buf, critic_steps=steps, iteration=ts.iteration + 1)
-    metrics = {"temperature": temp, "rollout_reward": min_reward[:k].mean(), "critic_loss": c_loss / max(config.critic_updates, 1),
-               "actor_loss": a_loss / max(config.actor_updates, 1), "positive_td": pos / max(config.actor_updates, 1),
-               "buffer_size": buf.size}
+    metrics = {"temperature": temp, "rollout_reward": min_reward[:k].mean(),
+               "critic_loss": c_loss / max(config.critic_updates, 1), "actor_loss": a_loss / max(config.actor_updates, 1),
+               "positive_td": pos / max(config.actor_updates, 1), "buffer_size": buf.size}
     return new, metrics
 
 

@@ -16,15 +16,18 @@ action then passes the action filter of ``fallmace.learning.action_filter``.
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace.model.abstract import Action, FallModel, FallState, action_box
 from fallmace.config import RepairConfig
 from fallmace.learning.action_filter import repair
+from fallmace.model.abstract import Action, FallModel, FallState, action_box
 
 HIDDEN_CRITIC = 32
 HIDDEN_ACTOR = 128
@@ -33,19 +36,34 @@ ACTOR_LAYERS = 3
 
 @struct.dataclass
 class Features:
-    """Fixed input normalisation of the network."""
+    """Fixed input normalisation of the network: the one-hot contact part, then each continuous state field as
+    (value - mid) / half. Exported whole in ``policy.npz`` so that the numpy deployment applies the same numbers."""
 
     n_parts: int = struct.field(pytree_node=False)
     r_mid: float = struct.field(pytree_node=False)
+    """Middle of the r1 axis of the kinematic tables (m)."""
     r_half: float = struct.field(pytree_node=False)
+    """Half-width of the r1 axis (m)."""
+    theta1_half: float = struct.field(pytree_node=False, default=math.pi / 2)
+    """theta1 is scaled by this (rad; centred on 0)."""
+    dr1_half: float = struct.field(pytree_node=False, default=0.1)
+    """dr1 is scaled by this (m/s; centred on 0)."""
+    dtheta1_mid: float = struct.field(pytree_node=False, default=2.0)
+    """N0's mean angular velocity (rad/s)."""
+    dtheta1_half: float = struct.field(pytree_node=False, default=2.0)
+    """Scale of the angular velocity (rad/s)."""
 
     @property
     def size(self) -> int:
         return self.n_parts + 4
 
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
     def __call__(self, s: FallState) -> jax.Array:
         onehot = jax.nn.one_hot(s.c1, self.n_parts)
-        cont = jnp.stack([s.theta1 / (jnp.pi / 2), (s.r1 - self.r_mid) / self.r_half, s.dr1 / 0.1, (s.dtheta1 - 2.0) / 2.0], -1)
+        cont = jnp.stack([s.theta1 / self.theta1_half, (s.r1 - self.r_mid) / self.r_half, s.dr1 / self.dr1_half,
+                          (s.dtheta1 - self.dtheta1_mid) / self.dtheta1_half], -1)
         return jnp.concatenate([onehot, cont], -1)
 
 

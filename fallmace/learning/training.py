@@ -7,7 +7,6 @@ function of its config and seed and resumes exactly from any checkpoint.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
 import time
@@ -17,17 +16,15 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace.planning import dp
-from fallmace.learning import learner
-from fallmace.learning import mace
+from fallmace import paper
+from fallmace.config import LearnerConfig
 from fallmace.infra import sharding
 from fallmace.infra.plots import training_curve
 from fallmace.infra.storage import atomic_write
+from fallmace.learning import learner
 from fallmace.learning.checkpoint import export_policy, load_checkpoint, save_checkpoint
-from fallmace.config import LearnerConfig
 from fallmace.model.initial import fixed_states, sample_initial_states
 from fallmace.planning.planner import experience, load_experience, save_experience
-from fallmace import paper
 
 CHECKPOINT = "checkpoint.npz"
 METRICS = "metrics.jsonl"
@@ -172,7 +169,8 @@ def train(exp, run_dir: pathlib.Path, resume: bool = False, progress: bool = Tru
                     f.write(json.dumps(row) + "\n")
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(T=f"{m['temperature']:.2f}", eval=f"{history[-1][1]:.3f}" if history else "-", dp=f"{dp_reward:.3f}")
+                bar.set_postfix(T=f"{m['temperature']:.2f}", eval=f"{history[-1][1]:.3f}" if history else "-",
+                                dp=f"{dp_reward:.3f}")
             if (it + 1) % config.checkpoint_every == 0:
                 checkpoint()
     except KeyboardInterrupt:

@@ -71,7 +71,7 @@ class Action:
         return jnp.stack([self.theta2, self.delta, self.rdot], axis=-1)
 
     @staticmethod
-    def from_array(a) -> "Action":
+    def from_array(a) -> Action:
         a = jnp.asarray(a)
         return Action(a[..., 0], a[..., 1], a[..., 2])
 
@@ -401,7 +401,9 @@ def phase(model: FallModel, state: FallState, c2, action: Action) -> tuple[FallS
     impulse = jnp.where(already, 0.0, jnp.where(feasible, jnp.where(landed, j, jnp.where(in_failed, j_in_fail, 0.0)), j_free))
     done = stopped | failed | ~feasible
 
-    landed_state = end.replace(c1=jnp.broadcast_to(c2, jnp.broadcast_shapes(jnp.shape(c2), end.c1.shape)), theta1=th, dtheta1=dth, r1=r2, dr1=dr)
+    landed_state = end.replace(c1=jnp.broadcast_to(c2, jnp.broadcast_shapes(jnp.shape(c2), end.c1.shape)),
+                               theta1=th, dtheta1=dth, r1=r2, dr1=dr)
     pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(landed, x, y), a, b)  # noqa: E731
     next_state = pick(landed_state, jax.tree.map(lambda x, y: jnp.where(feasible & ~already, x, y), end, state))
-    return next_state, Transition(impulse=impulse, landed=landed, done=done, stopped=stopped, failed=failed, feasible=feasible | already, reasons=jnp.where(already, 0, reasons))
+    return next_state, Transition(impulse=impulse, landed=landed, done=done, stopped=stopped, failed=failed,
+                                  feasible=feasible | already, reasons=jnp.where(already, 0, reasons))

@@ -13,7 +13,8 @@ def describe_robot(spec: RobotSpec, tables: KinematicTables) -> str:
     lines = [
         f"robot {spec.name}: m = {spec.mass:.4f} kg, I = {spec.inertia:.5f} kg m^2 (point masses, zero pose), "
         f"height {spec.height:.4f} m",
-        f"  experts ({spec.n_experts}): {', '.join(names[:spec.n_experts])}; pivot-only: {', '.join(names[spec.n_experts:]) or '-'}",
+        f"  experts ({spec.n_experts}): {', '.join(names[:spec.n_experts])}; "
+        f"pivot-only: {', '.join(names[spec.n_experts:]) or '-'}",
         "  body-part distance to the COM, zero pose (m): "
         + ", ".join(f"{n} {d:.3f}" for n, d in zip(names, np.hypot(*spec.zero_pose_points.T))),
         "  stances:",

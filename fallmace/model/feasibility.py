@@ -22,8 +22,8 @@ import mujoco
 import numpy as np
 
 from fallmace.config import TableConfig
-from fallmace.model.robot import PosePoints, RobotSpec, stopper_angle
 from fallmace.infra.storage import atomic_savez, read_cache
+from fallmace.model.robot import PosePoints, RobotSpec, stopper_angle
 
 CACHE_VERSION = 1
 
@@ -56,13 +56,15 @@ def default_cache_dir() -> pathlib.Path:
 
 
 def cache_key(spec: RobotSpec, config: TableConfig) -> str:
-    payload = json.dumps({"model": spec.model_hash, "tables": dataclasses.asdict(config), "version": CACHE_VERSION}, sort_keys=True)
+    payload = json.dumps({"model": spec.model_hash, "tables": dataclasses.asdict(config), "version": CACHE_VERSION},
+                         sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()
 
 
 def sample_poses(spec: RobotSpec, model: mujoco.MjModel, config: TableConfig) -> np.ndarray:
     """(n_samples, nq) random poses of the sampler's joint groups, the rest at the sampler stance."""
-    base = model.key_qpos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, spec.stances[spec.stance_index(spec.sampler.stance)].keyframe)]
+    base = model.key_qpos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY,
+                                            spec.stances[spec.stance_index(spec.sampler.stance)].keyframe)]
     rng = np.random.default_rng(config.seed)
     qpos = np.tile(base, (config.n_samples, 1))
     for group in spec.sampler.joint_groups:
@@ -137,7 +139,8 @@ def build_tables(spec: RobotSpec, config: TableConfig = TableConfig()) -> Kinema
     return KinematicTables(occupancy, spec.edges, theta2_range, config, cache_key(spec, config), from_cache=False)
 
 
-def load_tables(spec: RobotSpec, config: TableConfig = TableConfig(), cache_dir: str | pathlib.Path | None = None) -> KinematicTables:
+def load_tables(spec: RobotSpec, config: TableConfig = TableConfig(),
+                cache_dir: str | pathlib.Path | None = None) -> KinematicTables:
     """The robot's tables: from the cache when its key matches, else built and cached."""
     key = cache_key(spec, config.validate())
     path = pathlib.Path(cache_dir or default_cache_dir()) / f"{spec.name}-kinematic-{key[:16]}.npz"

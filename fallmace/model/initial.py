@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace.model.abstract import FallState
 from fallmace.config import StartConfig
+from fallmace.model.abstract import FallState
 from fallmace.model.robot import RobotSpec
 
 
@@ -100,4 +100,5 @@ def check_state(state: FallState, n_parts: int) -> None:
         bad = ~np.isfinite(v) | ~ok(np.where(np.isfinite(v), v, 0))
         if bad.any():
             where = np.argwhere(bad)[0] if v.ndim else ()
-            raise ValueError(f"FallState.{name} must be finite and in {allowed}; got {v[tuple(where)]!r} at index {tuple(int(i) for i in where)}")
+            raise ValueError(f"FallState.{name} must be finite and in {allowed}; "
+                             f"got {v[tuple(where)]!r} at index {tuple(int(i) for i in where)}")

@@ -200,7 +200,8 @@ def _require(table: dict, key: str, where: str):
 def _parse_parts(data: dict) -> tuple[BodyPart, ...]:
     raw = _require(data, "parts", "the file")
     parts = [
-        BodyPart(name, tuple(_require(p, "sites", f"[parts.{name}]")), tuple(p.get("geoms", ())), bool(p.get("pivot_only", False)))
+        BodyPart(name, tuple(_require(p, "sites", f"[parts.{name}]")), tuple(p.get("geoms", ())),
+                 bool(p.get("pivot_only", False)))
         for name, p in raw.items()
     ]
     for p in parts:
@@ -219,7 +220,8 @@ def _parse_graph(data: dict, parts: tuple[BodyPart, ...]) -> np.ndarray:
             raise RobotSpecError(f"{DATA_FILE}: [graph] has unknown body part {c1!r}; known: {', '.join(names)}")
         for c2 in targets:
             if c2 not in names:
-                raise RobotSpecError(f"{DATA_FILE}: [graph] edge {c1} -> {c2}: unknown body part {c2!r}; known: {', '.join(names)}")
+                raise RobotSpecError(f"{DATA_FILE}: [graph] edge {c1} -> {c2}: unknown body part {c2!r}; "
+                                     f"known: {', '.join(names)}")
             if parts[names.index(c2)].pivot_only:
                 raise RobotSpecError(f"{DATA_FILE}: [graph] edge {c1} -> {c2}: {c2!r} is pivot_only and cannot be a stopper")
             succ[names.index(c1), names.index(c2)] = True
@@ -295,7 +297,8 @@ def load_robot(robot: str | pathlib.Path = "bioloidgp") -> RobotSpec:
     for name, s in _require(data, "stances", "the file").items():
         contact = _require(s, "contact", f"[stances.{name}]")
         if contact not in names:
-            raise RobotSpecError(f"{DATA_FILE}: [stances.{name}] contact {contact!r} is not a body part; known: {', '.join(names)}")
+            raise RobotSpecError(f"{DATA_FILE}: [stances.{name}] contact {contact!r} is not a body part; "
+                                 f"known: {', '.join(names)}")
         keyframe = s.get("keyframe", name)
         qpos = _keyframe_qpos(model, keyframe)
         com, pts = points(qpos)
@@ -317,7 +320,8 @@ def load_robot(robot: str | pathlib.Path = "bioloidgp") -> RobotSpec:
     stance_names = [s.name for s in stances]
     for key in ("stance", "reachability_stance"):
         if feas.get(key, sampler.stance) not in stance_names:
-            raise RobotSpecError(f"{DATA_FILE}: [feasibility] {key} {feas.get(key)!r} is not a stance; known: {', '.join(stance_names)}")
+            raise RobotSpecError(f"{DATA_FILE}: [feasibility] {key} {feas.get(key)!r} is not a stance; "
+                                 f"known: {', '.join(stance_names)}")
     if not 0 < sampler.range_fraction <= 1:
         raise RobotSpecError(f"{DATA_FILE}: [feasibility] range_fraction must be in (0, 1]; got {sampler.range_fraction}")
     for group in sampler.joint_groups:

@@ -30,11 +30,20 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace.model.abstract import (
-    HALF_PI, Action, FallModel, FallState, advance, fall_without_stopper, impact, in_table, phase, wrap,
-)
-from fallmace.infra import sharding
 from fallmace.config import DPConfig
+from fallmace.infra import sharding
+from fallmace.model.abstract import (
+    HALF_PI,
+    Action,
+    FallModel,
+    FallState,
+    advance,
+    fall_without_stopper,
+    impact,
+    in_table,
+    phase,
+    wrap,
+)
 from fallmace.model.robot import topological_order
 
 # How a searched action ends the phase (``SearchResult.kind``).
@@ -249,7 +258,8 @@ def search(model: FallModel, tables: ValueTables, state: FallState, succ, config
 
     def consider(best, value, k, r, s, t, kind, better):
         better = better & (value < best["value"])
-        new = dict(value=value, k=jnp.broadcast_to(k, (B,)).astype(jnp.int32), r=r, s=s, t=t, kind=jnp.full((B,), kind, jnp.int32))
+        new = dict(value=value, k=jnp.broadcast_to(k, (B,)).astype(jnp.int32), r=r, s=s, t=t,
+                   kind=jnp.full((B,), kind, jnp.int32))
         return {key: jnp.where(better, new[key], best[key]) for key in best}
 
     def body(carry):
@@ -384,7 +394,8 @@ def build_value_tables(model: FallModel, successors: np.ndarray, config: DPConfi
         if config.table_method == "exact":
             v = map_batches(lambda s: _search_jit(model, tables, s, succ[: len(s.c1)], config).value, states, config.batch, mesh)
         else:
-            landing = map_batches(lambda s: _landing_jit(model, tables, s.c1, succ[: len(s.c1)], s, config), states, config.batch, mesh)
+            landing = map_batches(lambda s: _landing_jit(model, tables, s.c1, succ[: len(s.c1)], s, config), states,
+                                  config.batch, mesh)
             landing_flat = jnp.asarray(landing.reshape(-1))
             v = map_batches(lambda s: _sweep_jit(model, tables, landing_flat, grid_shape, s, config), states, config.batch, mesh)
         values[c] = v.reshape(grid_shape)

@@ -11,12 +11,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fallmace.planning import dp
-from fallmace.model.abstract import Action, FallModel, FallState
 from fallmace.config import DPConfig
+from fallmace.infra.storage import atomic_savez, read_cache
+from fallmace.model.abstract import Action, FallModel, FallState
 from fallmace.model.fall import FallResult, PlannedFalls, record, replay
 from fallmace.model.feasibility import KinematicTables, default_cache_dir
-from fallmace.infra.storage import atomic_savez, read_cache
+from fallmace.planning import dp
 
 CACHE_VERSION = 2
 
@@ -54,7 +54,8 @@ class Planner:
                 break
             sub = jax.tree.map(lambda x: x[idx], s)
             res, nxt, tr = dp.map_batches(
-                lambda c: dp.search_and_step(self.model, self.tables, c, self.succ_lists, self.config), sub, self.config.batch, self.mesh)
+                lambda c: dp.search_and_step(self.model, self.tables, c, self.succ_lists, self.config),
+                sub, self.config.batch, self.mesh)
             if level == 0:
                 first_value[idx] = res.value
             lands = res.kind != dp.NO_STOPPER
@@ -167,7 +168,8 @@ def save_experience(path: pathlib.Path, tuples: dict[str, np.ndarray], meta: dic
 
 def load_experience(path: pathlib.Path) -> tuple[dict[str, np.ndarray], dict]:
     """Read ``save_experience``'s file; refuses a file without the expected arrays."""
-    needed = {"action", "part", "reward", "done"} | {f"{p}_{f}" for p in ("s", "next") for f in ("c1", "theta1", "dtheta1", "r1", "dr1", "t")}
+    needed = {"action", "part", "reward", "done"} | {f"{p}_{f}" for p in ("s", "next")
+                                                     for f in ("c1", "theta1", "dtheta1", "r1", "dr1", "t")}
     with np.load(path, allow_pickle=False) as z:
         missing = needed - set(z.files)
         if missing:
