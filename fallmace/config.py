@@ -172,7 +172,7 @@ class DPConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class RepairConfig:
+class ActionFilterConfig:
     """The policy's action filter: an infeasible action becomes the nearest feasible one on a local grid.
 
     The DP's best actions lie on the edge of the kinematic tables, where an
@@ -192,7 +192,7 @@ class RepairConfig:
     def __post_init__(self):
         self.validate()
 
-    def validate(self) -> RepairConfig:
+    def validate(self) -> ActionFilterConfig:
         n = type(self).__name__
         _check(n, "window", self.window, 0.0, 1.0)
         for field in ("n_theta2", "n_delta"):
@@ -284,7 +284,7 @@ class TrainConfig:
     progress: bool = True
     """Show a progress bar."""
     learner: LearnerConfig = LearnerConfig()
-    repair: RepairConfig = RepairConfig()
+    action_filter: ActionFilterConfig = ActionFilterConfig()
     dp: DPConfig = DPConfig()
     model: ModelConfig = ModelConfig()
     tables: TableConfig = TableConfig()

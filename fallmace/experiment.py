@@ -84,7 +84,7 @@ def build_experiment(config: TrainConfig, table_progress: Callable[[str, int, in
     progress = None if table_progress is None else (lambda c, i, n: table_progress(spec.part_names[c], i, n))
     planner = load_planner(model, tables, config.dp, cache, progress=progress, name=spec.name, mesh=mesh)
     return Experiment(config=config, spec=spec, tables=tables, model=model, start=make_start_distribution(spec, config.start),
-                      planner=planner, net=mace.make_mace(model, spec.n_experts, config.repair))
+                      planner=planner, net=mace.make_mace(model, spec.n_experts, config.action_filter))
 
 
 def read_config(run_dir: str | pathlib.Path) -> TrainConfig:
@@ -123,8 +123,9 @@ def load_run(run_dir: str | pathlib.Path, cache_dir: str | None = None) -> Train
     if meta["robot"] != exp.spec.name or meta["parts"] != list(exp.spec.part_names):
         raise ValueError(f"{run_dir}/{POLICY_FILE} was exported for robot {meta['robot']!r} with parts {meta['parts']}, "
                          f"not {exp.spec.name!r} with {list(exp.spec.part_names)}")
-    if meta["repair"] != dataclasses.asdict(config.repair):
-        raise ValueError(f"{run_dir}/{POLICY_FILE} was exported with action filter {meta['repair']}, but {CONFIG_FILE} says "
-                         f"{dataclasses.asdict(config.repair)}")
+    if meta["action_filter"] != dataclasses.asdict(config.action_filter):
+        raise ValueError(f"{run_dir}/{POLICY_FILE} was exported with action filter {meta['action_filter']}, "
+                         f"but {CONFIG_FILE} says "
+                         f"{dataclasses.asdict(config.action_filter)}")
     return TrainedRun(run_dir=run_dir, experiment=exp, params=jax.tree.map(jax.numpy.asarray, params))
 

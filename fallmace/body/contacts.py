@@ -61,9 +61,9 @@ class ImpulseMeter:
     """(W, P + 1) the same, shared among the parts."""
     k: jax.Array
     """Steps so far."""
-    max_impulse: jax.Array
-    """Largest 20 ms window so far (N s)."""
-    max_part: jax.Array
+    max_window: jax.Array
+    """Largest 20 ms window so far (N s): the full body's max impulse."""
+    max_part_window: jax.Array
     """(P + 1,) largest window per part (N s)."""
 
 
@@ -74,7 +74,7 @@ def window_steps(dt: float) -> int:
 def meter_init(n_parts: int, dt: float) -> ImpulseMeter:
     w = window_steps(dt)
     return ImpulseMeter(ring=jnp.zeros(w), ring_part=jnp.zeros((w, n_parts + 1)), k=jnp.int32(0),
-                        max_impulse=jnp.float32(0.0), max_part=jnp.zeros(n_parts + 1))
+                        max_window=jnp.float32(0.0), max_part_window=jnp.zeros(n_parts + 1))
 
 
 def meter_update(meter: ImpulseMeter, forces, mass: float, gravity: float, dt: float, active=True) -> ImpulseMeter:
@@ -84,8 +84,8 @@ def meter_update(meter: ImpulseMeter, forces, mass: float, gravity: float, dt: f
     share = jnp.where(total > 0, forces / jnp.where(total > 0, total, 1.0), 0.0)
     slot = meter.k % meter.ring.shape[0]
     ring, ring_part = meter.ring.at[slot].set(j), meter.ring_part.at[slot].set(j * share)
-    return ImpulseMeter(ring=ring, ring_part=ring_part, k=meter.k + 1, max_impulse=jnp.maximum(meter.max_impulse, ring.sum()),
-                        max_part=jnp.maximum(meter.max_part, ring_part.sum(0)))
+    return ImpulseMeter(ring=ring, ring_part=ring_part, k=meter.k + 1, max_window=jnp.maximum(meter.max_window, ring.sum()),
+                        max_part_window=jnp.maximum(meter.max_part_window, ring_part.sum(0)))
 
 
 def step_impulses(forces_total: np.ndarray, mass: float, gravity: float, dt: float) -> np.ndarray:

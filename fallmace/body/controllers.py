@@ -94,12 +94,13 @@ def dp_control(scene: Scene, sim: FallSim, cs: TriangleState, inputs: DPInputs):
 
 def dp_targets(model: FallModel, plans) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per fall the planned contacts' (c1 (B, K), c2 (B, K), target triangles (B, K, 3)) from replayed DP plans
-    (``fall.PlannedFalls``: the states before each contact come from its replay)."""
+    (``fall.PlannedFalls``, time-major: the states before each contact come from its replay). Batch-major out: each
+    fall's controller state holds its own plan."""
     fall = plans.fall
     before = jax.tree.map(lambda x: jnp.asarray(x[:-1]), fall.states)  # (K, B) the state before each contact
-    tri = impact_triple(model, before, Action.from_array(jnp.swapaxes(jnp.asarray(plans.actions), 0, 1)))
-    c2 = np.where(np.asarray(fall.taken & fall.feasible).T, plans.parts, -1)
-    return np.asarray(before.c1).T, c2, np.swapaxes(np.asarray(tri), 0, 1)
+    tri = impact_triple(model, before, Action.from_array(jnp.asarray(plans.actions)))
+    c2 = np.where(np.asarray(fall.taken & fall.feasible), plans.parts, -1)
+    return np.asarray(before.c1).T, c2.T, np.swapaxes(np.asarray(tri), 0, 1)
 
 
 def policy_triangle(scene: Scene, net: mace.MACE, model: FallModel, params, d, contact):

@@ -29,9 +29,9 @@ DURATION_S = 1.5  # a fall is over well before this (first impacts at 0.15-0.5 s
 class FallSummary:
     """Per fall (batched): the impulse figures, the contact order, the head's peak acceleration."""
 
-    max_impulse: jax.Array
+    max_window_impulse: jax.Array
     """Largest 20 ms window of the whole body's impulse (N s)."""
-    part_impulse: jax.Array
+    part_window_impulse: jax.Array
     """(P + 1,) largest window per body part (N s)."""
     first_touch: jax.Array
     """(P + 1,) time of each part's first floor contact (s; inf if none)."""
@@ -41,8 +41,8 @@ class FallSummary:
 
 def fall_summary(sim: rollout.FallSim) -> FallSummary:
     """The figures of (a batch of) finished full-body falls."""
-    return FallSummary(max_impulse=sim.meter.max_impulse, part_impulse=sim.meter.max_part, first_touch=sim.first_touch,
-                       touching0=sim.touching0, peak_accel_g=sim.peak_accel_g)
+    return FallSummary(max_window_impulse=sim.meter.max_window, part_window_impulse=sim.meter.max_part_window,
+                       first_touch=sim.first_touch, touching0=sim.touching0, peak_accel_g=sim.peak_accel_g)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 3))
@@ -65,9 +65,9 @@ def _continue(scene, controller, sims, ctrl_states, n_steps: int, trace: bool, i
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 4))
-def max_impulses(scene, controller, sims, ctrl_states, n_steps: int, inputs=None):
+def max_window_impulses(scene, controller, sims, ctrl_states, n_steps: int, inputs=None):
     """(B,) max impulse after ``n_steps`` steps of ``controller``: only that figure comes back (benchmarks)."""
-    run = lambda s, c: rollout.simulate(scene, controller, s, c, n_steps, inputs=inputs)[0].meter.max_impulse  # noqa: E731
+    run = lambda s, c: rollout.simulate(scene, controller, s, c, n_steps, inputs=inputs)[0].meter.max_window  # noqa: E731
     return jax.vmap(run)(sims, ctrl_states)
 
 

@@ -41,5 +41,5 @@ def cpu_fall(scene: Scene, stance: int, push: float, push_s: float = 0.1, durati
     j = contacts.step_impulses(totals, scene.mass, GRAVITY, scene.dt)
     window = contacts.window_sums(j, scene.dt)
     part_window = contacts.window_sums(j[:, None] * shares, scene.dt)
-    return {"max_impulse": float(window.max()), "part_impulse": part_window.max(0), "first_touch": first,
+    return {"max_window_impulse": float(window.max()), "part_window_impulse": part_window.max(0), "first_touch": first,
             "touching0": touching0, "force": totals}

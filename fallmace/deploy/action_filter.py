@@ -28,7 +28,7 @@ class ActionFilter:
         self.reach_rate, self.min_rod_length = m["reach_rate"], m["min_rod_length"]
         self.delta_min, self.delta_max = meta["delta_range"]
         self.rdot_max = meta["rdot_max"]
-        self.window, self.n_theta2, self.n_delta = (meta["repair"][k] for k in ("window", "n_theta2", "n_delta"))
+        self.window, self.n_theta2, self.n_delta = (meta["action_filter"][k] for k in ("window", "n_theta2", "n_delta"))
         self.successors = arrays["successors"].astype(bool)
         self.theta2_lo, self.theta2_hi = arrays["theta2_lo"], arrays["theta2_hi"]
         self.theta2_hat, self.edge_index = arrays["theta2_hat"], arrays["edge_index"]
@@ -145,9 +145,9 @@ class ActionFilter:
         at_impact = hits & self._in_table(c1, c2, r, r2, theta2) & reachable & (ydot2 < 0)
         return (np.asarray(dtheta1) <= 0) | (moves & in_box & (stopped | failed | at_impact))
 
-    # ------------------------------------------------------------------ the filter (repair.py)
+    # ------------------------------------------------------------------ the filter (learning/action_filter.py)
 
-    def repair(self, c1, theta1, dtheta1, r1, t, c2, action: np.ndarray) -> np.ndarray:
+    def nearest_feasible(self, c1, theta1, dtheta1, r1, t, c2, action: np.ndarray) -> np.ndarray:
         """(..., 3) actions -> the nearest feasible (theta2, delta) on the candidate grid; rdot kept."""
         if self.window == 0:
             return action

@@ -5,7 +5,7 @@
 
 ``part`` is the next contact body part (index into ``policy.parts``, -1 if c1
 has no successor) and ``action`` its (theta2 rad, delta s, rdot m/s), after the
-action filter (``fallmace.deploy.action_filter``; ``repair=False`` gives the network's
+action filter (``fallmace.deploy.action_filter``; ``apply_filter=False`` gives the network's
 own action). ``t`` is the time since the fall began (s), used by the filter's
 reachability test; its default 0 is the strictest.
 """
@@ -79,7 +79,7 @@ class Policy:
         k, b = self.actor["out"]
         return np.einsum("...ni,nio->...no", h, k) + b
 
-    def __call__(self, c1, theta1, dtheta1, r1, dr1=0.0, t=0.0, repair: bool = True):
+    def __call__(self, c1, theta1, dtheta1, r1, dr1=0.0, t=0.0, apply_filter: bool = True):
         """The next contact part (-1: no successor) and its action (..., 3) for states of any batch shape."""
         x = self.features(c1, theta1, dtheta1, r1, dr1)
         c1 = np.asarray(c1, int)
@@ -89,6 +89,6 @@ class Policy:
         lo = np.stack(np.broadcast_arrays(self.theta2_lo[c1, part], self.delta_range[0], -self.rdot_max), -1)
         hi = np.stack(np.broadcast_arrays(self.theta2_hi[c1, part], self.delta_range[1], self.rdot_max), -1)
         action = lo + (np.tanh(raw) + 1.0) / 2.0 * (hi - lo)
-        if repair:
-            action = self.filter.repair(c1, theta1, dtheta1, r1, t, part, action)
+        if apply_filter:
+            action = self.filter.nearest_feasible(c1, theta1, dtheta1, r1, t, part, action)
         return np.where(mask.any(-1), part, -1), action

@@ -101,9 +101,9 @@ def evaluate_both(run: TrainedRun, states: FallState) -> dict[str, PlannedFalls]
 def contact_text(part_names, falls: PlannedFalls, i: int) -> str:
     """One fall's landed contacts with their impulses (N s), e.g. 'r_toe 0.21 > hands 0.35 > torso 1.90'."""
     f = falls.fall
-    items = [f"{part_names[p]} {float(f.impulses[k, i]):.3f}" for k, p in enumerate(falls.parts[i]) if f.landed[k, i]]
+    items = [f"{part_names[p]} {float(f.impulses[k, i]):.3f}" for k, p in enumerate(falls.parts[:, i]) if f.landed[k, i]]
     if f.failed[i]:  # the torso's impulse: an infeasible or failed phase's, or the fall's end with no stopper
-        torso = max([float(f.terminal_impulse[i])] + [float(f.impulses[k, i]) for k in range(len(falls.parts[i]))
+        torso = max([float(f.terminal_impulse[i])] + [float(f.impulses[k, i]) for k in range(falls.parts.shape[0])
                                                      if f.taken[k, i] and not f.landed[k, i]])
         items.append(f"torso {torso:.3f}")
     return " > ".join(items) if items else "(stopped)"
@@ -111,7 +111,7 @@ def contact_text(part_names, falls: PlannedFalls, i: int) -> str:
 
 def write_cases(path: pathlib.Path, part_names, states: FallState, falls: dict[str, PlannedFalls]) -> None:
     """Per-case CSV: the initial state, then per method every taken contact's part, action and impulse."""
-    n, depth = falls["policy"].parts.shape
+    depth, n = falls["policy"].parts.shape
     head = ["case", "c1", *evaluation.STATE_FIELDS[1:]]
     for m in evaluation.METHODS:
         head += [f"{m}_sequence"]
@@ -129,8 +129,8 @@ def write_cases(path: pathlib.Path, part_names, states: FallState, falls: dict[s
                 mf = falls[m]
                 row.append(seqs[m][i])
                 for k in range(depth):
-                    p = int(mf.parts[i, k])
-                    a = mf.actions[i, k]
+                    p = int(mf.parts[k, i])
+                    a = mf.actions[k, i]
                     row += [part_names[p] if p >= 0 else "", *(f"{float(x):.9g}" for x in a),
                             f"{float(mf.fall.impulses[k, i]):.9g}"]
                 row += [f"{float(mf.fall.terminal_impulse[i]):.9g}", f"{float(mf.max_impulse[i]):.9g}",
@@ -139,7 +139,8 @@ def write_cases(path: pathlib.Path, part_names, states: FallState, falls: dict[s
 
 
 def read_cases(path: pathlib.Path, part_names) -> tuple[FallState, dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]]:
-    """Read a per-case CSV back: the states and, per method, (parts (B, K), actions (B, K, 3), max impulse (B,))."""
+    """Read a per-case CSV back: the states and, per method, the plans as time-major records (parts (K, B),
+    actions (K, B, 3), as ``fall.replay`` takes them) and the max impulse (B,)."""
     with path.open() as fh:
         rows = list(csv.DictReader(fh))
     depth = sum(1 for k in rows[0] if k.startswith("policy_part"))
@@ -152,7 +153,7 @@ def read_cases(path: pathlib.Path, part_names) -> tuple[FallState, dict[str, tup
         parts = np.asarray([[index[r[f"{m}_part{k}"]] if r[f"{m}_part{k}"] else -1 for k in range(depth)] for r in rows],
                            np.int32)
         actions = np.stack([np.stack([col(f"{m}_{a}_{k}") for a in ("theta2", "delta", "rdot")], -1) for k in range(depth)], 1)
-        plans[m] = (parts, actions, col(f"{m}_max_impulse"))
+        plans[m] = (parts.T, np.swapaxes(actions, 0, 1), col(f"{m}_max_impulse"))
     return states, plans
 
 

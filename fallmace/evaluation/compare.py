@@ -38,11 +38,11 @@ def evaluate_both(exp, params, states: FallState) -> dict[str, PlannedFalls]:
 def sequences(part_names, falls: PlannedFalls) -> list[str]:
     """Each fall's contact sequence: the stoppers that landed, then 'torso' if it ended lying flat;
     '(stopped)' for a fall that stopped before any contact."""
-    landed = np.asarray(falls.fall.landed).T
+    landed = np.asarray(falls.fall.landed)
     failed = np.asarray(falls.fall.failed)
     out = []
-    for i in range(len(falls.parts)):
-        seq = [part_names[p] for p, ok in zip(falls.parts[i], landed[i]) if ok]
+    for i in range(falls.parts.shape[1]):
+        seq = [part_names[p] for p, ok in zip(falls.parts[:, i], landed[:, i]) if ok]
         if failed[i]:
             seq.append("torso")
         out.append(" > ".join(seq) if seq else "(stopped)")

@@ -45,7 +45,7 @@ def sequence_text(names, summary, i: int) -> str:
     """'hands 0.56 > head 0.54': parts in order of first floor contact (not the initial support), with their impulses."""
     ft = summary.first_touch[i]
     order = [k for k in np.argsort(ft) if np.isfinite(ft[k]) and k < len(names)]
-    items = [f"{names[k]} {summary.part_impulse[i][k]:.2f}" for k in order]
+    items = [f"{names[k]} {summary.part_window_impulse[i][k]:.2f}" for k in order]
     return " > ".join(items) if items else "(no new contact)"
 
 
@@ -59,7 +59,8 @@ def scenario_rows(spec, stance, push, results, s0) -> list[dict]:
                 "dtheta1_0": float(s0.dtheta1[i]), "r1_0": float(s0.r1[i])}
         for c in CONTROLLERS:
             s = results[c]
-            rows.append(base | {"controller": c, "contacts": sequence_text(names, s, i), "max_impulse": float(s.max_impulse[i]),
+            rows.append(base | {"controller": c, "contacts": sequence_text(names, s, i),
+                                "max_impulse": float(s.max_window_impulse[i]),
                                 "head_peak_g": float(s.peak_accel_g[i])})
     return rows
 

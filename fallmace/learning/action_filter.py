@@ -1,4 +1,4 @@
-"""The policy's action filter: replace an infeasible action by the nearest feasible one (``RepairConfig``).
+"""The policy's action filter: replace an infeasible action by the nearest feasible one (``ActionFilterConfig``).
 
 A grid of n_delta x n_theta2 candidates spans +-window of each range around
 the action (clipped to the box; rdot kept). One free phase per delta candidate
@@ -14,12 +14,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from fallmace.config import RepairConfig
+from fallmace.config import ActionFilterConfig
 from fallmace.infra.export_format import offsets
 from fallmace.model.abstract import Action, FallModel, FallState, action_box, phase
 
 
-def candidates(model: FallModel, config: RepairConfig, c1, c2, action: Action):
+def candidates(model: FallModel, config: ActionFilterConfig, c1, c2, action: Action):
     """(theta2 (..., 1, n_theta2), delta (..., n_delta, 1)) candidates around ``action``, inside the box."""
     lo, hi = action_box(model, c1, c2)
     span = jnp.maximum(hi - lo, 1e-12)  # 0 on non-edges, where nothing is feasible
@@ -30,10 +30,10 @@ def candidates(model: FallModel, config: RepairConfig, c1, c2, action: Action):
     return theta2, delta, span
 
 
-def repair(model: FallModel, config: RepairConfig, state: FallState, c2, action: Action) -> tuple[Action, jax.Array]:
+def filter_action(model: FallModel, config: ActionFilterConfig, state: FallState, c2, action: Action) -> tuple[Action, jax.Array]:
     """The nearest feasible action to ``action`` for contact ``c2`` from ``state`` (any batch shape).
 
-    Returns (action, feasible): the repaired action (the given one where it is
+    Returns (action, feasible): the filtered action (the given one where it is
     feasible or nothing near it is) and whether the returned action is feasible.
     """
     c2 = jnp.asarray(c2, jnp.int32)

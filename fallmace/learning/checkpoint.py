@@ -79,7 +79,7 @@ def export_policy(path: pathlib.Path, params: dict, spec, model, net) -> None:
         "model": {"mass": float(model.mass), "inertia": float(model.inertia), "gravity": float(model.gravity),
                   "dt": model.dt, "integrator": model.integrator, "n_substeps": model.n_substeps,
                   "reach_rate": float(model.reach_rate), "min_rod_length": float(model.min_rod_length)},
-        "repair": dataclasses.asdict(net.repair),
+        "action_filter": dataclasses.asdict(net.action_filter),
     }
     arrays |= {k: np.asarray(getattr(model, k)) for k in ("successors", "theta2_lo", "theta2_hi", "theta2_hat", "edge_index",
                                                           "occupancy", "table_lo", "table_hi")}

@@ -21,10 +21,8 @@ from fallmace.config import LearnerConfig
 from fallmace.infra import sharding
 from fallmace.learning import mace
 from fallmace.model.abstract import FallModel, FallState, action_box, fall_without_stopper, phase, reward
-from fallmace.model.fall import PlannedFalls, record
+from fallmace.model.fall import STATE_FIELDS, PlannedFalls, Transitions, record
 from fallmace.model.initial import StartDistribution, sample_initial_states
-
-STATE_FIELDS = ("c1", "theta1", "dtheta1", "r1", "dr1", "t")
 
 
 @struct.dataclass
@@ -64,6 +62,13 @@ def insert(buf: Buffer, s, action, part, rew, nxt, done, valid) -> Buffer:
     return buf.replace(s=jax.tree.map(put, buf.s, s), action=put(buf.action, action), part=put(buf.part, part),
                        reward=put(buf.reward, rew), next=jax.tree.map(put, buf.next, nxt), done=put(buf.done, done),
                        size=jnp.minimum(buf.size + n, capacity), ptr=(buf.ptr + n) % capacity)
+
+
+def insert_transitions(buf: Buffer, tr: Transitions) -> Buffer:
+    """Append a time-major record's valid transitions, contact by contact."""
+    flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
+    return insert(buf, jax.tree.map(flat, tr.s), flat(tr.action), flat(tr.part), flat(tr.reward), jax.tree.map(flat, tr.next),
+                  flat(tr.done), flat(tr.valid))
 
 
 def buffer_from_tuples(tuples: dict, capacity: int) -> Buffer:
@@ -111,18 +116,20 @@ def temperature(config: LearnerConfig, iteration):
 # ----------------------------------------------------------------------------- rollouts
 
 
-def policy_fall(net, model: FallModel, params, state: FallState, depth: int, key=None, temp=None, noise=0.0):
-    """A closed-loop fall under the policy: (per-contact transitions with leading axis depth, max impulse, min reward).
+def policy_fall(net, model: FallModel, params, state: FallState, depth: int, key=None, temp=None, noise=0.0,
+                unroll: bool = True):
+    """A closed-loop fall under the policy: (its ``fall.Transitions``, time-major (depth, ...), max impulse, min reward).
 
     At each contact the policy picks the next part and action (greedy, or
     Boltzmann + noise with ``key``). When c1 has no successor the fall goes on
     with no stopper; that torso impulse is folded into the last transition.
+    ``unroll``: the ``depth`` contacts as straight-line code (default) or a ``lax.scan``.
     """
-    keys = jax.random.split(key, depth) if key is not None else [None] * depth
+    keys = jax.random.split(key, depth) if key is not None else None
 
     def step(carry, k):
         s, over, max_j = carry
-        part, a, _ = mace.act(net, model, params, s, keys[k] if key is not None else None, temp, noise)
+        part, a, _ = mace.act(net, model, params, s, k, temp, noise)
         ends = ~over & (part < 0)  # no successor: the fall goes on with no stopper
         j_end, _ = fall_without_stopper(model, s)
         nxt, tr = phase(model, s, jnp.maximum(part, 0), a)
@@ -135,20 +142,24 @@ def policy_fall(net, model: FallModel, params, state: FallState, depth: int, key
         return (s_new, over | ends | (valid & tr.done), max_j), out
 
     no = jnp.zeros(state.c1.shape, bool)
-    (_, over, max_j), out = _scan_python(step, (state, no, jnp.zeros(state.c1.shape)), depth)
+    carry0 = (state, no, jnp.zeros(state.c1.shape))
+    if unroll:
+        (_, over, max_j), out = _unrolled(step, carry0, [None] * depth if keys is None else list(keys))
+    else:
+        (_, over, max_j), out = jax.lax.scan(step, carry0, keys, length=depth)
     # Fold the no-stopper end into the transition before it.
     ends_next = jnp.concatenate([out["ends"][1:], jnp.zeros_like(out["ends"][:1])], 0)
     end_reward_next = jnp.concatenate([out["end_reward"][1:], jnp.ones_like(out["end_reward"][:1])], 0)
-    out["reward"] = jnp.where(ends_next, jnp.minimum(out["reward"], end_reward_next), out["reward"])
-    out["done"] = out["done"] | ends_next
-    return out, max_j, reward(max_j)
+    rew = jnp.where(ends_next, jnp.minimum(out["reward"], end_reward_next), out["reward"])
+    tr = Transitions(s=out["s"], action=out["action"], part=out["part"], reward=rew, next=out["next"],
+                     done=out["done"] | ends_next, valid=out["valid"])
+    return tr, max_j, reward(max_j)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 3))
 def _greedy_plans(net, model, params, depth, state):
-    out, _, _ = policy_fall(net, model, params, state, depth)
-    parts = jnp.where(out["valid"], out["part"], -1)
-    return parts.T, jnp.swapaxes(out["action"], 0, 1)
+    tr, _, _ = policy_fall(net, model, params, state, depth)
+    return jnp.where(tr.valid, tr.part, -1), tr.action
 
 
 def greedy_falls(net, model: FallModel, params, state: FallState, depth: int) -> PlannedFalls:
@@ -157,13 +168,13 @@ def greedy_falls(net, model: FallModel, params, state: FallState, depth: int) ->
     return record(model, state, np.asarray(parts), np.asarray(actions))
 
 
-def _scan_python(step, carry, n):
-    """A scan over a short static length with Python-level indices (keys are a Python list)."""
+def _unrolled(step, carry, xs: list):
+    """``lax.scan``'s result, as straight-line code over a short Python list of inputs."""
     outs = []
-    for k in range(n):
-        carry, out = step(carry, k)
+    for x in xs:
+        carry, out = step(carry, x)
         outs.append(out)
-    return carry, jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+    return carry, jax.tree.map(lambda *ys: jnp.stack(ys), *outs)
 
 
 # ----------------------------------------------------------------------------- updates
@@ -216,7 +227,8 @@ def sample(buf: Buffer, key, n: int, mesh):
     return sharding.constrain_batch(batch, mesh), weight
 
 
-def iteration(net, model: FallModel, start: StartDistribution, config: LearnerConfig, depth: int, mesh, ts: TrainState, key):
+def iteration(net, model: FallModel, start: StartDistribution, config: LearnerConfig, depth: int, mesh, ts: TrainState, key,
+              unroll: bool = True):
     """One training iteration: K rollouts, then critic and actor updates. Returns (state, metrics).
 
     The K rollouts and each minibatch are sharded over ``mesh`` (padded to a multiple of its devices; padded
@@ -227,11 +239,9 @@ def iteration(net, model: FallModel, start: StartDistribution, config: LearnerCo
     k = config.rollouts
     states, _ = sample_initial_states(start, k_start, (k,))
     states = sharding.constrain_batch(sharding.pad_batch(states, sharding.padded_size(k, mesh)), mesh)
-    out, _, min_reward = policy_fall(net, model, ts.params, states, depth, k_roll, temp, config.action_noise)
+    tr, _, min_reward = policy_fall(net, model, ts.params, states, depth, k_roll, temp, config.action_noise, unroll)
     real = jnp.arange(states.c1.shape[0]) < k  # (K_padded,) rows that are not padding
-    flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
-    buf = insert(ts.buffer, jax.tree.map(flat, out["s"]), flat(out["action"]), flat(out["part"]), flat(out["reward"]),
-                 jax.tree.map(flat, out["next"]), flat(out["done"]), flat(out["valid"] & real[None]))
+    buf = insert_transitions(ts.buffer, tr.replace(valid=tr.valid & real[None]))
     opt = optimizer(config)
 
     def critic_step(i, carry):
@@ -265,13 +275,20 @@ def iteration(net, model: FallModel, start: StartDistribution, config: LearnerCo
     return new, metrics
 
 
-def make_iteration(net, model, start, config: LearnerConfig, depth: int, mesh=None, seeds: int = 0):
+def make_iteration(net, model, start, config: LearnerConfig, depth: int, mesh=None, seeds: int = 0, chunk: int = 0,
+                   unroll: bool = True):
     """The jitted iteration: (TrainState, key) -> (TrainState, metrics), sharded over ``mesh`` (default: every
     device of every process). With ``seeds`` > 0 it is vmapped over a leading axis of that many independent
-    training states and keys (the PureJaxRL pattern)."""
+    training states and keys (the PureJaxRL pattern). With ``chunk`` > 0 one call runs ``chunk`` iterations in a
+    ``lax.scan``: (TrainState, keys (chunk, ...)) -> (TrainState, metrics stacked over the chunk). ``unroll``: the
+    rollout's contacts as straight-line code or a scan (``policy_fall``)."""
     mesh = sharding.global_mesh() if mesh is None else mesh
-    fn = functools.partial(iteration, net, model, start, config, depth, mesh)
-    return jax.jit(jax.vmap(fn) if seeds else fn, donate_argnums=(0,), out_shardings=sharding.replicated(mesh))
+    one = functools.partial(iteration, net, model, start, config, depth, mesh, unroll=unroll)
+    fn = jax.vmap(one) if seeds else one
+    if chunk:
+        step = fn
+        fn = lambda ts, keys: jax.lax.scan(step, ts, keys)  # noqa: E731
+    return jax.jit(fn, donate_argnums=(0,), out_shardings=sharding.replicated(mesh))
 
 
 def make_evaluate(net, model, depth: int, seeds: bool = False, mesh=None):

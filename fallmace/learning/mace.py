@@ -25,8 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace.config import RepairConfig
-from fallmace.learning.action_filter import repair
+from fallmace.config import ActionFilterConfig
+from fallmace.learning.action_filter import filter_action
 from fallmace.model.abstract import Action, FallModel, FallState, action_box
 
 HIDDEN_CRITIC = 32
@@ -118,7 +118,7 @@ class MACE:
 
     features: Features
     n_experts: int = struct.field(pytree_node=False)
-    repair: RepairConfig = struct.field(pytree_node=False, default=RepairConfig())
+    action_filter: ActionFilterConfig = struct.field(pytree_node=False, default=ActionFilterConfig())
     """The action filter applied to the chosen expert's action (``fallmace.learning.action_filter``)."""
 
     @property
@@ -135,8 +135,8 @@ class MACE:
         return {"critic": self.critics.init(kc, x)["params"], "actor": self.actors.init(ka, x)["params"]}
 
 
-def make_mace(model: FallModel, n_experts: int, repair: RepairConfig = RepairConfig()) -> MACE:
-    return MACE(features=make_features(model), n_experts=n_experts, repair=repair.validate())
+def make_mace(model: FallModel, n_experts: int, action_filter: ActionFilterConfig = ActionFilterConfig()) -> MACE:
+    return MACE(features=make_features(model), n_experts=n_experts, action_filter=action_filter)
 
 
 def parameter_count(params) -> int:
@@ -184,7 +184,7 @@ def act(net: MACE, model: FallModel, params, state: FallState, key=None, tempera
     Greedy (``key`` None): the successor with the highest critic. Otherwise the
     expert is drawn with Boltzmann probabilities at ``temperature`` and Gaussian
     noise of ``noise`` x the range is added to its action, clipped to the box.
-    Then the action filter (``net.repair``) makes an infeasible action feasible
+    Then the action filter (``net.action_filter``) makes an infeasible action feasible
     where a feasible one lies near it.
     Returns (part (...,) int32, -1 where c1 has no successor; Action; values (..., n)).
     """
@@ -202,7 +202,7 @@ def act(net: MACE, model: FallModel, params, state: FallState, key=None, tempera
         lo, hi = action_box(model, state.c1, part)
         chosen = jnp.clip(chosen + noise * (hi - lo) * jax.random.normal(k_noise, chosen.shape), lo, hi)
     action = Action.from_array(chosen)
-    if net.repair.window > 0:
-        action, _ = repair(model, net.repair, state, part, action)
+    if net.action_filter.window > 0:
+        action, _ = filter_action(model, net.action_filter, state, part, action)
     part = jnp.where(mask.any(-1), part, -1).astype(jnp.int32)
     return part, action, v

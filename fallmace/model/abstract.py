@@ -368,7 +368,7 @@ def phase(model: FallModel, state: FallState, c2, action: Action) -> tuple[FallS
     c1, c2 = state.c1, jnp.asarray(c2, jnp.int32)
     rdot = action.rdot
     # The free phase depends on (state, c2, delta, rdot) only, and runs on their broadcast shape: a
-    # batch of theta2 candidates per delta (``repair``) shares one free phase.
+    # batch of theta2 candidates per delta (``filter_action``) shares one free phase.
     motion = (
         jnp.where(model.successors[c1, c2], 0, NOT_AN_EDGE)
         | jnp.where(in_motion_box(model, action.delta, rdot), 0, OUT_OF_BOX)

@@ -1,8 +1,10 @@
 """A whole fall of the abstract model under a given contact plan, and the one record of planned falls.
 
-Every abstract rollout that is scored (the DP's plans, the policy's greedy falls, the full-body DP targets) is
-recorded as a ``PlannedFalls``: batch-major plans ((B, K) parts, (B, K, 3) actions) and the time-major
-``FallResult`` that ``replay`` gives for them. Any row of it can be replayed alone.
+Every record here is time-major: a leading contact axis K, then the batch. A fall that is scored (the DP's plans,
+the policy's greedy falls, the full-body DP targets) is a ``PlannedFalls``: its plan ((K, B) parts, (K, B, 3)
+actions) and the ``FallResult`` that ``replay`` gives for it; any column can be replayed alone. A fall that
+teaches (the policy's training rollouts, the DP's experience) is a ``Transitions`` record, one row per contact
+phase, which ``transitions`` derives from a replayed plan and ``tuples`` flattens into the buffer's order.
 """
 
 from __future__ import annotations
@@ -95,24 +97,24 @@ def simulate_fall(model: FallModel, state: FallState, parts, actions: Action) ->
 
 @jax.jit
 def _replay_jit(model, state, parts, actions):
-    return simulate_fall(model, state, parts.T, Action.from_array(jnp.swapaxes(actions, 0, 1)))
+    return simulate_fall(model, state, parts, Action.from_array(actions))
 
 
 def replay(model: FallModel, state: FallState, parts, actions) -> FallResult:
-    """Replay batch-major plans ((B, K) int parts, -1 after a plan's end; (B, K, 3) actions) in the simulator:
-    the falls with time-major per-contact fields, as numpy arrays."""
+    """Replay plans ((K, B) int parts, -1 after a plan's end; (K, B, 3) actions) from a (B,) batch of states in the
+    simulator: the falls, as numpy arrays. The one replay of the project."""
     return jax.tree.map(np.asarray, _replay_jit(model, jax.tree.map(jnp.asarray, state), jnp.asarray(parts, jnp.int32),
                                                 jnp.asarray(actions, jnp.float32)))
 
 
 @dataclasses.dataclass(frozen=True)
 class PlannedFalls:
-    """A (B,) batch of falls as plans and their replay, numpy arrays (``record``)."""
+    """A (B,) batch of falls as plans and their replay, numpy arrays, time-major (``record``)."""
 
     parts: np.ndarray
-    """(B, K) int planned/taken body parts; -1 after the plan's end."""
+    """(K, B) int planned/taken body parts; -1 after the plan's end."""
     actions: np.ndarray
-    """(B, K, 3) actions (theta2 rad, delta s, rdot m/s); zeros after the end."""
+    """(K, B, 3) actions (theta2 rad, delta s, rdot m/s); zeros after the end."""
     fall: FallResult
     """The replayed falls (per-contact fields with leading axis K)."""
 
@@ -126,11 +128,63 @@ class PlannedFalls:
 
 
 def record(model: FallModel, state: FallState, parts, actions, depth: int | None = None) -> PlannedFalls:
-    """Plans padded to ``depth`` contacts (default: as given), zero actions after each end, and their replay."""
+    """Plans ((K, B) parts, (K, B, 3) actions) padded to ``depth`` contacts (default: as given), zero actions after
+    each end, and their replay."""
     parts, actions = np.asarray(parts, np.int32), np.asarray(actions, np.float32)
-    b, k = parts.shape
+    k, b = parts.shape
     depth = k if depth is None else depth
-    p = np.full((b, depth), -1, np.int32)
-    a = np.zeros((b, depth, 3), np.float32)
-    p[:, :k], a[:, :k] = parts, np.where(parts[..., None] >= 0, actions, 0.0)
+    p = np.full((depth, b), -1, np.int32)
+    a = np.zeros((depth, b, 3), np.float32)
+    p[:k], a[:k] = parts, np.where(parts[..., None] >= 0, actions, 0.0)
     return PlannedFalls(parts=p, actions=a, fall=replay(model, state, p, a))
+
+
+@struct.dataclass
+class Transitions:
+    """Contact phases of a (B,) batch of falls, time-major (K, B): the tuples (s, a, s', r, c, done) of Algorithm 1."""
+
+    s: FallState
+    """(K, B) state before each contact."""
+    action: jax.Array
+    """(K, B, 3) taken action (theta2, delta, rdot)."""
+    part: jax.Array
+    """(K, B) chosen body part c (the expert)."""
+    reward: jax.Array
+    """(K, B) r = 1 / (1 + j)."""
+    next: FallState
+    """(K, B) state after the contact."""
+    done: jax.Array
+    """(K, B) the fall was over after this contact."""
+    valid: jax.Array
+    """(K, B) a transition was taken here (False after a fall's end)."""
+
+
+def transitions(falls: PlannedFalls) -> Transitions:
+    """The transitions of replayed plans: every planned contact that was taken."""
+    f = falls.fall
+    return Transitions(s=jax.tree.map(lambda x: x[:-1], f.states), action=falls.actions, part=falls.parts,
+                       reward=np.asarray(reward(f.impulses)), next=jax.tree.map(lambda x: x[1:], f.states), done=f.ends_fall,
+                       valid=f.taken & (falls.parts >= 0))
+
+
+STATE_FIELDS = ("c1", "theta1", "dtheta1", "r1", "dr1", "t")
+
+
+def tuples(tr: Transitions) -> dict[str, np.ndarray]:
+    """The valid transitions as flat numpy arrays, fall by fall and contact by contact: ``s_<field>`` and
+    ``next_<field>`` for every FallState field, ``action`` (N, 3), ``part`` (N,), ``reward`` (N,), ``done`` (N,),
+    ``fall`` (N,) the index of the fall in the batch."""
+    valid = np.asarray(tr.valid)
+    k_idx, b_idx = np.nonzero(valid)
+    order = np.lexsort((k_idx, b_idx))
+    k_idx, b_idx = k_idx[order], b_idx[order]
+    out = {}
+    for field in STATE_FIELDS:
+        out[f"s_{field}"] = np.asarray(getattr(tr.s, field))[k_idx, b_idx]
+        out[f"next_{field}"] = np.asarray(getattr(tr.next, field))[k_idx, b_idx]
+    out["action"] = np.asarray(tr.action)[k_idx, b_idx].astype(np.float32)
+    out["part"] = np.asarray(tr.part)[k_idx, b_idx].astype(np.int32)
+    out["reward"] = np.asarray(tr.reward)[k_idx, b_idx].astype(np.float32)
+    out["done"] = np.asarray(tr.done)[k_idx, b_idx]
+    out["fall"] = b_idx.astype(np.int32)
+    return out

@@ -427,22 +427,17 @@ def _search_jit(model, tables, state, succ, config):
 
 @struct.dataclass
 class Plan:
-    """DP plans of a (B,) batch: K contacts each (K = the graph's longest path), replayable.
-
-    Batch-major; ``simulate_fall(model, state, plan.parts.T, plan.time_major_actions())`` replays it.
-    """
+    """DP plans of a (B,) batch: K contacts each (K = the graph's longest path), time-major like every record
+    (``fall.replay(model, state, plan.parts, planner.plan_actions(plan))`` replays it)."""
 
     parts: jax.Array
-    """(B, K) int32 next body parts; -1 after the plan's end."""
+    """(K, B) int32 next body parts; -1 after the plan's end."""
     actions: Action
-    """(B, K) actions (theta2, delta, rdot); zeros after the end."""
+    """(K, B) actions (theta2, delta, rdot); zeros after the end."""
     kinds: jax.Array
-    """(B, K) int32 how each searched action ends its phase (LAND, STOP, FAIL, NO_STOPPER); -1 after the end."""
+    """(K, B) int32 how each searched action ends its phase (LAND, STOP, FAIL, NO_STOPPER); -1 after the end."""
     search_values: jax.Array
     """(B,) the first level's value (cost-to-go from the tables)."""
-
-    def time_major_actions(self) -> Action:
-        return jax.tree.map(lambda x: jnp.swapaxes(jnp.asarray(x), 0, 1), self.actions)
 
 
 def longest_path(successors: np.ndarray) -> int:

@@ -14,7 +14,7 @@ import numpy as np
 from fallmace.config import DPConfig
 from fallmace.infra.storage import atomic_savez, read_cache
 from fallmace.model.abstract import Action, FallModel, FallState
-from fallmace.model.fall import FallResult, PlannedFalls, record, replay
+from fallmace.model.fall import FallResult, PlannedFalls, record, replay, transitions, tuples
 from fallmace.model.feasibility import KinematicTables, default_cache_dir
 from fallmace.planning import dp
 
@@ -64,8 +64,8 @@ class Planner:
             actions[idx[lands], level] = np.stack([res.action.theta2, res.action.delta, res.action.rdot], -1)[lands]
             s = jax.tree.map(lambda x, y: _set(x, idx, y), s, nxt)
             going[idx] = lands & ~tr.done
-        a = actions
-        return dp.Plan(parts=parts, actions=Action(a[..., 0], a[..., 1], a[..., 2]), kinds=kinds, search_values=first_value)
+        a = np.swapaxes(actions, 0, 1)  # time-major, as every record
+        return dp.Plan(parts=parts.T, actions=Action(a[..., 0], a[..., 1], a[..., 2]), kinds=kinds.T, search_values=first_value)
 
     def replay(self, state: FallState, plan: dp.Plan) -> FallResult:
         """Score plans in the simulator: the fall each plan gives, with its per-contact impulses (numpy)."""
@@ -78,7 +78,7 @@ class Planner:
 
 
 def plan_actions(plan: dp.Plan) -> np.ndarray:
-    """(B, K, 3) the plan's actions as (theta2, delta, rdot) rows."""
+    """(K, B, 3) the plan's actions as (theta2, delta, rdot) rows."""
     return np.stack([np.asarray(plan.actions.theta2), np.asarray(plan.actions.delta), np.asarray(plan.actions.rdot)], -1)
 
 
@@ -131,31 +131,10 @@ def load_planner(model: FallModel, kin: KinematicTables, config: DPConfig = DPCo
 
 
 def experience(planner: Planner, states: FallState, n_tuples: int | None = None) -> dict[str, np.ndarray]:
-    """Transition tuples (s, a, s', r, c, done) of the DP plans from ``states``, replayed in the simulator.
-
-    Returns arrays: ``s_<field>`` and ``next_<field>`` for every FallState field,
-    ``action`` (N, 3) = (theta2, delta, rdot), ``part`` (N,) = c, ``reward`` (N,),
-    ``done`` (N,), ``fall`` (N,) the index of the initial state. Plans end where
-    no feasible stopper exists (the fall goes on with no stopper; no tuple).
-    """
-    plan = planner.plan(states)
-    result = jax.tree.map(np.asarray, planner.replay(states, plan))
-    parts = np.asarray(plan.parts).T  # (K, B)
-    actions = np.stack([np.asarray(x).T for x in (plan.actions.theta2, plan.actions.delta, plan.actions.rdot)], -1)
-    taken = result.taken & (parts >= 0)
-    k_idx, b_idx = np.nonzero(taken)
-    order = np.lexsort((k_idx, b_idx))
-    k_idx, b_idx = k_idx[order], b_idx[order]
-    out = {}
-    for field in ("c1", "theta1", "dtheta1", "r1", "dr1", "t"):
-        values = getattr(result.states, field)
-        out[f"s_{field}"] = values[k_idx, b_idx]
-        out[f"next_{field}"] = values[k_idx + 1, b_idx]
-    out["action"] = actions[k_idx, b_idx].astype(np.float32)
-    out["part"] = parts[k_idx, b_idx].astype(np.int32)
-    out["reward"] = (1.0 / (1.0 + result.impulses[k_idx, b_idx])).astype(np.float32)
-    out["done"] = result.ends_fall[k_idx, b_idx]
-    out["fall"] = b_idx.astype(np.int32)
+    """Transition tuples (s, a, s', r, c, done) of the DP plans from ``states``, replayed in the simulator
+    (``fall.tuples`` of ``fall.transitions``; ``fall`` is the index of the initial state). Plans end where no
+    feasible stopper exists (the fall goes on with no stopper; no tuple)."""
+    out = tuples(transitions(planner.falls(states)))
     if n_tuples is not None:
         out = {k: v[:n_tuples] for k, v in out.items()}
     return out
