@@ -140,7 +140,6 @@ class FallModel:
 
 def make_model(spec: RobotSpec, tables: KinematicTables, config: ModelConfig = ModelConfig()) -> FallModel:
     """The abstract model of a robot: its derived spec, its tables and the model settings."""
-    config.validate()
     n = len(spec.parts)
     edge_index = np.full((n, n), -1, np.int32)
     lo, hi = np.zeros((n, n)), np.zeros((n, n))

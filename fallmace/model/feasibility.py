@@ -116,7 +116,6 @@ def dilate(occupancy: np.ndarray, cells: int) -> np.ndarray:
 
 def build_tables(spec: RobotSpec, config: TableConfig = TableConfig()) -> KinematicTables:
     """Build the tables from random poses (no cache)."""
-    config.validate()
     model = spec.load_model()
     triples = edge_triples(spec, sample_poses(spec, model, config))
     r1, r2, th = triples[..., 0], triples[..., 1], triples[..., 2]
@@ -142,7 +141,7 @@ def build_tables(spec: RobotSpec, config: TableConfig = TableConfig()) -> Kinema
 def load_tables(spec: RobotSpec, config: TableConfig = TableConfig(),
                 cache_dir: str | pathlib.Path | None = None) -> KinematicTables:
     """The robot's tables: from the cache when its key matches, else built and cached."""
-    key = cache_key(spec, config.validate())
+    key = cache_key(spec, config)
     path = pathlib.Path(cache_dir or default_cache_dir()) / f"{spec.name}-kinematic-{key[:16]}.npz"
     cached = read_cache(path, key, "kinematic-table")
     shape = (len(spec.edges), config.r_bins, config.r_bins, config.theta2_bins)

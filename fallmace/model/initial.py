@@ -33,7 +33,6 @@ class StartDistribution:
 
 
 def make_start_distribution(spec: RobotSpec, config: StartConfig = StartConfig()) -> StartDistribution:
-    config.validate()
     f = jnp.float32
     col = lambda attr: jnp.asarray([getattr(s, attr) for s in spec.stances], f)  # noqa: E731
     return StartDistribution(

@@ -370,7 +370,6 @@ def build_value_tables(model: FallModel, successors: np.ndarray, config: DPConfi
     lying flat, or falling with no stopper. ``progress(part, done, total)`` is
     called after each contact. The grid states are sharded over ``mesh`` (``map_batches``).
     """
-    config.validate()
     mesh = sharding.make_mesh() if mesh is None else mesh
     n = len(successors)
     order = topological_order(successors)
