@@ -6,15 +6,20 @@ Throughput: pushed Unplanned falls (the scene, the contact-force readout and the
 impulse metric at every step), ``--steps`` steps in one jitted ``lax.scan``,
 vmapped over the batch; compile time is reported apart. The same with the
 policy's joint-level controller (projection, network, filter, one IK step per
-control step) at ``--policy-batch`` (default the largest) when ``--run`` is given. CPU MuJoCo: one
-environment stepped in a Python loop (``mj_step`` alone, and with the same
-readout). IK: ``ik.solve`` (60 damped-least-squares iterations) for one target;
-policy query: projection + network + filter + the triangle + ``ik.solve``.
+control step) at ``--policy-batch`` (default the largest) when ``--run`` is
+given. CPU MuJoCo: one environment stepped in a Python loop (``mj_step`` alone,
+and with the same contact-force readout) through the same pushed falls (the
+largest batch's first ones: each pushed for 0.1 s, not timed, then ``--steps``
+steps, until ``--cpu-steps`` steps are timed). IK: ``ik.solve`` (60
+damped-least-squares iterations) for one target; policy query: projection +
+network + filter + the triangle + ``ik.solve``. The scene is the run's
+(``--run``) or the quick preset's experiment's (``fallmace.experiment``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -23,15 +28,53 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from fallmace.body import contacts
-from fallmace.body import falls
-from fallmace.body import ik
-from fallmace.body import rollout
-from fallmace.body.controllers import make_policy_controller, policy_triangle, triangle_state
-from fallmace.body.scene import make_scene
+from fallmace.body import contacts, falls, ik, reference, rollout
+from fallmace.body.controllers import PolicyInputs, policy_control, policy_triangle, triangle_state
+from fallmace.config import PRESETS
 from fallmace.evaluation.compare import median_time
-from fallmace.model.robot import load_robot
+from fallmace.experiment import build_experiment, load_run
 from fallmace.infra.runtime import enable_compilation_cache
+
+PUSH_S = 0.1  # the push phase (s), as falls.push_phase
+
+
+def scenarios(n_stances: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+    """The benchmark's ``b`` pushed falls: random stances and pushes of 1-8 N (a fixed seed)."""
+    rng = np.random.default_rng(0)
+    return rng.integers(0, n_stances, b).astype(np.int32), rng.uniform(1.0, 8.0, b).astype(np.float32)
+
+
+def cpu_pushed_falls(scene, stance: np.ndarray, push: np.ndarray, steps: int, total: int, readout: bool) -> float:
+    """CPU MuJoCo steps per second of the same pushed Unplanned falls as the MJX rows, one environment at a time.
+
+    Each fall is reset to its stance, pushed for 0.1 s (``reference.push_cpu``, not timed: the MJX rows start after
+    ``falls.push_phase`` too), then stepped ``steps`` times holding the stance's targets (timed), ``readout`` adding
+    the per-part contact forces each step; falls follow one another until ``total`` steps are timed.
+    """
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    n_push = int(round(PUSH_S / scene.dt))
+    timed, elapsed, i = 0, 0.0, 0
+    while timed < total:
+        st = int(stance[i % len(stance)])
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = scene.stance_qpos[st]
+        d.ctrl[:] = scene.stance_ctrl[st]
+        mujoco.mj_forward(m, d)
+        for _ in range(n_push):
+            reference.push_cpu(scene, d, float(push[i % len(push)]))
+            mujoco.mj_step(m, d)
+        reference.push_cpu(scene, d, 0.0)
+        n = min(steps, total - timed)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            mujoco.mj_step(m, d)
+            if readout:
+                contacts.part_forces_cpu(scene, d)
+        elapsed += time.perf_counter() - t0
+        timed += n
+        i += 1
+    return total / elapsed
 
 
 def _timed(fn, *args):
@@ -46,7 +89,8 @@ def throughput_row(controller: str, batch: int, steps: int, fn, *args) -> dict:
     _, again = _timed(fn, *args)
     row = {"batch": batch, "controller": controller, "first_call_s": first, "compile_s": first - again, "run_s": again,
            "steps_per_s": batch * steps / again}
-    print(f"batch {batch:5d} {controller + ':':10} {row['steps_per_s']:12.0f} steps/s (compile {row['compile_s']:.1f} s)", flush=True)
+    print(f"batch {batch:5d} {controller + ':':10} {row['steps_per_s']:12.0f} steps/s (compile {row['compile_s']:.1f} s)",
+          flush=True)
     return row
 
 
@@ -57,37 +101,28 @@ def main() -> None:
     ap.add_argument("--cpu-steps", type=int, default=3000)
     ap.add_argument("--run", default="", help="a trained run directory: also time the policy's controller")
     ap.add_argument("--policy-batch", type=int, default=0, help="batch of the policy controller's row (default: the largest)")
+    ap.add_argument("--cache-dir", default="", help="cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     enable_compilation_cache()
-    spec = load_robot("bioloidgp")
-    scene = make_scene(spec)
-    kin = ik.make_kinematics(scene)
+    # The robot's experiment: the run's with --run, else the quick preset's (only its robot and MJX scene are used
+    # then; its DP tables are the cheapest to build).
+    run = load_run(args.run, args.cache_dir or None) if args.run else None
+    exp = run.experiment if run else build_experiment(dataclasses.replace(PRESETS["quick"][1], cache_dir=args.cache_dir))
+    spec, scene, kin = exp.spec, exp.body.scene, exp.body.kin
     report = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "steps": args.steps, "rows": []}
 
-    # CPU MuJoCo baseline (the same scene, one environment).
-    m = scene.mj_model
-    d = mujoco.MjData(m)
-    d.qpos[:] = scene.stance_qpos[0]
-    d.ctrl[:] = scene.stance_ctrl[0]
-    t0 = time.perf_counter()
-    for _ in range(args.cpu_steps):
-        mujoco.mj_step(m, d)
-    report["cpu_mujoco_steps_per_s"] = args.cpu_steps / (time.perf_counter() - t0)
-    d.qpos[:] = scene.stance_qpos[0]
-    t0 = time.perf_counter()
-    for _ in range(args.cpu_steps):
-        mujoco.mj_step(m, d)
-        contacts.part_forces_cpu(scene, d)
-    report["cpu_mujoco_with_readout_steps_per_s"] = args.cpu_steps / (time.perf_counter() - t0)
+    # CPU MuJoCo baseline: the same scene and the same pushed falls (the first of the largest batch), one environment.
+    cpu_stance, cpu_push = scenarios(len(spec.stances), max(args.batches))
+    report["cpu_mujoco_steps_per_s"] = cpu_pushed_falls(scene, cpu_stance, cpu_push, args.steps, args.cpu_steps, readout=False)
+    report["cpu_mujoco_with_readout_steps_per_s"] = cpu_pushed_falls(scene, cpu_stance, cpu_push, args.steps, args.cpu_steps,
+                                                                     readout=True)
 
     def run_unplanned(sims, targets):
-        return falls.max_impulses(scene, rollout.unplanned, sims, targets, args.steps)
+        return falls.max_window_impulses(scene, rollout.unplanned, sims, targets, args.steps)
 
     for b in args.batches:
-        rng = np.random.default_rng(0)
-        stance = jnp.asarray(rng.integers(0, len(spec.stances), b), jnp.int32)
-        push = jnp.asarray(rng.uniform(1.0, 8.0, b), jnp.float32)
+        stance, push = (jnp.asarray(x) for x in scenarios(len(spec.stances), b))
         sims, _ = falls.push_phase(scene, stance, push)
         sims = jax.device_put(sims)
         targets = jax.device_put(jnp.asarray(scene.stance_ctrl)[stance])
@@ -100,30 +135,27 @@ def main() -> None:
     report["ik_query_ms"] = 1e3 * median_time(lambda: solve(target), 20)
     print(f"IK query (60 iterations, batch 1): {report['ik_query_ms']:.2f} ms (paper 25 ms)")
 
-    if args.run:
-        from fallmace.evaluation.cases import load_run
-
-        run = load_run(args.run)
+    if run:
         sims1, _ = falls.push_phase(scene, jnp.asarray([2]), jnp.asarray([6.0]))
         d1 = jax.tree.map(lambda x: x[0], sims1.data)
 
         def query(data):
-            s, part, tri, _ = policy_triangle(scene, run.net, run.model, run.params, data, jnp.int32(spec.stances[2].contact))
+            s, part, tri, _ = policy_triangle(scene, exp.net, exp.model, run.params, data, jnp.int32(spec.stances[2].contact))
             return ik.solve(scene, kin, base, s.c1, jnp.maximum(part, 0), tri)[0]
 
         q = jax.jit(query)
         report["policy_query_with_ik_ms"] = 1e3 * median_time(lambda: q(d1), 20)
         print(f"policy query with IK (batch 1): {report['policy_query_with_ik_ms']:.2f} ms (paper 25.8 ms)")
         b = args.policy_batch or max(args.batches)
-        rng = np.random.default_rng(0)
-        stance = jnp.asarray(rng.integers(0, len(spec.stances), b), jnp.int32)
-        sims, _ = falls.push_phase(scene, stance, jnp.asarray(rng.uniform(1.0, 8.0, b), jnp.float32))
+        stance, push = (jnp.asarray(x) for x in scenarios(len(spec.stances), b))
+        sims, _ = falls.push_phase(scene, stance, push)
         cs = jax.vmap(lambda x: triangle_state(kin, x, jnp.zeros(1, jnp.int32), -jnp.ones(1, jnp.int32), jnp.zeros((1, 3))))(
             jnp.asarray(scene.stance_qpos)[stance])
-        control = make_policy_controller(kin, run.net, run.model, run.params)
-        run_policy = lambda s, c: falls.max_impulses(scene, control, s, c, args.steps)  # noqa: E731
+        inputs = PolicyInputs(net=exp.net, model=exp.model, params=run.params, kin=kin)
+        run_policy = lambda s, c: falls.max_window_impulses(scene, policy_control, s, c, args.steps, inputs)  # noqa: E731
         report["rows"].append(throughput_row("policy", b, args.steps, run_policy, sims, cs))
-    print(f"CPU MuJoCo, one env: {report['cpu_mujoco_steps_per_s']:.0f} steps/s ({report['cpu_mujoco_with_readout_steps_per_s']:.0f} with the readout)")
+    print(f"CPU MuJoCo, one env, the same pushed falls: {report['cpu_mujoco_steps_per_s']:.0f} steps/s "
+          f"({report['cpu_mujoco_with_readout_steps_per_s']:.0f} with the readout)")
     best = max(r["steps_per_s"] for r in report["rows"] if r["controller"] == "unplanned")
     print(f"best MJX unplanned throughput / CPU MuJoCo: {best / report['cpu_mujoco_steps_per_s']:.1f}x")
     if args.out:

@@ -12,7 +12,9 @@ of ``--plans`` N0 states (plans/s); a training iteration with ``--rollouts``
 rollouts (the paper's 100 + 100 minibatch updates of 32; iterations/s); pushed
 Unplanned falls of ``--mjx-batch`` scenarios for ``--mjx-steps`` steps (steps/s).
 Seeds: ``--iterations`` vmapped iterations of ``--seeds`` seeds against one seed
-(the paper's K = 10), on all devices.
+(the paper's K = 10), on all devices. The experiment is ``--preset``'s (default:
+the papers' settings; ``fallmace.experiment.build_experiment``), its DP tuples
+(5000) seed the buffers.
 """
 
 from __future__ import annotations
@@ -26,18 +28,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fallmace.planning import dp
-from fallmace.learning import learner
-from fallmace.learning import mace
+from fallmace.config import PRESETS
+from fallmace.experiment import Experiment, build_experiment
 from fallmace.infra import sharding
-from fallmace.model.abstract import make_model
-from fallmace.config import DPConfig, LearnerConfig, ModelConfig
-from fallmace.model.feasibility import load_tables
-from fallmace.model.initial import make_start_distribution, sample_initial_states
-from fallmace.planning.planner import load_planner
-from fallmace.model.robot import load_robot
 from fallmace.infra.runtime import enable_compilation_cache
-from fallmace.learning.training import Run, dp_tuples, initial_state, iteration_key, seed_keys
+from fallmace.learning import learner
+from fallmace.learning.training import dp_tuples, initial_state, iteration_key, seed_keys
+from fallmace.model.initial import sample_initial_states
 
 
 def timed(fn, repeats: int) -> tuple[float, float]:
@@ -58,10 +55,10 @@ def dp_workload(planner, states, mesh):
     return lambda: p.plan(states)
 
 
-def train_workload(run, net, tuples, config, depth, mesh, seeds: int = 0):
-    step = learner.make_iteration(net, run.model, run.start, config, depth, mesh, seeds=seeds)
+def train_workload(exp: Experiment, tuples, config, mesh, seeds: int = 0):
+    step = learner.make_iteration(exp.net, exp.model, exp.start, config, exp.depth, mesh, seeds=seeds)
     keys = seed_keys(0, max(seeds, 1))
-    state = [sharding.replicate(initial_state(net, config, tuples, keys, bool(seeds)), mesh)]
+    state = [sharding.replicate(initial_state(exp.net, config, tuples, keys, bool(seeds)), mesh)]
     it = [0]
 
     def go():
@@ -73,13 +70,12 @@ def train_workload(run, net, tuples, config, depth, mesh, seeds: int = 0):
 
 
 def mjx_workload(scene, stance, push, steps, mesh):
-    from fallmace.body import falls
-    from fallmace.body import rollout
+    from fallmace.body import falls, rollout
 
     (st, f), _ = sharding.put_batch((stance, push), mesh)
     sims, _ = falls.push_phase(scene, st, f)
     targets = jnp.asarray(scene.stance_ctrl)[st]
-    return lambda: jax.block_until_ready(falls.max_impulses(scene, rollout.unplanned, sims, targets, steps))
+    return lambda: jax.block_until_ready(falls.max_window_impulses(scene, rollout.unplanned, sims, targets, steps))
 
 
 def main() -> None:
@@ -92,17 +88,17 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=20, help="iterations of the seed comparison")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip", nargs="*", default=[], choices=["dp", "train", "mjx", "seeds"])
+    ap.add_argument("--preset", choices=list(PRESETS), default="paper",
+                    help="the experiment (DP resolution, DP tuple count, learner settings); quick: a smoke run")
+    ap.add_argument("--cache-dir", default="", help="cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     enable_compilation_cache()
     devices = jax.devices()
     meshes = {1: sharding.make_mesh(devices[:1]), len(devices): sharding.make_mesh(devices)}
-    spec = load_robot("bioloidgp")
-    kin = load_tables(spec)
-    model = make_model(spec, kin)
-    planner = load_planner(model, spec.successors, kin, ModelConfig(), DPConfig(), name=spec.name)
-    run = Run(spec=spec, model=model, start=make_start_distribution(spec), planner=planner)
-    depth = dp.longest_path(spec.successors) + 1
+    config0 = dataclasses.replace(PRESETS[args.preset][1], cache_dir=args.cache_dir)
+    exp = build_experiment(config0)
+    planner = exp.planner
     report = {"device": devices[0].device_kind, "backend": jax.default_backend(), "devices": len(devices), "rows": []}
 
     def record(workload, unit, amount, fns):
@@ -117,28 +113,25 @@ def main() -> None:
             print(f"{workload:6} scaling on {len(devices)} devices: {rates[-1] / rates[0]:.2f}x", flush=True)
 
     if "dp" not in args.skip:
-        states = jax.tree.map(np.asarray, sample_initial_states(run.start, jax.random.key(5), (args.plans,))[0])
+        states = jax.tree.map(np.asarray, sample_initial_states(exp.start, jax.random.key(5), (args.plans,))[0])
         record("dp", "plans", args.plans, {n: dp_workload(planner, states, m) for n, m in meshes.items()})
-    tuples = dp_tuples(run, 0, 5000) if not {"train", "seeds"} <= set(args.skip) else None
-    net = mace.make_mace(model, spec.n_experts)
+    tuples = dp_tuples(exp, config0.seed, config0.n_tuples) if not {"train", "seeds"} <= set(args.skip) else None
     if "train" not in args.skip:
-        config = dataclasses.replace(LearnerConfig(), rollouts=args.rollouts)
-        record("train", "iterations", 1, {n: train_workload(run, net, tuples, config, depth, m) for n, m in meshes.items()})
+        config = dataclasses.replace(config0.learner, rollouts=args.rollouts)
+        record("train", "iterations", 1, {n: train_workload(exp, tuples, config, m) for n, m in meshes.items()})
     if "mjx" not in args.skip:
-        from fallmace.body.scene import make_scene
-
-        scene = make_scene(spec)
+        scene = exp.body.scene
         rng = np.random.default_rng(0)
-        stance = rng.integers(0, len(spec.stances), args.mjx_batch).astype(np.int32)
+        stance = rng.integers(0, len(exp.spec.stances), args.mjx_batch).astype(np.int32)
         push = rng.uniform(1.0, 8.0, args.mjx_batch).astype(np.float32)
         record("mjx", "steps", args.mjx_batch * args.mjx_steps,
                {n: mjx_workload(scene, stance, push, args.mjx_steps, m) for n, m in meshes.items()})
     if "seeds" not in args.skip:
-        config = LearnerConfig()
+        config = config0.learner
         mesh = meshes[len(devices)]
         rows = {}
         for seeds in (0, args.seeds):
-            go = train_workload(run, net, tuples, config, depth, mesh, seeds=seeds)
+            go = train_workload(exp, tuples, config, mesh, seeds=seeds)
             t0 = time.perf_counter()
             go()
             first = time.perf_counter() - t0

@@ -2,10 +2,14 @@
 
     python benchmarks/train.py [--iterations 1000] [--rollouts 10 1024] [--scaled-iterations 100] [--out FILE.json]
 
-The replay buffer is seeded with 5000 DP tuples (default DP resolution, cached
-tables); their generation is not timed here. The first iteration's time is the
-compile time; the rest is the training wall-clock. The deployment latency is
-the median of single-state queries of the numpy policy exported from the run.
+The experiment is ``--preset``'s (default: the papers' settings, built by
+``fallmace.experiment.build_experiment``); the replay buffer is seeded with its
+DP tuples (5000, default DP resolution, cached tables); their generation is not
+timed here. The first iteration's time is the compile time; the rest is the
+training wall-clock. The deployment latency is the median of single-state
+queries of the numpy policy exported from the last timed run, one query per
+state of ``--query-states`` N0 states drawn with a fixed seed (the held-out
+seed 2018 by default).
 """
 
 from __future__ import annotations
@@ -20,37 +24,52 @@ import time
 import jax
 import numpy as np
 
-from fallmace.planning import dp
-from fallmace.learning import learner
-from fallmace.learning import mace
-from fallmace.model.abstract import make_model
-from fallmace.learning.checkpoint import export_policy
-from fallmace.config import DPConfig, LearnerConfig, ModelConfig
+from fallmace import paper
+from fallmace.config import PRESETS, LearnerConfig
 from fallmace.deploy.policy import Policy
-from fallmace.model.feasibility import load_tables
-from fallmace.model.initial import make_start_distribution
-from fallmace.planning.planner import load_planner
-from fallmace.model.robot import load_robot
+from fallmace.experiment import Experiment, build_experiment
+from fallmace.infra import sharding
 from fallmace.infra.runtime import enable_compilation_cache
-from fallmace.learning.training import Run, dp_tuples
+from fallmace.learning import learner
+from fallmace.learning.checkpoint import export_policy
+from fallmace.learning.training import dp_tuples
+from fallmace.model.initial import fixed_states
 
 
-def time_training(run, net, tuples, config: LearnerConfig, seed: int = 0) -> dict:
-    depth = dp.longest_path(run.spec.successors) + 1
-    state = learner.init_state(net, config, jax.random.key(seed), tuples)
-    step = learner.make_iteration(net, run.model, run.start, config, depth)
+def time_training(exp: Experiment, tuples, config: LearnerConfig, seed: int = 0) -> dict:
+    """The iterations as ``training.train`` runs them: the state and each key placed on the global mesh first (an
+    unplaced initial state would compile the step a second time, inside the timed iterations)."""
+    mesh = sharding.global_mesh()
+    state = sharding.replicate(learner.init_state(exp.net, config, jax.random.key(seed), tuples), mesh)
+    step = learner.make_iteration(exp.net, exp.model, exp.start, config, exp.depth, mesh)
     key = jax.random.key(seed)
     t0 = time.perf_counter()
-    state, m = step(state, jax.random.fold_in(key, 0))
+    state, m = step(state, sharding.replicate_key(jax.random.fold_in(key, 0), mesh))
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     for it in range(1, config.iterations):
-        state, m = step(state, jax.random.fold_in(key, it))
+        state, m = step(state, sharding.replicate_key(jax.random.fold_in(key, it), mesh))
     jax.block_until_ready(state)
     train_s = time.perf_counter() - t0
     return {"rollouts": config.rollouts, "iterations": config.iterations, "first_iteration_s": compile_s,
             "train_s": train_s, "s_per_iteration": train_s / max(config.iterations - 1, 1), "params": state.params}
+
+
+def policy_latency_ms(exp: Experiment, params, n: int, seed: int) -> float:
+    """Median wall time (ms) of one numpy-policy query, over ``n`` states of N0 drawn with ``seed``, one per query."""
+    with tempfile.TemporaryDirectory() as tmp:
+        export_policy(f"{tmp}/policy.npz", jax.tree.map(np.asarray, params), exp.spec, exp.model, exp.net)
+        policy = Policy.load(f"{tmp}/policy.npz")
+    s = fixed_states(exp.start, seed, n)
+    rows = [tuple(x.item() for x in row) for row in zip(s.c1, s.theta1, s.dtheta1, s.r1, s.dr1, s.t, strict=True)]
+    policy(*rows[0])  # first call outside the timing
+    lat = []
+    for row in rows:
+        t0 = time.perf_counter()
+        policy(*row)
+        lat.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(lat)
 
 
 def main() -> None:
@@ -58,35 +77,30 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=1000)
     ap.add_argument("--rollouts", type=int, nargs="+", default=[10])
     ap.add_argument("--scaled-iterations", type=int, default=100, help="iterations of runs with more than 10 rollouts")
+    ap.add_argument("--preset", choices=list(PRESETS), default="paper",
+                    help="the experiment (DP resolution, DP tuple count, learner settings); quick: a smoke run")
+    ap.add_argument("--query-states", type=int, default=1000, help="N0 states of the numpy policy's latency")
+    ap.add_argument("--query-seed", type=int, default=paper.TEST_SEED, help="seed of those states (default: the held-out seed)")
+    ap.add_argument("--cache-dir", default="", help="cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     enable_compilation_cache()
-    spec = load_robot("bioloidgp")
-    kin = load_tables(spec)
-    model = make_model(spec, kin)
-    planner = load_planner(model, spec.successors, kin, ModelConfig(), DPConfig(), name=spec.name)
-    run = Run(spec=spec, model=model, start=make_start_distribution(spec), planner=planner)
-    tuples = dp_tuples(run, 0, 5000)
-    net = mace.make_mace(model, spec.n_experts)
+    config = dataclasses.replace(PRESETS[args.preset][1], cache_dir=args.cache_dir)
+    exp = build_experiment(config)
+    tuples = dp_tuples(exp, config.seed, config.n_tuples)
     rows = []
     for k in args.rollouts:
         its = args.iterations if k <= 10 else args.scaled_iterations
-        r = time_training(run, net, tuples, dataclasses.replace(LearnerConfig(), rollouts=k, iterations=its))
+        r = time_training(exp, tuples, dataclasses.replace(config.learner, rollouts=k, iterations=its))
         params = r.pop("params")
         rows.append(r)
         print(f"K={k:5d}: {its} iterations in {r['train_s']:.1f} s ({1e3 * r['s_per_iteration']:.1f} ms/iteration), "
               f"first iteration (compile) {r['first_iteration_s']:.1f} s", flush=True)
-    with tempfile.TemporaryDirectory() as tmp:
-        export_policy(f"{tmp}/policy.npz", jax.tree.map(np.asarray, params), spec, model, net)
-        policy = Policy.load(f"{tmp}/policy.npz")
-    lat = []
-    for i in range(1000):
-        t0 = time.perf_counter()
-        policy(i % 9, 0.1, 2.0, 0.18, 0.0)
-        lat.append(time.perf_counter() - t0)
-    latency_ms = 1e3 * statistics.median(lat)
-    print(f"numpy policy, batch 1: {latency_ms:.3f} ms per query (paper: 0.8 ms)")
-    report = {"device": jax.devices()[0].device_kind, "rows": rows, "policy_query_ms": latency_ms}
+    latency_ms = policy_latency_ms(exp, params, args.query_states, args.query_seed)
+    print(f"numpy policy, batch 1: {latency_ms:.3f} ms per query, median of {args.query_states} N0 states "
+          f"(seed {args.query_seed}; paper: 0.8 ms)")
+    report = {"device": jax.devices()[0].device_kind, "preset": args.preset, "n_tuples": config.n_tuples, "rows": rows,
+              "policy_query_ms": latency_ms, "policy_query_states": args.query_states, "policy_query_seed": args.query_seed}
     if args.out:
         with open(args.out, "w") as f:
             json.dump(report, f, indent=2)

@@ -1,4 +1,6 @@
-"""Shared fixtures: the BioloidGP spec, its tables (built once into a per-session cache) and model."""
+"""Shared fixtures: the BioloidGP spec, its kinematic tables (built once into a per-session cache) and abstract model,
+the pieces the unit tests test one by one; and ``tiny_run``, a train.py run (wired by ``fallmace.experiment``).
+Tests and workers that need the wired pieces build them with ``fallmace.experiment.build_experiment`` or ``load_run``."""
 
 import os
 import pathlib
@@ -71,6 +73,7 @@ def tiny_run(tmp_path_factory, table_cache, request):
     """A 4-iteration train.py run on the quick preset: (run directory, its parent), shared by the training and eval
     tests. Once it has cached the quick preset's tables, the two-process scale test's job starts on them."""
     import scale_jobs
+
     import train
 
     out = tmp_path_factory.mktemp("runs")

@@ -146,7 +146,8 @@ def test_vmapped_phase_equals_per_element(model):
 
 
 def test_no_nan_over_100k_random_states_and_actions(model):
-    s, c2, a = random_states_actions(jax.random.key(2), 100_000, model.n_parts, jnp.asarray(np.argwhere(np.asarray(model.successors))))
+    s, c2, a = random_states_actions(jax.random.key(2), 100_000, model.n_parts,
+                                     jnp.asarray(np.argwhere(np.asarray(model.successors))))
     nxt, tr = jax.jit(lambda s, c, a: phase(model, s, c, a))(s, c2, a)
     for leaf in jax.tree.leaves((nxt, tr)):
         assert np.isfinite(np.asarray(leaf, float)).all()
@@ -165,14 +166,16 @@ def test_no_nan_over_100k_random_states_and_actions(model):
     assert (np.asarray(tr.impulse) >= 0).all()
 
 
-def test_failure_scores_the_torso_impact(model):
-    # Locked rod from near vertical: it lies flat within the phase; the torso impulse
-    # m r1 dtheta_flat at the crossing agrees with energy conservation (Euler, 5 ms).
+@pytest.mark.parametrize("integrator, rel", [("euler", 0.01), ("rk4", 0.001)])
+def test_failure_scores_the_torso_impact(model, integrator, rel):
+    """Locked rod from near vertical: it lies flat within the phase; the torso impulse m r1 dtheta_flat at the
+    crossing, integrated at 5 ms, agrees with the closed form of energy conservation: within 1% with explicit Euler
+    (the model's default; measured 0.26%, a first-order error), within 0.1% with RK4 (measured 0.04%)."""
     s = state(theta1=0.3, dtheta1=2.0, r1=0.19)
-    end, stopped, failed, j = free_phase(with_integrator(model, "rk4", 0.005), s, jnp.float32(1.0), jnp.float32(0.0))
+    end, stopped, failed, j = free_phase(with_integrator(model, integrator, 0.005), s, jnp.float32(1.0), jnp.float32(0.0))
     j_closed, closed_stopped = fall_without_stopper(model, s)
     assert bool(failed) and not bool(stopped) and not bool(closed_stopped)
-    assert float(j) == pytest.approx(float(j_closed), rel=0.01)
+    assert float(j) == pytest.approx(float(j_closed), rel=rel)
     assert 1.5 < float(j_closed) < 3.0  # about 2 N s for BioloidGP
     # An infeasible action is scored with the same rule from the state.
     nxt, tr = phase(model, s, 0, Action(jnp.float32(2.0), jnp.float32(2.0), jnp.float32(0.0)))
@@ -192,14 +195,19 @@ def test_plan_replay_matches_phase_by_phase(spec, model):
     parts = jnp.array([P("l_heel"), P("l_toe"), P("hands")])
     acts = Action(jnp.array([2.6, 2.6, 1.5]), jnp.array([0.2, 0.03, 0.2]), jnp.array([0.0, 0.0, -0.01]))
     r = simulate_fall(model, s, parts, acts)
-    cur, impulses = s, []
+    cur, impulses, done = s, [], False
     for k in range(3):
         cur, tr = phase(model, cur, parts[k], jax.tree.map(lambda x: x[k], acts))
         impulses.append(float(tr.impulse))
-        if bool(tr.done):
+        done = bool(tr.done)
+        if done:
             break
     np.testing.assert_allclose(np.asarray(r.impulses[: len(impulses)]), impulses, rtol=1e-6)
-    assert float(r.max_impulse) >= max(impulses)
+    np.testing.assert_array_equal(np.asarray(r.taken), np.arange(3) < len(impulses))
+    # The plan's end: a fall still going lies flat with no stopper (the closed form); one that ended gets nothing more.
+    terminal = 0.0 if done else float(fall_without_stopper(model, cur)[0])
+    assert float(r.terminal_impulse) == pytest.approx(terminal, abs=1e-7)
+    assert float(r.max_impulse) == pytest.approx(max(impulses + [terminal]), rel=1e-6)
 
 
 def test_check_state_names_the_field(model):

@@ -6,10 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from fallmace.body import contacts
-from fallmace.body import falls
-from fallmace.body import ik
-from fallmace.body import reference
+from fallmace.body import contacts, falls, ik, reference
 from fallmace.body.projection import project
 from fallmace.body.scene import make_scene
 
@@ -107,10 +104,10 @@ def test_impulse_metric_on_a_synthetic_force_trace():
     meter = contacts.meter_init(0, dt)
     for f in trace:
         meter = contacts.meter_update(meter, jnp.asarray([f], jnp.float32), m, g, dt)
-    assert float(meter.max_impulse) == pytest.approx(0.3, rel=1e-4)
+    assert float(meter.max_window) == pytest.approx(0.3, rel=1e-4)
     ref = contacts.windowed_impulse(trace, m, g, dt)
     assert ref.max() == pytest.approx(0.3, rel=1e-9) and ref[151] == pytest.approx(0.2, rel=1e-9)
-    assert float(meter.max_part[0]) == pytest.approx(0.3, rel=1e-4)
+    assert float(meter.max_part_window[0]) == pytest.approx(0.3, rel=1e-4)
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +130,7 @@ def test_mjx_matches_cpu_mujoco_on_a_pushed_fall(scene, spec, one_foot_push):
     np.testing.assert_array_equal(np.isfinite(mjx_touch), np.isfinite(cpu_touch))
     both = np.isfinite(cpu_touch)
     np.testing.assert_allclose(mjx_touch[both], cpu_touch[both], atol=0.03)
-    assert float(un.max_impulse[0]) == pytest.approx(ref["max_impulse"], rel=0.15)
+    assert float(un.max_window_impulse[0]) == pytest.approx(ref["max_window_impulse"], rel=0.15)
     # Before the first impact the two simulations stay close.
     m = scene.mj_model
     d = mujoco.MjData(m)
@@ -146,17 +143,17 @@ def test_mjx_matches_cpu_mujoco_on_a_pushed_fall(scene, spec, one_foot_push):
     np.testing.assert_allclose(np.asarray(sims.data.qpos[0]), d.qpos, atol=1e-2)
 
 
-def test_dp_controller_beats_unplanned_on_one_foot_6n(scene, kin, spec, model, tables, table_cache, one_foot_push):
-    from fallmace.config import DPConfig, ModelConfig
-    from fallmace.planning.planner import load_planner
+def test_dp_controller_beats_unplanned_on_one_foot_6n(scene, kin, table_cache, one_foot_push):
+    from fallmace.config import DPConfig, TrainConfig
+    from fallmace.experiment import build_experiment
 
     stance, sims, s0 = one_foot_push
-    planner = load_planner(model, spec.successors, tables, ModelConfig(),
-                           DPConfig(n_rdot=5, n_theta2=11, n_theta1=32, n_dtheta1=31, n_r1=5), table_cache)
+    dp_config = DPConfig(n_rdot=5, n_theta2=11, n_theta1=32, n_dtheta1=31, n_r1=5)
+    planner = build_experiment(TrainConfig(dp=dp_config, cache_dir=str(table_cache))).planner
     un, _ = falls.unplanned_falls(scene, sims, stance, duration_s=1.0)
     (dp, _), plans = falls.dp_falls(scene, kin, planner, sims, s0, stance, duration_s=1.0)
-    assert (plans.parts[0] >= 0).sum() >= 1
-    assert float(dp.max_impulse[0]) < float(un.max_impulse[0])
+    assert (plans.parts[:, 0] >= 0).sum() >= 1  # time-major (K, B): the one fall's planned contacts
+    assert float(dp.max_window_impulse[0]) < float(un.max_window_impulse[0])
 
 
 def test_full_body_tables_from_synthetic_falls():
@@ -166,7 +163,7 @@ def test_full_body_tables_from_synthetic_falls():
 
     names = ("r_toe", "hands", "head")
     inf = np.inf
-    s = falls.FallSummary(max_impulse=np.array([0.8]), part_impulse=np.array([[0.1, 0.6, 0.8, 0.0]]),
+    s = falls.FallSummary(max_window_impulse=np.array([0.8]), part_window_impulse=np.array([[0.1, 0.6, 0.8, 0.0]]),
                           first_touch=np.array([[inf, 0.3, 0.5, 0.2]]), touching0=np.array([[True, False, False, False]]),
                           peak_accel_g=np.array([5.0]))
     assert evaluate.sequence_text(names, s, 0) == "hands 0.60 > head 0.80"  # the last bucket (no part) is left out
@@ -185,29 +182,31 @@ def test_full_body_tables_from_synthetic_falls():
 
 def test_fall_detection_is_the_energy_test():
     """The policy engages only when the pendulum passes the vertical: dtheta1^2 > 2 g (1 - cos theta1) / r1."""
-    from fallmace.model.abstract import FallState
     from fallmace.body.controllers import is_falling
+    from fallmace.model.abstract import FallState
 
     th, r = -0.118, 0.181
-    w_min = np.sqrt(2 * 9.81 * (1 - np.cos(th)) / r)
+    g = 9.8  # the abstract model's g
+    w_min = np.sqrt(2 * g * (1 - np.cos(th)) / r)
     z = np.zeros(5, np.float32)
     s = FallState(c1=z.astype(np.int32), theta1=np.array([th, th, 0.1, 0.1, th], np.float32),
                   dtheta1=np.array([0.99 * w_min, 1.01 * w_min, 0.01, -0.5, -3.0], np.float32), r1=z + r, dr1=z, t=z)
-    np.testing.assert_array_equal(np.asarray(is_falling(s)), [False, True, True, False, False])
+    np.testing.assert_array_equal(np.asarray(is_falling(s, g)), [False, True, True, False, False])
 
 
 def test_traces_file_and_the_filmstrip_command(tmp_path, scene):
     """traces_2017.npz round-trips; the renderer refuses a directory without traces or without GL, and renders
     one PNG per case and controller where GL works."""
-    from fallmace.evaluation import full_body_report as outputs
     from fallmace.body import pictures
+    from fallmace.evaluation import full_body_report as outputs
 
     T, nq = 30, scene.mj_model.nq
     qpos = np.repeat(np.asarray(scene.stance_qpos)[:, None], T, 1)  # (3 stances, T, nq): standing still
     times = np.repeat(np.linspace(0.0, 0.29, T)[None], 3, 0)
     outputs.write_traces(tmp_path / outputs.TRACES, ["a 1N", "b 2N", "c 3N"], {"dp": {"qpos": qpos, "time": times}}, "bioloidgp")
     with np.load(tmp_path / outputs.TRACES) as z:
-        assert list(z["cases"]) == ["a 1N", "b 2N", "c 3N"] and z["dp_qpos"].shape == (3, T, nq) and str(z["robot"]) == "bioloidgp"
+        assert (list(z["cases"]) == ["a 1N", "b 2N", "c 3N"] and z["dp_qpos"].shape == (3, T, nq)
+                and str(z["robot"]) == "bioloidgp")
     with pytest.raises(SystemExit, match="no traces_2017.npz"):
         outputs.main([str(tmp_path / "elsewhere")])
     ok, why = pictures.gl_available()
@@ -216,4 +215,5 @@ def test_traces_file_and_the_filmstrip_command(tmp_path, scene):
             outputs.main([str(tmp_path)])
         return
     outputs.main([str(tmp_path)])
-    assert sorted(p.name for p in tmp_path.glob("filmstrip_*.png")) == ["filmstrip_a_1N_dp.png", "filmstrip_b_2N_dp.png", "filmstrip_c_3N_dp.png"]
+    assert sorted(p.name for p in tmp_path.glob("filmstrip_*.png")) == ["filmstrip_a_1N_dp.png", "filmstrip_b_2N_dp.png",
+                                                                        "filmstrip_c_3N_dp.png"]

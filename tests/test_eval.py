@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 
 import eval as eval_cli
-from fallmace.evaluation.cases import load_run, read_cases
-from fallmace.evaluation.compare import replay
+from fallmace import paper
+from fallmace.evaluation.cases import read_cases
+from fallmace.experiment import load_run, read_config
+from fallmace.model.fall import replay
 
 OUTPUTS = ("summary.json", "cases.csv", "reward_histogram.png", "impulse_vs_dtheta1.png", "strategies.csv", "report.md",
            "sweep.csv", "sweep.png")
@@ -18,7 +20,8 @@ OUTPUTS = ("summary.json", "cases.csv", "reward_histogram.png", "impulse_vs_dthe
 def evaluated(tiny_run, table_cache):
     run_dir, _ = tiny_run
     eval_dir = eval_cli.main(eval_cli.parse_cli([str(run_dir), "--n-cases", "40", "--sweep", "--sweep-dtheta1", "1.0", "3.0",
-                                                 "--sweep-states", "6", "--timing-repeats", "3", "--cache-dir", str(table_cache)]))
+                                                 "--sweep-states", "6", "--timing-repeats", "3",
+                                                 "--cache-dir", str(table_cache)]))
     return run_dir, eval_dir, table_cache
 
 
@@ -58,21 +61,43 @@ def test_every_output_is_written_and_the_summary_matches_the_cases(evaluated):
 
 def test_replaying_the_cases_reproduces_their_impulses(evaluated):
     run_dir, eval_dir, cache = evaluated
-    run = load_run(run_dir, str(cache))
-    states, plans = read_cases(eval_dir / "cases.csv", run.spec.part_names)
+    exp = load_run(run_dir, str(cache)).experiment
+    states, plans = read_cases(eval_dir / "cases.csv", exp.spec.part_names)
     for method, (parts, actions, max_impulse) in plans.items():
-        fall = replay(run.model, states, parts, actions)
+        fall = replay(exp.model, states, parts, actions)
         np.testing.assert_allclose(np.asarray(fall.max_impulse), max_impulse, rtol=1e-5, atol=1e-6, err_msg=method)
 
 
 def test_dp_side_equals_the_planner(evaluated):
     run_dir, eval_dir, cache = evaluated
-    run = load_run(run_dir, str(cache))
-    states, plans = read_cases(eval_dir / "cases.csv", run.spec.part_names)
-    own = run.planner.replay(states, run.planner.plan(states))
+    exp = load_run(run_dir, str(cache)).experiment
+    planner = exp.planner
+    states, plans = read_cases(eval_dir / "cases.csv", exp.spec.part_names)
+    own = planner.replay(states, planner.plan(states))
     np.testing.assert_allclose(plans["dp"][2], np.asarray(own.max_impulse), rtol=1e-5, atol=1e-6)
-    k = run.planner.depth
-    np.testing.assert_array_equal(plans["dp"][0][:, :k], run.planner.plan(states).parts)
+    k = planner.depth
+    np.testing.assert_array_equal(plans["dp"][0][:k], planner.plan(states).parts)  # time-major (K, B)
+    assert (plans["dp"][0][k:] == -1).all()  # the padding to the policy's depth
+
+
+SHARED = ("n_cases", "policy_mean_reward", "dp_mean_reward", "policy_mean_max_impulse", "dp_mean_max_impulse", "policy_win_rate",
+          "different_sequence_wins", "ties")
+
+
+def test_train_and_eval_summaries_agree(tiny_run, table_cache, tmp_path):
+    """train.py's summary.json and eval.py's on the same run and the same held-out states (seed 2018, the run's n_test):
+    both are ``compare.summarize`` of the same falls (train.py's parameters in memory, eval.py's read back from
+    policy.npz), so the shared figures agree to float rounding (1e-6)."""
+    run_dir, _ = tiny_run
+    n_test = read_config(run_dir).n_test
+    args = [str(run_dir), "--n-cases", str(n_test), "--seed", str(paper.TEST_SEED), "--no-time-tables", "--timing-repeats", "1",
+            "--cache-dir", str(table_cache), "--out", str(tmp_path / "eval")]
+    out = eval_cli.main(eval_cli.parse_cli(args))
+    trained = json.loads((run_dir / "summary.json").read_text())
+    evaluated = json.loads((out / "summary.json").read_text())
+    assert trained["n_cases"] == evaluated["n_cases"] == n_test
+    for key in SHARED:
+        assert evaluated[key] == pytest.approx(trained[key], rel=1e-6, abs=1e-9), key
 
 
 def _write(path, **arrays):

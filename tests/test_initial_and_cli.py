@@ -38,14 +38,16 @@ def test_push_estimate_scale(spec):
 
 
 @pytest.mark.parametrize(
-    "config, field",
-    [(ModelConfig(dt=-0.01), "ModelConfig.dt"), (ModelConfig(integrator="leapfrog"), "ModelConfig.integrator"),
-     (ModelConfig(delta_min=2.0), "ModelConfig.delta_min"), (TableConfig(r_bins=0), "TableConfig.r_bins"),
-     (TableConfig(theta2_max=4.0), "TableConfig.theta2_max"), (StartConfig(r1_std=float("nan")), "StartConfig.r1_std")],
+    "cls, kwargs, field",
+    [(ModelConfig, dict(dt=-0.01), "ModelConfig.dt"), (ModelConfig, dict(integrator="leapfrog"), "ModelConfig.integrator"),
+     (ModelConfig, dict(delta_min=2.0), "ModelConfig.delta_min"), (TableConfig, dict(r_bins=0), "TableConfig.r_bins"),
+     (TableConfig, dict(theta2_max=4.0), "TableConfig.theta2_max"),
+     (StartConfig, dict(r1_std=float("nan")), "StartConfig.r1_std")],
 )
-def test_bad_config_names_field_and_range(config, field):
+def test_bad_config_names_field_and_range(cls, kwargs, field):
+    """A config is validated when it is built: a bad value is refused there, with the field and its range."""
     with pytest.raises(ValueError, match=rf"{field} must be"):
-        config.validate()
+        cls(**kwargs)
 
 
 def test_main_job_help_documents_fields(capsys):
@@ -54,7 +56,8 @@ def test_main_job_help_documents_fields(capsys):
     with pytest.raises(SystemExit):
         train.parse_cli(["--help"])
     text = capsys.readouterr().out
-    for flag in ("--model.rdot-max", "--tables.n-samples", "--start.dtheta1-mean", "--preset", "--learner.learning-rate", "--resume"):
+    for flag in ("--model.rdot-max", "--tables.n-samples", "--start.dtheta1-mean", "--preset", "--learner.learning-rate",
+                 "--resume"):
         assert flag in text
     assert "0.03" in text and "10000" in text
 
@@ -63,4 +66,4 @@ def test_train_config_refuses_bad_counts():
     import train
 
     with pytest.raises(ValueError, match="TrainConfig.n_tuples"):
-        train.TrainConfig(n_tuples=0).validate()
+        train.TrainConfig(n_tuples=0)

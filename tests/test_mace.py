@@ -8,10 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fallmace.learning import learner
-from fallmace.learning import mace
-from fallmace.model.abstract import action_box
 from fallmace.config import LearnerConfig
+from fallmace.learning import learner, mace
+from fallmace.model.abstract import action_box
 from fallmace.model.initial import make_start_distribution, sample_initial_states
 
 
@@ -123,9 +122,9 @@ def test_export_parity_and_numpy_only(net, params, spec, model, tmp_path):
     """The numpy policy equals the JAX one: the network's choices and actions exactly (< 1e-5); after the
     action filter too, but for the rare state where a candidate sits within float32 rounding of a table
     cell's edge (float64 in numpy), at most 1 in 200 here."""
-    from fallmace.learning.checkpoint import export_policy
-    from fallmace.config import RepairConfig
+    from fallmace.config import ActionFilterConfig
     from fallmace.deploy.policy import Policy
+    from fallmace.learning.checkpoint import export_policy
 
     path = tmp_path / "policy.npz"
     export_policy(path, jax.tree.map(np.asarray, params), spec, model, net)
@@ -134,9 +133,9 @@ def test_export_parity_and_numpy_only(net, params, spec, model, tmp_path):
     s = s.replace(t=jax.random.uniform(jax.random.key(12), s.t.shape, maxval=0.4))
     n = jax.tree.map(np.asarray, s)
     args = (n.c1, n.theta1, n.dtheta1, n.r1, n.dr1, n.t)
-    raw_net = mace.make_mace(model, spec.n_experts, RepairConfig(window=0.0))
+    raw_net = mace.make_mace(model, spec.n_experts, ActionFilterConfig(window=0.0))
     part, raw_action, _ = mace.act(raw_net, model, params, s)
-    np_part, np_raw = policy(*args, repair=False)
+    np_part, np_raw = policy(*args, apply_filter=False)
     np.testing.assert_array_equal(np_part, np.asarray(part))
     going = np_part >= 0
     np.testing.assert_allclose(np_raw[going], np.asarray(raw_action.as_array())[going], atol=1e-5)
@@ -149,7 +148,9 @@ def test_export_parity_and_numpy_only(net, params, spec, model, tmp_path):
     differ = np.abs(np_action - np.asarray(action.as_array())).max(-1) > 1e-5
     assert differ[going].mean() <= 0.005
 
-    one_part, one_action = policy(int(s.c1[0]), float(s.theta1[0]), float(s.dtheta1[0]), float(s.r1[0]), float(s.dr1[0]), float(s.t[0]))
+    one_part, one_action = policy(int(s.c1[0]), float(s.theta1[0]), float(s.dtheta1[0]), float(s.r1[0]), float(s.dr1[0]),
+                                  float(s.t[0]))
     assert int(one_part) == int(part[0]) and one_action.shape == (3,)
-    code = f"import sys; from fallmace.deploy.policy import Policy; Policy.load({str(path)!r})(0, 0.1, 2.0, 0.19); assert 'jax' not in sys.modules"
+    code = (f"import sys; from fallmace.deploy.policy import Policy; Policy.load({str(path)!r})(0, 0.1, 2.0, 0.19); "
+            "assert 'jax' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)

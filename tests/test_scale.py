@@ -7,8 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from fallmace.infra import distributed
-from fallmace.infra import sharding
+from fallmace.infra import distributed, sharding
 
 
 def test_padding_helpers():
@@ -25,8 +24,8 @@ def test_padding_helpers():
 
 
 def test_sharded_runs_equal_unsharded(scale_job):
-    """DP tables (a two-level graph) and plans, one training iteration and an MJX push sweep on 1 and on 2 devices (XLA's forced host
-    devices; ``sharded_worker.py``). Tolerances: DP values 1e-5 N s, plans identical; the training step's parameters
+    """DP tables (a two-level graph) and plans, one training iteration and an MJX push sweep on 1 and on 2 devices (XLA's forced
+    host devices; ``sharded_worker.py``). Tolerances: DP values 1e-5 N s, plans identical; the training step's parameters
     1e-6 (its update is about 3e-4; the sharded gradient sums in another order), buffer identical; MJX abstract state
     1e-4, impulse 1e-5 N s, qpos 1e-5. A batch of 3 on 2 devices (padded to 4) gives the same 3 plans as on 1."""
     [(rc, log)] = scale_job.wait()
@@ -47,14 +46,20 @@ def test_two_processes_train_one_run_with_seeds(scale_job, tiny_run):
     results = scale_job.wait()
     assert all(rc == 0 for rc, _ in results), "\n----\n".join(log[-3000:] for _, log in results)
     run0 = scale_job.workdir / "p0" / "dist"
-    for name in ("config.json", "checkpoint.npz", "policy.npz", "policy_seed0.npz", "policy_seed1.npz", "summary.json", "metrics.jsonl"):
+    for name in ("config.json", "checkpoint.npz", "policy.npz", "policy_seed0.npz", "policy_seed1.npz", "summary.json",
+                 "metrics.jsonl"):
         assert (run0 / name).is_file(), name
     assert not (scale_job.workdir / "p1").exists()  # process 1 writes nothing, not even the directory
     summary = json.loads((run0 / "summary.json").read_text())
     assert summary["processes"] == 2 and summary["devices"] == 2
     seeds = summary["seeds"]
-    assert seeds["seeds"] == [0, 1] and len(seeds["policy_mean_reward"]) == 2 and seeds["std"] >= 0
+    per = np.asarray(seeds["policy_mean_reward"])
+    assert seeds["seeds"] == [0, 1] and len(per) == 2 and len(seeds["policy_win_rate"]) == 2
+    # The spread is that of the per-seed rewards (sample standard deviation), and the two seeds trained apart.
+    assert seeds["std"] == pytest.approx(np.std(per, ddof=1), abs=1e-9) and seeds["std"] > 0
+    assert (seeds["mean"], seeds["min"], seeds["max"]) == pytest.approx((per.mean(), per.min(), per.max()))
     assert seeds["policy_mean_reward"][0] == pytest.approx(summary["policy_mean_reward"])
+    assert seeds["policy_win_rate"][0] == pytest.approx(summary["policy_win_rate"])
     assert summary["parameters"] == 290_784
     rows = [json.loads(line) for line in (run0 / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4] and len(rows[1]["eval_reward_seeds"]) == 2
@@ -74,7 +79,8 @@ def test_two_processes_train_one_run_with_seeds(scale_job, tiny_run):
     ({"FALLMACE_NUM_PROCESSES": "two"}, "FALLMACE_NUM_PROCESSES must be an integer"),
     ({"FALLMACE_NUM_PROCESSES": "0"}, "FALLMACE_NUM_PROCESSES must be an integer >= 1"),
     ({"FALLMACE_NUM_PROCESSES": "2", "FALLMACE_PROCESS_ID": "0"}, "FALLMACE_COORDINATOR must be host:port"),
-    ({"FALLMACE_NUM_PROCESSES": "2", "FALLMACE_COORDINATOR": "h:1", "FALLMACE_PROCESS_ID": "2"}, r"FALLMACE_PROCESS_ID must be an integer in \[0, 1\]"),
+    ({"FALLMACE_NUM_PROCESSES": "2", "FALLMACE_COORDINATOR": "h:1", "FALLMACE_PROCESS_ID": "2"},
+     r"FALLMACE_PROCESS_ID must be an integer in \[0, 1\]"),
 ])
 def test_bad_distributed_settings_are_named(env, message):
     with pytest.raises(ValueError, match=message):
@@ -83,4 +89,5 @@ def test_bad_distributed_settings_are_named(env, message):
 
 def test_no_distributed_settings_is_one_process():
     assert distributed.settings_from_env({}) is None and distributed.settings_from_env({"FALLMACE_NUM_PROCESSES": "1"}) is None
-    assert distributed.settings_from_env({"FALLMACE_NUM_PROCESSES": "2", "FALLMACE_COORDINATOR": "h:1", "FALLMACE_PROCESS_ID": "1"}) == ("h:1", 2, 1)
+    assert distributed.settings_from_env({"FALLMACE_NUM_PROCESSES": "2", "FALLMACE_COORDINATOR": "h:1",
+                                          "FALLMACE_PROCESS_ID": "1"}) == ("h:1", 2, 1)

@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 import pytest
-
 import scale_jobs
+
 import train
 from fallmace.learning import learner
 from fallmace.learning.checkpoint import CheckpointError, load_checkpoint
@@ -28,12 +28,20 @@ def full_run(tiny_run):
 
 def test_run_directory_holds_everything(full_run):
     run_dir, _ = full_run
-    for name in ("config.json", "dp_experience.npz", "metrics.jsonl", "training_curve.png", "checkpoint.npz", "policy.npz", "summary.json"):
+    for name in ("config.json", "dp_experience.npz", "metrics.jsonl", "training_curve.png", "checkpoint.npz", "policy.npz",
+                 "summary.json"):
         assert (run_dir / name).is_file(), name
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4] and "eval_reward" in rows[1]
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["n_cases"] == 20 and 0 <= summary["policy_win_rate"] <= 1
+    assert summary["n_cases"] == 20 and summary["iterations"] == 4 and summary["seeds_trained"] == 1
+    # The rates are counts over the 20 held-out cases; wins with another sequence are wins; wins and ties exclude each other.
+    wins = summary["policy_win_rate"] * 20
+    assert wins == pytest.approx(round(wins), abs=1e-9) and summary["different_sequence_wins"] <= round(wins)
+    assert summary["policy_win_rate"] + summary["ties"] <= 1 + 1e-9
+    # Jensen: a mean of 1 / (1 + j) is at least 1 / (1 + the mean of j): rewards and impulses belong together.
+    for method in ("policy", "dp", "untrained"):
+        assert summary[f"{method}_mean_reward"] >= 1 / (1 + summary[f"{method}_mean_max_impulse"]) - 1e-6, method
     assert summary["parameters"] == 290_784
     assert json.loads((run_dir / "config.json").read_text())["learner"]["iterations"] == 4
 
@@ -64,6 +72,46 @@ def test_interrupted_and_resumed_equals_uninterrupted(full_run, table_cache, mon
     assert a.keys() == b.keys()
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def metrics_rows(run_dir):
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_resume_after_a_crash_writes_each_iteration_once(full_run, table_cache, monkeypatch):
+    """A run dies after its checkpoint at iteration 2 with rows of later iterations already in metrics.jsonl, the last
+    one torn (killed mid-write). The resume (``training.truncate_metrics``) drops them and runs iterations 3 and 4
+    again: one row per iteration, each equal to the uninterrupted run's."""
+    full_dir, out = full_run
+    real = learner.make_iteration
+
+    def dying(*args, **kwargs):
+        step = real(*args, **kwargs)
+
+        def wrapped(state, key):
+            if int(state.iteration) == 2:
+                raise KeyboardInterrupt  # checkpoint at iteration 2 (train's Ctrl-C path)
+            return step(state, key)
+
+        return wrapped
+
+    monkeypatch.setattr(learner, "make_iteration", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train.main(tiny(out, table_cache, "crash"))
+    crash = out / "crash"
+    meta = json.loads(str(np.load(crash / "checkpoint.npz")["__meta__"]))
+    assert [r["iteration"] for r in metrics_rows(crash)] == [1, 2] and len(meta["extra"]["history"]) == 2
+    # What the crash left behind: the row of iteration 3 (after the checkpoint) and half a row of iteration 4.
+    stale = metrics_rows(crash)[-1] | {"iteration": 3, "critic_loss": -1.0}
+    with (crash / "metrics.jsonl").open("a") as f:
+        f.write(json.dumps(stale) + "\n" + json.dumps(stale | {"iteration": 4})[:25])
+    monkeypatch.setattr(learner, "make_iteration", real)
+    train.main(train.parse_cli(["--resume", str(crash), "--cache-dir", str(table_cache), "--no-progress"]))
+    rows, full = metrics_rows(crash), metrics_rows(full_dir)
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4]
+    assert rows[2].get("critic_loss") != -1.0  # the stale row is gone, not kept beside the new one
+    for got, want in zip(rows, full, strict=True):
+        assert got.keys() == want.keys() and got == pytest.approx(want, rel=1e-6), got["iteration"]
 
 
 def test_mismatched_or_corrupt_checkpoint_is_refused(full_run, tmp_path):

@@ -22,7 +22,7 @@ def test_two_policies_compile_the_policy_rollout_once(spec, model):
     b, _ = falls.policy_falls(scene, kin, net, model, seed_b, sims, stance, duration_s=0.3)
     assert after_first == before + 1, "the first policy compiles the rollout"
     assert falls._continue._cache_size() == after_first, "the second policy of the same shape must not recompile"
-    assert np.all(np.isfinite(a.max_impulse)) and np.all(np.isfinite(b.max_impulse))
+    assert np.all(np.isfinite(a.max_window_impulse)) and np.all(np.isfinite(b.max_window_impulse))
     # The weights really are inputs: the two policies drive the robot differently.
-    assert not np.allclose(np.asarray(a.part_impulse), np.asarray(b.part_impulse)) or \
+    assert not np.allclose(np.asarray(a.part_window_impulse), np.asarray(b.part_window_impulse)) or \
         not np.allclose(np.asarray(a.first_touch), np.asarray(b.first_touch))
