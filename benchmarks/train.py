@@ -1,6 +1,6 @@
 """Training benchmark: wall-clock of the MACE iterations, compile time apart; numpy policy latency.
 
-    python benchmarks/train.py [--iterations 1000] [--rollouts 10 1024] [--scaled-iterations 100] [--out FILE.json]
+    python benchmarks/train.py [--iterations 1000] [--rollouts 10 1024] [--scaled-iterations 100] [--jit-units] [--out FILE.json]
 
 The experiment is ``--preset``'s (default: the papers' settings, built by
 ``fallmace.experiment.build_experiment``); the replay buffer is seeded with its
@@ -36,24 +36,32 @@ from fallmace.learning.training import dp_tuples
 from fallmace.model.initial import fixed_states
 
 
-def time_training(exp: Experiment, tuples, config: LearnerConfig, seed: int = 0) -> dict:
+def time_training(exp: Experiment, tuples, config: LearnerConfig, seed: int = 0, unroll: bool = True, chunk: int = 0) -> dict:
     """The iterations as ``training.train`` runs them: the state and each key placed on the global mesh first (an
-    unplaced initial state would compile the step a second time, inside the timed iterations)."""
+    unplaced initial state would compile the step a second time, inside the timed iterations), the metrics read back
+    after each call (the host loop's sync). ``unroll``: the rollout's contacts unrolled or scanned; ``chunk`` > 0:
+    that many iterations scanned in one jitted call (the first call, compile included, is one chunk)."""
     mesh = sharding.global_mesh()
     state = sharding.replicate(learner.init_state(exp.net, config, jax.random.key(seed), tuples), mesh)
-    step = learner.make_iteration(exp.net, exp.model, exp.start, config, exp.depth, mesh)
+    step = learner.make_iteration(exp.net, exp.model, exp.start, config, exp.depth, mesh, chunk=chunk, unroll=unroll)
     key = jax.random.key(seed)
+    per_call = max(chunk, 1)
+    keys = lambda it: (jax.numpy.stack([jax.random.fold_in(key, it + j) for j in range(chunk)]) if chunk  # noqa: E731
+                       else jax.random.fold_in(key, it))
     t0 = time.perf_counter()
-    state, m = step(state, sharding.replicate_key(jax.random.fold_in(key, 0), mesh))
+    state, m = step(state, sharding.replicate_key(keys(0), mesh))
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
+    calls = max(config.iterations // per_call - 1, 1)
     t0 = time.perf_counter()
-    for it in range(1, config.iterations):
-        state, m = step(state, sharding.replicate_key(jax.random.fold_in(key, it), mesh))
+    for c in range(1, calls + 1):
+        state, m = step(state, sharding.replicate_key(keys(c * per_call), mesh))
+        float(np.mean(m["temperature"]))  # the host loop reads its metrics every call
     jax.block_until_ready(state)
     train_s = time.perf_counter() - t0
-    return {"rollouts": config.rollouts, "iterations": config.iterations, "first_iteration_s": compile_s,
-            "train_s": train_s, "s_per_iteration": train_s / max(config.iterations - 1, 1), "params": state.params}
+    return {"rollouts": config.rollouts, "iterations": (calls + 1) * per_call, "unroll": unroll, "chunk": chunk,
+            "first_iteration_s": compile_s, "train_s": train_s, "s_per_iteration": train_s / (calls * per_call),
+            "params": state.params}
 
 
 def policy_latency_ms(exp: Experiment, params, n: int, seed: int) -> float:
@@ -82,6 +90,8 @@ def main() -> None:
     ap.add_argument("--query-states", type=int, default=1000, help="N0 states of the numpy policy's latency")
     ap.add_argument("--query-seed", type=int, default=paper.TEST_SEED, help="seed of those states (default: the held-out seed)")
     ap.add_argument("--cache-dir", default="", help="cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)")
+    ap.add_argument("--jit-units", action="store_true",
+                    help="also time the contact rollout as a scan and 10 iterations per jitted call (both ways), K = 10")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     enable_compilation_cache()
@@ -96,6 +106,15 @@ def main() -> None:
         rows.append(r)
         print(f"K={k:5d}: {its} iterations in {r['train_s']:.1f} s ({1e3 * r['s_per_iteration']:.1f} ms/iteration), "
               f"first iteration (compile) {r['first_iteration_s']:.1f} s", flush=True)
+    if args.jit_units:
+        for unroll, chunk in ((True, 0), (False, 0), (True, 10), (False, 10)):
+            r = time_training(exp, tuples, dataclasses.replace(config.learner, rollouts=10, iterations=args.scaled_iterations),
+                              unroll=unroll, chunk=chunk)
+            r.pop("params")
+            rows.append(r)
+            print(f"K=   10, contacts {'unrolled' if unroll else 'scanned '}, {chunk or 1:2d} iteration(s) per call: "
+                  f"{1e3 * r['s_per_iteration']:.1f} ms/iteration, first call (compile) {r['first_iteration_s']:.1f} s",
+                  flush=True)
     latency_ms = policy_latency_ms(exp, params, args.query_states, args.query_seed)
     print(f"numpy policy, batch 1: {latency_ms:.3f} ms per query, median of {args.query_states} N0 states "
           f"(seed {args.query_seed}; paper: 0.8 ms)")
