@@ -58,11 +58,6 @@ def pad_batch(tree, size: int):
     return jax.tree.map(pad, tree)
 
 
-def take(tree, n: int):
-    """The first ``n`` rows of every leaf (drops the padding)."""
-    return jax.tree.map(lambda x: x[:n], tree)
-
-
 def put_batch(tree, mesh: Mesh):
     """Pad a host batch to the mesh and place it batch-sharded: (sharded tree, number of real rows)."""
     n = int(jax.tree.leaves(tree)[0].shape[0])

@@ -117,13 +117,14 @@ def temperature(config: LearnerConfig, iteration):
 
 
 def policy_fall(net, model: FallModel, params, state: FallState, depth: int, key=None, temp=None, noise=0.0,
-                unroll: bool = True):
+                unroll: bool = False):
     """A closed-loop fall under the policy: (its ``fall.Transitions``, time-major (depth, ...), max impulse, min reward).
 
     At each contact the policy picks the next part and action (greedy, or
     Boltzmann + noise with ``key``). When c1 has no successor the fall goes on
     with no stopper; that torso impulse is folded into the last transition.
-    ``unroll``: the ``depth`` contacts as straight-line code (default) or a ``lax.scan``.
+    ``unroll``: the ``depth`` contacts as straight-line code, or a ``lax.scan`` (default: the same numbers, compiled
+    about 4x faster on a CPU, ``benchmarks/train.py --jit-units``).
     """
     keys = jax.random.split(key, depth) if key is not None else None
 
@@ -228,7 +229,7 @@ def sample(buf: Buffer, key, n: int, mesh):
 
 
 def iteration(net, model: FallModel, start: StartDistribution, config: LearnerConfig, depth: int, mesh, ts: TrainState, key,
-              unroll: bool = True):
+              unroll: bool = False):
     """One training iteration: K rollouts, then critic and actor updates. Returns (state, metrics).
 
     The K rollouts and each minibatch are sharded over ``mesh`` (padded to a multiple of its devices; padded
@@ -276,7 +277,7 @@ def iteration(net, model: FallModel, start: StartDistribution, config: LearnerCo
 
 
 def make_iteration(net, model, start, config: LearnerConfig, depth: int, mesh=None, seeds: int = 0, chunk: int = 0,
-                   unroll: bool = True):
+                   unroll: bool = False):
     """The jitted iteration: (TrainState, key) -> (TrainState, metrics), sharded over ``mesh`` (default: every
     device of every process). With ``seeds`` > 0 it is vmapped over a leading axis of that many independent
     training states and keys (the PureJaxRL pattern). With ``chunk`` > 0 one call runs ``chunk`` iterations in a
