@@ -165,7 +165,8 @@ def test_full_body_tables_from_synthetic_falls():
     inf = np.inf
     s = falls.FallSummary(max_window_impulse=np.array([0.8]), part_window_impulse=np.array([[0.1, 0.6, 0.8, 0.0]]),
                           first_touch=np.array([[inf, 0.3, 0.5, 0.2]]), touching0=np.array([[True, False, False, False]]),
-                          peak_accel_g=np.array([5.0]))
+                          peak_accel_g=np.array([5.0]), max_torso_pitch=np.array([1.9]))
+    assert not s.tumbled[0]
     assert evaluate.sequence_text(names, s, 0) == "hands 0.60 > head 0.80"  # the last bucket (no part) is left out
     rows = [{"stance": st, "controller": c, "max_impulse": j, "head_peak_g": g, "push_N": 3.0, "contacts": "hands 0.50"}
             for st, c, j, g in (("a", "unplanned", 1.0, 6.0), ("a", "dp", 0.5, 4.0), ("a", "policy", 0.4, 3.0),
@@ -217,3 +218,32 @@ def test_traces_file_and_the_filmstrip_command(tmp_path, scene):
     outputs.main([str(tmp_path)])
     assert sorted(p.name for p in tmp_path.glob("filmstrip_*.png")) == ["filmstrip_a_1N_dp.png", "filmstrip_b_2N_dp.png",
                                                                         "filmstrip_c_3N_dp.png"]
+
+
+def test_tumble_detector_on_a_fall_over_the_head_and_one_that_stops_on_the_hands(scene):
+    """The torso's pitch from MJX poses (rotations about the robot's lateral axis, forward positive), unwrapped step
+    by step: a fall that rotates on over the head (to lying on the back, 270 deg) tumbles; one that stops face down
+    on the hands (110 deg) does not."""
+    from mujoco import mjx
+
+    from fallmace.body import rollout
+
+    def pitch_of(angle):  # the stance pose with the torso turned by ``angle`` about +x (forward is -y)
+        qpos = jnp.asarray(scene.stance_qpos[0]).at[3:7].set(jnp.asarray([jnp.cos(angle / 2), jnp.sin(angle / 2), 0.0, 0.0]))
+        d = mjx.forward(scene.mjx_model, mjx.make_data(scene.mjx_model).replace(qpos=qpos))
+        return rollout.torso_pitch(scene, d)
+
+    pitches = jax.jit(jax.vmap(pitch_of))
+    np.testing.assert_allclose(np.asarray(pitches(jnp.asarray([0.0, 0.5, -0.3]))), [0.0, 0.5, -0.3], atol=1e-5)
+
+    def max_unwrapped(angles):
+        raw = np.asarray(pitches(jnp.asarray(angles, jnp.float32)))
+        unwrapped = [raw[0]]
+        for r in raw[1:]:
+            unwrapped.append(float(rollout.unwrap_step(unwrapped[-1], r)))
+        return max(unwrapped), unwrapped[-1]
+
+    over, end = max_unwrapped(np.linspace(0.0, np.radians(270), 60))  # wrapped, 270 deg reads as -90 deg
+    assert end == pytest.approx(np.radians(270), abs=1e-4) and rollout.tumbled(over)
+    hands, _ = max_unwrapped(np.concatenate([np.linspace(0.0, np.radians(110), 40), np.linspace(np.radians(110), 1.6, 10)]))
+    assert hands == pytest.approx(np.radians(110), abs=1e-4) and not rollout.tumbled(hands)

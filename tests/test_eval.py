@@ -48,6 +48,10 @@ def test_every_output_is_written_and_the_summary_matches_the_cases(evaluated):
     assert s["policy_win_rate"] == pytest.approx(wins.mean())
     other = np.array([r["policy_sequence"] != r["dp_sequence"] for r in rows])
     assert s["different_sequence_wins"] == int((wins & other).sum())
+    torso = {m: np.array([r[f"{m}_sequence"].endswith("torso") for r in rows]) for m in ("policy", "dp")}
+    assert s["policy_torso_rate"] == pytest.approx(torso["policy"].mean())
+    assert s["dp_torso_rate"] == pytest.approx(torso["dp"].mean())
+    assert s["policy_torso_where_dp_avoids_it"] == int((torso["policy"] & ~torso["dp"]).sum())
     assert s["speedup"] == pytest.approx(s["dp_query_s"] / s["policy_query_s"])
     assert s["dp_tables_s"] > 0 and s["policy_query_s"] > 0
     with (eval_dir / "sweep.csv").open() as fh:

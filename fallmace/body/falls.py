@@ -37,12 +37,20 @@ class FallSummary:
     """(P + 1,) time of each part's first floor contact (s; inf if none)."""
     touching0: jax.Array
     peak_accel_g: jax.Array
+    max_torso_pitch: jax.Array
+    """The torso's largest pitch (rad, unwrapped; ``rollout.torso_pitch``): past pi the fall went over the head."""
+
+    @property
+    def tumbled(self):
+        """The fall went over the robot's head (``rollout.tumbled``)."""
+        return np.asarray(rollout.tumbled(self.max_torso_pitch))
 
 
 def fall_summary(sim: rollout.FallSim) -> FallSummary:
     """The figures of (a batch of) finished full-body falls."""
     return FallSummary(max_window_impulse=sim.meter.max_window, part_window_impulse=sim.meter.max_part_window,
-                       first_touch=sim.first_touch, touching0=sim.touching0, peak_accel_g=sim.peak_accel_g)
+                       first_touch=sim.first_touch, touching0=sim.touching0, peak_accel_g=sim.peak_accel_g,
+                       max_torso_pitch=sim.max_pitch)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 3))

@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 from mujoco import mjx
 
@@ -43,6 +44,32 @@ class FallSim:
     """Peak magnitude of the head accelerometer (G; 1 at rest)."""
     forces: jax.Array
     """(P + 1,) vertical floor force per part after the last step (N)."""
+    pitch: jax.Array
+    """The torso's pitch (rad): its up axis from the vertical in the sagittal plane, forward positive, unwrapped
+    (0 standing, pi/2 lying face down, pi upside down, past pi over its head)."""
+    max_pitch: jax.Array
+    """The largest pitch so far (rad)."""
+
+
+def torso_pitch(scene: Scene, d: mjx.Data) -> jax.Array:
+    """The torso's pitch in (-pi, pi]: the angle of its up axis from the vertical, forward positive (rad)."""
+    up_axis = d.xmat[scene.torso_body][:, 2]  # the torso's local z (its up at the stance) in the world
+    return jnp.arctan2(up_axis @ jnp.asarray(scene.forward, jnp.float32), up_axis @ jnp.asarray(scene.up, jnp.float32))
+
+
+def unwrap_step(previous, raw):
+    """The unwrapped angle after ``previous`` (unwrapped) when the wrapped angle is now ``raw``: a step of less than
+    pi per physics step, so the turn count is exact."""
+    return previous + jnp.mod(raw - previous + jnp.pi, 2 * jnp.pi) - jnp.pi
+
+
+TUMBLE_PITCH = float(np.pi)
+"""A fall tumbled (went over the head) when the torso's pitch passed this: upside down, past the vertical."""
+
+
+def tumbled(max_pitch) -> jax.Array:
+    """Whether a fall went over the robot's head: its torso pitched past upside down (``TUMBLE_PITCH``)."""
+    return jnp.asarray(max_pitch) > TUMBLE_PITCH
 
 
 def reset(scene: Scene, stance, push, push_s=0.1) -> FallSim:
@@ -54,9 +81,10 @@ def reset(scene: Scene, stance, push, push_s=0.1) -> FallSim:
     forces = contacts.part_forces(scene, d)
     p = scene.n_parts
     pivot = jnp.asarray([s.contact for s in scene.spec.stances], jnp.int32)[stance]
+    pitch = torso_pitch(scene, d)
     return FallSim(data=d, meter=contacts.meter_init(p, scene.dt), push=jnp.float32(push), push_s=jnp.float32(push_s),
                    touching0=forces > TOUCH_N, first_touch=jnp.full(p + 1, jnp.inf), contact=pivot,
-                   new_contact=jnp.bool_(False), peak_accel_g=jnp.float32(0.0), forces=forces)
+                   new_contact=jnp.bool_(False), peak_accel_g=jnp.float32(0.0), forces=forces, pitch=pitch, max_pitch=pitch)
 
 
 def step(scene: Scene, sim: FallSim, targets) -> FallSim:
@@ -79,8 +107,10 @@ def step(scene: Scene, sim: FallSim, targets) -> FallSim:
     new = stopper.any()
     contact = jnp.where(new, jnp.argmax(stopper), sim.contact).astype(jnp.int32)
     accel = jnp.linalg.norm(d.sensordata[scene.imu_adr: scene.imu_adr + 3]) / GRAVITY
+    pitch = unwrap_step(sim.pitch, torso_pitch(scene, d))
     return sim.replace(data=d, meter=meter, first_touch=first, contact=contact, new_contact=new,
-                       peak_accel_g=jnp.maximum(sim.peak_accel_g, accel), forces=forces)
+                       peak_accel_g=jnp.maximum(sim.peak_accel_g, accel), forces=forces, pitch=pitch,
+                       max_pitch=jnp.maximum(sim.max_pitch, pitch))
 
 
 Controller = Callable[[Scene, FallSim, object, object], tuple[jax.Array, object]]

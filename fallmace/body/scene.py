@@ -36,6 +36,8 @@ class Scene:
     """(P, S) int site ids of each part's points, padded by repeating the first."""
     push_body: int
     push_site: int
+    torso_body: int
+    """The body of the free joint (the torso), whose pitch tells a fall over the head."""
     imu_adr: int
     """Address of the head accelerometer's 3 values in sensordata."""
     stance_qpos: np.ndarray
@@ -80,8 +82,12 @@ def make_scene(spec: RobotSpec) -> Scene:
     push_site = _id(m, mujoco.mjtObj.mjOBJ_SITE, PUSH_SITE)
     imu = _id(m, mujoco.mjtObj.mjOBJ_SENSOR, IMU_SENSOR)
     keys = [_id(m, mujoco.mjtObj.mjOBJ_KEY, s.keyframe) for s in spec.stances]
+    free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+    if len(free) != 1:
+        raise ValueError(f"the MJCF must have one free joint (the floating torso); it has {len(free)}")
     return Scene(spec=spec, mj_model=m, mjx_model=mjx.put_model(m), geom_part=geom_part, part_sites=part_sites,
-                 push_body=int(m.site_bodyid[push_site]), push_site=push_site, imu_adr=int(m.sensor_adr[imu]),
+                 push_body=int(m.site_bodyid[push_site]), push_site=push_site, torso_body=int(m.jnt_bodyid[free[0]]),
+                 imu_adr=int(m.sensor_adr[imu]),
                  stance_qpos=np.asarray(m.key_qpos[keys]), stance_ctrl=np.asarray(m.key_ctrl[keys]),
                  mass=float(m.body_mass.sum()), forward=np.asarray(spec.forward), up=np.asarray(spec.up),
                  dt=float(m.opt.timestep))

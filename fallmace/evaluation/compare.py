@@ -50,14 +50,20 @@ def sequences(part_names, falls: PlannedFalls) -> list[str]:
 
 
 def summarize(part_names, policy: PlannedFalls, dp_: PlannedFalls) -> dict:
-    """The comparison's figures: means, win rate (strictly higher minimal reward), wins with another sequence."""
+    """The comparison's figures: means, win rate (strictly higher minimal reward), wins with another sequence, and
+    the tail: the share of falls that end on the torso (lying flat: a failed or infeasible contact, or no stopper
+    left), and of those the ones where the other method stops the fall without a torso impact."""
     pr, dr = policy.min_reward, dp_.min_reward
+    p_torso, d_torso = np.asarray(policy.fall.failed), np.asarray(dp_.fall.failed)
     wins = pr > dr + 1e-6
     other = np.array([a != b for a, b in zip(sequences(part_names, policy), sequences(part_names, dp_))])
     return {"n_cases": int(len(pr)), "policy_mean_reward": float(pr.mean()), "dp_mean_reward": float(dr.mean()),
             "policy_mean_max_impulse": float(policy.max_impulse.mean()), "dp_mean_max_impulse": float(dp_.max_impulse.mean()),
             "policy_win_rate": float(wins.mean()), "different_sequence_wins": int((wins & other).sum()),
-            "ties": float(np.mean(np.abs(pr - dr) <= 1e-6))}
+            "ties": float(np.mean(np.abs(pr - dr) <= 1e-6)),
+            "policy_torso_rate": float(p_torso.mean()), "dp_torso_rate": float(d_torso.mean()),
+            "policy_torso_where_dp_avoids_it": int((p_torso & ~d_torso).sum()),
+            "dp_torso_where_policy_avoids_it": int((d_torso & ~p_torso).sum())}
 
 
 def training_summary(exp, result, n: int) -> dict:

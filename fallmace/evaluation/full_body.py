@@ -61,19 +61,23 @@ def scenario_rows(spec, stance, push, results, s0) -> list[dict]:
             s = results[c]
             rows.append(base | {"controller": c, "contacts": sequence_text(names, s, i),
                                 "max_impulse": float(s.max_window_impulse[i]),
-                                "head_peak_g": float(s.peak_accel_g[i])})
+                                "head_peak_g": float(s.peak_accel_g[i]),
+                                "max_torso_pitch_deg": float(np.degrees(s.max_torso_pitch[i])),
+                                "tumbled": bool(s.tumbled[i])})
     return rows
 
 
 def sweep_summary(rows: list[dict]) -> dict:
-    """Mean max impulse per controller and stance, and the policy's and DP's reduction against Unplanned."""
+    """Mean max impulse and head peak per controller and stance, the policy's and DP's reduction against Unplanned,
+    and the falls that tumbled over the head (rows without a ``tumbled`` field count as not tumbled)."""
     out = {}
     stances = list(dict.fromkeys(r["stance"] for r in rows))
     for st in stances + ["all"]:
         sub = [r for r in rows if st == "all" or r["stance"] == st]
         mean = {c: float(np.mean([r["max_impulse"] for r in sub if r["controller"] == c])) for c in CONTROLLERS}
         head = {c: float(np.mean([r["head_peak_g"] for r in sub if r["controller"] == c])) for c in CONTROLLERS}
-        out[st] = {"mean_max_impulse": mean, "mean_head_peak_g": head,
+        tumbles = {c: int(sum(bool(r.get("tumbled", False)) for r in sub if r["controller"] == c)) for c in CONTROLLERS}
+        out[st] = {"mean_max_impulse": mean, "mean_head_peak_g": head, "tumbles": tumbles,
                    "policy_reduction_vs_unplanned": 1 - mean["policy"] / mean["unplanned"],
                    "dp_reduction_vs_unplanned": 1 - mean["dp"] / mean["unplanned"]}
     return out

@@ -79,25 +79,31 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
 def markdown(summary: dict) -> str:
     lines = ["# Full-body falls (MJX)", "", "## The 2017 cases (Table I)", "",
              "| initial pose | push (N) | controller | contact sequence (impulse N s) | max impulse (N s) | paper "
-             "| head peak (G) |",
-             "|---|---|---|---|---|---|---|"]
+             "| head peak (G) | torso pitch max (°) |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in summary["table1"]:
         paper = "" if r["paper_max_impulse"] is None else f"{r['paper_max_impulse']:.2f}"
+        pitch = ""
+        if "max_torso_pitch_deg" in r:
+            pitch = f"{r['max_torso_pitch_deg']:.0f}" + (" (tumbled)" if r.get("tumbled") else "")
         lines.append(f"| {r['stance']} | {r['push_N']:.0f} | {r['controller']} | {r['contacts']} | "
-                     f"{r['max_impulse']:.3f} | {paper} | {r['head_peak_g']:.1f} |")
+                     f"{r['max_impulse']:.3f} | {paper} | {r['head_peak_g']:.1f} | {pitch} |")
     lines += ["", "Measured push mapping (abstract state at the push's end):", "",
               "| stance | push (N) | θ1 | θ̇1 (rad/s) | r1 (m) |", "|---|---|---|---|---|"]
     lines += [f"| {p['stance']} | {p['push_N']:.0f} | {p['theta1']:.3f} | {p['dtheta1']:.3f} | {p['r1']:.3f} |"
               for p in summary["push_mapping"]]
     lines += ["", "![impulse profiles](impulse_profiles.png)", "",
               f"## Sweep ({summary['n_falls']} falls, pushes {summary['pushes_N']} N)", "",
-              "| stance | Unplanned | DP | policy | policy's reduction against Unplanned | head G (U / DP / policy) |",
-              "|---|---|---|---|---|---|"]
+              "| stance | Unplanned | DP | policy | policy's reduction against Unplanned | head G (U / DP / policy) "
+              "| tumbles (U / DP / policy) |",
+              "|---|---|---|---|---|---|---|"]
     for st, v in summary["sweep"].items():
         m, h = v["mean_max_impulse"], v["mean_head_peak_g"]
+        t = v.get("tumbles", {})
         lines.append(f"| {st} | {m['unplanned']:.3f} | {m['dp']:.3f} | {m['policy']:.3f} | "
                      f"{100 * v['policy_reduction_vs_unplanned']:+.0f}% "
-                     f"| {h['unplanned']:.1f} / {h['dp']:.1f} / {h['policy']:.1f} |")
+                     f"| {h['unplanned']:.1f} / {h['dp']:.1f} / {h['policy']:.1f} "
+                     f"| {t.get('unplanned', 0)} / {t.get('dp', 0)} / {t.get('policy', 0)} |")
     lines += [""] + [f"![{f}]({f})" for f in summary.get("filmstrips", [])]
     if summary.get("filmstrips_skipped"):
         lines += ["", f"Filmstrips skipped: {summary['filmstrips_skipped']}."]
@@ -112,6 +118,9 @@ def terminal(summary: dict) -> str:
     m = a["mean_max_impulse"]
     lines.append(f"  sweep mean max impulse: Unplanned {m['unplanned']:.3f}, DP {m['dp']:.3f}, policy {m['policy']:.3f} "
                  f"({100 * a['policy_reduction_vs_unplanned']:+.0f}% against Unplanned)")
+    t = a.get("tumbles", {})
+    lines.append(f"  falls over the head (torso pitch past {180:.0f} deg): Unplanned {t.get('unplanned', 0)}, "
+                 f"DP {t.get('dp', 0)}, policy {t.get('policy', 0)} of {summary['n_falls'] // 3} each")
     return "\n".join(lines)
 
 

@@ -80,6 +80,9 @@ def markdown(summary: dict, strat: list[dict], sweep_rows: list[dict] | None) ->
              f"| policy wins (strictly higher reward) | {100 * s['policy_win_rate']:.1f}% | | "
              f"{100 * P['policy_win_rate']:.1f}% |",
              f"| wins with another contact sequence | {s['different_sequence_wins']} | | |",
+             f"| falls ending on the torso | {100 * s['policy_torso_rate']:.1f}% | {100 * s['dp_torso_rate']:.1f}% | |",
+             f"| ... of which the other method avoids | {s['policy_torso_where_dp_avoids_it']} | "
+             f"{s['dp_torso_where_policy_avoids_it']} | |",
              f"| single-state query (ms) | {1e3 * s['policy_query_s']:.3f} | {1e3 * s['dp_query_s']:.3f} | "
              "0.8 / 1000-10000 (2015 DP) |",
              f"| speedup of the policy | {s['speedup']:.0f}x | | 50-400x |"]
@@ -105,6 +108,7 @@ def terminal_table(summary: dict, strat: list[dict]) -> str:
     s = summary
     rows = [("", "policy", "DP"), ("mean reward", s["policy_mean_reward"], s["dp_mean_reward"]),
             ("mean max impulse (N s)", s["policy_mean_max_impulse"], s["dp_mean_max_impulse"]),
+            ("ends on the torso (%)", 100 * s["policy_torso_rate"], 100 * s["dp_torso_rate"]),
             ("query (ms)", 1e3 * s["policy_query_s"], 1e3 * s["dp_query_s"])]
     lines = [f"{a:26}{_fmt(b):>12}{_fmt(c):>12}" for a, b, c in rows]
     lines.append(f"policy wins {100 * s['policy_win_rate']:.1f}% of {s['n_cases']} ({s['different_sequence_wins']} with another "
