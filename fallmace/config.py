@@ -188,6 +188,10 @@ class ActionFilterConfig:
     """theta2 candidates across the window (odd, so that the actor's own action is one)."""
     n_delta: int = 11
     """delta candidates across the window (odd)."""
+    fallback: bool = True
+    """At a greedy query (evaluation, the full body, deployment), when the chosen expert's filtered action ends the
+    fall on the torso in the abstract model (infeasible, or the body lies flat before it lands), take the
+    best-valued successor whose filtered action does not (none: keep the choice). Training's rollouts never fall back."""
 
     def __post_init__(self):
         self.validate()

@@ -133,7 +133,7 @@ def test_export_parity_and_numpy_only(net, params, spec, model, tmp_path):
     s = s.replace(t=jax.random.uniform(jax.random.key(12), s.t.shape, maxval=0.4))
     n = jax.tree.map(np.asarray, s)
     args = (n.c1, n.theta1, n.dtheta1, n.r1, n.dr1, n.t)
-    raw_net = mace.make_mace(model, spec.n_experts, ActionFilterConfig(window=0.0))
+    raw_net = mace.make_mace(model, spec.n_experts, ActionFilterConfig(window=0.0, fallback=False))
     part, raw_action, _ = mace.act(raw_net, model, params, s)
     np_part, np_raw = policy(*args, apply_filter=False)
     np.testing.assert_array_equal(np_part, np.asarray(part))
@@ -154,3 +154,43 @@ def test_export_parity_and_numpy_only(net, params, spec, model, tmp_path):
     code = (f"import sys; from fallmace.deploy.policy import Policy; Policy.load({str(path)!r})(0, 0.1, 2.0, 0.19); "
             "assert 'jax' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_fallback_never_keeps_a_torso_impact_that_another_expert_avoids(net, params, spec, model):
+    """At a greedy query the choice whose filtered action ends on the torso (infeasible, or lying flat before it
+    lands) gives way to the best-valued successor whose action does not; checked by brute force over every expert
+    on 400 random states of an untrained network (which chooses badly often)."""
+    import dataclasses
+
+    from fallmace.learning.action_filter import filter_action
+    from fallmace.model.abstract import Action, phase
+
+    s = random_states(spec, 400, seed=21)
+    plain = net.replace(action_filter=dataclasses.replace(net.action_filter, fallback=False))
+    outcome = jax.jit(lambda p, x: mace.act(net, model, p, x)[:2])
+    outcome_plain = jax.jit(lambda p, x: mace.act(plain, model, p, x)[:2])
+    part, action = outcome(params, s)
+    part0, action0 = outcome_plain(params, s)
+
+    def torso(c2, a):
+        _, tr = phase(model, s, jnp.maximum(c2, 0), a)
+        return np.asarray(~tr.feasible | tr.failed) & (np.asarray(c2) >= 0)
+
+    bad, bad0 = torso(part, action), torso(part0, action0)
+    # Brute force: which states have some successor whose filtered action is safe?
+    v = np.asarray(mace.masked_values(model, net, params["critic"], s))
+    acts = mace.actions(net, model, params["actor"], s)
+    any_safe = np.zeros(len(bad), bool)
+    best_safe = np.full(len(bad), -1)
+    for e in range(net.n_experts):
+        c2 = jnp.full(s.c1.shape, e, jnp.int32)
+        a, _ = filter_action(model, net.action_filter, s, c2, Action.from_array(acts[:, e]))
+        ok = ~torso(c2, a) & np.isfinite(v[:, e])
+        better = ok & ((best_safe < 0) | (v[:, e] > v[np.arange(len(v)), np.maximum(best_safe, 0)]))
+        best_safe = np.where(better, e, best_safe)
+        any_safe |= ok
+    assert bad0.sum() > 10, "the untrained network must choose torso impacts for the test to mean anything"
+    assert not np.any(bad & any_safe), "a torso impact was kept where another expert avoids it"
+    np.testing.assert_array_equal(np.asarray(part)[any_safe], best_safe[any_safe])
+    np.testing.assert_array_equal(np.asarray(part)[~bad0], np.asarray(part0)[~bad0])  # a safe choice is kept
+    assert bad.sum() < bad0.sum()

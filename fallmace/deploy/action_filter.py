@@ -124,6 +124,16 @@ class ActionFilter:
 
     def feasible(self, c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot):
         """Whether the action (theta2, delta, rdot) for contact c2 is feasible (broadcast shapes)."""
+        return self.outcome(c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot)[0]
+
+    def safe(self, c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot):
+        """Whether the action is feasible and the body does not lie flat before its stopper lands (no torso impact)."""
+        feasible, failed = self.outcome(c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot)
+        return feasible & ~failed
+
+    def outcome(self, c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot):
+        """(feasible, failed) of the action (theta2, delta, rdot) for contact c2 (broadcast shapes), as
+        ``abstract.phase``'s ``feasible`` and ``failed``."""
         c1, c2 = np.asarray(c1, np.int64), np.asarray(c2, np.int64)
         moves = (self.successors[c1, c2] & (delta >= self.delta_min) & (delta <= self.delta_max)
                  & (np.abs(rdot) <= self.rdot_max) & (r1 + np.minimum(rdot, 0.0) * delta >= self.min_rod_length))
@@ -143,7 +153,15 @@ class ActionFilter:
         wrapped = np.pi - np.mod(np.pi - (theta2 - self.theta2_hat[c1, c2]), 2 * np.pi)
         reachable = np.abs(wrapped) < (t + delta) * self.reach_rate
         at_impact = hits & self._in_table(c1, c2, r, r2, theta2) & reachable & (ydot2 < 0)
-        return (np.asarray(dtheta1) <= 0) | (moves & in_box & (stopped | failed | at_impact))
+        already = np.asarray(dtheta1) <= 0
+        feasible = already | (moves & in_box & (stopped | failed | at_impact))
+        return feasible, ~already & np.where(feasible, failed, ~self.rotates_back(theta1, dtheta1, r1))
+
+    def rotates_back(self, theta1, dtheta1, r1):
+        """With no stopper, the body rotates back instead of lying flat (``abstract.fall_without_stopper``)."""
+        th, w, r = (np.asarray(x, np.float64) for x in (theta1, dtheta1, r1))
+        passes = (th >= 0) | (w**2 > 2 * self.gravity * (1 - np.cos(th)) / np.maximum(r, 1e-6))
+        return (w <= 0) | ~passes
 
     # ------------------------------------------------------------------ the filter (learning/action_filter.py)
 

@@ -80,15 +80,51 @@ class Policy:
         return np.einsum("...ni,nio->...no", h, k) + b
 
     def __call__(self, c1, theta1, dtheta1, r1, dr1=0.0, t=0.0, apply_filter: bool = True):
-        """The next contact part (-1: no successor) and its action (..., 3) for states of any batch shape."""
+        """The next contact part (-1: no successor) and its action (..., 3) for states of any batch shape.
+
+        With the filter, and the export's ``action_filter.fallback``, a choice whose filtered action would end the
+        fall on the torso in the abstract model gives way to the best-valued successor whose action does not (the
+        JAX policy's ``mace._safe_choice``). Only the states that need it try the other experts."""
         x = self.features(c1, theta1, dtheta1, r1, dr1)
         c1 = np.asarray(c1, int)
         mask = self.successors[c1][..., : self.n_experts]
-        part = np.argmax(np.where(mask, self.values(x), -np.inf), -1)
-        raw = np.take_along_axis(self.raw_actions(x), part[..., None, None], -2)[..., 0, :]
+        v = np.where(mask, self.values(x), -np.inf)
+        raw = self.raw_actions(x)
+        part = np.argmax(v, -1)
+        action = self._action(c1, theta1, dtheta1, r1, t, part, raw, apply_filter)
+        if apply_filter and self.meta["action_filter"].get("fallback", False):
+            b0 = np.broadcast_shapes(np.shape(c1), np.shape(theta1), np.shape(dtheta1), np.shape(r1), np.shape(t))
+            b = b0 or (1,)  # one state: a batch of one, squeezed back at the end
+            state = [np.broadcast_to(np.asarray(z), b0).reshape(b) for z in (c1, theta1, dtheta1, r1, t)]
+            part, action = np.broadcast_to(part, b0).reshape(b).copy(), np.broadcast_to(action, (*b0, 3)).reshape(*b, 3).copy()
+            raw = np.broadcast_to(raw, (*b0, *raw.shape[-2:])).reshape(*b, *raw.shape[-2:])
+            v = np.broadcast_to(v, (*b0, v.shape[-1])).reshape(*b, v.shape[-1])
+            has = np.broadcast_to(mask.any(-1), b0).reshape(b)
+            bad = has & ~self.filter.safe(*state, part, action[..., 0], action[..., 1], action[..., 2])
+            if bad.any():
+                idx = np.nonzero(bad)
+                sub = [z[idx] for z in state]
+                order = np.argsort(-v[idx], -1, kind="stable")  # experts by value, best first
+                found = np.zeros(len(idx[0]), bool)
+                for k in range(order.shape[-1]):
+                    cand = order[:, k]
+                    ok = np.isfinite(np.take_along_axis(v[idx], cand[:, None], -1)[:, 0]) & ~found
+                    if not ok.any():
+                        continue
+                    a = self._action(sub[0], sub[1], sub[2], sub[3], sub[4], cand, raw[idx], True)
+                    ok &= self.filter.safe(*sub, cand, a[..., 0], a[..., 1], a[..., 2])
+                    rows = tuple(i[ok] for i in idx)
+                    part[rows], action[rows] = cand[ok], a[ok]
+                    found |= ok
+            part, action = part.reshape(b0), action.reshape(*b0, 3)
+        return np.where(mask.any(-1), part, -1), action
+
+    def _action(self, c1, theta1, dtheta1, r1, t, part, raw, apply_filter: bool) -> np.ndarray:
+        """Expert ``part``'s action from the raw outputs (..., n, 3): squashed into its box, then filtered."""
+        raw = np.take_along_axis(raw, np.asarray(part)[..., None, None], -2)[..., 0, :]
         lo = np.stack(np.broadcast_arrays(self.theta2_lo[c1, part], self.delta_range[0], -self.rdot_max), -1)
         hi = np.stack(np.broadcast_arrays(self.theta2_hi[c1, part], self.delta_range[1], self.rdot_max), -1)
         action = lo + (np.tanh(raw) + 1.0) / 2.0 * (hi - lo)
         if apply_filter:
             action = self.filter.nearest_feasible(c1, theta1, dtheta1, r1, t, part, action)
-        return np.where(mask.any(-1), part, -1), action
+        return action

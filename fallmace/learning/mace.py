@@ -27,7 +27,7 @@ from flax import struct
 
 from fallmace.config import ActionFilterConfig
 from fallmace.learning.action_filter import filter_action
-from fallmace.model.abstract import Action, FallModel, FallState, action_box
+from fallmace.model.abstract import Action, FallModel, FallState, action_box, phase
 
 HIDDEN_CRITIC = 32
 HIDDEN_ACTOR = 128
@@ -197,12 +197,32 @@ def act(net: MACE, model: FallModel, params, state: FallState, key=None, tempera
         k_sel, k_noise = jax.random.split(key)
         probs = boltzmann_probabilities(v, mask, temperature)
         part = jax.random.categorical(k_sel, jnp.log(jnp.maximum(probs, 1e-30)), -1)
-    chosen = jnp.take_along_axis(acts, part[..., None, None], -2)[..., 0, :]
-    if key is not None and noise > 0:
-        lo, hi = action_box(model, state.c1, part)
-        chosen = jnp.clip(chosen + noise * (hi - lo) * jax.random.normal(k_noise, chosen.shape), lo, hi)
-    action = Action.from_array(chosen)
-    if net.action_filter.window > 0:
-        action, _ = filter_action(model, net.action_filter, state, part, action)
+    if key is None and net.action_filter.fallback:
+        part, action = _safe_choice(net, model, state, mask, v, acts)
+    else:
+        chosen = jnp.take_along_axis(acts, part[..., None, None], -2)[..., 0, :]
+        if key is not None and noise > 0:
+            lo, hi = action_box(model, state.c1, part)
+            chosen = jnp.clip(chosen + noise * (hi - lo) * jax.random.normal(k_noise, chosen.shape), lo, hi)
+        action = Action.from_array(chosen)
+        if net.action_filter.window > 0:
+            action, _ = filter_action(model, net.action_filter, state, part, action)
     part = jnp.where(mask.any(-1), part, -1).astype(jnp.int32)
     return part, action, v
+
+
+def _safe_choice(net: MACE, model: FallModel, state: FallState, mask, v, acts):
+    """The greedy choice with the fallback of ``ActionFilterConfig.fallback``: every expert's filtered action and its
+    one contact phase in the abstract model; the best-valued successor whose phase neither is infeasible nor lays the
+    body flat (a torso impact), else the plain greedy choice. Returns (part (...,), Action (...,))."""
+    experts = jnp.arange(net.n_experts)
+    each = jax.tree.map(lambda x: x[..., None], state)  # (..., 1) against the experts' axis
+    a_all = Action.from_array(acts)  # (..., n)
+    if net.action_filter.window > 0:
+        a_all, _ = filter_action(model, net.action_filter, each, experts, a_all)
+    _, tr = phase(model, each, experts, a_all)
+    safe = mask & tr.feasible & ~tr.failed
+    greedy = jnp.argmax(jnp.where(mask, v, -jnp.inf), -1)
+    part = jnp.where(safe.any(-1), jnp.argmax(jnp.where(safe, v, -jnp.inf), -1), greedy)
+    pick = lambda x: jnp.take_along_axis(x, part[..., None], -1)[..., 0]  # noqa: E731
+    return part, jax.tree.map(pick, a_all)
