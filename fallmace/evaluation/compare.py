@@ -79,7 +79,7 @@ def training_summary(exp, result, n: int) -> dict:
     if result.seeds > 1:
         dp_r = falls["dp"].min_reward
         each = [learner.greedy_falls(exp.net, exp.model, result.seed_params(i), states, exp.depth) for i in range(result.seeds)]
-        per = np.asarray([f.min_reward.mean() for f in each])
+        per = np.asarray([float(f.min_reward.mean()) for f in each], np.float64)  # the spread in float64, as JSON reads it
         out["seeds"] = {"seeds": [result.seed + i for i in range(result.seeds)], "policy_mean_reward": [float(v) for v in per],
                         "policy_mean_max_impulse": [float(f.max_impulse.mean()) for f in each],
                         "policy_win_rate": [float(np.mean(f.min_reward > dp_r + 1e-6)) for f in each],
