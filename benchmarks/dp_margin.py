@@ -21,9 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from fallmace.experiment import build_experiment, read_config
-from fallmace.learning.learner import STATE_FIELDS
 from fallmace.learning.training import EXPERIENCE
 from fallmace.model.abstract import NOT_IN_TABLE, UNREACHABLE, Action, FallState, action_box, phase
+from fallmace.model.fall import STATE_FIELDS
 from fallmace.planning.planner import load_experience
 
 

@@ -9,11 +9,11 @@ and the peak head acceleration.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 from mujoco import mjx
 
@@ -63,7 +63,7 @@ def unwrap_step(previous, raw):
     return previous + jnp.mod(raw - previous + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 
-TUMBLE_PITCH = float(np.pi)
+TUMBLE_PITCH = math.pi
 """A fall tumbled (went over the head) when the torso's pitch passed this: upside down, past the vertical."""
 
 

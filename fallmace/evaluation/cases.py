@@ -15,7 +15,7 @@ from fallmace import paper
 from fallmace.evaluation import compare as evaluation
 from fallmace.experiment import TrainedRun
 from fallmace.model.abstract import FallState
-from fallmace.model.fall import PlannedFalls
+from fallmace.model.fall import STATE_FIELDS, PlannedFalls
 from fallmace.model.initial import check_state, push_to_dtheta1
 from fallmace.model.robot import RobotSpec
 from fallmace.planning.planner import load_planner
@@ -41,14 +41,14 @@ def read_states(path: str | pathlib.Path, spec: RobotSpec) -> FallState:
         raise ValueError(f"--states {path}: missing field(s) {', '.join(missing)}; expected 1-D arrays c1 (or c1_name), "
                          "theta1, dtheta1, r1 and optionally dr1, t")
     n = len(np.atleast_1d(data["theta1"]))
-    for f in evaluation.STATE_FIELDS:
+    for f in STATE_FIELDS:
         data.setdefault(f, np.zeros(n))
         v = np.asarray(data[f])
         if v.ndim != 1 or len(v) != n or n == 0:
             raise ValueError(f"--states {path}: {f} must be a 1-D array of {n} rows like theta1; got shape {v.shape}")
         if not np.issubdtype(v.dtype, np.number):
             raise ValueError(f"--states {path}: {f} must be numeric; got {v.dtype}")
-    state = FallState(c1=np.asarray(data["c1"]), **{f: np.asarray(data[f], np.float32) for f in evaluation.STATE_FIELDS[1:]})
+    state = FallState(c1=np.asarray(data["c1"]), **{f: np.asarray(data[f], np.float32) for f in STATE_FIELDS[1:]})
     try:
         check_state(state, len(spec.parts))
     except ValueError as e:
@@ -93,11 +93,6 @@ def sweep_states(run: TrainedRun, dtheta1: tuple[float, ...], n: int, seed: int)
 # ----------------------------------------------------------------------------- the evaluation
 
 
-def evaluate_both(run: TrainedRun, states: FallState) -> dict[str, PlannedFalls]:
-    """The run's policy and the DP on the same states (``compare.evaluate_both``)."""
-    return evaluation.evaluate_both(run.experiment, run.params, states)
-
-
 def contact_text(part_names, falls: PlannedFalls, i: int) -> str:
     """One fall's landed contacts with their impulses (N s), e.g. 'r_toe 0.21 > hands 0.35 > torso 1.90'."""
     f = falls.fall
@@ -112,7 +107,7 @@ def contact_text(part_names, falls: PlannedFalls, i: int) -> str:
 def write_cases(path: pathlib.Path, part_names, states: FallState, falls: dict[str, PlannedFalls]) -> None:
     """Per-case CSV: the initial state, then per method every taken contact's part, action and impulse."""
     depth, n = falls["policy"].parts.shape
-    head = ["case", "c1", *evaluation.STATE_FIELDS[1:]]
+    head = ["case", "c1", *STATE_FIELDS[1:]]
     for m in evaluation.METHODS:
         head += [f"{m}_sequence"]
         for k in range(depth):
@@ -124,7 +119,7 @@ def write_cases(path: pathlib.Path, part_names, states: FallState, falls: dict[s
         w.writerow(head)
         for i in range(n):
             row = [i, part_names[int(states.c1[i])],
-                   *(f"{float(getattr(states, f)[i]):.9g}" for f in evaluation.STATE_FIELDS[1:])]
+                   *(f"{float(getattr(states, f)[i]):.9g}" for f in STATE_FIELDS[1:])]
             for m in evaluation.METHODS:
                 mf = falls[m]
                 row.append(seqs[m][i])
@@ -147,7 +142,7 @@ def read_cases(path: pathlib.Path, part_names) -> tuple[FallState, dict[str, tup
     col = lambda name, dtype=np.float32: np.asarray([r[name] for r in rows], dtype)  # noqa: E731
     index = {n: i for i, n in enumerate(part_names)}
     states = FallState(c1=np.asarray([index[r["c1"]] for r in rows], np.int32),
-                       **{f: col(f) for f in evaluation.STATE_FIELDS[1:]})
+                       **{f: col(f) for f in STATE_FIELDS[1:]})
     plans = {}
     for m in evaluation.METHODS:
         parts = np.asarray([[index[r[f"{m}_part{k}"]] if r[f"{m}_part{k}"] else -1 for k in range(depth)] for r in rows],
@@ -167,7 +162,7 @@ def _stats(falls: PlannedFalls, names, idx) -> dict:
 def sweep(run: TrainedRun, dtheta1: tuple[float, ...], n: int, seed: int) -> list[dict]:
     """Per (stance, dtheta1) cell: both methods' mean max impulse and reward, and most frequent contact sequence."""
     cells, states = sweep_states(run, dtheta1, n, seed)
-    falls = evaluate_both(run, states)
+    falls = evaluation.evaluate_both(run.experiment, run.params, states)
     rows = []
     for c, (stance, w) in enumerate(cells):
         idx = np.arange(c * n, (c + 1) * n)
@@ -195,7 +190,7 @@ def strategies(run: TrainedRun, measured: list[dict] | None = None) -> list[dict
         rows = [r | {"dtheta1": m["dtheta1"], "initial_state": "measured (full body)"} for r, m in zip(rows, ms)]
     else:
         rows = [r | {"initial_state": "push formula"} for r in rows]
-    falls = evaluate_both(run, states)
+    falls = evaluation.evaluate_both(run.experiment, run.params, states)
     out = []
     for i, r in enumerate(rows):
         for m in evaluation.METHODS:

@@ -26,7 +26,6 @@ from fallmace.planning import dp
 from fallmace.planning.planner import Planner
 
 METHODS = ("policy", "dp")
-STATE_FIELDS = learner.STATE_FIELDS
 
 
 def evaluate_both(exp, params, states: FallState) -> dict[str, PlannedFalls]:
@@ -78,7 +77,8 @@ def training_summary(exp, result, n: int) -> dict:
             "untrained_mean_max_impulse": float(untrained.max_impulse.mean())}
     if result.seeds > 1:
         dp_r = falls["dp"].min_reward
-        each = [learner.greedy_falls(exp.net, exp.model, result.seed_params(i), states, exp.depth) for i in range(result.seeds)]
+        each = [falls["policy"]] + [learner.greedy_falls(exp.net, exp.model, result.seed_params(i), states, exp.depth)
+                                    for i in range(1, result.seeds)]
         per = np.asarray([float(f.min_reward.mean()) for f in each], np.float64)  # the spread in float64, as JSON reads it
         out["seeds"] = {"seeds": [result.seed + i for i in range(result.seeds)], "policy_mean_reward": [float(v) for v in per],
                         "policy_mean_max_impulse": [float(f.max_impulse.mean()) for f in each],

@@ -10,7 +10,7 @@ import numpy as np
 
 from fallmace import paper
 from fallmace.evaluation import compare as evaluation
-from fallmace.evaluation.cases import dp_tables_seconds, evaluate_both, read_states, strategies, sweep, write_cases, write_csv
+from fallmace.evaluation.cases import dp_tables_seconds, read_states, strategies, sweep, write_cases, write_csv
 from fallmace.experiment import TrainedRun
 from fallmace.infra import plots as report
 from fallmace.model.initial import fixed_states
@@ -26,7 +26,7 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
         states = fixed_states(run.experiment.start, config.seed, config.n_cases)
         source = f"{config.n_cases} states of N0, seed {config.seed}"
     names = run.experiment.spec.part_names
-    falls = evaluate_both(run, states)
+    falls = evaluation.evaluate_both(run.experiment, run.params, states)
     summary = evaluation.summarize(names, falls["policy"], falls["dp"])
     one = jax.tree.map(lambda x: np.asarray(x)[:1], states)
     summary |= evaluation.query_times(run.experiment.net, run.experiment.model, run.params, run.experiment.planner, one,

@@ -132,8 +132,7 @@ def train(exp, run_dir: pathlib.Path, resume: bool = False, progress: bool = Tru
     step = learner.make_iteration(net, exp.model, exp.start, config, depth, mesh, seeds=seeds if stacked else 0)
     evaluate_on_mesh = learner.make_evaluate(net, exp.model, depth, seeds=stacked, mesh=mesh)
     eval_states = fixed_states(exp.start, paper.EVAL_SEED, config.eval_states)
-    dp_eval = exp.planner.replay(eval_states, exp.planner.plan(eval_states))
-    dp_reward = float(np.mean(dp_eval.min_reward))
+    dp_reward = float(np.mean(exp.planner.falls(eval_states).min_reward))
     metrics_path = run_dir / METRICS
     if writer:
         truncate_metrics(metrics_path, iteration_of(state))
