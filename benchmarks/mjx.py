@@ -140,7 +140,8 @@ def main() -> None:
         d1 = jax.tree.map(lambda x: x[0], sims1.data)
 
         def query(data):
-            s, part, tri, _ = policy_triangle(scene, exp.net, exp.model, run.params, data, jnp.int32(spec.stances[2].contact))
+            q = policy_triangle(scene, exp.net, exp.model, run.params, data, jnp.int32(spec.stances[2].contact))
+            s, part, tri = q.state, q.part, q.triangle
             return ik.solve(scene, kin, base, s.c1, jnp.maximum(part, 0), tri)[0]
 
         q = jax.jit(query)

@@ -368,3 +368,92 @@ class EvalConfig:
         if not self.sweep_dtheta1 or any(not 0 < w < 50 for w in self.sweep_dtheta1):
             raise ValueError(f"EvalConfig.sweep_dtheta1 must be values in (0, 50) rad/s; got {self.sweep_dtheta1!r}")
         return self
+
+
+@dataclasses.dataclass(frozen=True)
+class FinetuneConfig:
+    """finetune.py: Algorithm 1 continued on full-body falls in MJX, from a trained run's policy
+    (``docs/finetune.md``). The learning fields mean what they mean in ``LearnerConfig``."""
+
+    run_dir: Positional[pathlib.Path]
+    """A run directory written by train.py (config.json and policy.npz)."""
+    out: str = ""
+    """Output directory (default: RUN_DIR/finetune); it becomes a run directory of its own that eval.py reads."""
+    resume: bool = False
+    """Continue from the output directory's last checkpoint."""
+    iterations: int = 30
+    """Fine-tuning iterations."""
+    falls: int = 64
+    """Full-body falls rolled out per iteration (a random stance and push each)."""
+    push_min: float = 1.0
+    """Smallest push of the training falls (N, on the back of the torso for 0.1 s)."""
+    push_max: float = 8.0
+    """Largest push (N)."""
+    duration_s: float = 1.5
+    """Length of each fall from the push's start (s)."""
+    temperature: float = 0.02
+    """Boltzmann temperature of the exploring expert choice (the critics' values lie in [0, 1])."""
+    action_noise: float = 0.1
+    """Gaussian exploration noise on the chosen action, as a fraction of each action's range."""
+    tumble_impulse: float = 2.1
+    """Impulse (N s) that a fall going over the head counts at least, on its last planned contact (the paper's
+    Unplanned torso impact in the one-foot 6 N case)."""
+    critic_updates: int = 100
+    """Critic minibatch updates per iteration."""
+    actor_updates: int = 100
+    """Actor minibatch updates per iteration."""
+    minibatch: int = 32
+    """Transitions per minibatch."""
+    buffer_size: int = 20_000
+    """Replay buffer capacity (transitions); it holds full-body transitions only."""
+    learning_rate: float = 1e-4
+    """Adam step size."""
+    discount: float = 0.9
+    """gamma in y = min(r, gamma max_j V_j(s'))."""
+    target_every: int = 100
+    """Critic updates between copies into the target critics."""
+    eval_falls: int = 48
+    """Validation falls (random stance and push, drawn with ``seed`` + 1): the policy kept is the best on them."""
+    eval_every: int = 5
+    """Iterations between greedy evaluations on the validation falls."""
+    checkpoint_every: int = 5
+    """Iterations between checkpoints (one is always written at the end)."""
+    seed: int = 0
+    """Seed of the training falls and the exploration."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> FinetuneConfig:
+        n = type(self).__name__
+        for field, lo in (("iterations", 1), ("falls", 1), ("critic_updates", 0), ("actor_updates", 0), ("minibatch", 1),
+                          ("buffer_size", 1), ("target_every", 1), ("eval_falls", 1), ("eval_every", 1),
+                          ("checkpoint_every", 1), ("seed", 0)):
+            value = getattr(self, field)
+            if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= 2**31 - 1:
+                raise ValueError(f"{n}.{field} must be an integer in [{lo}, {2**31 - 1}]; got {value!r}")
+        _check(n, "push_min", self.push_min, 0.0, 100.0)
+        _check(n, "push_max", self.push_max, self.push_min, 100.0)
+        _check(n, "duration_s", self.duration_s, 0.2, 10.0)
+        _check(n, "temperature", self.temperature, 0.0, 1e6, lo_open=True)
+        _check(n, "action_noise", self.action_noise, 0.0, 10.0)
+        _check(n, "tumble_impulse", self.tumble_impulse, 0.0, 100.0)
+        _check(n, "learning_rate", self.learning_rate, 0.0, 1.0, lo_open=True)
+        _check(n, "discount", self.discount, 0.0, 1.0, lo_open=True)
+        return self
+
+    def learner(self) -> LearnerConfig:
+        """The ``LearnerConfig`` of the updates (the fields that ``learner.update`` reads)."""
+        return LearnerConfig(iterations=self.iterations, rollouts=self.falls, critic_updates=self.critic_updates,
+                             actor_updates=self.actor_updates, minibatch=self.minibatch, buffer_size=self.buffer_size,
+                             learning_rate=self.learning_rate, discount=self.discount, target_every=self.target_every,
+                             action_noise=self.action_noise)
+
+    def identity(self) -> dict:
+        """The fields a checkpoint must share to be resumed."""
+        d = dataclasses.asdict(self)
+        for k in ("run_dir", "out", "resume", "progress"):
+            d.pop(k)
+        return json.loads(json.dumps(d, default=str))

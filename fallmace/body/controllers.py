@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace.body import ik
+from fallmace.body import events, ik
 from fallmace.body.projection import project
 from fallmace.body.rollout import FallSim
 from fallmace.body.scene import Scene
@@ -61,13 +61,18 @@ class TriangleState:
     """The policy is still to be queried for the first time (it is, once the robot falls)."""
     final: jax.Array
     """The abstract model ends the fall at the prepared contact: at the next contact the pose is held."""
+    key: jax.Array
+    """PRNG key of an exploring policy's draws."""
+    pred: events.Prediction
+    """What the abstract model predicted for each contact the policy prepared (``events.Prediction``)."""
 
 
-def triangle_state(kin: ik.Kinematics, base_qpos, c1, c2, target) -> TriangleState:
+def triangle_state(kin: ik.Kinematics, base_qpos, c1, c2, target, key=None) -> TriangleState:
     base_qpos = jnp.asarray(base_qpos, jnp.float32)
+    key = jax.random.PRNGKey(0) if key is None else key
     return TriangleState(z=ik.group_values(kin, base_qpos), base_qpos=base_qpos, c1=jnp.asarray(c1, jnp.int32),
                          c2=jnp.asarray(c2, jnp.int32), target=jnp.asarray(target, jnp.float32), k=jnp.int32(0),
-                         fresh=jnp.bool_(True), final=jnp.bool_(False))
+                         fresh=jnp.bool_(True), final=jnp.bool_(False), key=key, pred=events.prediction_init())
 
 
 def _track(scene: Scene, kin: ik.Kinematics, cs: TriangleState) -> tuple[jax.Array, TriangleState]:
@@ -103,14 +108,36 @@ def dp_targets(model: FallModel, plans) -> tuple[np.ndarray, np.ndarray, np.ndar
     return np.asarray(before.c1).T, c2.T, np.swapaxes(np.asarray(tri), 0, 1)
 
 
-def policy_triangle(scene: Scene, net: mace.MACE, model: FallModel, params, d, contact):
-    """The policy's query from a robot state pivoting on ``contact``: (abstract state, next part (-1: none),
-    triangle (3,), whether the abstract model ends the fall at that contact)."""
+@struct.dataclass
+class Query:
+    """The policy's answer from one robot state, and what the abstract model predicts of it."""
+
+    state: FallState
+    """The projected abstract state it was asked from."""
+    part: jax.Array
+    """Next body part (-1: c1 has no successor)."""
+    action: jax.Array
+    """(3,) the action (theta2, delta, rdot)."""
+    triangle: jax.Array
+    """(3,) the stopper triangle (r1, r2, theta2) at the planned impact."""
+    final: jax.Array
+    """The abstract model ends the fall at that contact (or no stopper was chosen)."""
+    after: FallState
+    """The phase's predicted state after the impact."""
+    transition: object
+    """The phase's ``abstract.Transition``."""
+
+
+def policy_triangle(scene: Scene, net: mace.MACE, model: FallModel, params, d, contact, key=None, temperature=None,
+                    noise: float = 0.0) -> Query:
+    """The policy's query from a robot state pivoting on ``contact``: greedy, or with ``key`` exploring (Boltzmann
+    expert choice at ``temperature``, Gaussian action noise of ``noise`` x the range; ``mace.act``)."""
     s = project(scene, d, contact)
-    part, action, _ = mace.act(net, model, params, jax.tree.map(lambda x: x[None], s))
+    part, action, _ = mace.act(net, model, params, jax.tree.map(lambda x: x[None], s), key, temperature, noise)
     part, action = part[0], jax.tree.map(lambda x: x[0], action)
-    _, tr = phase(model, s, jnp.maximum(part, 0), action)
-    return s, part, impact_triple(model, s, action), tr.done | (part < 0)
+    nxt, tr = phase(model, s, jnp.maximum(part, 0), action)
+    return Query(state=s, part=part, action=action.as_array(), triangle=impact_triple(model, s, action),
+                 final=tr.done | (part < 0), after=nxt, transition=tr)
 
 
 @struct.dataclass
@@ -122,17 +149,32 @@ class PolicyInputs:
     model: FallModel
     params: dict
     kin: ik.Kinematics = struct.field(pytree_node=False)
+    temperature: jax.Array | None = None
+    """Boltzmann temperature of the expert choice when exploring (``noise`` > 0 or a temperature given)."""
+    noise: float = struct.field(pytree_node=False, default=0.0)
+    """Exploration noise on the chosen action (fraction of its range); exploring draws from the controller
+    state's key."""
+
+    @property
+    def explores(self) -> bool:
+        return self.temperature is not None
 
 
 def policy_control(scene: Scene, sim: FallSim, cs: TriangleState, inputs: PolicyInputs):
     """The MACE policy, closed loop: queried from the projected state once the robot falls (``is_falling``; until
     then the stance is held) and again at every new floor contact, unless the abstract model ended the fall at
-    the contact just made (its transition is ``done``: the fall stops there), after which the pose is held."""
-    s, c2, tri, final = policy_triangle(scene, inputs.net, inputs.model, inputs.params, sim.data, sim.contact)
-    first = cs.fresh & is_falling(s, inputs.model.gravity)
+    the contact just made (its transition is ``done``: the fall stops there), after which the pose is held.
+    With ``inputs.temperature`` set it explores (a fresh draw per contact from the state's key)."""
+    key = jax.random.fold_in(cs.key, sim.log.n) if inputs.explores else None
+    q = policy_triangle(scene, inputs.net, inputs.model, inputs.params, sim.data, sim.contact, key, inputs.temperature,
+                        inputs.noise)
+    first = cs.fresh & is_falling(q.state, inputs.model.gravity)
     query = first | (sim.new_contact & ~cs.fresh & ~cs.final)
+    # The query prepares the fall's next contact, the log's next slot.
+    pred = events.predict(cs.pred, query & (q.part >= 0), sim.log.n, q.part, q.after, q.transition, q.state, q.action)
     hold = sim.new_contact & ~cs.fresh & cs.final
-    c2 = jnp.where(hold, -1, jnp.where(query, c2, cs.c2[0]))
-    cs = cs.replace(c1=jnp.where(query, s.c1[None], cs.c1), c2=c2[None], target=jnp.where(query, tri[None], cs.target),
-                    fresh=cs.fresh & ~first, final=jnp.where(query, final, cs.final))
+    c2 = jnp.where(hold, -1, jnp.where(query, q.part, cs.c2[0]))
+    cs = cs.replace(c1=jnp.where(query, q.state.c1[None], cs.c1), c2=c2[None],
+                    target=jnp.where(query, q.triangle[None], cs.target), fresh=cs.fresh & ~first,
+                    final=jnp.where(query, q.final, cs.final), pred=pred)
     return _track(scene, inputs.kin, cs)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace.body import ik, rollout
+from fallmace.body import events, ik, rollout
 from fallmace.body.controllers import DPInputs, PolicyInputs, dp_control, policy_control, triangle_state
 from fallmace.body.projection import project
 from fallmace.body.scene import Scene
@@ -39,6 +39,10 @@ class FallSummary:
     peak_accel_g: jax.Array
     max_torso_pitch: jax.Array
     """The torso's largest pitch (rad, unwrapped; ``rollout.torso_pitch``): past pi the fall went over the head."""
+    log: events.ContactLog | None = None
+    """The measured contacts (``events.ContactLog``)."""
+    prediction: events.Prediction | None = None
+    """What the abstract model predicted for them (a planning controller's; None for Unplanned)."""
 
     @property
     def tumbled(self):
@@ -46,11 +50,11 @@ class FallSummary:
         return np.asarray(rollout.tumbled(self.max_torso_pitch))
 
 
-def fall_summary(sim: rollout.FallSim) -> FallSummary:
-    """The figures of (a batch of) finished full-body falls."""
+def fall_summary(sim: rollout.FallSim, ctrl_state=None) -> FallSummary:
+    """The figures of (a batch of) finished full-body falls, with the controller's predictions if it kept any."""
     return FallSummary(max_window_impulse=sim.meter.max_window, part_window_impulse=sim.meter.max_part_window,
                        first_touch=sim.first_touch, touching0=sim.touching0, peak_accel_g=sim.peak_accel_g,
-                       max_torso_pitch=sim.max_pitch)
+                       max_torso_pitch=sim.max_pitch, log=sim.log, prediction=getattr(ctrl_state, "pred", None))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 3))
@@ -85,8 +89,8 @@ def continue_falls(scene: Scene, controller, sims, ctrl_states, duration_s: floa
     (summaries, traces)."""
     pushed = float(np.asarray(sims.data.time).max())
     n = max(1, int(round((duration_s - pushed) / scene.dt)))
-    sims, _, tr = _continue(scene, controller, sims, ctrl_states, n, trace, inputs)
-    return fall_summary(sims), tr
+    sims, cs, tr = _continue(scene, controller, sims, ctrl_states, n, trace, inputs)
+    return fall_summary(sims, cs), tr
 
 
 def unplanned_falls(scene: Scene, sims, stance, **kw):
@@ -102,7 +106,8 @@ def dp_falls(scene: Scene, kin: ik.Kinematics, planner, sims, s0: FallState, sta
     c1, c2, target = dp_targets(planner.model, plans)
     base = jnp.asarray(scene.stance_qpos)[jnp.asarray(stance)]
     cs = jax.vmap(lambda b, a, c, t: triangle_state(kin, b, a, c, t))(base, c1, c2, target)
-    return continue_falls(scene, dp_control, sims, cs, inputs=DPInputs(kin=kin), **kw), plans
+    summary, tr = continue_falls(scene, dp_control, sims, cs, inputs=DPInputs(kin=kin), **kw)
+    return (summary.replace(prediction=events.plan_prediction(plans)), tr), plans
 
 
 def policy_falls(scene: Scene, kin: ik.Kinematics, net, model, params, sims, stance, **kw):

@@ -3,8 +3,9 @@
 A fall starts from a stance's keyframe; a push of ``push`` N along the robot's
 forward axis acts at the push site on the torso for ``push_s`` seconds; a
 controller gives the position targets of the actuators at every step. The sim
-records the impulse metric (``contacts``), each body part's first floor contact
-and the peak head acceleration.
+records the impulse metric (``contacts``), each body part's first floor contact,
+each new contact's figures (``events.ContactLog``), the torso's pitch and the
+peak head acceleration.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
-from fallmace.body import contacts
+from fallmace.body import contacts, events
+from fallmace.body.projection import project
 from fallmace.body.scene import Scene, push_wrench
 
 TOUCH_N = 0.05  # a part touches the floor when its vertical contact force exceeds this (N)
@@ -49,6 +51,8 @@ class FallSim:
     (0 standing, pi/2 lying face down, pi upside down, past pi over its head)."""
     max_pitch: jax.Array
     """The largest pitch so far (rad)."""
+    log: events.ContactLog
+    """Each new contact's part, time, impulse and projected states (``events.ContactLog``)."""
 
 
 def torso_pitch(scene: Scene, d: mjx.Data) -> jax.Array:
@@ -84,7 +88,8 @@ def reset(scene: Scene, stance, push, push_s=0.1) -> FallSim:
     pitch = torso_pitch(scene, d)
     return FallSim(data=d, meter=contacts.meter_init(p, scene.dt), push=jnp.float32(push), push_s=jnp.float32(push_s),
                    touching0=forces > TOUCH_N, first_touch=jnp.full(p + 1, jnp.inf), contact=pivot,
-                   new_contact=jnp.bool_(False), peak_accel_g=jnp.float32(0.0), forces=forces, pitch=pitch, max_pitch=pitch)
+                   new_contact=jnp.bool_(False), peak_accel_g=jnp.float32(0.0), forces=forces, pitch=pitch, max_pitch=pitch,
+                   log=events.log_init())
 
 
 def step(scene: Scene, sim: FallSim, targets) -> FallSim:
@@ -108,9 +113,11 @@ def step(scene: Scene, sim: FallSim, targets) -> FallSim:
     contact = jnp.where(new, jnp.argmax(stopper), sim.contact).astype(jnp.int32)
     accel = jnp.linalg.norm(d.sensordata[scene.imu_adr: scene.imu_adr + 3]) / GRAVITY
     pitch = unwrap_step(sim.pitch, torso_pitch(scene, d))
+    log = events.log_update(sim.log, new, contact, d.time, meter.ring.sum(), project(scene, d, contact),
+                            contacts.window_steps(scene.dt))
     return sim.replace(data=d, meter=meter, first_touch=first, contact=contact, new_contact=new,
                        peak_accel_g=jnp.maximum(sim.peak_accel_g, accel), forces=forces, pitch=pitch,
-                       max_pitch=jnp.maximum(sim.max_pitch, pitch))
+                       max_pitch=jnp.maximum(sim.max_pitch, pitch), log=log)
 
 
 Controller = Callable[[Scene, FallSim, object, object], tuple[jax.Array, object]]

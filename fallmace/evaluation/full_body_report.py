@@ -10,7 +10,9 @@ import numpy as np
 from fallmace import paper
 from fallmace.body import pictures
 from fallmace.evaluation import full_body as evaluate
+from fallmace.evaluation import transfer
 from fallmace.evaluation.cases import write_csv
+from fallmace.infra import plots
 
 TRACES = "traces_2017.npz"
 """The 2017 cases' traces (per controller: qpos (3, T, nq), time (3, T)), for filmstrips and replays."""
@@ -45,6 +47,12 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     rows = evaluate.scenario_rows(spec, stance, push, results, s0)
     write_csv(out / "full_body_sweep.csv", rows)
     summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(rows)}
+    stance_names = [st.name for st in spec.stances]
+    moves = transfer.transfer_rows(spec.part_names, stance_names, stance, push, results)
+    if moves:
+        write_csv(out / "transfer.csv", moves)
+    plots.transfer_plot(out / "transfer.png", moves)
+    summary["transfer"] = transfer.transfer_summary(moves)
     # The 2017 cases with traces: Table I, impulse profiles, filmstrips.
     cs = np.asarray([spec.stance_index(s) for s, _ in paper.CASES])
     cp = np.asarray([f for _, f in paper.CASES], np.float32)
@@ -104,6 +112,8 @@ def markdown(summary: dict) -> str:
                      f"{100 * v['policy_reduction_vs_unplanned']:+.0f}% "
                      f"| {h['unplanned']:.1f} / {h['dp']:.1f} / {h['policy']:.1f} "
                      f"| {t.get('unplanned', 0)} / {t.get('dp', 0)} / {t.get('policy', 0)} |")
+    if "transfer" in summary:
+        lines += [""] + transfer.markdown(summary["transfer"])
     lines += [""] + [f"![{f}]({f})" for f in summary.get("filmstrips", [])]
     if summary.get("filmstrips_skipped"):
         lines += ["", f"Filmstrips skipped: {summary['filmstrips_skipped']}."]

@@ -82,3 +82,42 @@ def sweep_plot(path: pathlib.Path, rows: list[dict], title: str = "") -> None:
         ax.plot(x, [r["dp_mean_max_impulse"] for r in sub], ls="--", color=f"C{i}", label=f"{stance}: DP")
         ax.plot(x, [r["policy_mean_max_impulse"] for r in sub], marker="o", ms=3, color=f"C{i}", label=f"{stance}: policy")
     _finish(path, fig, ax, "initial angular velocity θ̇1 (rad/s)", "mean max impulse (N s)", title, {"fontsize": 7})
+
+
+def transfer_plot(path: pathlib.Path, rows: list[dict]) -> None:
+    """The transfer table at a glance: measured against predicted impulse and contact time, per controller (dots
+    where the part landed as planned, crosses where another part did)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
+    for c, color in (("dp", "C1"), ("policy", "C0")):
+        for match, marker in ((True, "o"), (False, "x")):
+            sub = [r for r in rows if r["controller"] == c and r["part_match"] == match and r["predicted_part"]
+                   and r["measured_part"]]
+            if not sub:
+                continue
+            label = f"{c} ({'part as planned' if match else 'other part'})"
+            axes[0].scatter([r["predicted_impulse"] for r in sub], [r["measured_impulse"] for r in sub], s=14,
+                            marker=marker, color=color, alpha=0.7, label=label)
+            axes[1].scatter([r["predicted_time_s"] for r in sub], [r["measured_time_s"] for r in sub], s=14, marker=marker,
+                            color=color, alpha=0.7, label=label)
+    for ax, unit in ((axes[0], "impulse (N s)"), (axes[1], "contact time (s)")):
+        lim = [0.0, max([1e-3, *ax.get_xlim(), *ax.get_ylim()])]
+        ax.plot(lim, lim, color="0.5", lw=0.8, ls="--")
+        ax.set_xlabel(f"predicted {unit}")
+        ax.set_ylabel(f"measured {unit}")
+        ax.grid(alpha=0.3)
+    axes[0].set_title("impulse of each planned contact")
+    axes[1].set_title("time of each planned contact")
+    if any(a.get_legend_handles_labels()[0] for a in axes):
+        axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def finetune_curve(path: pathlib.Path, iterations, values, start: float, title: str = "") -> None:
+    """The validation falls' mean max impulse over the fine-tuning iterations, the starting policy's as a line."""
+    fig, ax = _axes()
+    ax.plot(iterations, values, marker="o", ms=3, label="fine-tuned policy")
+    ax.axhline(start, color="C0", ls="--", lw=1, label=f"abstract-only policy ({start:.3f})")
+    _finish(path, fig, ax, "fine-tuning iteration", "mean max impulse (N s)", title, {"fontsize": 8})

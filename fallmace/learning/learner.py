@@ -242,7 +242,15 @@ def iteration(net, model: FallModel, start: StartDistribution, config: LearnerCo
     states = sharding.constrain_batch(sharding.pad_batch(states, sharding.padded_size(k, mesh)), mesh)
     tr, _, min_reward = policy_fall(net, model, ts.params, states, depth, k_roll, temp, config.action_noise, unroll)
     real = jnp.arange(states.c1.shape[0]) < k  # (K_padded,) rows that are not padding
-    buf = insert_transitions(ts.buffer, tr.replace(valid=tr.valid & real[None]))
+    new, metrics = update(net, model, config, mesh, ts, tr.replace(valid=tr.valid & real[None]), k_critic, k_actor)
+    return new, {"temperature": temp, "rollout_reward": min_reward[:k].mean()} | metrics
+
+
+def update(net, model: FallModel, config: LearnerConfig, mesh, ts: TrainState, tr: Transitions, k_critic, k_actor):
+    """Algorithm 1's learning half: the valid rows of ``tr`` into the buffer, then ``config.critic_updates`` TD steps
+    of the critic and ``config.actor_updates`` CACLA steps of the actor on minibatches of the buffer (whatever
+    simulator the transitions came from: the abstract model or MJX). Returns (state, metrics)."""
+    buf = insert_transitions(ts.buffer, tr)
     opt = optimizer(config)
 
     def critic_step(i, carry):
@@ -270,8 +278,7 @@ def iteration(net, model: FallModel, start: StartDistribution, config: LearnerCo
                                                   (ts.params["actor"], ts.actor_opt, 0.0, 0.0))
     new = TrainState(params={"critic": critic, "actor": actor}, target_critic=target, critic_opt=c_opt, actor_opt=a_opt,
                      buffer=buf, critic_steps=steps, iteration=ts.iteration + 1)
-    metrics = {"temperature": temp, "rollout_reward": min_reward[:k].mean(),
-               "critic_loss": c_loss / max(config.critic_updates, 1), "actor_loss": a_loss / max(config.actor_updates, 1),
+    metrics = {"critic_loss": c_loss / max(config.critic_updates, 1), "actor_loss": a_loss / max(config.actor_updates, 1),
                "positive_td": pos / max(config.actor_updates, 1), "buffer_size": buf.size}
     return new, metrics
 

@@ -1,0 +1,240 @@
+"""Fine-tuning the MACE policy on full-body falls: Algorithm 1 with batched MJX falls as the simulator.
+
+Each iteration pushes ``falls`` robots (a random stance and push each), lets the
+exploring policy (Boltzmann expert choice, Gaussian action noise;
+``controllers.policy_control``) control them through the IK, and turns every
+fall into transitions of the abstract MDP from what MJX measured
+(``measured_transitions``): the state the policy was queried on, its part and
+action, the reward 1 / (1 + j) of the measured 20 ms impulse of the contact it
+prepared, and the state projected at the next contact, where it is queried
+again. Those go into a replay buffer and the same critic and actor updates as
+the abstract training (``learner.update``) learn from them. The batch is
+sharded over the devices like the rest.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from fallmace.body import falls, rollout
+from fallmace.body.controllers import PolicyInputs, policy_control, triangle_state
+from fallmace.body.events import ContactLog, Prediction
+from fallmace.body.scene import Scene
+from fallmace.config import FinetuneConfig
+from fallmace.infra import sharding
+from fallmace.learning import learner, mace
+from fallmace.model.abstract import FallModel, reward
+from fallmace.model.fall import Transitions
+
+
+def measured_transitions(log: ContactLog, pred: Prediction, tumbled=None, tumble_impulse: float = 0.0) -> Transitions:
+    """A batch of full-body falls (batch-major (B, E) logs and predictions) as time-major (E, B) transitions.
+
+    Planned contact k is the fall's k-th contact. Its reward is that of the impulse measured from its touch to the
+    next contact; the last planned contact of a fall also takes every later contact's (the head landing after the
+    hands it planned is its outcome), and a planned contact that never came takes none (the fall stopped before).
+    Its next state is the robot projected at that touch, pivoting on whatever part landed; the last planned contact
+    ends the fall (done). Where a fall ``tumbled`` (B,) over the head, its last planned contact counts at least
+    ``tumble_impulse`` (N s): the abstract model cannot see that failure, the reward must."""
+    planned = pred.part >= 0
+    e = jnp.arange(planned.shape[1])
+    happened = e[None] < log.n[:, None]
+    last = planned & ~jnp.concatenate([planned[:, 1:], jnp.zeros_like(planned[:, :1])], 1)
+    j = jnp.where(happened, log.impulse, 0.0)
+    rest = jax.lax.cummax(j, axis=1, reverse=True)  # the largest impulse of this contact and every later one
+    j = jnp.where(last, rest, j)
+    if tumbled is not None:
+        j = jnp.where(last & tumbled[:, None], jnp.maximum(j, tumble_impulse), j)
+    nxt = jax.tree.map(lambda m, b: jnp.where(happened, m, b), log.at_touch, pred.before)
+    time_major = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731
+    return Transitions(s=jax.tree.map(time_major, pred.before), action=time_major(pred.action),
+                       part=time_major(jnp.maximum(pred.part, 0)), reward=time_major(reward(j)),
+                       next=jax.tree.map(time_major, nxt), done=time_major(last | ~happened), valid=time_major(planned))
+
+
+def sample_scenarios(key, n: int, n_stances: int, push_min: float, push_max: float):
+    """(stance (n,) int32 uniform over the stances, push (n,) N uniform in [push_min, push_max])."""
+    k1, k2 = jax.random.split(key)
+    return (jax.random.randint(k1, (n,), 0, n_stances).astype(jnp.int32),
+            jax.random.uniform(k2, (n,), minval=push_min, maxval=push_max))
+
+
+def policy_rollouts(scene: Scene, inputs: PolicyInputs, stance, push, keys, n_steps: int):
+    """Push falls and run them on under the policy of ``inputs`` for ``n_steps`` steps: (sims, controller states)."""
+    sims, _ = falls.push_phase(scene, stance, push)
+    base = jnp.asarray(scene.stance_qpos)[stance]
+    one = lambda b, k: triangle_state(inputs.kin, b, jnp.zeros(1, jnp.int32), -jnp.ones(1, jnp.int32), jnp.zeros((1, 3)), k)  # noqa: E731
+    cs = jax.vmap(one)(base, keys)
+    run = lambda s, c: rollout.simulate(scene, policy_control, s, c, n_steps, inputs=inputs)[:2]  # noqa: E731
+    return jax.vmap(run)(sims, cs)
+
+
+def steps_after_push(scene: Scene, duration_s: float, push_s: float = 0.1) -> int:
+    return max(1, int(round((duration_s - push_s) / scene.dt)))
+
+
+def init_state(params: dict, config: FinetuneConfig) -> learner.TrainState:
+    """The fine-tuning state from trained parameters: fresh optimisers and an empty buffer."""
+    lc = config.learner()
+    opt = learner.optimizer(lc)
+    params = jax.tree.map(jnp.asarray, params)
+    ts = learner.TrainState(params=params, target_critic=params["critic"], critic_opt=opt.init(params["critic"]),
+                            actor_opt=opt.init(params["actor"]), buffer=learner.empty_buffer(lc.buffer_size),
+                            critic_steps=jnp.int32(0), iteration=jnp.int32(0))
+    return jax.tree.map(jnp.copy, ts)  # every leaf its own buffer: the iterations donate the state
+
+
+@struct.dataclass
+class Setting:
+    """The static part of a fine-tuning iteration (hashable for jit)."""
+
+    scene: Scene = struct.field(pytree_node=False)
+    kin: object = struct.field(pytree_node=False)
+    net: mace.MACE = struct.field(pytree_node=False)
+    config: FinetuneConfig = struct.field(pytree_node=False)
+    mesh: object = struct.field(pytree_node=False)
+
+
+def iteration(setting: Setting, model: FallModel, ts: learner.TrainState, key):
+    """One fine-tuning iteration: ``config.falls`` exploring full-body falls, then the critic and actor updates.
+    Returns (state, metrics)."""
+    cfg, scene, mesh = setting.config, setting.scene, setting.mesh
+    k_sc, k_roll, k_critic, k_actor = jax.random.split(key, 4)
+    stance, push = sample_scenarios(k_sc, cfg.falls, len(scene.spec.stances), cfg.push_min, cfg.push_max)
+    size = sharding.padded_size(cfg.falls, mesh)
+    keys = jax.random.split(k_roll, size)
+    stance, push, keys = sharding.constrain_batch(
+        (sharding.pad_batch(stance, size), sharding.pad_batch(push, size), keys), mesh)
+    inputs = PolicyInputs(net=setting.net, model=model, params=ts.params, kin=setting.kin,
+                          temperature=jnp.float32(cfg.temperature), noise=cfg.action_noise)
+    sims, cs = policy_rollouts(scene, inputs, stance, push, keys, steps_after_push(scene, cfg.duration_s))
+    tr = measured_transitions(sims.log, cs.pred, rollout.tumbled(sims.max_pitch), cfg.tumble_impulse)
+    real = jnp.arange(size) < cfg.falls
+    new, metrics = learner.update(setting.net, model, cfg.learner(), mesh, ts, tr.replace(valid=tr.valid & real[None]),
+                                  k_critic, k_actor)
+    w = real.astype(jnp.float32) / cfg.falls
+    metrics = {"rollout_max_impulse": (w * sims.meter.max_window).sum(),
+               "rollout_tumbles": (w * rollout.tumbled(sims.max_pitch)).sum(),
+               "rollout_transitions": (tr.valid & real[None]).sum()} | metrics
+    return new, metrics
+
+
+def make_iteration(setting: Setting):
+    """The jitted iteration: (abstract model, state, key) -> (state, metrics), replicated over the setting's mesh."""
+    return jax.jit(functools.partial(iteration, setting), donate_argnums=(1,),
+                   out_shardings=sharding.replicated(setting.mesh))
+
+
+def greedy_max_impulses(scene: Scene, kin, net, model, params, sims, stance, duration_s: float):
+    """(B,) measured max impulse and (B,) tumble flags of the greedy policy on pushed falls ``sims``."""
+    summary, _ = falls.policy_falls(scene, kin, net, model, params, sims, stance, duration_s=duration_s)
+    return summary.max_window_impulse, summary.tumbled
+
+
+# ----------------------------------------------------------------------------- the run
+
+CHECKPOINT = "finetune_checkpoint.npz"
+METRICS = "finetune_metrics.jsonl"
+SUMMARY = "finetune_summary.json"
+
+
+def validation_falls(scene: Scene, config: FinetuneConfig, mesh):
+    """The fixed validation falls (drawn with ``config.seed + 1``), pushed and sharded: (sims, stance, real count)."""
+    stance, push = sample_scenarios(jax.random.PRNGKey(config.seed + 1), config.eval_falls, len(scene.spec.stances),
+                                    config.push_min, config.push_max)
+    (stance, push), n = sharding.put_batch((np.asarray(stance), np.asarray(push)), mesh)
+    sims, _ = falls.push_phase(scene, stance, push)
+    return sims, stance, n
+
+
+def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> dict:
+    """Fine-tune ``run``'s policy (an ``experiment.TrainedRun``) as ``config`` says, into ``out``: metrics,
+    checkpoints (resumable), the best policy on the validation falls as ``policy.npz``, a curve and a summary."""
+    from fallmace.infra.plots import finetune_curve
+    from fallmace.infra.storage import atomic_write
+    from fallmace.learning.checkpoint import export_policy, load_checkpoint, save_checkpoint
+    from fallmace.learning.training import truncate_metrics
+
+    exp, body = run.experiment, run.experiment.body
+    scene, kin, net, model = body.scene, body.kin, exp.net, exp.model
+    mesh = sharding.make_mesh()
+    step = make_iteration(Setting(scene=scene, kin=kin, net=net, config=config, mesh=mesh))
+    sims_v, stance_v, n_v = validation_falls(scene, config, mesh)
+
+    def validate(params) -> tuple[float, float]:
+        j, tumbles = greedy_max_impulses(scene, kin, net, model, params, sims_v, stance_v, config.duration_s)
+        return float(np.mean(np.asarray(j)[:n_v])), float(np.mean(np.asarray(tumbles)[:n_v]))
+
+    ts = init_state(run.params, config)
+    start_score, start_tumbles = validate(ts.params)
+    best = {"score": start_score, "tumbles": start_tumbles, "iteration": 0, "params": jax.tree.map(np.asarray, ts.params)}
+    ckpt, metrics_path = out / CHECKPOINT, out / METRICS
+    if config.resume:
+        (ts, best_params), extra = load_checkpoint(ckpt, (ts, best["params"]), config.identity())
+        best = extra["best"] | {"params": best_params}
+        log(f"resumed from {ckpt} at iteration {int(ts.iteration)}")
+    else:
+        metrics_path.unlink(missing_ok=True)
+        with metrics_path.open("a") as f:
+            f.write(json.dumps({"iteration": 0, "validation_max_impulse": start_score,
+                                "validation_tumbles": start_tumbles}) + "\n")
+    truncate_metrics(metrics_path, int(ts.iteration))
+
+    def checkpoint():
+        save_checkpoint(ckpt, (ts, best["params"]), config.identity(),
+                        {"best": {k: v for k, v in best.items() if k != "params"}})
+
+    bar = None
+    if config.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.iterations, initial=int(ts.iteration), desc="finetune", unit="it", dynamic_ncols=True)
+    t_start, first_s = time.perf_counter(), None
+    try:
+        while int(ts.iteration) < config.iterations:
+            it = int(ts.iteration)
+            t0 = time.perf_counter()
+            ts, m = step(model, ts, jax.random.fold_in(jax.random.PRNGKey(config.seed), it))
+            row = {"iteration": it + 1} | {k: float(v) for k, v in m.items()}
+            first_s = time.perf_counter() - t0 if first_s is None else first_s
+            if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
+                score, tumbles = validate(ts.params)
+                row |= {"validation_max_impulse": score, "validation_tumbles": tumbles}
+                if (tumbles, score) < (best["tumbles"], best["score"]):  # fewer tumbles first, then the impulse
+                    best = {"score": score, "tumbles": tumbles, "iteration": it + 1,
+                            "params": jax.tree.map(np.asarray, ts.params)}
+            with metrics_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(falls=f"{row['rollout_max_impulse']:.3f}", best=f"{best['score']:.3f}")
+            if (it + 1) % config.checkpoint_every == 0:
+                checkpoint()
+    except KeyboardInterrupt:
+        checkpoint()
+        log(f"\ninterrupted: checkpoint at iteration {int(ts.iteration)} in {ckpt}; continue with --resume")
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    checkpoint()
+    export_policy(out / "policy.npz", best["params"], exp.spec, model, net)
+    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    curve = [(r["iteration"], r["validation_max_impulse"]) for r in rows if "validation_max_impulse" in r]
+    finetune_curve(out / "finetune_curve.png", [c[0] for c in curve], [c[1] for c in curve], start_score,
+                   f"{exp.spec.name}: {config.eval_falls} validation falls in MJX")
+    summary = {"start_validation_max_impulse": start_score, "start_validation_tumbles": start_tumbles,
+               "best_validation_max_impulse": best["score"], "best_validation_tumbles": best["tumbles"],
+               "best_iteration": best["iteration"], "iterations": config.iterations, "falls_per_iteration": config.falls,
+               "finetune_s": time.perf_counter() - t_start, "first_iteration_s": first_s,
+               "device": jax.devices()[0].device_kind, "devices": jax.device_count()}
+    atomic_write(out / SUMMARY, lambda f: f.write((json.dumps(summary, indent=2) + "\n").encode()))
+    return summary
