@@ -323,6 +323,37 @@ PRESETS = {
 
 
 @dataclasses.dataclass(frozen=True)
+class RandomFallsConfig:
+    """Randomised full-body falls (``body.falls.random_starts``): stance, push, push point and pose all jittered."""
+
+    push_min: float = 1.0
+    """Smallest push (N), along the robot's forward axis at the back of the torso."""
+    push_max: float = 8.0
+    """Largest push (N)."""
+    push_s_min: float = 0.05
+    """Shortest push (s)."""
+    push_s_max: float = 0.15
+    """Longest push (s); every fall's pose is held until then."""
+    push_offset_m: float = 0.01
+    """Standard deviation of the push point's offset from the push site, per world axis (m)."""
+    joint_sigma: float = 0.02
+    """Standard deviation of the stance's actuated joint angles (rad)."""
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> RandomFallsConfig:
+        n = type(self).__name__
+        _check(n, "push_min", self.push_min, 0.0, 100.0)
+        _check(n, "push_max", self.push_max, self.push_min, 100.0)
+        _check(n, "push_s_min", self.push_s_min, 0.001, 1.0)
+        _check(n, "push_s_max", self.push_s_max, self.push_s_min, 1.0)
+        _check(n, "push_offset_m", self.push_offset_m, 0.0, 0.1)
+        _check(n, "joint_sigma", self.joint_sigma, 0.0, 0.5)
+        return self
+
+
+@dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """eval.py: what to evaluate of a finished run, and where to write it."""
 
@@ -346,6 +377,14 @@ class EvalConfig:
     """Also evaluate in MJX on the full robot: stance x push under Unplanned, DP and the policy (full_body/)."""
     pushes: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     """Pushes of the full-body sweep (N, on the back of the torso for 0.1 s)."""
+    finetuned: str = ""
+    """A fine-tuned run directory (finetune.py's output) whose policy the full-body evaluation runs beside the
+    abstract-only one (default: RUN_DIR/finetune where it holds a policy.npz; 'none': skip)."""
+    random_falls: int = 0
+    """Also this many randomised full-body falls (random_falls.csv; 1000 in docs/finetune.md, on a GPU)."""
+    random_seed: int = paper.TEST_SEED
+    """Seed of the randomised falls."""
+    random: RandomFallsConfig = RandomFallsConfig()
     render: bool = True
     """Render filmstrips of the 2017 cases (needs MUJOCO_GL=egl or osmesa; skipped with a message otherwise)."""
     timing_repeats: int = 50
@@ -359,7 +398,7 @@ class EvalConfig:
         self.validate()
 
     def validate(self) -> EvalConfig:
-        for name, lo in (("n_cases", 1), ("sweep_states", 1), ("timing_repeats", 1)):
+        for name, lo in (("n_cases", 1), ("sweep_states", 1), ("timing_repeats", 1), ("random_falls", 0)):
             value = getattr(self, name)
             if not isinstance(value, int) or not lo <= value <= 10_000_000:
                 raise ValueError(f"EvalConfig.{name} must be an integer in [{lo}, 10000000]; got {value!r}")
@@ -384,11 +423,8 @@ class FinetuneConfig:
     iterations: int = 30
     """Fine-tuning iterations."""
     falls: int = 64
-    """Full-body falls rolled out per iteration (a random stance and push each)."""
-    push_min: float = 1.0
-    """Smallest push of the training falls (N, on the back of the torso for 0.1 s)."""
-    push_max: float = 8.0
-    """Largest push (N)."""
+    """Full-body falls rolled out per iteration, randomised as ``random`` says."""
+    random: RandomFallsConfig = RandomFallsConfig()
     duration_s: float = 1.5
     """Length of each fall from the push's start (s)."""
     temperature: float = 0.02
@@ -413,7 +449,8 @@ class FinetuneConfig:
     target_every: int = 100
     """Critic updates between copies into the target critics."""
     eval_falls: int = 48
-    """Validation falls (random stance and push, drawn with ``seed`` + 1): the policy kept is the best on them."""
+    """Validation falls (randomised alike, drawn with ``seed`` + 1): the policy kept is the one with the fewest
+    tumbles on them, then the lowest mean max impulse."""
     eval_every: int = 5
     """Iterations between greedy evaluations on the validation falls."""
     checkpoint_every: int = 5
@@ -434,9 +471,7 @@ class FinetuneConfig:
             value = getattr(self, field)
             if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= 2**31 - 1:
                 raise ValueError(f"{n}.{field} must be an integer in [{lo}, {2**31 - 1}]; got {value!r}")
-        _check(n, "push_min", self.push_min, 0.0, 100.0)
-        _check(n, "push_max", self.push_max, self.push_min, 100.0)
-        _check(n, "duration_s", self.duration_s, 0.2, 10.0)
+        _check(n, "duration_s", self.duration_s, self.random.push_s_max + 0.05, 10.0)
         _check(n, "temperature", self.temperature, 0.0, 1e6, lo_open=True)
         _check(n, "action_noise", self.action_noise, 0.0, 10.0)
         _check(n, "tumble_impulse", self.tumble_impulse, 0.0, 100.0)

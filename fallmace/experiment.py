@@ -119,13 +119,21 @@ def load_run(run_dir: str | pathlib.Path, cache_dir: str | None = None) -> Train
     if cache_dir is not None:
         config = dataclasses.replace(config, cache_dir=cache_dir)
     exp = build_experiment(config)
-    params, meta = load_exported_params(run_dir / POLICY_FILE)
+    return TrainedRun(run_dir=run_dir, experiment=exp, params=load_policy(run_dir / POLICY_FILE, exp))
+
+
+def load_policy(path: str | pathlib.Path, exp: Experiment) -> dict:
+    """The network parameters of a policy export for ``exp``'s network; refused if exported for another robot or
+    another action filter."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ValueError(f"no policy export {path}")
+    params, meta = load_exported_params(path)
     if meta["robot"] != exp.spec.name or meta["parts"] != list(exp.spec.part_names):
-        raise ValueError(f"{run_dir}/{POLICY_FILE} was exported for robot {meta['robot']!r} with parts {meta['parts']}, "
+        raise ValueError(f"{path} was exported for robot {meta['robot']!r} with parts {meta['parts']}, "
                          f"not {exp.spec.name!r} with {list(exp.spec.part_names)}")
-    if meta["action_filter"] != dataclasses.asdict(config.action_filter):
-        raise ValueError(f"{run_dir}/{POLICY_FILE} was exported with action filter {meta['action_filter']}, "
-                         f"but {CONFIG_FILE} says "
-                         f"{dataclasses.asdict(config.action_filter)}")
-    return TrainedRun(run_dir=run_dir, experiment=exp, params=jax.tree.map(jax.numpy.asarray, params))
+    if meta["action_filter"] != dataclasses.asdict(exp.config.action_filter):
+        raise ValueError(f"{path} was exported with action filter {meta['action_filter']}, but the run's "
+                         f"{CONFIG_FILE} says {dataclasses.asdict(exp.config.action_filter)}")
+    return jax.tree.map(jax.numpy.asarray, params)
 

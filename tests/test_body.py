@@ -124,7 +124,7 @@ def test_mjx_matches_cpu_mujoco_on_a_pushed_fall(scene, spec, one_foot_push):
     float32 rounding (MJX) against float64 (CPU MuJoCo) to a few mm by the push's end, and the stiff impacts
     amplify it further, which is why the tolerances are loose."""
     stance, sims, _ = one_foot_push
-    un, _ = falls.unplanned_falls(scene, sims, stance, duration_s=1.0)
+    un, _ = falls.unplanned_falls(scene, sims, duration_s=1.0)
     ref = reference.cpu_fall(scene, int(stance[0]), 6.0, duration_s=1.0)
     mjx_touch, cpu_touch = np.asarray(un.first_touch[0]), ref["first_touch"]
     np.testing.assert_array_equal(np.isfinite(mjx_touch), np.isfinite(cpu_touch))
@@ -150,8 +150,8 @@ def test_dp_controller_beats_unplanned_on_one_foot_6n(scene, kin, table_cache, o
     stance, sims, s0 = one_foot_push
     dp_config = DPConfig(n_rdot=5, n_theta2=11, n_theta1=32, n_dtheta1=31, n_r1=5)
     planner = build_experiment(TrainConfig(dp=dp_config, cache_dir=str(table_cache))).planner
-    un, _ = falls.unplanned_falls(scene, sims, stance, duration_s=1.0)
-    (dp, _), plans = falls.dp_falls(scene, kin, planner, sims, s0, stance, duration_s=1.0)
+    un, _ = falls.unplanned_falls(scene, sims, duration_s=1.0)
+    (dp, _), plans = falls.dp_falls(scene, kin, planner, sims, s0, duration_s=1.0)
     assert (plans.parts[:, 0] >= 0).sum() >= 1  # time-major (K, B): the one fall's planned contacts
     assert float(dp.max_window_impulse[0]) < float(un.max_window_impulse[0])
 

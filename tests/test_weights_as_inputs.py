@@ -17,9 +17,9 @@ def test_two_policies_compile_the_policy_rollout_once(spec, model):
     stance = np.asarray([spec.stance_index("one_foot"), spec.stance_index("two_feet")], np.int32)
     sims, _ = falls.push_phase(scene, jax.numpy.asarray(stance), jax.numpy.asarray([6.0, 8.0], np.float32))
     before = falls._continue._cache_size()
-    a, _ = falls.policy_falls(scene, kin, net, model, seed_a, sims, stance, duration_s=0.3)
+    a, _ = falls.policy_falls(scene, kin, net, model, seed_a, sims, duration_s=0.3)
     after_first = falls._continue._cache_size()
-    b, _ = falls.policy_falls(scene, kin, net, model, seed_b, sims, stance, duration_s=0.3)
+    b, _ = falls.policy_falls(scene, kin, net, model, seed_b, sims, duration_s=0.3)
     assert after_first == before + 1, "the first policy compiles the rollout"
     assert falls._continue._cache_size() == after_first, "the second policy of the same shape must not recompile"
     assert np.all(np.isfinite(a.max_window_impulse)) and np.all(np.isfinite(b.max_window_impulse))

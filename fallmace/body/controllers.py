@@ -75,12 +75,18 @@ def triangle_state(kin: ik.Kinematics, base_qpos, c1, c2, target, key=None) -> T
                          fresh=jnp.bool_(True), final=jnp.bool_(False), key=key, pred=events.prediction_init())
 
 
-def _track(scene: Scene, kin: ik.Kinematics, cs: TriangleState) -> tuple[jax.Array, TriangleState]:
+SETTLE = ("hold", "stance")
+"""What the pose does when no contact is being prepared (after the plan, or where the abstract model ended the
+fall): hold the last IK pose, or return to the pose the fall started from."""
+
+
+def _track(scene: Scene, kin: ik.Kinematics, cs: TriangleState, settle: str = "hold") -> tuple[jax.Array, TriangleState]:
     k = jnp.minimum(cs.k, cs.c2.shape[0] - 1)
     c2 = cs.c2[k]
     z_ref = ik.group_values(kin, cs.base_qpos)
     z_new, _ = ik.ik_step(scene, kin, cs.base_qpos, cs.z, cs.c1[k], jnp.maximum(c2, 0), cs.target[k], z_ref)
-    z = jnp.where((c2 >= 0) & (cs.k < cs.c2.shape[0]), z_new, cs.z)
+    idle = cs.z if settle == "hold" else z_ref
+    z = jnp.where((c2 >= 0) & (cs.k < cs.c2.shape[0]), z_new, idle)
     return ik.actuator_targets(kin, cs.base_qpos, z), cs.replace(z=z)
 
 
@@ -89,12 +95,14 @@ class DPInputs:
     """What the DP controller reads besides its state: the IK's kinematics (static)."""
 
     kin: ik.Kinematics = struct.field(pytree_node=False)
+    settle: str = struct.field(pytree_node=False, default="hold")
+    """After the plan: ``SETTLE``."""
 
 
 def dp_control(scene: Scene, sim: FallSim, cs: TriangleState, inputs: DPInputs):
     """DP: the planned contacts in order; the next one at each new floor contact."""
     cs = cs.replace(k=cs.k + sim.new_contact.astype(jnp.int32))
-    return _track(scene, inputs.kin, cs)
+    return _track(scene, inputs.kin, cs, inputs.settle)
 
 
 def dp_targets(model: FallModel, plans) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -154,6 +162,8 @@ class PolicyInputs:
     noise: float = struct.field(pytree_node=False, default=0.0)
     """Exploration noise on the chosen action (fraction of its range); exploring draws from the controller
     state's key."""
+    settle: str = struct.field(pytree_node=False, default="hold")
+    """Where the abstract model ended the fall: ``SETTLE``."""
 
     @property
     def explores(self) -> bool:
@@ -177,4 +187,4 @@ def policy_control(scene: Scene, sim: FallSim, cs: TriangleState, inputs: Policy
     cs = cs.replace(c1=jnp.where(query, q.state.c1[None], cs.c1), c2=c2[None],
                     target=jnp.where(query, q.triangle[None], cs.target), fresh=cs.fresh & ~first,
                     final=jnp.where(query, q.final, cs.final), pred=pred)
-    return _track(scene, inputs.kin, cs)
+    return _track(scene, inputs.kin, cs, inputs.settle)

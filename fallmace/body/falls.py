@@ -15,11 +15,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from mujoco import mjx
 
 from fallmace.body import events, ik, rollout
 from fallmace.body.controllers import DPInputs, PolicyInputs, dp_control, policy_control, triangle_state
 from fallmace.body.projection import project
 from fallmace.body.scene import Scene
+from fallmace.config import RandomFallsConfig
 from fallmace.model.abstract import FallState
 
 DURATION_S = 1.5  # a fall is over well before this (first impacts at 0.15-0.5 s)
@@ -57,17 +59,59 @@ def fall_summary(sim: rollout.FallSim, ctrl_state=None) -> FallSummary:
                        max_torso_pitch=sim.max_pitch, log=sim.log, prediction=getattr(ctrl_state, "pred", None))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3))
-def push_phase(scene: Scene, stance, push, push_s: float = 0.1):
-    """(B,) scenarios -> (sims after the push, their measured abstract states): the pose held while pushed."""
-    n = int(round(push_s / scene.dt))
+@struct.dataclass
+class Starts:
+    """(B,) starts of pushed falls: the stance, its pose (perturbed or not) and the push."""
 
-    def one(st, f):
-        sim = rollout.reset(scene, st, f, push_s)
-        sim, _, _ = rollout.simulate(scene, rollout.unplanned, sim, jnp.asarray(scene.stance_ctrl)[st], n)
+    stance: jax.Array
+    """(B,) int stance index."""
+    push: jax.Array
+    """(B,) push force (N) along the robot's forward axis."""
+    push_s: jax.Array
+    """(B,) push duration (s)."""
+    push_offset: jax.Array
+    """(B, 3) the push point's offset from the push site (m, world)."""
+    qpos: jax.Array
+    """(B, nq) the pose at rest before the push."""
+    ctrl: jax.Array
+    """(B, nu) the actuators' targets that hold it."""
+
+
+def starts(scene: Scene, stance, push, push_s: float = 0.1) -> Starts:
+    """The plain starts: the stances' keyframes, pushed at the push site for ``push_s`` s."""
+    stance = np.asarray(stance, np.int32)
+    b = len(stance)
+    return Starts(stance=stance, push=np.asarray(push, np.float32), push_s=np.full(b, push_s, np.float32),
+                  push_offset=np.zeros((b, 3), np.float32), qpos=np.asarray(scene.stance_qpos, np.float32)[stance],
+                  ctrl=np.asarray(scene.stance_ctrl, np.float32)[stance])
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def push_starts(scene: Scene, start: Starts, hold_s: float):
+    """(B,) starts -> (sims after ``hold_s`` s, their measured abstract states): each start's pose is held while it is
+    pushed for its own duration (at most ``hold_s``) and until ``hold_s``."""
+    n = int(round(hold_s / scene.dt))
+
+    def one(s: Starts):
+        sim = rollout.reset(scene, s.stance, s.push, s.push_s, s.qpos, s.ctrl, s.push_offset)
+        sim, _, _ = rollout.simulate(scene, rollout.unplanned, sim, s.ctrl, n)
         return sim, project(scene, sim.data, sim.contact)
 
-    return jax.vmap(one)(stance, push)
+    return jax.vmap(one)(start)
+
+
+def push_phase(scene: Scene, stance, push, push_s: float = 0.1):
+    """(B,) scenarios -> (sims after the push, their measured abstract states): the stance's pose held while pushed."""
+    return push_starts(scene, starts_from(scene, stance, push, push_s), push_s)
+
+
+def starts_from(scene: Scene, stance, push, push_s: float) -> Starts:
+    """``starts`` for traced (stance, push) arrays (inside jit)."""
+    stance = jnp.asarray(stance, jnp.int32)
+    b = stance.shape[0]
+    return Starts(stance=stance, push=jnp.asarray(push, jnp.float32), push_s=jnp.full(b, push_s, jnp.float32),
+                  push_offset=jnp.zeros((b, 3)), qpos=jnp.asarray(scene.stance_qpos, jnp.float32)[stance],
+                  ctrl=jnp.asarray(scene.stance_ctrl, jnp.float32)[stance])
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 4, 5))
@@ -93,26 +137,54 @@ def continue_falls(scene: Scene, controller, sims, ctrl_states, duration_s: floa
     return fall_summary(sims, cs), tr
 
 
-def unplanned_falls(scene: Scene, sims, stance, **kw):
-    return continue_falls(scene, rollout.unplanned, sims, jnp.asarray(scene.stance_ctrl)[jnp.asarray(stance)], **kw)
+def unplanned_falls(scene: Scene, sims, **kw):
+    """Unplanned: the starting pose held."""
+    return continue_falls(scene, rollout.unplanned, sims, sims.ctrl0, **kw)
 
 
-def dp_falls(scene: Scene, kin: ik.Kinematics, planner, sims, s0: FallState, stance, **kw):
+def dp_falls(scene: Scene, kin: ik.Kinematics, planner, sims, s0: FallState, **kw):
     """DP: plans from the measured initial states, executed open loop through the joint-level policy."""
     from fallmace.body.controllers import dp_targets
 
     s0 = jax.tree.map(np.asarray, s0)
     plans = planner.falls(s0, planner.depth + 1)
     c1, c2, target = dp_targets(planner.model, plans)
-    base = jnp.asarray(scene.stance_qpos)[jnp.asarray(stance)]
-    cs = jax.vmap(lambda b, a, c, t: triangle_state(kin, b, a, c, t))(base, c1, c2, target)
+    cs = jax.vmap(lambda b, a, c, t: triangle_state(kin, b, a, c, t))(sims.qpos0, c1, c2, target)
     summary, tr = continue_falls(scene, dp_control, sims, cs, inputs=DPInputs(kin=kin), **kw)
     return (summary.replace(prediction=events.plan_prediction(plans)), tr), plans
 
 
-def policy_falls(scene: Scene, kin: ik.Kinematics, net, model, params, sims, stance, **kw):
+def policy_falls(scene: Scene, kin: ik.Kinematics, net, model, params, sims, **kw):
     """The policy: queried from the projected state after the push and at every new contact."""
-    base = jnp.asarray(scene.stance_qpos)[jnp.asarray(stance)]
-    cs = jax.vmap(lambda b: triangle_state(kin, b, jnp.zeros(1, jnp.int32), -jnp.ones(1, jnp.int32), jnp.zeros((1, 3))))(base)
+    cs = jax.vmap(lambda b: triangle_state(kin, b, jnp.zeros(1, jnp.int32), -jnp.ones(1, jnp.int32), jnp.zeros((1, 3))))(
+        sims.qpos0)
     inputs = PolicyInputs(net=net, model=model, params=params, kin=kin)
     return continue_falls(scene, policy_control, sims, cs, inputs=inputs, **kw)
+
+
+def random_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig) -> Starts:
+    """``n`` randomised starts (jittable): a uniform stance, push force and duration, a Gaussian push point offset,
+    and the stance's joint angles perturbed (the actuated joints, within their limits; the actuators hold the
+    perturbed pose), the robot re-seated so that its pivot's sites keep the keyframe's height."""
+    m = scene.mj_model
+    adr = np.asarray(m.jnt_qposadr[m.actuator_trnid[:, 0]])
+    lo, hi = np.asarray(m.jnt_range[m.actuator_trnid[:, 0]]).T
+    pivots = np.asarray([st.contact for st in scene.spec.stances])
+    sites = np.asarray(scene.part_sites)[pivots]  # (n_stances, S) the pivot's sites per stance
+    k = jax.random.split(key, 5)
+    stance = jax.random.randint(k[0], (n,), 0, len(scene.spec.stances)).astype(jnp.int32)
+    push = jax.random.uniform(k[1], (n,), minval=cfg.push_min, maxval=cfg.push_max)
+    push_s = jax.random.uniform(k[2], (n,), minval=cfg.push_s_min, maxval=cfg.push_s_max)
+    offset = cfg.push_offset_m * jax.random.normal(k[3], (n, 3))
+    base = jnp.asarray(scene.stance_qpos, jnp.float32)[stance]
+    joints = jnp.clip(base[:, adr] + cfg.joint_sigma * jax.random.normal(k[4], (n, len(adr))), lo, hi)
+    qpos = base.at[:, adr].set(joints)
+    ctrl = jnp.asarray(scene.stance_ctrl, jnp.float32)[stance] + (joints - base[:, adr])
+
+    def lowest(q, st):
+        d = mjx.kinematics(scene.mjx_model, mjx.make_data(scene.mjx_model).replace(qpos=q))
+        return d.site_xpos[jnp.asarray(sites)[st], 2].min()
+
+    drop = jax.vmap(lowest)(qpos, stance) - jax.vmap(lowest)(base, stance)
+    qpos = qpos.at[:, 2].add(-drop)
+    return Starts(stance=stance, push=push, push_s=push_s, push_offset=offset, qpos=qpos, ctrl=ctrl)

@@ -60,25 +60,19 @@ def measured_transitions(log: ContactLog, pred: Prediction, tumbled=None, tumble
                        next=jax.tree.map(time_major, nxt), done=time_major(last | ~happened), valid=time_major(planned))
 
 
-def sample_scenarios(key, n: int, n_stances: int, push_min: float, push_max: float):
-    """(stance (n,) int32 uniform over the stances, push (n,) N uniform in [push_min, push_max])."""
-    k1, k2 = jax.random.split(key)
-    return (jax.random.randint(k1, (n,), 0, n_stances).astype(jnp.int32),
-            jax.random.uniform(k2, (n,), minval=push_min, maxval=push_max))
-
-
-def policy_rollouts(scene: Scene, inputs: PolicyInputs, stance, push, keys, n_steps: int):
-    """Push falls and run them on under the policy of ``inputs`` for ``n_steps`` steps: (sims, controller states)."""
-    sims, _ = falls.push_phase(scene, stance, push)
-    base = jnp.asarray(scene.stance_qpos)[stance]
+def policy_rollouts(scene: Scene, inputs: PolicyInputs, start: falls.Starts, keys, hold_s: float, n_steps: int):
+    """Push falls from ``start`` (held ``hold_s`` s) and run them on under the policy of ``inputs`` for ``n_steps``
+    steps, each controller state with its key of ``keys``: (sims, controller states)."""
+    sims, _ = falls.push_starts(scene, start, hold_s)
     one = lambda b, k: triangle_state(inputs.kin, b, jnp.zeros(1, jnp.int32), -jnp.ones(1, jnp.int32), jnp.zeros((1, 3)), k)  # noqa: E731
-    cs = jax.vmap(one)(base, keys)
+    cs = jax.vmap(one)(sims.qpos0, keys)
     run = lambda s, c: rollout.simulate(scene, policy_control, s, c, n_steps, inputs=inputs)[:2]  # noqa: E731
     return jax.vmap(run)(sims, cs)
 
 
-def steps_after_push(scene: Scene, duration_s: float, push_s: float = 0.1) -> int:
-    return max(1, int(round((duration_s - push_s) / scene.dt)))
+def steps_after(scene: Scene, duration_s: float, hold_s: float) -> int:
+    """Steps from the end of the push phase (``hold_s``) to ``duration_s`` after the push began."""
+    return max(1, int(round((duration_s - hold_s) / scene.dt)))
 
 
 def init_state(params: dict, config: FinetuneConfig) -> learner.TrainState:
@@ -108,14 +102,13 @@ def iteration(setting: Setting, model: FallModel, ts: learner.TrainState, key):
     Returns (state, metrics)."""
     cfg, scene, mesh = setting.config, setting.scene, setting.mesh
     k_sc, k_roll, k_critic, k_actor = jax.random.split(key, 4)
-    stance, push = sample_scenarios(k_sc, cfg.falls, len(scene.spec.stances), cfg.push_min, cfg.push_max)
     size = sharding.padded_size(cfg.falls, mesh)
-    keys = jax.random.split(k_roll, size)
-    stance, push, keys = sharding.constrain_batch(
-        (sharding.pad_batch(stance, size), sharding.pad_batch(push, size), keys), mesh)
+    start = sharding.constrain_batch(sharding.pad_batch(falls.random_starts(scene, k_sc, cfg.falls, cfg.random), size), mesh)
+    keys = sharding.constrain_batch(jax.random.split(k_roll, size), mesh)
     inputs = PolicyInputs(net=setting.net, model=model, params=ts.params, kin=setting.kin,
                           temperature=jnp.float32(cfg.temperature), noise=cfg.action_noise)
-    sims, cs = policy_rollouts(scene, inputs, stance, push, keys, steps_after_push(scene, cfg.duration_s))
+    hold = cfg.random.push_s_max
+    sims, cs = policy_rollouts(scene, inputs, start, keys, hold, steps_after(scene, cfg.duration_s, hold))
     tr = measured_transitions(sims.log, cs.pred, rollout.tumbled(sims.max_pitch), cfg.tumble_impulse)
     real = jnp.arange(size) < cfg.falls
     new, metrics = learner.update(setting.net, model, cfg.learner(), mesh, ts, tr.replace(valid=tr.valid & real[None]),
@@ -133,9 +126,9 @@ def make_iteration(setting: Setting):
                    out_shardings=sharding.replicated(setting.mesh))
 
 
-def greedy_max_impulses(scene: Scene, kin, net, model, params, sims, stance, duration_s: float):
+def greedy_max_impulses(scene: Scene, kin, net, model, params, sims, duration_s: float):
     """(B,) measured max impulse and (B,) tumble flags of the greedy policy on pushed falls ``sims``."""
-    summary, _ = falls.policy_falls(scene, kin, net, model, params, sims, stance, duration_s=duration_s)
+    summary, _ = falls.policy_falls(scene, kin, net, model, params, sims, duration_s=duration_s)
     return summary.max_window_impulse, summary.tumbled
 
 
@@ -147,12 +140,11 @@ SUMMARY = "finetune_summary.json"
 
 
 def validation_falls(scene: Scene, config: FinetuneConfig, mesh):
-    """The fixed validation falls (drawn with ``config.seed + 1``), pushed and sharded: (sims, stance, real count)."""
-    stance, push = sample_scenarios(jax.random.PRNGKey(config.seed + 1), config.eval_falls, len(scene.spec.stances),
-                                    config.push_min, config.push_max)
-    (stance, push), n = sharding.put_batch((np.asarray(stance), np.asarray(push)), mesh)
-    sims, _ = falls.push_phase(scene, stance, push)
-    return sims, stance, n
+    """The fixed validation falls (drawn with ``config.seed + 1``), pushed and sharded: (sims, real count)."""
+    start = falls.random_starts(scene, jax.random.PRNGKey(config.seed + 1), config.eval_falls, config.random)
+    start, n = sharding.put_batch(jax.tree.map(np.asarray, start), mesh)
+    sims, _ = falls.push_starts(scene, start, config.random.push_s_max)
+    return sims, n
 
 
 def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> dict:
@@ -167,10 +159,10 @@ def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> d
     scene, kin, net, model = body.scene, body.kin, exp.net, exp.model
     mesh = sharding.make_mesh()
     step = make_iteration(Setting(scene=scene, kin=kin, net=net, config=config, mesh=mesh))
-    sims_v, stance_v, n_v = validation_falls(scene, config, mesh)
+    sims_v, n_v = validation_falls(scene, config, mesh)
 
     def validate(params) -> tuple[float, float]:
-        j, tumbles = greedy_max_impulses(scene, kin, net, model, params, sims_v, stance_v, config.duration_s)
+        j, tumbles = greedy_max_impulses(scene, kin, net, model, params, sims_v, config.duration_s)
         return float(np.mean(np.asarray(j)[:n_v])), float(np.mean(np.asarray(tumbles)[:n_v]))
 
     ts = init_state(run.params, config)

@@ -34,6 +34,8 @@ class FallSim:
     """Push force (N)."""
     push_s: jax.Array
     """Push duration (s)."""
+    push_offset: jax.Array
+    """(3,) the push point's offset from the push site, in the world (m)."""
     touching0: jax.Array
     """(P + 1,) parts on the floor at the start (the stance's support)."""
     first_touch: jax.Array
@@ -53,6 +55,10 @@ class FallSim:
     """The largest pitch so far (rad)."""
     log: events.ContactLog
     """Each new contact's part, time, impulse and projected states (``events.ContactLog``)."""
+    qpos0: jax.Array
+    """(nq,) the pose the fall started from (the controllers hold its joints outside their groups)."""
+    ctrl0: jax.Array
+    """(nu,) the actuator targets that held it (Unplanned keeps them)."""
 
 
 def torso_pitch(scene: Scene, d: mjx.Data) -> jax.Array:
@@ -76,27 +82,32 @@ def tumbled(max_pitch) -> jax.Array:
     return jnp.asarray(max_pitch) > TUMBLE_PITCH
 
 
-def reset(scene: Scene, stance, push, push_s=0.1) -> FallSim:
-    """A fall at rest in stance ``stance`` (index into the robot's stances), about to be pushed with ``push`` N."""
+def reset(scene: Scene, stance, push, push_s=0.1, qpos=None, ctrl=None, push_offset=None) -> FallSim:
+    """A fall at rest in stance ``stance`` (index into the robot's stances), about to be pushed with ``push`` N for
+    ``push_s`` s; ``qpos``/``ctrl`` replace the stance's keyframe (a perturbed stance), ``push_offset`` (3,) moves the
+    push point (m, world)."""
     m = scene.mjx_model
     d = mjx.make_data(m)
-    d = d.replace(qpos=jnp.asarray(scene.stance_qpos)[stance], ctrl=jnp.asarray(scene.stance_ctrl)[stance])
+    qpos = jnp.asarray(scene.stance_qpos)[stance] if qpos is None else qpos
+    ctrl = jnp.asarray(scene.stance_ctrl)[stance] if ctrl is None else ctrl
+    d = d.replace(qpos=jnp.asarray(qpos, jnp.float32), ctrl=jnp.asarray(ctrl, jnp.float32))
     d = mjx.forward(m, d)
     forces = contacts.part_forces(scene, d)
     p = scene.n_parts
     pivot = jnp.asarray([s.contact for s in scene.spec.stances], jnp.int32)[stance]
     pitch = torso_pitch(scene, d)
+    offset = jnp.zeros(3) if push_offset is None else jnp.asarray(push_offset, jnp.float32)
     return FallSim(data=d, meter=contacts.meter_init(p, scene.dt), push=jnp.float32(push), push_s=jnp.float32(push_s),
-                   touching0=forces > TOUCH_N, first_touch=jnp.full(p + 1, jnp.inf), contact=pivot,
+                   push_offset=offset, touching0=forces > TOUCH_N, first_touch=jnp.full(p + 1, jnp.inf), contact=pivot,
                    new_contact=jnp.bool_(False), peak_accel_g=jnp.float32(0.0), forces=forces, pitch=pitch, max_pitch=pitch,
-                   log=events.log_init())
+                   log=events.log_init(), qpos0=d.qpos, ctrl0=d.ctrl)
 
 
 def step(scene: Scene, sim: FallSim, targets) -> FallSim:
     """One physics step with actuator position targets ``targets`` (nu,)."""
     m, d = scene.mjx_model, sim.data
     pushing = d.time < sim.push_s
-    xfrc = jnp.where(pushing, push_wrench(scene, d, sim.push), 0.0)
+    xfrc = jnp.where(pushing, push_wrench(scene, d, sim.push, sim.push_offset), 0.0)
     d = mjx.step(m, d.replace(ctrl=targets, xfrc_applied=xfrc))
     forces = contacts.part_forces(scene, d)
     meter = contacts.meter_update(sim.meter, forces, scene.mass, GRAVITY, scene.dt)

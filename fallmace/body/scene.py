@@ -93,9 +93,11 @@ def make_scene(spec: RobotSpec) -> Scene:
                  dt=float(m.opt.timestep))
 
 
-def push_wrench(scene: Scene, d: mjx.Data, force) -> jax.Array:
-    """xfrc_applied (nbody, 6) for a push of ``force`` N along the robot's forward axis at the push site."""
+def push_wrench(scene: Scene, d: mjx.Data, force, offset=None) -> jax.Array:
+    """xfrc_applied (nbody, 6) for a push of ``force`` N along the robot's forward axis at the push site, moved by
+    ``offset`` (3,) m in the world if given."""
     f = jnp.asarray(force) * jnp.asarray(scene.forward, jnp.float32)
-    arm = d.site_xpos[scene.push_site] - d.xipos[scene.push_body]
+    point = d.site_xpos[scene.push_site] + (0.0 if offset is None else offset)
+    arm = point - d.xipos[scene.push_body]
     wrench = jnp.concatenate([f, jnp.cross(arm, f)])
     return jnp.zeros((scene.mj_model.nbody, 6)).at[scene.push_body].set(wrench)

@@ -16,29 +16,39 @@ from fallmace.body import falls
 from fallmace.infra import sharding
 
 CONTROLLERS = ("unplanned", "dp", "policy")
+FINETUNED = "finetuned"
+"""The fine-tuned policy's name in the results, where a run has one (``finetune.py``)."""
 
 
 def run_scenarios(run, stance: np.ndarray, push: np.ndarray, duration_s: float = falls.DURATION_S, trace: bool = False,
-                  mesh=None):
+                  mesh=None, start: falls.Starts | None = None, hold_s: float = 0.1, finetuned: dict | None = None):
     """(B,) scenarios of ``run`` (an ``experiment.TrainedRun``) under the three controllers:
     ({controller: FallSummary}, {controller: trace}, measured s0).
 
-    The scenarios are sharded over ``mesh`` (default: all of this process's devices), padded to a multiple of
-    its devices; the padding is dropped from every result.
+    The scenarios are the stances' keyframes pushed for 0.1 s, or ``start`` (``falls.Starts``, e.g. randomised; its
+    pose held for ``hold_s`` s). With ``finetuned`` (parameters of the same network) a fourth controller,
+    ``FINETUNED``, runs that policy. They are sharded over ``mesh`` (default: all of this process's devices), padded to
+    a multiple of its devices; the padding is dropped from every result.
     """
     mesh = sharding.make_mesh() if mesh is None else mesh
-    (stance, push), n = sharding.put_batch((np.asarray(stance, np.int32), np.asarray(push, np.float32)), mesh)
     exp = run.experiment
     body = exp.body
-    sims, s0 = falls.push_phase(body.scene, stance, push)
+    if start is None:
+        start = falls.starts(body.scene, stance, push)
+    start, n = sharding.put_batch(jax.tree.map(np.asarray, start), mesh)
+    sims, s0 = falls.push_starts(body.scene, start, hold_s)
     out, traces = {}, {}
-    out["unplanned"], traces["unplanned"] = falls.unplanned_falls(body.scene, sims, stance, duration_s=duration_s, trace=trace)
-    (out["dp"], traces["dp"]), _ = falls.dp_falls(body.scene, body.kin, exp.planner, sims, s0, stance,
-                                                  duration_s=duration_s, trace=trace)
-    out["policy"], traces["policy"] = falls.policy_falls(body.scene, body.kin, exp.net, exp.model, run.params, sims, stance,
+    out["unplanned"], traces["unplanned"] = falls.unplanned_falls(body.scene, sims, duration_s=duration_s, trace=trace)
+    (out["dp"], traces["dp"]), _ = falls.dp_falls(body.scene, body.kin, exp.planner, sims, s0, duration_s=duration_s,
+                                                  trace=trace)
+    out["policy"], traces["policy"] = falls.policy_falls(body.scene, body.kin, exp.net, exp.model, run.params, sims,
                                                          duration_s=duration_s, trace=trace)
+    if finetuned is not None:
+        out[FINETUNED], traces[FINETUNED] = falls.policy_falls(body.scene, body.kin, exp.net, exp.model, finetuned, sims,
+                                                               duration_s=duration_s, trace=trace)
     real = lambda tree: jax.tree.map(lambda x: np.asarray(x)[:n], tree)  # noqa: E731
-    return real(out), (real(traces) if trace else traces), real(s0)
+    in_order = lambda d: {c: d[c] for c in out}  # noqa: E731  (tree maps sort a dict's keys)
+    return in_order(real(out)), (in_order(real(traces)) if trace else traces), real(s0)
 
 
 def sequence_text(names, summary, i: int) -> str:
@@ -57,7 +67,7 @@ def scenario_rows(spec, stance, push, results, s0) -> list[dict]:
     for i in range(len(stance)):
         base = {"stance": stances[int(stance[i])].name, "push_N": float(push[i]), "theta1_0": float(s0.theta1[i]),
                 "dtheta1_0": float(s0.dtheta1[i]), "r1_0": float(s0.r1[i])}
-        for c in CONTROLLERS:
+        for c in results:
             s = results[c]
             rows.append(base | {"controller": c, "contacts": sequence_text(names, s, i),
                                 "max_impulse": float(s.max_window_impulse[i]),
@@ -72,12 +82,13 @@ def sweep_summary(rows: list[dict]) -> dict:
     and the falls that tumbled over the head (rows without a ``tumbled`` field count as not tumbled)."""
     out = {}
     stances = list(dict.fromkeys(r["stance"] for r in rows))
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
     for st in stances + ["all"]:
         sub = [r for r in rows if st == "all" or r["stance"] == st]
-        mean = {c: float(np.mean([r["max_impulse"] for r in sub if r["controller"] == c])) for c in CONTROLLERS}
-        head = {c: float(np.mean([r["head_peak_g"] for r in sub if r["controller"] == c])) for c in CONTROLLERS}
-        tumbles = {c: int(sum(bool(r.get("tumbled", False)) for r in sub if r["controller"] == c)) for c in CONTROLLERS}
+        mean = {c: float(np.mean([r["max_impulse"] for r in sub if r["controller"] == c])) for c in controllers}
+        head = {c: float(np.mean([r["head_peak_g"] for r in sub if r["controller"] == c])) for c in controllers}
+        tumbles = {c: int(sum(bool(r.get("tumbled", False)) for r in sub if r["controller"] == c)) for c in controllers}
         out[st] = {"mean_max_impulse": mean, "mean_head_peak_g": head, "tumbles": tumbles,
-                   "policy_reduction_vs_unplanned": 1 - mean["policy"] / mean["unplanned"],
-                   "dp_reduction_vs_unplanned": 1 - mean["dp"] / mean["unplanned"]}
+                   "n_falls": sum(r["controller"] == controllers[0] for r in sub)}
+        out[st] |= {f"{c}_reduction_vs_unplanned": 1 - mean[c] / mean["unplanned"] for c in controllers if c != "unplanned"}
     return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 
@@ -9,6 +10,7 @@ import numpy as np
 
 from fallmace import paper
 from fallmace.body import pictures
+from fallmace.config import RandomFallsConfig
 from fallmace.evaluation import full_body as evaluate
 from fallmace.evaluation import transfer
 from fallmace.evaluation.cases import write_csv
@@ -35,32 +37,41 @@ def render_filmstrips(out: pathlib.Path, mj_model, forward=(0.0, -1.0, 0.0)) -> 
     return names
 
 
-def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = True, log=print) -> dict:
-    """Run the full-body evaluation of ``run`` into ``out``; returns its summary (also ``full_body.json``)."""
+def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = True, log=print,
+              finetuned: dict | None = None, random_falls: int = 0, random_seed: int = paper.TEST_SEED,
+              random: RandomFallsConfig = RandomFallsConfig()) -> dict:
+    """Run the full-body evaluation of ``run`` into ``out``; returns its summary (also ``full_body.json``).
+
+    ``finetuned``: the parameters of a fine-tuned policy, evaluated beside the abstract-only one. ``random_falls``:
+    also that many randomised falls (``falls.random_starts`` with ``random``, drawn with ``random_seed``)."""
     out.mkdir(parents=True, exist_ok=True)
     spec = run.experiment.spec
     body = run.experiment.body
+    stance_names = [st.name for st in spec.stances]
     # The sweep: every stance x push, one batch per controller.
     stance = np.repeat(np.arange(len(spec.stances)), len(pushes))
     push = np.tile(np.asarray(pushes, np.float32), len(spec.stances))
-    results, _, s0 = evaluate.run_scenarios(run, stance, push)
+    results, _, s0 = evaluate.run_scenarios(run, stance, push, finetuned=finetuned)
     rows = evaluate.scenario_rows(spec, stance, push, results, s0)
     write_csv(out / "full_body_sweep.csv", rows)
-    summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(rows)}
-    stance_names = [st.name for st in spec.stances]
+    summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(rows),
+               "controllers": list(results)}
     moves = transfer.transfer_rows(spec.part_names, stance_names, stance, push, results)
     if moves:
         write_csv(out / "transfer.csv", moves)
     plots.transfer_plot(out / "transfer.png", moves)
     summary["transfer"] = transfer.transfer_summary(moves)
+    if random_falls:
+        summary["random"] = random_set(run, out, random_falls, random_seed, random, finetuned, log)
     # The 2017 cases with traces: Table I, impulse profiles, filmstrips.
     cs = np.asarray([spec.stance_index(s) for s, _ in paper.CASES])
     cp = np.asarray([f for _, f in paper.CASES], np.float32)
-    res, traces, s0c = evaluate.run_scenarios(run, cs, cp, trace=True)
+    res, traces, s0c = evaluate.run_scenarios(run, cs, cp, trace=True, finetuned=finetuned)
     table = evaluate.scenario_rows(spec, cs, cp, res, s0c)
     for r in table:
         published = paper.TABLE_I.get((r["stance"], r["push_N"]))
-        r["paper_max_impulse"] = published[evaluate.CONTROLLERS.index(r["controller"])] if published else None
+        column = evaluate.CONTROLLERS.index(r["controller"]) if r["controller"] in evaluate.CONTROLLERS else None
+        r["paper_max_impulse"] = published[column] if published and column is not None else None
     write_csv(out / "table1.csv", table)
     summary["table1"] = table
     summary["push_mapping"] = [{"stance": s, "push_N": f, "theta1": float(s0c.theta1[i]), "dtheta1": float(s0c.dtheta1[i]),
@@ -69,6 +80,7 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     tr = {c: {k: np.asarray(v) for k, v in t.items()} for c, t in traces.items()}
     pictures.impulse_profiles(out / "impulse_profiles.png", labels, tr)
     write_traces(out / TRACES, labels, tr, str(run.experiment.config.robot))
+    summary["targets"] = targets(summary)
     summary["filmstrips"] = []
     if render:
         ok, why = pictures.gl_available()
@@ -84,34 +96,112 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     return summary
 
 
+RANDOM_STARTS = "random_falls.npz"
+"""The randomised set's starts (``falls.Starts`` fields) and seed, to replay it."""
+
+
+def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig, finetuned=None, log=print) -> dict:
+    """``n`` randomised falls in one batch per controller: ``random_falls.csv``, ``random_falls.npz`` and their
+    summary (as the sweep's, with the wall time)."""
+    import time
+
+    import jax
+
+    from fallmace.body import falls
+
+    spec, scene = run.experiment.spec, run.experiment.body.scene
+    start = jax.tree.map(np.asarray, falls.random_starts(scene, jax.random.PRNGKey(seed), n, cfg))
+    np.savez_compressed(out / RANDOM_STARTS, seed=np.asarray(seed), **dataclasses.asdict(start))
+    t0 = time.perf_counter()
+    results, _, s0 = evaluate.run_scenarios(run, start.stance, start.push, start=start, hold_s=cfg.push_s_max,
+                                            finetuned=finetuned)
+    wall = time.perf_counter() - t0
+    rows = evaluate.scenario_rows(spec, start.stance, start.push, results, s0)
+    for r, i in zip(rows, np.repeat(np.arange(n), len(results))):
+        r["push_s"], r["push_offset_m"] = float(start.push_s[i]), float(np.linalg.norm(start.push_offset[i]))
+    write_csv(out / "random_falls.csv", rows)
+    log(f"randomised set: {n} falls x {len(results)} controllers in {wall:.0f} s")
+    return {"n": n, "seed": seed, "config": dataclasses.asdict(cfg), "wall_s": wall, "summary": evaluate.sweep_summary(rows)}
+
+
+def targets(summary: dict) -> list[dict]:
+    """The issue's targets, each measured: (target, controller, value, met)."""
+    out = []
+    planned = [c for c in summary["controllers"] if c not in ("unplanned", "dp")]
+    sets = [("sweep", summary["sweep"]["all"])]
+    if "random" in summary:
+        sets.append(("random", summary["random"]["summary"]["all"]))
+    for c in planned:
+        for name, a in sets:
+            m, h = a["mean_max_impulse"], a["mean_head_peak_g"]
+            cut = 100 * (1 - m[c] / m["unplanned"])
+            out.append({"target": f"{name}: mean max impulse at least 50% below Unplanned and below DP", "controller": c,
+                        "value": f"{m[c]:.3f} against {m['unplanned']:.3f} / {m['dp']:.3f} ({cut:+.0f}%)",
+                        "met": bool(m[c] <= 0.5 * m["unplanned"] and m[c] < m["dp"])})
+            out.append({"target": f"{name}: mean head peak at least 40% below Unplanned", "controller": c,
+                        "value": f"{h[c]:.1f} G against {h['unplanned']:.1f} G ({100 * (1 - h[c] / h['unplanned']):+.0f}%)",
+                        "met": bool(h[c] <= 0.6 * h["unplanned"])})
+            t = a["tumbles"]
+            out.append({"target": f"{name}: no tumbles where Unplanned does not tumble", "controller": c,
+                        "value": f"{t[c]} of {a['n_falls']} (Unplanned {t['unplanned']})", "met": t[c] <= t["unplanned"]})
+        cases = {(r["stance"], r["push_N"]): {} for r in summary["table1"]}
+        for r in summary["table1"]:
+            cases[(r["stance"], r["push_N"])][r["controller"]] = r["max_impulse"]
+        for (st, f), v in cases.items():
+            out.append({"target": f"{st} {f:.0f} N: policy below DP below Unplanned", "controller": c,
+                        "value": f"{v[c]:.3f} / {v['dp']:.3f} / {v['unplanned']:.3f}",
+                        "met": bool(v[c] < v["dp"] < v["unplanned"])})
+    return out
+
+
+NAMES = {"unplanned": "Unplanned", "dp": "DP", "policy": "policy (abstract)", evaluate.FINETUNED: "policy (fine-tuned)"}
+
+
+def _set_table(per_stance: dict, controllers: list[str]) -> list[str]:
+    head = " | ".join(NAMES.get(c, c) for c in controllers)
+    lines = [f"| stance | falls | max impulse (N s): {head} | head peak (G) | tumbles |", "|---|---|---|---|---|"]
+    for st, v in per_stance.items():
+        m, h, t = v["mean_max_impulse"], v["mean_head_peak_g"], v.get("tumbles", {})
+        red = " / ".join(f"{100 * (1 - m[c] / m['unplanned']):+.0f}%" for c in controllers if c != "unplanned")
+        impulses = " / ".join(f"{m[c]:.3f}" for c in controllers)
+        heads = " / ".join(f"{h[c]:.1f}" for c in controllers)
+        tumbles = " / ".join(str(t.get(c, 0)) for c in controllers)
+        lines.append(f"| {st} | {v.get('n_falls', '')} | {impulses} ({red}) | {heads} | {tumbles} |")
+    return lines
+
+
 def markdown(summary: dict) -> str:
+    controllers = summary.get("controllers", list(evaluate.CONTROLLERS))
     lines = ["# Full-body falls (MJX)", "", "## The 2017 cases (Table I)", "",
              "| initial pose | push (N) | controller | contact sequence (impulse N s) | max impulse (N s) | paper "
              "| head peak (G) | torso pitch max (°) |",
              "|---|---|---|---|---|---|---|---|"]
     for r in summary["table1"]:
-        paper = "" if r["paper_max_impulse"] is None else f"{r['paper_max_impulse']:.2f}"
+        paper_j = "" if r["paper_max_impulse"] is None else f"{r['paper_max_impulse']:.2f}"
         pitch = ""
         if "max_torso_pitch_deg" in r:
             pitch = f"{r['max_torso_pitch_deg']:.0f}" + (" (tumbled)" if r.get("tumbled") else "")
         lines.append(f"| {r['stance']} | {r['push_N']:.0f} | {r['controller']} | {r['contacts']} | "
-                     f"{r['max_impulse']:.3f} | {paper} | {r['head_peak_g']:.1f} | {pitch} |")
+                     f"{r['max_impulse']:.3f} | {paper_j} | {r['head_peak_g']:.1f} | {pitch} |")
     lines += ["", "Measured push mapping (abstract state at the push's end):", "",
               "| stance | push (N) | θ1 | θ̇1 (rad/s) | r1 (m) |", "|---|---|---|---|---|"]
     lines += [f"| {p['stance']} | {p['push_N']:.0f} | {p['theta1']:.3f} | {p['dtheta1']:.3f} | {p['r1']:.3f} |"
               for p in summary["push_mapping"]]
+    order = " / ".join(NAMES.get(c, c) for c in controllers)
     lines += ["", "![impulse profiles](impulse_profiles.png)", "",
-              f"## Sweep ({summary['n_falls']} falls, pushes {summary['pushes_N']} N)", "",
-              "| stance | Unplanned | DP | policy | policy's reduction against Unplanned | head G (U / DP / policy) "
-              "| tumbles (U / DP / policy) |",
-              "|---|---|---|---|---|---|---|"]
-    for st, v in summary["sweep"].items():
-        m, h = v["mean_max_impulse"], v["mean_head_peak_g"]
-        t = v.get("tumbles", {})
-        lines.append(f"| {st} | {m['unplanned']:.3f} | {m['dp']:.3f} | {m['policy']:.3f} | "
-                     f"{100 * v['policy_reduction_vs_unplanned']:+.0f}% "
-                     f"| {h['unplanned']:.1f} / {h['dp']:.1f} / {h['policy']:.1f} "
-                     f"| {t.get('unplanned', 0)} / {t.get('dp', 0)} / {t.get('policy', 0)} |")
+              f"## Sweep ({summary['n_falls']} rows, pushes {summary['pushes_N']} N)", "",
+              f"Means per stance, controllers in the order {order}; the percentages are the reductions against "
+              "Unplanned; a tumble is a fall whose torso pitched past 180° (over the head).", ""]
+    lines += _set_table(summary["sweep"], controllers)
+    if "random" in summary:
+        r = summary["random"]
+        lines += ["", f"## Randomised set ({r['n']} falls, seed {r['seed']}, {r['wall_s']:.0f} s for all controllers)", "",
+                  f"Jitter: {r['config']} (`random_falls.csv`, `random_falls.npz`).", ""]
+        lines += _set_table(r["summary"], controllers)
+    if summary.get("targets"):
+        lines += ["", "## Targets", "", "| target | controller | measured | met |", "|---|---|---|---|"]
+        lines += [f"| {t['target']} | {t['controller']} | {t['value']} | {'yes' if t['met'] else 'no'} |"
+                  for t in summary["targets"]]
     if "transfer" in summary:
         lines += [""] + transfer.markdown(summary["transfer"])
     lines += [""] + [f"![{f}]({f})" for f in summary.get("filmstrips", [])]
@@ -121,16 +211,17 @@ def markdown(summary: dict) -> str:
 
 
 def terminal(summary: dict) -> str:
+    controllers = summary.get("controllers", list(evaluate.CONTROLLERS))
     lines = ["full body (MJX), the 2017 cases:"]
     lines += [f"  {r['stance']:10} {r['push_N']:3.0f} N {r['controller']:9} {r['max_impulse']:6.3f} N s  "
               f"{r['head_peak_g']:5.1f} G  {r['contacts']}" for r in summary["table1"]]
-    a = summary["sweep"]["all"]
-    m = a["mean_max_impulse"]
-    lines.append(f"  sweep mean max impulse: Unplanned {m['unplanned']:.3f}, DP {m['dp']:.3f}, policy {m['policy']:.3f} "
-                 f"({100 * a['policy_reduction_vs_unplanned']:+.0f}% against Unplanned)")
-    t = a.get("tumbles", {})
-    lines.append(f"  falls over the head (torso pitch past {180:.0f} deg): Unplanned {t.get('unplanned', 0)}, "
-                 f"DP {t.get('dp', 0)}, policy {t.get('policy', 0)} of {summary['n_falls'] // 3} each")
+    sets = [("sweep", summary["sweep"]["all"])] + ([("randomised set", summary["random"]["summary"]["all"])]
+                                                   if "random" in summary else [])
+    for name, a in sets:
+        m, t = a["mean_max_impulse"], a.get("tumbles", {})
+        lines.append(f"  {name} ({a.get('n_falls', '?')} falls) mean max impulse: "
+                     + ", ".join(f"{NAMES.get(c, c)} {m[c]:.3f}" for c in controllers)
+                     + "; tumbles: " + ", ".join(f"{NAMES.get(c, c)} {t.get(c, 0)}" for c in controllers))
     return "\n".join(lines)
 
 

@@ -43,7 +43,9 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
     if config.full_body:
         from fallmace.evaluation.full_body_report import full_body
 
-        body = full_body(run, out / "full_body", config.pushes, config.render, log)
+        finetuned = finetuned_policy(run, config)
+        body = full_body(run, out / "full_body", config.pushes, config.render, log, finetuned=finetuned,
+                         random_falls=config.random_falls, random_seed=config.random_seed, random=config.random)
     strat = strategies(run, body["push_mapping"] if body else None)
     write_csv(out / "strategies.csv", strat)
     sweep_rows = None
@@ -53,7 +55,7 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
         report.sweep_plot(out / "sweep.png", sweep_rows, f"{run.experiment.spec.name}: stance x initial angular velocity")
     if body:
         a = body["sweep"]["all"]
-        summary["full_body"] = {"mean_max_impulse": a["mean_max_impulse"],
+        summary["full_body"] = {"mean_max_impulse": a["mean_max_impulse"], "tumbles": a["tumbles"],
                                 "policy_reduction_vs_unplanned": a["policy_reduction_vs_unplanned"], "n_falls": body["n_falls"]}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     text = (markdown(summary, strat, sweep_rows)
@@ -62,6 +64,21 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
     log(terminal_table(summary, strat))
     log(f"outputs: {out}")
     return summary
+
+
+def finetuned_policy(run, config) -> dict | None:
+    """The fine-tuned policy's parameters that ``config.finetuned`` names (default: RUN_DIR/finetune, if there)."""
+    from fallmace.experiment import POLICY_FILE, load_policy
+
+    if config.finetuned == "none":
+        return None
+    where = pathlib.Path(config.finetuned) if config.finetuned else run.run_dir / "finetune"
+    if not config.finetuned and not (where / POLICY_FILE).is_file():
+        return None
+    try:
+        return load_policy(where / POLICY_FILE, run.experiment)
+    except ValueError as e:
+        raise SystemExit(f"eval.py --finetuned {where}: {e}") from None
 
 
 def _fmt(v) -> str:

@@ -13,7 +13,7 @@ import numpy as np
 
 from fallmace.body.events import MAX_EVENTS
 
-PLANNING = ("dp", "policy")
+PLANNING = ("dp", "policy", "finetuned")
 """The controllers that predict their contacts."""
 
 

@@ -1,0 +1,73 @@
+"""Full-body fine-tuning: the measured transitions by hand, the randomised starts, and a tiny run that must lower the
+measured impulse of a fixed set of falls."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fallmace.body import events, finetune
+from fallmace.model.abstract import FallState
+
+
+def _states(values):
+    v = jnp.asarray(values, jnp.float32)[None]
+    return FallState(c1=jnp.zeros_like(v, jnp.int32), theta1=v, dtheta1=v, r1=v, dr1=v, t=v)
+
+
+def test_measured_transitions_by_hand():
+    """Two planned contacts (hands, then head) and three measured ones (hands 0.3, head 0.5, r_heel 0.8 N s): the
+    first transition takes the hands' impulse and goes on to the state at the head's touch; the last planned one takes
+    the largest of its own and every later contact's; a tumble makes it count at least the tumble impulse."""
+    e = events.MAX_EVENTS
+    pad = lambda xs, fill: jnp.asarray([list(xs) + [fill] * (e - len(xs))])  # noqa: E731
+    log = events.log_init()
+    log = jax.tree.map(lambda x: x[None], log).replace(
+        n=jnp.asarray([3]), part=pad([6, 7, 1], -1), impulse=pad([0.3, 0.5, 0.8], 0.0),
+        at_touch=_states([10.0, 11.0, 12.0, 0, 0, 0]))
+    pred = jax.tree.map(lambda x: x[None], events.prediction_init()).replace(
+        part=pad([6, 7], -1), before=_states([1.0, 2.0, 0, 0, 0, 0]), action=jnp.ones((1, e, 3)))
+    tr = finetune.measured_transitions(log, pred)
+    assert tr.reward.shape == (e, 1)  # time-major
+    np.testing.assert_array_equal(np.asarray(tr.valid[:, 0]), [True, True, False, False, False, False])
+    np.testing.assert_allclose(np.asarray(tr.reward[:2, 0]), [1 / 1.3, 1 / 1.8], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(tr.done[:2, 0]), [False, True])
+    np.testing.assert_array_equal(np.asarray(tr.part[:2, 0]), [6, 7])
+    np.testing.assert_array_equal(np.asarray(tr.s.theta1[:2, 0]), [1.0, 2.0])
+    np.testing.assert_array_equal(np.asarray(tr.next.theta1[:2, 0]), [10.0, 11.0])
+    tumbled = finetune.measured_transitions(log, pred, jnp.asarray([True]), 2.1)
+    np.testing.assert_allclose(np.asarray(tumbled.reward[:2, 0]), [1 / 1.3, 1 / 3.1], rtol=1e-6)
+    # A planned contact that never came (the fall stopped first): reward 1, done, its own state as the next.
+    short = finetune.measured_transitions(log.replace(n=jnp.asarray([1])), pred)
+    np.testing.assert_allclose(np.asarray(short.reward[:2, 0]), [1 / 1.3, 1.0], rtol=1e-6)
+    assert bool(short.done[1, 0]) and float(short.next.theta1[1, 0]) == 2.0
+
+
+def test_random_starts_are_seeded_jittered_and_seated(spec):
+    from fallmace.body import falls
+    from fallmace.body.scene import make_scene
+    from fallmace.config import RandomFallsConfig
+
+    scene = make_scene(spec)
+    cfg = RandomFallsConfig()
+    a = falls.random_starts(scene, jax.random.PRNGKey(3), 64, cfg)
+    b = falls.random_starts(scene, jax.random.PRNGKey(3), 64, cfg)
+    jax.tree.map(np.testing.assert_array_equal, a, b)
+    assert set(np.asarray(a.stance)) == {0, 1, 2}
+    assert cfg.push_min <= float(a.push.min()) and float(a.push.max()) <= cfg.push_max
+    assert cfg.push_s_min <= float(a.push_s.min()) and float(a.push_s.max()) <= cfg.push_s_max
+    dq = np.asarray(a.qpos)[:, 7:] - np.asarray(scene.stance_qpos)[np.asarray(a.stance)][:, 7:]
+    assert 0.5 * cfg.joint_sigma < dq.std() < 1.5 * cfg.joint_sigma
+    # Re-seated: the pivot's sites at the keyframe's height, to the float precision.
+    import mujoco
+
+    d = mujoco.MjData(scene.mj_model)
+    for i in range(8):
+        st = int(a.stance[i])
+        sites = scene.part_sites[spec.stances[st].contact]
+        heights = []
+        for q in (np.asarray(a.qpos[i], float), scene.stance_qpos[st]):
+            d.qpos[:] = q
+            mujoco.mj_kinematics(scene.mj_model, d)
+            heights.append(d.site_xpos[sites, 2].min())
+        assert heights[0] == pytest.approx(heights[1], abs=1e-5)
