@@ -14,6 +14,13 @@ steps, until ``--cpu-steps`` steps are timed). IK: ``ik.solve`` (60
 damped-least-squares iterations) for one target; policy query: projection +
 network + filter + the triangle + ``ik.solve``. The scene is the run's
 (``--run``) or the quick preset's experiment's (``fallmace.experiment``).
+
+``--random-falls N``: the randomised set (``falls.random_starts``, seed 2018) of N
+whole Unplanned falls (1.5 s) in one MJX batch, wall time after its compile,
+against CPU MuJoCo on the same starts (``reference.cpu_fall``, one at a time; the
+first ``--cpu-falls`` of them timed, the per-fall time scaled to N).
+``--finetune-falls N`` (with ``--run``): one fine-tuning iteration
+(``body.finetune``: N exploring falls and the updates), timed after its compile.
 """
 
 from __future__ import annotations
@@ -94,6 +101,66 @@ def throughput_row(controller: str, batch: int, steps: int, fn, *args) -> dict:
     return row
 
 
+def random_set_row(scene, n: int, cpu_falls: int) -> dict:
+    """The randomised set of ``n`` Unplanned falls in one MJX batch against CPU MuJoCo on the same starts."""
+    from fallmace import paper
+    from fallmace.config import RandomFallsConfig
+
+    cfg = RandomFallsConfig()
+    start = jax.tree.map(np.asarray, falls.random_starts(scene, jax.random.PRNGKey(paper.TEST_SEED), n, cfg))
+
+    def mjx_set():
+        sims, _ = falls.push_starts(scene, jax.tree.map(jnp.asarray, start), cfg.push_s_max)
+        summary, _ = falls.unplanned_falls(scene, sims)
+        return np.asarray(summary.max_window_impulse)
+
+    t0 = time.perf_counter()
+    mjx_set()
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    j_mjx = mjx_set()
+    wall = time.perf_counter() - t0
+    k = min(cpu_falls, n)
+    t0 = time.perf_counter()
+    j_cpu = [reference.cpu_fall(scene, int(start.stance[i]), float(start.push[i]), float(start.push_s[i]), falls.DURATION_S,
+                                start.qpos[i], start.ctrl[i], start.push_offset[i])["max_window_impulse"] for i in range(k)]
+    cpu_per_fall = (time.perf_counter() - t0) / k
+    row = {"falls": n, "mjx_wall_s": wall, "mjx_first_call_s": first, "cpu_mujoco_s_per_fall": cpu_per_fall,
+           "cpu_mujoco_falls_timed": k, "cpu_mujoco_wall_s_scaled": cpu_per_fall * n, "speedup": cpu_per_fall * n / wall,
+           "mean_max_impulse_mjx_first": float(np.mean(j_mjx[:k])), "mean_max_impulse_cpu_first": float(np.mean(j_cpu))}
+    print(f"randomised set, {n} Unplanned falls of {falls.DURATION_S} s: MJX {wall:.2f} s (first call {first:.1f} s); "
+          f"CPU MuJoCo {cpu_per_fall:.2f} s per fall ({k} timed) -> {cpu_per_fall * n:.0f} s: {row['speedup']:.1f}x")
+    return row
+
+
+def finetune_row(run, n: int) -> dict:
+    """Wall time of one fine-tuning iteration of ``n`` falls (after its compile) and its falls per second."""
+    from fallmace.body import finetune
+    from fallmace.config import FinetuneConfig
+    from fallmace.infra import sharding
+
+    exp = run.experiment
+    config = FinetuneConfig(run_dir=run.run_dir, falls=n)
+    setting = finetune.Setting(scene=exp.body.scene, kin=exp.body.kin, net=exp.net, config=config,
+                               mesh=sharding.make_mesh())
+    step = finetune.make_iteration(setting)
+    ts = finetune.init_state(run.params, config)
+    t0 = time.perf_counter()
+    ts, m = step(exp.model, ts, jax.random.PRNGKey(0))
+    jax.block_until_ready(m)
+    first = time.perf_counter() - t0
+    times = []
+    for i in range(2):
+        t0 = time.perf_counter()
+        ts, m = step(exp.model, ts, jax.random.PRNGKey(i + 1))
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t0)
+    it = min(times)
+    print(f"fine-tuning iteration, {n} falls of {config.duration_s} s + {config.critic_updates}+{config.actor_updates} "
+          f"updates: {it:.2f} s ({n / it:.1f} falls/s; first call {first:.1f} s)")
+    return {"falls": n, "iteration_s": it, "falls_per_s": n / it, "first_call_s": first}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--batches", type=int, nargs="+", default=[1024, 4096, 8192])
@@ -102,6 +169,9 @@ def main() -> None:
     ap.add_argument("--run", default="", help="a trained run directory: also time the policy's controller")
     ap.add_argument("--policy-batch", type=int, default=0, help="batch of the policy controller's row (default: the largest)")
     ap.add_argument("--cache-dir", default="", help="cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)")
+    ap.add_argument("--random-falls", type=int, default=0, help="time the randomised set of this many falls")
+    ap.add_argument("--cpu-falls", type=int, default=10, help="CPU MuJoCo falls timed for the randomised set's row")
+    ap.add_argument("--finetune-falls", type=int, default=0, help="with --run: time a fine-tuning iteration of this many falls")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     enable_compilation_cache()
@@ -155,6 +225,10 @@ def main() -> None:
         inputs = PolicyInputs(net=exp.net, model=exp.model, params=run.params, kin=kin)
         run_policy = lambda s, c: falls.max_window_impulses(scene, policy_control, s, c, args.steps, inputs)  # noqa: E731
         report["rows"].append(throughput_row("policy", b, args.steps, run_policy, sims, cs))
+    if args.random_falls:
+        report["random_set"] = random_set_row(scene, args.random_falls, args.cpu_falls)
+    if run and args.finetune_falls:
+        report["finetune"] = finetune_row(run, args.finetune_falls)
     print(f"CPU MuJoCo, one env, the same pushed falls: {report['cpu_mujoco_steps_per_s']:.0f} steps/s "
           f"({report['cpu_mujoco_with_readout_steps_per_s']:.0f} with the readout)")
     best = max(r["steps_per_s"] for r in report["rows"] if r["controller"] == "unplanned")

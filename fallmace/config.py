@@ -385,6 +385,10 @@ class EvalConfig:
     random_seed: int = paper.TEST_SEED
     """Seed of the randomised falls."""
     random: RandomFallsConfig = RandomFallsConfig()
+    settle: Literal["stance", "hold", "arms", "legs"] = "stance"
+    """The planning controllers' pose where no contact is being prepared (after DP's plan, or where the abstract
+    model ended the policy's fall): back to the starting pose, hold the last IK pose (the 2017 controller), or back
+    to the starting pose for the arms or the legs only (docs/body.md)."""
     render: bool = True
     """Render filmstrips of the 2017 cases (needs MUJOCO_GL=egl or osmesa; skipped with a message otherwise)."""
     timing_repeats: int = 50
@@ -425,6 +429,8 @@ class FinetuneConfig:
     falls: int = 64
     """Full-body falls rolled out per iteration, randomised as ``random`` says."""
     random: RandomFallsConfig = RandomFallsConfig()
+    settle: Literal["stance", "hold", "arms", "legs"] = "stance"
+    """The policy's pose where the abstract model ended the fall (as eval.py's --settle)."""
     duration_s: float = 1.5
     """Length of each fall from the push's start (s)."""
     temperature: float = 0.02

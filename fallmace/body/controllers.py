@@ -75,17 +75,19 @@ def triangle_state(kin: ik.Kinematics, base_qpos, c1, c2, target, key=None) -> T
                          fresh=jnp.bool_(True), final=jnp.bool_(False), key=key, pred=events.prediction_init())
 
 
-SETTLE = ("hold", "stance")
+SETTLE = ("hold", "stance", "legs", "arms")
 """What the pose does when no contact is being prepared (after the plan, or where the abstract model ended the
-fall): hold the last IK pose, or return to the pose the fall started from."""
+fall): hold the last IK pose, return to the pose the fall started from, return the legs to it and hold the arms,
+or return the arms to it and hold the legs."""
 
 
-def _track(scene: Scene, kin: ik.Kinematics, cs: TriangleState, settle: str = "hold") -> tuple[jax.Array, TriangleState]:
+def _track(scene: Scene, kin: ik.Kinematics, cs: TriangleState, settle: str = "stance") -> tuple[jax.Array, TriangleState]:
     k = jnp.minimum(cs.k, cs.c2.shape[0] - 1)
     c2 = cs.c2[k]
     z_ref = ik.group_values(kin, cs.base_qpos)
     z_new, _ = ik.ik_step(scene, kin, cs.base_qpos, cs.z, cs.c1[k], jnp.maximum(c2, 0), cs.target[k], z_ref)
-    idle = cs.z if settle == "hold" else z_ref
+    arms = jnp.asarray(kin.moves_hands)
+    idle = {"hold": cs.z, "stance": z_ref, "legs": jnp.where(arms, cs.z, z_ref), "arms": jnp.where(arms, z_ref, cs.z)}[settle]
     z = jnp.where((c2 >= 0) & (cs.k < cs.c2.shape[0]), z_new, idle)
     return ik.actuator_targets(kin, cs.base_qpos, z), cs.replace(z=z)
 
@@ -95,7 +97,7 @@ class DPInputs:
     """What the DP controller reads besides its state: the IK's kinematics (static)."""
 
     kin: ik.Kinematics = struct.field(pytree_node=False)
-    settle: str = struct.field(pytree_node=False, default="hold")
+    settle: str = struct.field(pytree_node=False, default="stance")
     """After the plan: ``SETTLE``."""
 
 
@@ -162,7 +164,7 @@ class PolicyInputs:
     noise: float = struct.field(pytree_node=False, default=0.0)
     """Exploration noise on the chosen action (fraction of its range); exploring draws from the controller
     state's key."""
-    settle: str = struct.field(pytree_node=False, default="hold")
+    settle: str = struct.field(pytree_node=False, default="stance")
     """Where the abstract model ended the fall: ``SETTLE``."""
 
     @property

@@ -106,7 +106,7 @@ def iteration(setting: Setting, model: FallModel, ts: learner.TrainState, key):
     start = sharding.constrain_batch(sharding.pad_batch(falls.random_starts(scene, k_sc, cfg.falls, cfg.random), size), mesh)
     keys = sharding.constrain_batch(jax.random.split(k_roll, size), mesh)
     inputs = PolicyInputs(net=setting.net, model=model, params=ts.params, kin=setting.kin,
-                          temperature=jnp.float32(cfg.temperature), noise=cfg.action_noise)
+                          temperature=jnp.float32(cfg.temperature), noise=cfg.action_noise, settle=cfg.settle)
     hold = cfg.random.push_s_max
     sims, cs = policy_rollouts(scene, inputs, start, keys, hold, steps_after(scene, cfg.duration_s, hold))
     tr = measured_transitions(sims.log, cs.pred, rollout.tumbled(sims.max_pitch), cfg.tumble_impulse)
@@ -126,9 +126,9 @@ def make_iteration(setting: Setting):
                    out_shardings=sharding.replicated(setting.mesh))
 
 
-def greedy_max_impulses(scene: Scene, kin, net, model, params, sims, duration_s: float):
+def greedy_max_impulses(scene: Scene, kin, net, model, params, sims, duration_s: float, settle: str = "stance"):
     """(B,) measured max impulse and (B,) tumble flags of the greedy policy on pushed falls ``sims``."""
-    summary, _ = falls.policy_falls(scene, kin, net, model, params, sims, duration_s=duration_s)
+    summary, _ = falls.policy_falls(scene, kin, net, model, params, sims, settle, duration_s=duration_s)
     return summary.max_window_impulse, summary.tumbled
 
 
@@ -162,7 +162,7 @@ def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> d
     sims_v, n_v = validation_falls(scene, config, mesh)
 
     def validate(params) -> tuple[float, float]:
-        j, tumbles = greedy_max_impulses(scene, kin, net, model, params, sims_v, config.duration_s)
+        j, tumbles = greedy_max_impulses(scene, kin, net, model, params, sims_v, config.duration_s, config.settle)
         return float(np.mean(np.asarray(j)[:n_v])), float(np.mean(np.asarray(tumbles)[:n_v]))
 
     ts = init_state(run.params, config)

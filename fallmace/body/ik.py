@@ -39,6 +39,16 @@ class Kinematics:
     hi: np.ndarray
     actuator_qposadr: np.ndarray
     """(nu,) qpos address of each actuator's joint."""
+    moves_hands: np.ndarray
+    """(G,) bool: the group's joints move the hands (an arm group), not the legs or the torso."""
+
+
+def _moves(m, joint: int, site: int) -> bool:
+    """Whether ``joint`` lies on the kinematic chain from the root to ``site``."""
+    body, target = int(m.jnt_bodyid[joint]), int(m.site_bodyid[site])
+    while target > 0 and target != body:
+        target = int(m.body_parentid[target])
+    return target == body
 
 
 def make_kinematics(scene: Scene) -> Kinematics:
@@ -52,7 +62,10 @@ def make_kinematics(scene: Scene) -> Kinematics:
         adr[i, : len(g)] = [j.qposadr[0] for j in joints]
         lo[i], hi[i] = max(j.range[0] for j in joints), min(j.range[1] for j in joints)
     act = np.asarray([m.jnt_qposadr[m.actuator_trnid[a, 0]] for a in range(m.nu)], np.int32)
-    return Kinematics(group_qposadr=adr, lo=lo, hi=hi, actuator_qposadr=act)
+    names = scene.spec.part_names
+    hand_sites = scene.part_sites[names.index("hands")] if "hands" in names else np.zeros(0, np.int32)
+    arms = np.asarray([any(_moves(m, m.joint(n).id, int(s)) for n in g for s in hand_sites) for g in groups], bool)
+    return Kinematics(group_qposadr=adr, lo=lo, hi=hi, actuator_qposadr=act, moves_hands=arms)
 
 
 def pose(kin: Kinematics, base_qpos, z) -> jax.Array:

@@ -10,27 +10,30 @@ from fallmace.body.rollout import GRAVITY, TOUCH_N
 from fallmace.body.scene import Scene
 
 
-def push_cpu(scene: Scene, d: mujoco.MjData, force: float) -> None:
-    """Set ``d.xfrc_applied`` to a push of ``force`` N along the forward axis at the push site (0: none)."""
+def push_cpu(scene: Scene, d: mujoco.MjData, force: float, offset=None) -> None:
+    """Set ``d.xfrc_applied`` to a push of ``force`` N along the forward axis at the push site moved by ``offset``
+    (3,) m (0 N: none)."""
     f = scene.forward * force
-    arm = d.site_xpos[scene.push_site] - d.xipos[scene.push_body]
+    arm = d.site_xpos[scene.push_site] + (0.0 if offset is None else np.asarray(offset)) - d.xipos[scene.push_body]
     d.xfrc_applied[:] = 0.0
     d.xfrc_applied[scene.push_body] = np.concatenate([f, np.cross(arm, f)])
 
 
-def cpu_fall(scene: Scene, stance: int, push: float, push_s: float = 0.1, duration_s: float = 1.5) -> dict:
-    """One Unplanned fall in CPU MuJoCo (float64): max impulse, per-part windows, first touches, force trace."""
+def cpu_fall(scene: Scene, stance: int, push: float, push_s: float = 0.1, duration_s: float = 1.5, qpos=None, ctrl=None,
+             push_offset=None) -> dict:
+    """One Unplanned fall in CPU MuJoCo (float64): max impulse, per-part windows, first touches, force trace.
+    ``qpos``/``ctrl``/``push_offset``: a perturbed start (``falls.Starts``'s fields) instead of the keyframe."""
     m = scene.mj_model
     d = mujoco.MjData(m)
-    d.qpos[:] = scene.stance_qpos[stance]
-    d.ctrl[:] = scene.stance_ctrl[stance]
+    d.qpos[:] = scene.stance_qpos[stance] if qpos is None else qpos
+    d.ctrl[:] = scene.stance_ctrl[stance] if ctrl is None else ctrl
     mujoco.mj_forward(m, d)
     touching0 = contacts.part_forces_cpu(scene, d) > TOUCH_N
     first = np.full(scene.n_parts + 1, np.inf)
     n = int(round(duration_s / scene.dt))
     totals, shares = np.zeros(n), np.zeros((n, scene.n_parts + 1))
     for k in range(n):
-        push_cpu(scene, d, push if d.time < push_s else 0.0)
+        push_cpu(scene, d, push if d.time < push_s else 0.0, push_offset)
         mujoco.mj_step(m, d)
         forces = contacts.part_forces_cpu(scene, d)
         totals[k] = forces.sum()

@@ -39,11 +39,12 @@ def render_filmstrips(out: pathlib.Path, mj_model, forward=(0.0, -1.0, 0.0)) -> 
 
 def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = True, log=print,
               finetuned: dict | None = None, random_falls: int = 0, random_seed: int = paper.TEST_SEED,
-              random: RandomFallsConfig = RandomFallsConfig()) -> dict:
+              random: RandomFallsConfig = RandomFallsConfig(), settle: str = "stance") -> dict:
     """Run the full-body evaluation of ``run`` into ``out``; returns its summary (also ``full_body.json``).
 
     ``finetuned``: the parameters of a fine-tuned policy, evaluated beside the abstract-only one. ``random_falls``:
-    also that many randomised falls (``falls.random_starts`` with ``random``, drawn with ``random_seed``)."""
+    also that many randomised falls (``falls.random_starts`` with ``random``, drawn with ``random_seed``).
+    ``settle``: the planning controllers' idle pose (``controllers.SETTLE``)."""
     out.mkdir(parents=True, exist_ok=True)
     spec = run.experiment.spec
     body = run.experiment.body
@@ -51,22 +52,22 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     # The sweep: every stance x push, one batch per controller.
     stance = np.repeat(np.arange(len(spec.stances)), len(pushes))
     push = np.tile(np.asarray(pushes, np.float32), len(spec.stances))
-    results, _, s0 = evaluate.run_scenarios(run, stance, push, finetuned=finetuned)
+    results, _, s0 = evaluate.run_scenarios(run, stance, push, finetuned=finetuned, settle=settle)
     rows = evaluate.scenario_rows(spec, stance, push, results, s0)
     write_csv(out / "full_body_sweep.csv", rows)
     summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(rows),
-               "controllers": list(results)}
+               "controllers": list(results), "settle": settle}
     moves = transfer.transfer_rows(spec.part_names, stance_names, stance, push, results)
     if moves:
         write_csv(out / "transfer.csv", moves)
     plots.transfer_plot(out / "transfer.png", moves)
     summary["transfer"] = transfer.transfer_summary(moves)
     if random_falls:
-        summary["random"] = random_set(run, out, random_falls, random_seed, random, finetuned, log)
+        summary["random"] = random_set(run, out, random_falls, random_seed, random, finetuned, log, settle)
     # The 2017 cases with traces: Table I, impulse profiles, filmstrips.
     cs = np.asarray([spec.stance_index(s) for s, _ in paper.CASES])
     cp = np.asarray([f for _, f in paper.CASES], np.float32)
-    res, traces, s0c = evaluate.run_scenarios(run, cs, cp, trace=True, finetuned=finetuned)
+    res, traces, s0c = evaluate.run_scenarios(run, cs, cp, trace=True, finetuned=finetuned, settle=settle)
     table = evaluate.scenario_rows(spec, cs, cp, res, s0c)
     for r in table:
         published = paper.TABLE_I.get((r["stance"], r["push_N"]))
@@ -100,7 +101,8 @@ RANDOM_STARTS = "random_falls.npz"
 """The randomised set's starts (``falls.Starts`` fields) and seed, to replay it."""
 
 
-def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig, finetuned=None, log=print) -> dict:
+def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig, finetuned=None, log=print,
+               settle: str = "stance") -> dict:
     """``n`` randomised falls in one batch per controller: ``random_falls.csv``, ``random_falls.npz`` and their
     summary (as the sweep's, with the wall time)."""
     import time
@@ -114,7 +116,7 @@ def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig
     np.savez_compressed(out / RANDOM_STARTS, seed=np.asarray(seed), **dataclasses.asdict(start))
     t0 = time.perf_counter()
     results, _, s0 = evaluate.run_scenarios(run, start.stance, start.push, start=start, hold_s=cfg.push_s_max,
-                                            finetuned=finetuned)
+                                            finetuned=finetuned, settle=settle)
     wall = time.perf_counter() - t0
     rows = evaluate.scenario_rows(spec, start.stance, start.push, results, s0)
     for r, i in zip(rows, np.repeat(np.arange(n), len(results))):
