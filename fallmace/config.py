@@ -459,6 +459,9 @@ class FinetuneConfig:
     tumbles on them, then the lowest mean max impulse."""
     eval_every: int = 5
     """Iterations between greedy evaluations on the validation falls."""
+    fixed_falls: bool = False
+    """Train on the validation falls themselves, a fixed set explored afresh each iteration (``falls`` must equal
+    ``eval_falls``), instead of fresh randomised falls: fits a policy to given scenarios (and the tiny CPU test)."""
     checkpoint_every: int = 5
     """Iterations between checkpoints (one is always written at the end)."""
     seed: int = 0
@@ -478,6 +481,9 @@ class FinetuneConfig:
             if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= 2**31 - 1:
                 raise ValueError(f"{n}.{field} must be an integer in [{lo}, {2**31 - 1}]; got {value!r}")
         _check(n, "duration_s", self.duration_s, self.random.push_s_max + 0.05, 10.0)
+        if self.fixed_falls and self.falls != self.eval_falls:
+            raise ValueError(f"{n}.fixed_falls trains on the validation falls: falls ({self.falls}) must equal "
+                             f"eval_falls ({self.eval_falls})")
         _check(n, "temperature", self.temperature, 0.0, 1e6, lo_open=True)
         _check(n, "action_noise", self.action_noise, 0.0, 10.0)
         _check(n, "tumble_impulse", self.tumble_impulse, 0.0, 100.0)

@@ -71,3 +71,43 @@ def test_random_starts_are_seeded_jittered_and_seated(spec):
             mujoco.mj_kinematics(scene.mj_model, d)
             heights.append(d.site_xpos[sites, 2].min())
         assert heights[0] == pytest.approx(heights[1], abs=1e-5)
+
+
+FIXED = {"iterations": 6, "falls": 4, "eval_falls": 4, "fixed_falls": True, "duration_s": 0.5, "learning_rate": 1e-3,
+         "temperature": 0.2, "action_noise": 0.2, "critic_updates": 100, "actor_updates": 100, "eval_every": 6,
+         "checkpoint_every": 3}
+"""The tiny CPU setting: 4 fixed falls (pushes 3-6 N), explored afresh for 6 iterations; one evaluation, at the end, so
+the policy kept is either the last iterate or the one it started from (no selection among many)."""
+MARGIN = 0.04
+"""The fine-tuned policy's mean max impulse on the fixed falls must be at least 4% below its start's (measured on
+the 2-core CPU: -8%)."""
+
+
+def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run, tmp_path):
+    """Algorithm 1 over MJX falls, on a tiny CPU setting, from the tiny abstract-only run: the greedy policy's mean max
+    impulse on the fixed falls drops by ``MARGIN``; the outputs are a run directory that eval.py reads, and a resume
+    of a finished run changes nothing."""
+    import json
+
+    from fallmace.apps import finetune as app
+    from fallmace.config import FinetuneConfig, RandomFallsConfig
+    from fallmace.experiment import load_run
+
+    run_dir, _ = tiny_run
+    out = tmp_path / "ft"
+    cfg = FinetuneConfig(run_dir=run_dir, out=str(out), progress=False, random=RandomFallsConfig(push_min=3.0, push_max=6.0),
+                         **FIXED)
+    summary = app.main(cfg)
+    start, best = summary["start_validation_max_impulse"], summary["best_validation_max_impulse"]
+    assert summary["best_iteration"] == FIXED["iterations"], summary
+    assert best <= (1 - MARGIN) * start, summary
+    assert summary["best_validation_tumbles"] <= summary["start_validation_tumbles"]
+    rows = [json.loads(line) for line in (out / "finetune_metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == list(range(FIXED["iterations"] + 1))
+    tuned = load_run(out)  # config.json + policy.npz: a run directory of its own
+    original = load_run(run_dir)
+    assert not all(np.allclose(a, b) for a, b in zip(jax.tree.leaves(tuned.params), jax.tree.leaves(original.params)))
+    with pytest.raises(SystemExit, match="already holds"):
+        app.main(cfg)
+    again = app.main(cfg.__class__(**{**cfg.__dict__, "resume": True}))
+    assert again["best_validation_max_impulse"] == pytest.approx(best)

@@ -97,13 +97,14 @@ class Setting:
     mesh: object = struct.field(pytree_node=False)
 
 
-def iteration(setting: Setting, model: FallModel, ts: learner.TrainState, key):
-    """One fine-tuning iteration: ``config.falls`` exploring full-body falls, then the critic and actor updates.
-    Returns (state, metrics)."""
+def iteration(setting: Setting, model: FallModel, ts: learner.TrainState, key, start: falls.Starts | None = None):
+    """One fine-tuning iteration: ``config.falls`` exploring full-body falls (fresh randomised starts, or ``start``,
+    (falls,) of them), then the critic and actor updates. Returns (state, metrics)."""
     cfg, scene, mesh = setting.config, setting.scene, setting.mesh
     k_sc, k_roll, k_critic, k_actor = jax.random.split(key, 4)
     size = sharding.padded_size(cfg.falls, mesh)
-    start = sharding.constrain_batch(sharding.pad_batch(falls.random_starts(scene, k_sc, cfg.falls, cfg.random), size), mesh)
+    start = falls.random_starts(scene, k_sc, cfg.falls, cfg.random) if start is None else start
+    start = sharding.constrain_batch(sharding.pad_batch(start, size), mesh)
     keys = sharding.constrain_batch(jax.random.split(k_roll, size), mesh)
     inputs = PolicyInputs(net=setting.net, model=model, params=ts.params, kin=setting.kin,
                           temperature=jnp.float32(cfg.temperature), noise=cfg.action_noise, settle=cfg.settle)
@@ -121,7 +122,8 @@ def iteration(setting: Setting, model: FallModel, ts: learner.TrainState, key):
 
 
 def make_iteration(setting: Setting):
-    """The jitted iteration: (abstract model, state, key) -> (state, metrics), replicated over the setting's mesh."""
+    """The jitted iteration: (abstract model, state, key[, starts]) -> (state, metrics), replicated over the setting's
+    mesh."""
     return jax.jit(functools.partial(iteration, setting), donate_argnums=(1,),
                    out_shardings=sharding.replicated(setting.mesh))
 
@@ -139,10 +141,15 @@ METRICS = "finetune_metrics.jsonl"
 SUMMARY = "finetune_summary.json"
 
 
-def validation_falls(scene: Scene, config: FinetuneConfig, mesh):
-    """The fixed validation falls (drawn with ``config.seed + 1``), pushed and sharded: (sims, real count)."""
+def validation_starts(scene: Scene, config: FinetuneConfig) -> falls.Starts:
+    """The fixed validation falls' starts (drawn with ``config.seed + 1``), numpy."""
     start = falls.random_starts(scene, jax.random.PRNGKey(config.seed + 1), config.eval_falls, config.random)
-    start, n = sharding.put_batch(jax.tree.map(np.asarray, start), mesh)
+    return jax.tree.map(np.asarray, start)
+
+
+def validation_falls(scene: Scene, config: FinetuneConfig, mesh):
+    """The fixed validation falls, pushed and sharded: (sims, real count)."""
+    start, n = sharding.put_batch(validation_starts(scene, config), mesh)
     sims, _ = falls.push_starts(scene, start, config.random.push_s_max)
     return sims, n
 
@@ -160,6 +167,8 @@ def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> d
     mesh = sharding.make_mesh()
     step = make_iteration(Setting(scene=scene, kin=kin, net=net, config=config, mesh=mesh))
     sims_v, n_v = validation_falls(scene, config, mesh)
+    # Train on the validation falls themselves (fresh exploration each iteration), or on fresh randomised falls.
+    fixed = (jax.tree.map(jnp.asarray, validation_starts(scene, config)),) if config.fixed_falls else ()
 
     def validate(params) -> tuple[float, float]:
         j, tumbles = greedy_max_impulses(scene, kin, net, model, params, sims_v, config.duration_s, config.settle)
@@ -194,7 +203,7 @@ def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> d
         while int(ts.iteration) < config.iterations:
             it = int(ts.iteration)
             t0 = time.perf_counter()
-            ts, m = step(model, ts, jax.random.fold_in(jax.random.PRNGKey(config.seed), it))
+            ts, m = step(model, ts, jax.random.fold_in(jax.random.PRNGKey(config.seed), it), *fixed)
             row = {"iteration": it + 1} | {k: float(v) for k, v in m.items()}
             first_s = time.perf_counter() - t0 if first_s is None else first_s
             if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
