@@ -1,13 +1,14 @@
 """The full-body sweep under controller and stance variants: the figures behind the choices in docs/body.md.
 
     python benchmarks/variants.py RUN_DIR [--controllers unplanned dp policy] [--settle stance hold arms legs]
-                                          [--arms forward down] [--out FILE.json]
+                                          [--arms forward down] [--last-parts hands] [--out FILE.json]
 
 For every arm pose of the stances (``forward``: the keyframes, the authors' zero
 pose with the forearms forward; ``down``: the elbows straightened, forearms
 hanging), every planning controller and every ``--settle`` rule
-(``controllers.SETTLE``), the 24 pushed falls of the sweep (pushes 1-8 N from each
-stance): mean max impulse, tumbles and mean head peak, per stance and overall.
+(``controllers.SETTLE``; ``--last-parts``: nothing planned after those land), the
+24 pushed falls of the sweep (pushes 1-8 N from each stance): mean max impulse, tumbles and mean
+head peak, per stance and overall.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ def main() -> None:
     ap.add_argument("--controllers", nargs="+", default=["unplanned", "dp", "policy"])
     ap.add_argument("--settle", nargs="+", default=["stance", "hold", "arms", "legs"])
     ap.add_argument("--arms", nargs="+", default=["forward", "down"])
+    ap.add_argument("--last-parts", nargs="*", default=[], help="parts after whose landing nothing more is planned")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     enable_compilation_cache()
@@ -60,6 +62,7 @@ def main() -> None:
     exp = run.experiment
     scene, kin = exp.body.scene, exp.body.kin
     n_st = len(exp.spec.stances)
+    last = tuple(exp.spec.part_index(p) for p in args.last_parts)
     stance = np.repeat(np.arange(n_st), len(PUSHES))
     rows = []
     for arms in args.arms:
@@ -72,10 +75,10 @@ def main() -> None:
                 if c == "unplanned":
                     s, _ = falls.unplanned_falls(scene, sims)
                 elif c == "dp":
-                    (s, _), _ = falls.dp_falls(scene, kin, exp.planner, sims, s0, settle)
+                    (s, _), _ = falls.dp_falls(scene, kin, exp.planner, sims, s0, settle, last)
                 else:
-                    s, _ = falls.policy_falls(scene, kin, exp.net, exp.model, run.params, sims, settle)
-                row = {"arms": arms, "controller": c, "settle": settle, **figures(s, n_st)}
+                    s, _ = falls.policy_falls(scene, kin, exp.net, exp.model, run.params, sims, settle, last)
+                row = {"arms": arms, "controller": c, "settle": settle, "last_parts": args.last_parts, **figures(s, n_st)}
                 rows.append(row)
                 per = "  ".join(f"{p['mean_max_impulse']:.3f}/{p['tumbles']}" for p in row["per_stance"])
                 print(f"arms {arms:7} {c:9} settle {settle:6}  mean {row['mean_max_impulse']:.3f} N s  tumbles "

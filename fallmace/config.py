@@ -389,6 +389,9 @@ class EvalConfig:
     """The planning controllers' pose where no contact is being prepared (after DP's plan, or where the abstract
     model ended the policy's fall): back to the starting pose, hold the last IK pose (the 2017 controller), or back
     to the starting pose for the arms or the legs only (docs/body.md)."""
+    last_parts: tuple[str, ...] = ()
+    """Body parts after whose landing the planning controllers prepare no further contact (e.g. hands: no roll
+    over the head is planned after the hands), whatever the abstract model plans beyond them."""
     render: bool = True
     """Render filmstrips of the 2017 cases (needs MUJOCO_GL=egl or osmesa; skipped with a message otherwise)."""
     timing_repeats: int = 50

@@ -166,6 +166,9 @@ class PolicyInputs:
     state's key."""
     settle: str = struct.field(pytree_node=False, default="stance")
     """Where the abstract model ended the fall: ``SETTLE``."""
+    last_parts: tuple[int, ...] = struct.field(pytree_node=False, default=())
+    """Body parts after whose landing no further contact is prepared (the fall is taken as over and the pose
+    settles), whatever the abstract model plans beyond them."""
 
     @property
     def explores(self) -> bool:
@@ -188,5 +191,6 @@ def policy_control(scene: Scene, sim: FallSim, cs: TriangleState, inputs: Policy
     c2 = jnp.where(hold, -1, jnp.where(query, q.part, cs.c2[0]))
     cs = cs.replace(c1=jnp.where(query, q.state.c1[None], cs.c1), c2=c2[None],
                     target=jnp.where(query, q.triangle[None], cs.target), fresh=cs.fresh & ~first,
-                    final=jnp.where(query, q.final, cs.final), pred=pred)
+                    final=jnp.where(query, q.final | jnp.isin(q.part, jnp.asarray(inputs.last_parts, jnp.int32)), cs.final),
+                    pred=pred)
     return _track(scene, inputs.kin, cs, inputs.settle)

@@ -142,23 +142,28 @@ def unplanned_falls(scene: Scene, sims, **kw):
     return continue_falls(scene, rollout.unplanned, sims, sims.ctrl0, **kw)
 
 
-def dp_falls(scene: Scene, kin: ik.Kinematics, planner, sims, s0: FallState, settle: str = "stance", **kw):
+def dp_falls(scene: Scene, kin: ik.Kinematics, planner, sims, s0: FallState, settle: str = "stance",
+             last_parts: tuple[int, ...] = (), **kw):
     """DP: plans from the measured initial states, executed open loop through the joint-level policy."""
     from fallmace.body.controllers import dp_targets
 
     s0 = jax.tree.map(np.asarray, s0)
     plans = planner.falls(s0, planner.depth + 1)
     c1, c2, target = dp_targets(planner.model, plans)
+    if last_parts:  # nothing planned after the first of ``last_parts`` lands
+        after = np.cumsum(np.isin(c2, last_parts), 1) - np.isin(c2, last_parts) > 0
+        c2 = np.where(after, -1, c2)
     cs = jax.vmap(lambda b, a, c, t: triangle_state(kin, b, a, c, t))(sims.qpos0, c1, c2, target)
     summary, tr = continue_falls(scene, dp_control, sims, cs, inputs=DPInputs(kin=kin, settle=settle), **kw)
     return (summary.replace(prediction=events.plan_prediction(plans)), tr), plans
 
 
-def policy_falls(scene: Scene, kin: ik.Kinematics, net, model, params, sims, settle: str = "stance", **kw):
+def policy_falls(scene: Scene, kin: ik.Kinematics, net, model, params, sims, settle: str = "stance",
+                 last_parts: tuple[int, ...] = (), **kw):
     """The policy: queried from the projected state after the push and at every new contact."""
     cs = jax.vmap(lambda b: triangle_state(kin, b, jnp.zeros(1, jnp.int32), -jnp.ones(1, jnp.int32), jnp.zeros((1, 3))))(
         sims.qpos0)
-    inputs = PolicyInputs(net=net, model=model, params=params, kin=kin, settle=settle)
+    inputs = PolicyInputs(net=net, model=model, params=params, kin=kin, settle=settle, last_parts=tuple(last_parts))
     return continue_falls(scene, policy_control, sims, cs, inputs=inputs, **kw)
 
 

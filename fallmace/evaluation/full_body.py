@@ -22,14 +22,15 @@ FINETUNED = "finetuned"
 
 def run_scenarios(run, stance: np.ndarray, push: np.ndarray, duration_s: float = falls.DURATION_S, trace: bool = False,
                   mesh=None, start: falls.Starts | None = None, hold_s: float = 0.1, finetuned: dict | None = None,
-                  settle: str = "stance"):
+                  settle: str = "stance", last_parts: tuple[int, ...] = ()):
     """(B,) scenarios of ``run`` (an ``experiment.TrainedRun``) under the three controllers:
     ({controller: FallSummary}, {controller: trace}, measured s0).
 
     The scenarios are the stances' keyframes pushed for 0.1 s, or ``start`` (``falls.Starts``, e.g. randomised; its
     pose held for ``hold_s`` s). With ``finetuned`` (parameters of the same network) a fourth controller,
     ``FINETUNED``, runs that policy. ``settle``: the planning controllers' pose where no contact is being prepared
-    (``controllers.SETTLE``). They are sharded over ``mesh`` (default: all of this process's devices), padded to
+    (``controllers.SETTLE``); ``last_parts``: parts after whose landing they plan nothing more. They are sharded
+    over ``mesh`` (default: all of this process's devices), padded to
     a multiple of its devices; the padding is dropped from every result.
     """
     mesh = sharding.make_mesh() if mesh is None else mesh
@@ -41,7 +42,7 @@ def run_scenarios(run, stance: np.ndarray, push: np.ndarray, duration_s: float =
     sims, s0 = falls.push_starts(body.scene, start, hold_s)
     out, traces = {}, {}
     out["unplanned"], traces["unplanned"] = falls.unplanned_falls(body.scene, sims, duration_s=duration_s, trace=trace)
-    kw = {"duration_s": duration_s, "trace": trace, "settle": settle}
+    kw = {"duration_s": duration_s, "trace": trace, "settle": settle, "last_parts": tuple(last_parts)}
     (out["dp"], traces["dp"]), _ = falls.dp_falls(body.scene, body.kin, exp.planner, sims, s0, **kw)
     out["policy"], traces["policy"] = falls.policy_falls(body.scene, body.kin, exp.net, exp.model, run.params, sims, **kw)
     if finetuned is not None:

@@ -39,35 +39,38 @@ def render_filmstrips(out: pathlib.Path, mj_model, forward=(0.0, -1.0, 0.0)) -> 
 
 def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = True, log=print,
               finetuned: dict | None = None, random_falls: int = 0, random_seed: int = paper.TEST_SEED,
-              random: RandomFallsConfig = RandomFallsConfig(), settle: str = "stance") -> dict:
+              random: RandomFallsConfig = RandomFallsConfig(), settle: str = "stance",
+              last_parts: tuple[str, ...] = ()) -> dict:
     """Run the full-body evaluation of ``run`` into ``out``; returns its summary (also ``full_body.json``).
 
     ``finetuned``: the parameters of a fine-tuned policy, evaluated beside the abstract-only one. ``random_falls``:
     also that many randomised falls (``falls.random_starts`` with ``random``, drawn with ``random_seed``).
-    ``settle``: the planning controllers' idle pose (``controllers.SETTLE``)."""
+    ``settle``: the planning controllers' idle pose (``controllers.SETTLE``); ``last_parts``: the parts after whose
+    landing they plan nothing more."""
     out.mkdir(parents=True, exist_ok=True)
     spec = run.experiment.spec
     body = run.experiment.body
     stance_names = [st.name for st in spec.stances]
+    ctrl = {"settle": settle, "last_parts": tuple(spec.part_index(p) for p in last_parts)}
     # The sweep: every stance x push, one batch per controller.
     stance = np.repeat(np.arange(len(spec.stances)), len(pushes))
     push = np.tile(np.asarray(pushes, np.float32), len(spec.stances))
-    results, _, s0 = evaluate.run_scenarios(run, stance, push, finetuned=finetuned, settle=settle)
+    results, _, s0 = evaluate.run_scenarios(run, stance, push, finetuned=finetuned, **ctrl)
     rows = evaluate.scenario_rows(spec, stance, push, results, s0)
     write_csv(out / "full_body_sweep.csv", rows)
     summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(rows),
-               "controllers": list(results), "settle": settle}
+               "controllers": list(results), "settle": settle, "last_parts": list(last_parts)}
     moves = transfer.transfer_rows(spec.part_names, stance_names, stance, push, results)
     if moves:
         write_csv(out / "transfer.csv", moves)
     plots.transfer_plot(out / "transfer.png", moves)
     summary["transfer"] = transfer.transfer_summary(moves)
     if random_falls:
-        summary["random"] = random_set(run, out, random_falls, random_seed, random, finetuned, log, settle)
+        summary["random"] = random_set(run, out, random_falls, random_seed, random, finetuned, log, **ctrl)
     # The 2017 cases with traces: Table I, impulse profiles, filmstrips.
     cs = np.asarray([spec.stance_index(s) for s, _ in paper.CASES])
     cp = np.asarray([f for _, f in paper.CASES], np.float32)
-    res, traces, s0c = evaluate.run_scenarios(run, cs, cp, trace=True, finetuned=finetuned, settle=settle)
+    res, traces, s0c = evaluate.run_scenarios(run, cs, cp, trace=True, finetuned=finetuned, **ctrl)
     table = evaluate.scenario_rows(spec, cs, cp, res, s0c)
     for r in table:
         published = paper.TABLE_I.get((r["stance"], r["push_N"]))
@@ -102,7 +105,7 @@ RANDOM_STARTS = "random_falls.npz"
 
 
 def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig, finetuned=None, log=print,
-               settle: str = "stance") -> dict:
+               settle: str = "stance", last_parts: tuple[int, ...] = ()) -> dict:
     """``n`` randomised falls in one batch per controller: ``random_falls.csv``, ``random_falls.npz`` and their
     summary (as the sweep's, with the wall time)."""
     import time
@@ -116,7 +119,7 @@ def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig
     np.savez_compressed(out / RANDOM_STARTS, seed=np.asarray(seed), **dataclasses.asdict(start))
     t0 = time.perf_counter()
     results, _, s0 = evaluate.run_scenarios(run, start.stance, start.push, start=start, hold_s=cfg.push_s_max,
-                                            finetuned=finetuned, settle=settle)
+                                            finetuned=finetuned, settle=settle, last_parts=last_parts)
     wall = time.perf_counter() - t0
     rows = evaluate.scenario_rows(spec, start.stance, start.push, results, s0)
     for r, i in zip(rows, np.repeat(np.arange(n), len(results))):
