@@ -71,3 +71,25 @@ def test_transfer_rows_pair_planned_and_measured_contacts():
     assert s["planned_contacts"] == 1 and s["part_match"] == 1.0 and s["stopped_as_predicted"] == 0.0
     assert s["impulse_ratio"] == pytest.approx(0.5 / 0.3, rel=1e-4)
     assert "| policy | all | 1 | 100% |" in "\n".join(transfer.markdown(transfer.transfer_summary(rows)))
+
+
+def test_targets_are_judged_from_the_measured_means():
+    """The targets table: a policy 60% below Unplanned and below DP meets the impulse target, one 30% below does not;
+    the head target needs 40%; a tumble where Unplanned has none fails; each 2017 case needs policy < DP < Unplanned."""
+    from fallmace.evaluation.full_body_report import targets
+
+    def block(p, ft, tumbles_ft):
+        return {"mean_max_impulse": {"unplanned": 1.0, "dp": 0.8, "policy": p, "finetuned": ft},
+                "mean_head_peak_g": {"unplanned": 10.0, "dp": 9.0, "policy": 5.0, "finetuned": 7.0},
+                "tumbles": {"unplanned": 0, "dp": 0, "policy": 0, "finetuned": tumbles_ft}, "n_falls": 24}
+
+    table = [{"stance": "one_foot", "push_N": 6.0, "controller": c, "max_impulse": j}
+             for c, j in (("unplanned", 1.2), ("dp", 1.0), ("policy", 0.5), ("finetuned", 1.1))]
+    summary = {"controllers": ["unplanned", "dp", "policy", "finetuned"], "sweep": {"all": block(0.4, 0.7, 1)},
+               "table1": table}
+    met = {(t["target"].split(":")[0], t["target"].split(": ")[1].split(" ")[1], t["controller"]): t["met"]
+           for t in targets(summary)}  # (set or case, the target's second word, controller)
+    assert met[("sweep", "max", "policy")] and not met[("sweep", "max", "finetuned")]
+    assert met[("sweep", "head", "policy")] and not met[("sweep", "head", "finetuned")]
+    assert met[("sweep", "tumbles", "policy")] and not met[("sweep", "tumbles", "finetuned")]
+    assert met[("one_foot 6 N", "below", "policy")] and not met[("one_foot 6 N", "below", "finetuned")]

@@ -58,7 +58,7 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     results, _, s0 = evaluate.run_scenarios(run, stance, push, finetuned=finetuned, **ctrl)
     rows = evaluate.scenario_rows(spec, stance, push, results, s0)
     write_csv(out / "full_body_sweep.csv", rows)
-    summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(rows),
+    summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(stance),
                "controllers": list(results), "settle": settle, "last_parts": list(last_parts)}
     moves = transfer.transfer_rows(spec.part_names, stance_names, stance, push, results)
     if moves:
@@ -163,8 +163,8 @@ NAMES = {"unplanned": "Unplanned", "dp": "DP", "policy": "policy (abstract)", ev
 
 
 def _set_table(per_stance: dict, controllers: list[str]) -> list[str]:
-    head = " | ".join(NAMES.get(c, c) for c in controllers)
-    lines = [f"| stance | falls | max impulse (N s): {head} | head peak (G) | tumbles |", "|---|---|---|---|---|"]
+    lines = ["| stance | falls | mean max impulse (N s) (its reduction against Unplanned) | mean head peak (G) | tumbles |",
+             "|---|---|---|---|---|"]
     for st, v in per_stance.items():
         m, h, t = v["mean_max_impulse"], v["mean_head_peak_g"], v.get("tumbles", {})
         red = " / ".join(f"{100 * (1 - m[c] / m['unplanned']):+.0f}%" for c in controllers if c != "unplanned")
@@ -194,7 +194,7 @@ def markdown(summary: dict) -> str:
               for p in summary["push_mapping"]]
     order = " / ".join(NAMES.get(c, c) for c in controllers)
     lines += ["", "![impulse profiles](impulse_profiles.png)", "",
-              f"## Sweep ({summary['n_falls']} rows, pushes {summary['pushes_N']} N)", "",
+              f"## Sweep ({summary['n_falls']} falls per controller, pushes {summary['pushes_N']} N)", "",
               f"Means per stance, controllers in the order {order}; the percentages are the reductions against "
               "Unplanned; a tumble is a fall whose torso pitched past 180° (over the head).", ""]
     lines += _set_table(summary["sweep"], controllers)
