@@ -78,15 +78,16 @@ FIXED = {"iterations": 6, "falls": 4, "eval_falls": 4, "fixed_falls": True, "dur
          "checkpoint_every": 3}
 """The tiny CPU setting: 4 fixed falls (pushes 3-6 N), explored afresh for 6 iterations; one evaluation, at the end, so
 the policy kept is either the last iterate or the one it started from (no selection among many)."""
-MARGIN = 0.04
-"""The fine-tuned policy's mean max impulse on the fixed falls must be at least 4% below its start's (measured on
-the 2-core CPU: -8%)."""
+MARGIN = 0.10
+"""The fine-tuned policy's mean max impulse on the fixed falls must be at least 10% below its start's (measured on
+the 2-core CPU: 0.9415 -> 0.6965 N s, -26%)."""
 
 
 def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run, tmp_path):
     """Algorithm 1 over MJX falls, on a tiny CPU setting, from the tiny abstract-only run: the greedy policy's mean max
     impulse on the fixed falls drops by ``MARGIN``; the outputs are a run directory that eval.py reads, and a resume
     of a finished run changes nothing."""
+    import dataclasses
     import json
 
     from fallmace.apps import finetune as app
@@ -100,7 +101,7 @@ def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run
     summary = app.main(cfg)
     start, best = summary["start_validation_max_impulse"], summary["best_validation_max_impulse"]
     assert summary["best_iteration"] == FIXED["iterations"], summary
-    assert best <= (1 - MARGIN) * start, summary
+    assert best <= (1 - MARGIN) * start, f"{start:.4f} -> {best:.4f}: {summary}"
     assert summary["best_validation_tumbles"] <= summary["start_validation_tumbles"]
     rows = [json.loads(line) for line in (out / "finetune_metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == list(range(FIXED["iterations"] + 1))
@@ -109,5 +110,7 @@ def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run
     assert not all(np.allclose(a, b) for a, b in zip(jax.tree.leaves(tuned.params), jax.tree.leaves(original.params)))
     with pytest.raises(SystemExit, match="already holds"):
         app.main(cfg)
-    again = app.main(cfg.__class__(**{**cfg.__dict__, "resume": True}))
+    again = app.main(dataclasses.replace(cfg, resume=True))  # a finished run: nothing to do, the same outcome
     assert again["best_validation_max_impulse"] == pytest.approx(best)
+    assert again["start_validation_max_impulse"] == pytest.approx(start)
+    print(f"fine-tuning, tiny CPU setting: {start:.4f} -> {best:.4f} N s ({100 * (best / start - 1):+.1f}%)")

@@ -27,11 +27,6 @@ def main(config: FinetuneConfig) -> dict:
     from fallmace.infra.cli import write_config
     from fallmace.infra.runtime import enable_compilation_cache
 
-    enable_compilation_cache()
-    try:
-        run = load_run(config.run_dir)
-    except ValueError as e:
-        raise SystemExit(f"finetune: {e}") from None
     out = output_dir(config)
     if out.resolve() == pathlib.Path(config.run_dir).resolve():
         raise SystemExit("finetune: --out must not be the run directory itself (its policy.npz would be replaced)")
@@ -39,6 +34,11 @@ def main(config: FinetuneConfig) -> dict:
         raise SystemExit(f"{out} already holds a fine-tuning run; pass --resume or another --out")
     if config.resume and not (out / CHECKPOINT).exists():
         raise SystemExit(f"--resume: {out} holds no {CHECKPOINT}")
+    enable_compilation_cache()
+    try:
+        run = load_run(config.run_dir)
+    except ValueError as e:
+        raise SystemExit(f"finetune: {e}") from None
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(pathlib.Path(config.run_dir) / CONFIG_FILE, out / CONFIG_FILE)
     write_config(config, out / "finetune.json")

@@ -175,14 +175,16 @@ def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> d
         return float(np.mean(np.asarray(j)[:n_v])), float(np.mean(np.asarray(tumbles)[:n_v]))
 
     ts = init_state(run.params, config)
-    start_score, start_tumbles = validate(ts.params)
-    best = {"score": start_score, "tumbles": start_tumbles, "iteration": 0, "params": jax.tree.map(np.asarray, ts.params)}
     ckpt, metrics_path = out / CHECKPOINT, out / METRICS
-    if config.resume:
-        (ts, best_params), extra = load_checkpoint(ckpt, (ts, best["params"]), config.identity())
+    if config.resume:  # the starting policy's validation figures come from the checkpoint
+        (ts, best_params), extra = load_checkpoint(ckpt, (ts, jax.tree.map(np.asarray, ts.params)), config.identity())
         best = extra["best"] | {"params": best_params}
+        start_score, start_tumbles = extra["start"]
         log(f"resumed from {ckpt} at iteration {int(ts.iteration)}")
     else:
+        start_score, start_tumbles = validate(ts.params)
+        best = {"score": start_score, "tumbles": start_tumbles, "iteration": 0,
+                "params": jax.tree.map(np.asarray, ts.params)}
         metrics_path.unlink(missing_ok=True)
         with metrics_path.open("a") as f:
             f.write(json.dumps({"iteration": 0, "validation_max_impulse": start_score,
@@ -191,7 +193,7 @@ def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> d
 
     def checkpoint():
         save_checkpoint(ckpt, (ts, best["params"]), config.identity(),
-                        {"best": {k: v for k, v in best.items() if k != "params"}})
+                        {"best": {k: v for k, v in best.items() if k != "params"}, "start": [start_score, start_tumbles]})
 
     bar = None
     if config.progress:

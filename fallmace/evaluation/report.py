@@ -19,6 +19,11 @@ from fallmace.model.initial import fixed_states
 def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dict:
     """Evaluate ``run`` as ``config`` (an ``EvalConfig``) says and write everything into ``out``; returns the summary."""
     out.mkdir(parents=True, exist_ok=True)
+    unknown = [p for p in config.last_parts if p not in run.experiment.spec.part_names]
+    if unknown:  # refused before the evaluation's minutes, not after them
+        raise ValueError(f"EvalConfig.last_parts: unknown body part(s) {unknown}; "
+                         f"known: {', '.join(run.experiment.spec.part_names)}")
+    finetuned = finetuned_policy(run, config) if config.full_body else None
     if config.states:
         states = read_states(config.states, run.experiment.spec)
         source = f"states from {config.states}"
@@ -43,7 +48,6 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
     if config.full_body:
         from fallmace.evaluation.full_body_report import full_body
 
-        finetuned = finetuned_policy(run, config)
         body = full_body(run, out / "full_body", config.pushes, config.render, log, finetuned=finetuned,
                          random_falls=config.random_falls, random_seed=config.random_seed, random=config.random,
                          settle=config.settle, last_parts=config.last_parts)
