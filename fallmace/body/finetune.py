@@ -88,7 +88,8 @@ def init_state(params: dict, config: FinetuneConfig) -> learner.TrainState:
 
 @struct.dataclass
 class Setting:
-    """The static part of a fine-tuning iteration (hashable for jit)."""
+    """The static part of a fine-tuning iteration (bound by ``make_iteration`` with ``functools.partial``, never
+    traced)."""
 
     scene: Scene = struct.field(pytree_node=False)
     kin: object = struct.field(pytree_node=False)
