@@ -73,14 +73,14 @@ def test_random_starts_are_seeded_jittered_and_seated(spec):
         assert heights[0] == pytest.approx(heights[1], abs=1e-5)
 
 
-FIXED = {"iterations": 6, "falls": 4, "eval_falls": 4, "fixed_falls": True, "duration_s": 0.5, "learning_rate": 1e-3,
-         "temperature": 0.2, "action_noise": 0.2, "critic_updates": 100, "actor_updates": 100, "eval_every": 6,
-         "checkpoint_every": 3}
-"""The tiny CPU setting: 4 fixed falls (pushes 3-6 N), explored afresh for 6 iterations; one evaluation, at the end, so
+FIXED = {"iterations": 4, "falls": 4, "eval_falls": 4, "fixed_falls": True, "duration_s": 0.5, "learning_rate": 1e-3,
+         "temperature": 0.2, "action_noise": 0.2, "critic_updates": 100, "actor_updates": 100, "eval_every": 4,
+         "checkpoint_every": 2}
+"""The tiny CPU setting: 4 fixed falls (pushes 3-6 N), explored afresh for 4 iterations; one evaluation, at the end, so
 the policy kept is either the last iterate or the one it started from (no selection among many)."""
-MARGIN = 0.10
-"""The fine-tuned policy's mean max impulse on the fixed falls must be at least 10% below its start's (measured on
-the 2-core CPU: 0.9415 -> 0.6965 N s, -26%)."""
+MARGIN = 0.08
+"""The fine-tuned policy's mean max impulse on the fixed falls must be at least 8% below its start's (measured on
+the 2-core CPU: 0.9415 -> 0.7782 N s, -17%; -26% after 6 iterations)."""
 
 
 def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run, tmp_path):

@@ -167,6 +167,7 @@ def policy_falls(scene: Scene, kin: ik.Kinematics, net, model, params, sims, set
     return continue_falls(scene, policy_control, sims, cs, inputs=inputs, **kw)
 
 
+@functools.partial(jax.jit, static_argnums=(0, 2, 3))
 def random_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig) -> Starts:
     """``n`` randomised starts (jittable): a uniform stance, push force and duration, a Gaussian push point offset,
     and the stance's joint angles perturbed (the actuated joints, within their limits; the actuators hold the
