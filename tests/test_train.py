@@ -46,21 +46,27 @@ def test_run_directory_holds_everything(full_run):
     assert json.loads((run_dir / "config.json").read_text())["learner"]["iterations"] == 4
 
 
-def test_interrupted_and_resumed_equals_uninterrupted(full_run, table_cache, monkeypatch):
-    full_dir, out = full_run
-    real = learner.make_iteration
+def interrupted_at(real, iteration: int):
+    """``learner.make_iteration`` whose iterations raise KeyboardInterrupt (train's Ctrl-C path, which writes a
+    checkpoint) once the state reaches ``iteration``."""
 
-    def interrupting(*args, **kwargs):
+    def make(*args, **kwargs):
         step = real(*args, **kwargs)
 
         def wrapped(state, key):
-            if int(state.iteration) == 2:
+            if int(state.iteration) == iteration:
                 raise KeyboardInterrupt
             return step(state, key)
 
         return wrapped
 
-    monkeypatch.setattr(learner, "make_iteration", interrupting)
+    return make
+
+
+def test_interrupted_and_resumed_equals_uninterrupted(full_run, table_cache, monkeypatch):
+    full_dir, out = full_run
+    real = learner.make_iteration
+    monkeypatch.setattr(learner, "make_iteration", interrupted_at(real, 2))
     with pytest.raises(KeyboardInterrupt):
         train.main(tiny(out, table_cache, "cut"))
     cut = out / "cut"
@@ -84,18 +90,7 @@ def test_resume_after_a_crash_writes_each_iteration_once(full_run, table_cache, 
     again: one row per iteration, each equal to the uninterrupted run's."""
     full_dir, out = full_run
     real = learner.make_iteration
-
-    def dying(*args, **kwargs):
-        step = real(*args, **kwargs)
-
-        def wrapped(state, key):
-            if int(state.iteration) == 2:
-                raise KeyboardInterrupt  # checkpoint at iteration 2 (train's Ctrl-C path)
-            return step(state, key)
-
-        return wrapped
-
-    monkeypatch.setattr(learner, "make_iteration", dying)
+    monkeypatch.setattr(learner, "make_iteration", interrupted_at(real, 2))  # checkpoint at iteration 2
     with pytest.raises(KeyboardInterrupt):
         train.main(tiny(out, table_cache, "crash"))
     crash = out / "crash"

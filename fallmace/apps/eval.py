@@ -42,12 +42,9 @@ def main(config: EvalConfig) -> pathlib.Path:
 
 def parse_cli(args=None) -> EvalConfig:
     """``EvalConfig`` from the command line; a bad value exits with one line that names the field."""
-    import tyro
+    from fallmace.infra.cli import parse_plain
 
-    try:
-        return tyro.cli(EvalConfig, args=args, description=__doc__, prog="eval.py")
-    except ValueError as e:
-        raise SystemExit(f"eval.py: {e}") from None
+    return parse_plain(EvalConfig, args, __doc__, "eval.py")
 
 
 def cli() -> None:

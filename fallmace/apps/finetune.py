@@ -52,12 +52,9 @@ def main(config: FinetuneConfig) -> dict:
 
 def parse_cli(args=None) -> FinetuneConfig:
     """``FinetuneConfig`` from the command line; a bad value exits with one line that names the field."""
-    import tyro
+    from fallmace.infra.cli import parse_plain
 
-    try:
-        return tyro.cli(FinetuneConfig, args=args, description=__doc__, prog="finetune.py")
-    except ValueError as e:
-        raise SystemExit(f"finetune.py: {e}") from None
+    return parse_plain(FinetuneConfig, args, __doc__, "finetune.py")
 
 
 def cli() -> None:

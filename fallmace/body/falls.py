@@ -78,12 +78,8 @@ class Starts:
 
 
 def starts(scene: Scene, stance, push, push_s: float = 0.1) -> Starts:
-    """The plain starts: the stances' keyframes, pushed at the push site for ``push_s`` s."""
-    stance = np.asarray(stance, np.int32)
-    b = len(stance)
-    return Starts(stance=stance, push=np.asarray(push, np.float32), push_s=np.full(b, push_s, np.float32),
-                  push_offset=np.zeros((b, 3), np.float32), qpos=np.asarray(scene.stance_qpos, np.float32)[stance],
-                  ctrl=np.asarray(scene.stance_ctrl, np.float32)[stance])
+    """The plain starts: the stances' keyframes, pushed at the push site for ``push_s`` s (numpy)."""
+    return jax.tree.map(np.asarray, starts_from(scene, stance, push, push_s))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2))
@@ -106,7 +102,7 @@ def push_phase(scene: Scene, stance, push, push_s: float = 0.1):
 
 
 def starts_from(scene: Scene, stance, push, push_s: float) -> Starts:
-    """``starts`` for traced (stance, push) arrays (inside jit)."""
+    """The plain starts as JAX arrays: works on traced or sharded (stance, push), keeping their placement."""
     stance = jnp.asarray(stance, jnp.int32)
     b = stance.shape[0]
     return Starts(stance=stance, push=jnp.asarray(push, jnp.float32), push_s=jnp.full(b, push_s, jnp.float32),

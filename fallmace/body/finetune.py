@@ -30,7 +30,11 @@ from fallmace.body.events import ContactLog, Prediction
 from fallmace.body.scene import Scene
 from fallmace.config import FinetuneConfig
 from fallmace.infra import sharding
+from fallmace.infra.plots import finetune_curve
+from fallmace.infra.storage import atomic_write
 from fallmace.learning import learner, mace
+from fallmace.learning.checkpoint import export_policy, load_checkpoint, save_checkpoint
+from fallmace.learning.training import truncate_metrics
 from fallmace.model.abstract import FallModel, reward
 from fallmace.model.fall import Transitions
 
@@ -158,11 +162,6 @@ def validation_falls(scene: Scene, config: FinetuneConfig, mesh):
 def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> dict:
     """Fine-tune ``run``'s policy (an ``experiment.TrainedRun``) as ``config`` says, into ``out``: metrics,
     checkpoints (resumable), the best policy on the validation falls as ``policy.npz``, a curve and a summary."""
-    from fallmace.infra.plots import finetune_curve
-    from fallmace.infra.storage import atomic_write
-    from fallmace.learning.checkpoint import export_policy, load_checkpoint, save_checkpoint
-    from fallmace.learning.training import truncate_metrics
-
     exp, body = run.experiment, run.experiment.body
     scene, kin, net, model = body.scene, body.kin, exp.net, exp.model
     mesh = sharding.make_mesh()

@@ -5,11 +5,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import time
 
+import jax
 import numpy as np
 
 from fallmace import paper
-from fallmace.body import pictures
+from fallmace.body import falls, pictures
 from fallmace.config import RandomFallsConfig
 from fallmace.evaluation import full_body as evaluate
 from fallmace.evaluation import transfer
@@ -108,12 +110,6 @@ def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig
                settle: str = "stance", last_parts: tuple[int, ...] = ()) -> dict:
     """``n`` randomised falls in one batch per controller: ``random_falls.csv``, ``random_falls.npz`` and their
     summary (as the sweep's, with the wall time)."""
-    import time
-
-    import jax
-
-    from fallmace.body import falls
-
     spec, scene = run.experiment.spec, run.experiment.body.scene
     start = jax.tree.map(np.asarray, falls.random_starts(scene, jax.random.PRNGKey(seed), n, cfg))
     np.savez_compressed(out / RANDOM_STARTS, seed=np.asarray(seed), **dataclasses.asdict(start))

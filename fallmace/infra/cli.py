@@ -25,8 +25,15 @@ def parse(cls: type[T], presets: dict[str, tuple[str, T]], default: str, args: S
     known, rest = pre.parse_known_args(sys.argv[1:] if args is None else list(args))
     listing = "; ".join(f"{name}: {text}" for name, (text, _) in presets.items())
     text = f"{description}\n\n--preset {{{','.join(presets)}}} picks the defaults below (now: {known.preset}). {listing}."
+    return parse_plain(cls, rest, text.strip(), prog, default=presets[known.preset][1])
+
+
+def parse_plain(cls: type[T], args: Sequence[str] | None = None, description: str = "", prog: str | None = None,
+                default: T | None = None) -> T:
+    """Parse ``[--field value ...]`` into ``cls`` (its defaults, or ``default``'s); a value the config refuses exits
+    with one line that names the field and its range."""
     try:
-        return tyro.cli(cls, default=presets[known.preset][1], args=rest, description=text.strip(), prog=prog)
+        return tyro.cli(cls, default=default, args=args, description=description, prog=prog)
     except ValueError as e:
         raise SystemExit(f"{prog or cls.__name__}: {e}") from None
 
