@@ -338,6 +338,9 @@ class RandomFallsConfig:
     """Standard deviation of the push point's offset from the push site, per world axis (m)."""
     joint_sigma: float = 0.02
     """Standard deviation of the stance's actuated joint angles (rad)."""
+    push_angle_max: float = 0.0
+    """Half-width of the push direction's range about the forward axis (rad, uniform): 0 forward pushes only, pi
+    pushes from every horizontal direction."""
 
     def __post_init__(self):
         self.validate()
@@ -350,6 +353,7 @@ class RandomFallsConfig:
         _check(n, "push_s_max", self.push_s_max, self.push_s_min, 1.0)
         _check(n, "push_offset_m", self.push_offset_m, 0.0, 0.1)
         _check(n, "joint_sigma", self.joint_sigma, 0.0, 0.5)
+        _check(n, "push_angle_max", self.push_angle_max, 0.0, math.pi)
         return self
 
 
@@ -380,6 +384,9 @@ class EvalConfig:
     finetuned: str = ""
     """A fine-tuned run directory (finetune.py's output) whose policy the full-body evaluation runs beside the
     abstract-only one (default: RUN_DIR/finetune where it holds a policy.npz; 'none': skip)."""
+    joint_policy: str = ""
+    """A joint-space policy's run directory (train_ppo.py's output, its joint_policy.npz) that the full-body evaluation
+    runs as a further controller."""
     random_falls: int = 0
     """Also this many randomised full-body falls (random_falls.csv; 1000 in docs/finetune.md, on a GPU)."""
     random_seed: int = paper.TEST_SEED

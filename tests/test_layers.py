@@ -15,12 +15,12 @@ LAYERS = {
     "fallmace.planning": 2,
     "fallmace.learning": 3,
     "fallmace.body": 4,
-    "fallmace.experiment": 5,
+    "fallmace.experiment": 5, "fallmace.rl": 5,
     "fallmace.evaluation": 6,
     "fallmace.apps": 7,
 }
 DEPLOY_MAY_IMPORT = ("fallmace.deploy", "fallmace.infra.export_format")
-NOT_IN_DEPLOY = ("jax", "flax", "optax", "mujoco")
+NOT_IN_DEPLOY = ("jax", "flax", "optax", "mujoco", "brax")
 
 
 def layer_of(module: str) -> int | None:

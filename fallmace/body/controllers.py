@@ -85,7 +85,8 @@ def _track(scene: Scene, kin: ik.Kinematics, cs: TriangleState, settle: str = "s
     k = jnp.minimum(cs.k, cs.c2.shape[0] - 1)
     c2 = cs.c2[k]
     z_ref = ik.group_values(kin, cs.base_qpos)
-    z_new, _ = ik.ik_step(scene, kin, cs.base_qpos, cs.z, cs.c1[k], jnp.maximum(c2, 0), cs.target[k], z_ref)
+    z_new, _ = ik.ik_step(scene, kin, cs.base_qpos, cs.z, cs.c1[k], jnp.maximum(c2, 0), cs.target[k],
+                          ik.reference(kin, cs.base_qpos, c2))
     arms = jnp.asarray(kin.moves_hands)
     idle = {"hold": cs.z, "stance": z_ref, "legs": jnp.where(arms, cs.z, z_ref), "arms": jnp.where(arms, z_ref, cs.z)}[settle]
     z = jnp.where((c2 >= 0) & (cs.k < cs.c2.shape[0]), z_new, idle)

@@ -71,6 +71,8 @@ class Starts:
     """(B,) push duration (s)."""
     push_offset: jax.Array
     """(B, 3) the push point's offset from the push site (m, world)."""
+    push_angle: jax.Array
+    """(B,) the push's direction from the robot's forward axis, turning left (rad; 0 forward)."""
     qpos: jax.Array
     """(B, nq) the pose at rest before the push."""
     ctrl: jax.Array
@@ -86,14 +88,19 @@ def starts(scene: Scene, stance, push, push_s: float = 0.1) -> Starts:
 def push_starts(scene: Scene, start: Starts, hold_s: float):
     """(B,) starts -> (sims after ``hold_s`` s, their measured abstract states): each start's pose is held while it is
     pushed for its own duration (at most ``hold_s``) and until ``hold_s``."""
-    n = int(round(hold_s / scene.dt))
 
     def one(s: Starts):
-        sim = rollout.reset(scene, s.stance, s.push, s.push_s, s.qpos, s.ctrl, s.push_offset)
-        sim, _, _ = rollout.simulate(scene, rollout.unplanned, sim, s.ctrl, n)
+        sim = pushed_sim(scene, s, hold_s)
         return sim, project(scene, sim.data, sim.contact)
 
     return jax.vmap(one)(start)
+
+
+def pushed_sim(scene: Scene, s: Starts, hold_s: float) -> rollout.FallSim:
+    """One start (unbatched) after ``hold_s`` s of its push phase: its pose held while pushed for its own duration."""
+    sim = rollout.reset(scene, s.stance, s.push, s.push_s, s.qpos, s.ctrl, s.push_offset, s.push_angle)
+    sim, _, _ = rollout.simulate(scene, rollout.unplanned, sim, s.ctrl, int(round(hold_s / scene.dt)))
+    return sim
 
 
 def push_phase(scene: Scene, stance, push, push_s: float = 0.1):
@@ -105,9 +112,10 @@ def starts_from(scene: Scene, stance, push, push_s: float) -> Starts:
     """The plain starts as JAX arrays: works on traced or sharded (stance, push), keeping their placement."""
     stance = jnp.asarray(stance, jnp.int32)
     b = stance.shape[0]
-    return Starts(stance=stance, push=jnp.asarray(push, jnp.float32), push_s=jnp.full(b, push_s, jnp.float32),
-                  push_offset=jnp.zeros((b, 3)), qpos=jnp.asarray(scene.stance_qpos, jnp.float32)[stance],
-                  ctrl=jnp.asarray(scene.stance_ctrl, jnp.float32)[stance])
+    f = jnp.float32
+    return Starts(stance=stance, push=jnp.asarray(push, f), push_s=jnp.full(b, push_s, f), push_offset=jnp.zeros((b, 3)),
+                  push_angle=jnp.zeros(b), qpos=jnp.asarray(scene.stance_qpos, f)[stance],
+                  ctrl=jnp.asarray(scene.stance_ctrl, f)[stance])
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 4, 5))
@@ -178,6 +186,8 @@ def random_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig) -> Starts:
     push = jax.random.uniform(k[1], (n,), minval=cfg.push_min, maxval=cfg.push_max)
     push_s = jax.random.uniform(k[2], (n,), minval=cfg.push_s_min, maxval=cfg.push_s_max)
     offset = cfg.push_offset_m * jax.random.normal(k[3], (n, 3))
+    # The direction's own key (folded in): the other draws stay those of forward-only sets.
+    angle = jax.random.uniform(jax.random.fold_in(key, 5), (n,), minval=-cfg.push_angle_max, maxval=cfg.push_angle_max)
     base = jnp.asarray(scene.stance_qpos, jnp.float32)[stance]
     joints = jnp.clip(base[:, adr] + cfg.joint_sigma * jax.random.normal(k[4], (n, len(adr))), lo, hi)
     qpos = base.at[:, adr].set(joints)
@@ -189,4 +199,4 @@ def random_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig) -> Starts:
 
     drop = jax.vmap(lowest)(qpos, stance) - jax.vmap(lowest)(base, stance)
     qpos = qpos.at[:, 2].add(-drop)
-    return Starts(stance=stance, push=push, push_s=push_s, push_offset=offset, qpos=qpos, ctrl=ctrl)
+    return Starts(stance=stance, push=push, push_s=push_s, push_offset=offset, push_angle=angle, qpos=qpos, ctrl=ctrl)

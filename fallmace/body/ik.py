@@ -41,6 +41,15 @@ class Kinematics:
     """(nu,) qpos address of each actuator's joint."""
     moves_hands: np.ndarray
     """(G,) bool: the group's joints move the hands (an arm group), not the legs or the torso."""
+    extended: np.ndarray
+    """(G,) the value of each arm group that extends the arm (the farthest hand from the shoulder, derived from the
+    MJCF); NaN for groups that do not bend the arm (the legs; the shoulder, which turns it without stretching it)."""
+    hands: int
+    """Index of the ``hands`` body part (-1: the robot has none)."""
+    brace: bool
+    """Brace the arms for a hand contact: while the hands are the stopper being prepared, the IK's null-space
+    reference extends the arms (``extended``), so that the impact goes along the bones rather than into the elbow
+    servos (``reference``)."""
 
 
 def _moves(m, joint: int, site: int) -> bool:
@@ -51,7 +60,46 @@ def _moves(m, joint: int, site: int) -> bool:
     return target == body
 
 
-def make_kinematics(scene: Scene) -> Kinematics:
+def _extended(m, groups, arms, hand_sites, base_qpos, n: int = 121) -> np.ndarray:
+    """(G,) per arm group the value (on an n-point grid of its range, the rest at ``base_qpos``) that puts the hands
+    farthest from their shoulders (the root-most arm joint's anchor); NaN where the distance does not change."""
+    import mujoco
+
+    d = mujoco.MjData(m)
+    out = np.full(len(groups), np.nan)
+    arm_joints = [m.joint(j).id for g, a in zip(groups, arms) if a for j in g]
+    for i, (g, arm) in enumerate(zip(groups, arms)):
+        if not arm:
+            continue
+        lo, hi = max(m.joint(j).range[0] for j in g), min(m.joint(j).range[1] for j in g)
+        grid = np.linspace(lo, hi, n)
+        reach = []
+        for v in grid:
+            d.qpos[:] = base_qpos
+            for j in g:
+                d.qpos[m.joint(j).qposadr[0]] = v
+            mujoco.mj_kinematics(m, d)
+            dist = 0.0
+            for s in hand_sites:
+                chain = [j for j in arm_joints if _moves(m, j, int(s))]
+                root = min(chain, key=lambda j: _depth(m, int(m.jnt_bodyid[j])))
+                dist += np.linalg.norm(d.site_xpos[s] - d.xanchor[root])
+            reach.append(dist)
+        reach = np.asarray(reach)
+        if reach.max() - reach.min() > 1e-4:
+            out[i] = grid[int(np.argmax(reach))]
+    return out
+
+
+def _depth(m, body: int) -> int:
+    depth = 0
+    while body > 0:
+        body, depth = int(m.body_parentid[body]), depth + 1
+    return depth
+
+
+def make_kinematics(scene: Scene, brace: bool = False) -> Kinematics:
+    """The IK's static pieces of ``scene``; ``brace``: ``Kinematics.brace``."""
     m = scene.mj_model
     groups = scene.spec.sampler.joint_groups
     width = max(len(g) for g in groups)
@@ -65,7 +113,9 @@ def make_kinematics(scene: Scene) -> Kinematics:
     names = scene.spec.part_names
     hand_sites = scene.part_sites[names.index("hands")] if "hands" in names else np.zeros(0, np.int32)
     arms = np.asarray([any(_moves(m, m.joint(n).id, int(s)) for n in g for s in hand_sites) for g in groups], bool)
-    return Kinematics(group_qposadr=adr, lo=lo, hi=hi, actuator_qposadr=act, moves_hands=arms)
+    extended = _extended(m, groups, arms, hand_sites, np.asarray(scene.stance_qpos)[0])
+    return Kinematics(group_qposadr=adr, lo=lo, hi=hi, actuator_qposadr=act, moves_hands=arms, extended=extended,
+                      hands=names.index("hands") if "hands" in names else -1, brace=brace)
 
 
 def pose(kin: Kinematics, base_qpos, z) -> jax.Array:
@@ -79,6 +129,16 @@ def pose(kin: Kinematics, base_qpos, z) -> jax.Array:
 def group_values(kin: Kinematics, qpos) -> jax.Array:
     """(G,) the group values of a pose (each group's first joint)."""
     return jnp.asarray(qpos)[jnp.asarray(kin.group_qposadr[:, 0])]
+
+
+def reference(kin: Kinematics, base_qpos, c2) -> jax.Array:
+    """(G,) the IK's null-space reference while preparing stopper ``c2``: the pose the fall started from, with the
+    arms extended when the hands are the stopper and ``kin.brace`` is set."""
+    z_ref = group_values(kin, base_qpos)
+    if not kin.brace or kin.hands < 0:
+        return z_ref
+    ext = jnp.asarray(np.nan_to_num(kin.extended), z_ref.dtype)
+    return jnp.where(jnp.asarray(np.isfinite(kin.extended)) & (c2 == kin.hands), ext, z_ref)
 
 
 def triple(scene: Scene, kin: Kinematics, base_qpos, z, c1, c2) -> jax.Array:

@@ -20,7 +20,7 @@ from mujoco import mjx
 
 from fallmace.body import contacts, events
 from fallmace.body.projection import project
-from fallmace.body.scene import Scene, push_wrench
+from fallmace.body.scene import Scene, push_direction, push_wrench
 
 TOUCH_N = 0.05  # a part touches the floor when its vertical contact force exceeds this (N)
 GRAVITY = 9.81
@@ -36,6 +36,8 @@ class FallSim:
     """Push duration (s)."""
     push_offset: jax.Array
     """(3,) the push point's offset from the push site, in the world (m)."""
+    push_dir: jax.Array
+    """(3,) the push's direction, a horizontal unit vector in the world (``scene.push_direction``)."""
     touching0: jax.Array
     """(P + 1,) parts on the floor at the start (the stance's support)."""
     first_touch: jax.Array
@@ -82,10 +84,10 @@ def tumbled(max_pitch) -> jax.Array:
     return jnp.asarray(max_pitch) > TUMBLE_PITCH
 
 
-def reset(scene: Scene, stance, push, push_s=0.1, qpos=None, ctrl=None, push_offset=None) -> FallSim:
+def reset(scene: Scene, stance, push, push_s=0.1, qpos=None, ctrl=None, push_offset=None, push_angle=0.0) -> FallSim:
     """A fall at rest in stance ``stance`` (index into the robot's stances), about to be pushed with ``push`` N for
     ``push_s`` s; ``qpos``/``ctrl`` replace the stance's keyframe (a perturbed stance), ``push_offset`` (3,) moves the
-    push point (m, world)."""
+    push point (m, world), ``push_angle`` turns the push from the forward axis to the left (rad)."""
     m = scene.mjx_model
     d = mjx.make_data(m)
     qpos = jnp.asarray(scene.stance_qpos)[stance] if qpos is None else qpos
@@ -98,16 +100,18 @@ def reset(scene: Scene, stance, push, push_s=0.1, qpos=None, ctrl=None, push_off
     pitch = torso_pitch(scene, d)
     offset = jnp.zeros(3) if push_offset is None else jnp.asarray(push_offset, jnp.float32)
     return FallSim(data=d, meter=contacts.meter_init(p, scene.dt), push=jnp.float32(push), push_s=jnp.float32(push_s),
-                   push_offset=offset, touching0=forces > TOUCH_N, first_touch=jnp.full(p + 1, jnp.inf), contact=pivot,
-                   new_contact=jnp.bool_(False), peak_accel_g=jnp.float32(0.0), forces=forces, pitch=pitch, max_pitch=pitch,
-                   log=events.log_init(), qpos0=d.qpos, ctrl0=d.ctrl)
+                   push_offset=offset, push_dir=push_direction(scene, jnp.float32(push_angle)), touching0=forces > TOUCH_N,
+                   first_touch=jnp.full(p + 1, jnp.inf), contact=pivot, new_contact=jnp.bool_(False),
+                   peak_accel_g=jnp.float32(0.0), forces=forces, pitch=pitch, max_pitch=pitch, log=events.log_init(),
+                   qpos0=d.qpos, ctrl0=d.ctrl)
 
 
-def step(scene: Scene, sim: FallSim, targets) -> FallSim:
-    """One physics step with actuator position targets ``targets`` (nu,)."""
+def step(scene: Scene, sim: FallSim, targets, log_contacts: bool = True) -> FallSim:
+    """One physics step with actuator position targets ``targets`` (nu,); ``log_contacts`` False leaves ``sim.log`` as it is
+    (no projection per step: the learning environment, which does not read it)."""
     m, d = scene.mjx_model, sim.data
     pushing = d.time < sim.push_s
-    xfrc = jnp.where(pushing, push_wrench(scene, d, sim.push, sim.push_offset), 0.0)
+    xfrc = jnp.where(pushing, push_wrench(scene, d, sim.push, sim.push_offset, sim.push_dir), 0.0)
     d = mjx.step(m, d.replace(ctrl=targets, xfrc_applied=xfrc))
     forces = contacts.part_forces(scene, d)
     meter = contacts.meter_update(sim.meter, forces, scene.mass, GRAVITY, scene.dt)
@@ -124,8 +128,10 @@ def step(scene: Scene, sim: FallSim, targets) -> FallSim:
     contact = jnp.where(new, jnp.argmax(stopper), sim.contact).astype(jnp.int32)
     accel = jnp.linalg.norm(d.sensordata[scene.imu_adr: scene.imu_adr + 3]) / GRAVITY
     pitch = unwrap_step(sim.pitch, torso_pitch(scene, d))
-    log = events.log_update(sim.log, new, contact, d.time, meter.ring.sum(), project(scene, d, contact),
-                            contacts.window_steps(scene.dt))
+    log = sim.log
+    if log_contacts:
+        log = events.log_update(log, new, contact, d.time, meter.ring.sum(), project(scene, d, contact),
+                                contacts.window_steps(scene.dt))
     return sim.replace(data=d, meter=meter, first_touch=first, contact=contact, new_contact=new,
                        peak_accel_g=jnp.maximum(sim.peak_accel_g, accel), forces=forces, pitch=pitch,
                        max_pitch=jnp.maximum(sim.max_pitch, pitch), log=log)

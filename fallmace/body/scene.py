@@ -93,10 +93,17 @@ def make_scene(spec: RobotSpec) -> Scene:
                  dt=float(m.opt.timestep))
 
 
-def push_wrench(scene: Scene, d: mjx.Data, force, offset=None) -> jax.Array:
-    """xfrc_applied (nbody, 6) for a push of ``force`` N along the robot's forward axis at the push site, moved by
-    ``offset`` (3,) m in the world if given."""
-    f = jnp.asarray(force) * jnp.asarray(scene.forward, jnp.float32)
+def push_direction(scene: Scene, angle) -> jax.Array:
+    """(3,) the horizontal unit vector ``angle`` rad from the robot's forward axis, turning left (about up)."""
+    fw, up = jnp.asarray(scene.forward, jnp.float32), jnp.asarray(scene.up, jnp.float32)
+    return jnp.cos(angle) * fw + jnp.sin(angle) * jnp.cross(up, fw)
+
+
+def push_wrench(scene: Scene, d: mjx.Data, force, offset=None, direction=None) -> jax.Array:
+    """xfrc_applied (nbody, 6) for a push of ``force`` N at the push site along ``direction`` (3,) (default the
+    robot's forward axis), the point moved by ``offset`` (3,) m in the world if given."""
+    direction = jnp.asarray(scene.forward, jnp.float32) if direction is None else direction
+    f = jnp.asarray(force) * direction
     point = d.site_xpos[scene.push_site] + (0.0 if offset is None else offset)
     arm = point - d.xipos[scene.push_body]
     wrench = jnp.concatenate([f, jnp.cross(arm, f)])

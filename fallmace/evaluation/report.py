@@ -24,6 +24,7 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
         raise ValueError(f"EvalConfig.last_parts: unknown body part(s) {unknown}; "
                          f"known: {', '.join(run.experiment.spec.part_names)}")
     finetuned = finetuned_policy(run, config) if config.full_body else None
+    joint = joint_policy(run, config) if config.full_body else None
     if config.states:
         states = read_states(config.states, run.experiment.spec)
         source = f"states from {config.states}"
@@ -50,7 +51,7 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
 
         body = full_body(run, out / "full_body", config.pushes, config.render, log, finetuned=finetuned,
                          random_falls=config.random_falls, random_seed=config.random_seed, random=config.random,
-                         settle=config.settle, last_parts=config.last_parts)
+                         settle=config.settle, last_parts=config.last_parts, joint=joint)
     strat = strategies(run, body["push_mapping"] if body else None)
     write_csv(out / "strategies.csv", strat)
     sweep_rows = None
@@ -69,6 +70,21 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
     log(terminal_table(summary, strat))
     log(f"outputs: {out}")
     return summary
+
+
+def joint_policy(run, config):
+    """The controller inputs of the joint-space policy that ``config.joint_policy`` names (None if none)."""
+    if not config.joint_policy:
+        return None
+    from fallmace.rl.controller import load_inputs
+    from fallmace.rl.training import EXPORT
+
+    path = pathlib.Path(config.joint_policy)
+    path = path / EXPORT if path.is_dir() else path
+    try:
+        return load_inputs(path, run.experiment.body.scene)
+    except (OSError, ValueError, KeyError) as e:
+        raise SystemExit(f"eval.py --joint-policy {config.joint_policy}: {e}") from None
 
 
 def finetuned_policy(run, config) -> dict | None:

@@ -121,3 +121,11 @@ def finetune_curve(path: pathlib.Path, iterations, values, start: float, title: 
     ax.plot(iterations, values, marker="o", ms=3, label="fine-tuned policy")
     ax.axhline(start, color="C0", ls="--", lw=1, label=f"abstract-only policy ({start:.3f})")
     _finish(path, fig, ax, "fine-tuning iteration", "mean max impulse (N s)", title, {"fontsize": 8})
+
+
+def ppo_curve(path: pathlib.Path, rows: list[dict], title: str = "") -> None:
+    """PPO's evaluation falls over training: mean max impulse (N s) against environment steps."""
+    fig, ax = _axes()
+    steps = [r["step"] for r in rows]
+    ax.plot(steps, [r.get("episode_max_impulse", float("nan")) for r in rows], marker="o", ms=3, label="PPO policy")
+    _finish(path, fig, ax, "environment steps", "mean max impulse (N s)", title, {"fontsize": 8})

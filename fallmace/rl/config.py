@@ -1,0 +1,123 @@
+"""Configuration of the joint-space fall environment and its PPO training (frozen dataclasses, validated when built).
+
+The field docstrings are ``train_ppo.py --help``. There is no paper setting to
+default to (the paper names deep RL in joint space as future work); the defaults
+are the real run on one GPU, the ``quick`` preset a CPU smoke run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+from fallmace.config import RandomFallsConfig, _check
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """The fall environment (``fallmace.rl.env.FallEnv``)."""
+
+    control_hz: float = 50.0
+    """Control rate (Hz): new joint targets every 1 / control_hz s, held over the 1 ms physics steps between (the
+    servos' own loop). 50 Hz gives the policy a decision per 20 ms impulse window."""
+    duration_s: float = 1.5
+    """Length of a fall from the push's start (s), as eval.py --full-body's."""
+    action_scale: float = 1.0
+    """Joint target offset (rad) from the start pose's at an action of +-1."""
+    head_weight: float = 0.0
+    """Weight (N s per G) of the rise of the head's peak acceleration in the reward (0: the max impulse alone)."""
+    tumble_penalty: float = 0.0
+    """Penalty (N s) charged once when the torso passes upside down (a fall over the head)."""
+    settle_speed: float = 0.05
+    """The episode ends once every joint moves slower than this after the push (rad/s, m/s): the fall is over."""
+    random: RandomFallsConfig = RandomFallsConfig()
+    """The starts (``falls.random_starts``); ``random.push_angle_max`` pi: pushes from any horizontal direction."""
+
+    def __post_init__(self):
+        n = type(self).__name__
+        _check(n, "control_hz", self.control_hz, 1.0, 1000.0)
+        _check(n, "duration_s", self.duration_s, self.random.push_s_max + 0.05, 10.0)
+        _check(n, "action_scale", self.action_scale, 0.0, 3.2, lo_open=True)
+        _check(n, "head_weight", self.head_weight, 0.0, 10.0)
+        _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
+        _check(n, "settle_speed", self.settle_speed, 0.0, 10.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """train_ppo.py: a joint-space fall policy learned end to end in MJX with Brax's PPO (docs/rl.md)."""
+
+    robot: str = "bioloidgp"
+    """Robot: a folder name under fallmace/robots/ or a path to a robot folder."""
+    seed: int = 0
+    """Seed of the starts, the network and the exploration."""
+    env: EnvConfig = EnvConfig()
+    num_timesteps: int = 30_000_000
+    """Environment (control) steps of training."""
+    num_envs: int = 4096
+    """Falls rolled out in parallel. Brax's auto-reset returns each to its first start: num_envs distinct starts."""
+    unroll_length: int = 10
+    """Control steps per rollout segment."""
+    batch_size: int = 512
+    """Segments per minibatch."""
+    num_minibatches: int = 32
+    """Minibatches per update epoch (batch_size x num_minibatches must be a multiple of num_envs)."""
+    num_updates_per_batch: int = 4
+    """Epochs over each batch."""
+    learning_rate: float = 3e-4
+    """Adam step size."""
+    entropy_cost: float = 1e-3
+    """Entropy bonus weight."""
+    discounting: float = 0.995
+    """Discount per control step (close to 1: the return is the fall's max impulse)."""
+    reward_scaling: float = 10.0
+    """Reward multiplier inside PPO (a fall's impulse is about 1 N s)."""
+    policy_hidden: tuple[int, ...] = (128, 128, 128)
+    """Hidden layer sizes of the policy MLP."""
+    value_hidden: tuple[int, ...] = (256, 256, 256)
+    """Hidden layer sizes of the value MLP."""
+    num_evals: int = 20
+    """Evaluations (and checkpoints) over the run, on num_eval_envs fresh falls."""
+    num_eval_envs: int = 256
+    """Falls of each evaluation."""
+    out_dir: str = "runs"
+    """Parent directory of the run directories."""
+    run_name: str = ""
+    """Run directory name under out_dir (default: ppo-<timestamp>)."""
+    cache_dir: str = ""
+    """Cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)."""
+    progress: bool = True
+    """Print each evaluation."""
+
+    def __post_init__(self):
+        n = type(self).__name__
+        for field, lo in (("seed", 0), ("num_timesteps", 1), ("num_envs", 1), ("unroll_length", 1), ("batch_size", 1),
+                          ("num_minibatches", 1), ("num_updates_per_batch", 1), ("num_evals", 1), ("num_eval_envs", 1)):
+            value = getattr(self, field)
+            if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= 2**40:
+                raise ValueError(f"{n}.{field} must be an integer in [{lo}, {2**40}]; got {value!r}")
+        if (self.batch_size * self.num_minibatches) % self.num_envs:
+            raise ValueError(f"{n}.batch_size x num_minibatches ({self.batch_size} x {self.num_minibatches}) must be a "
+                             f"multiple of num_envs ({self.num_envs})")
+        _check(n, "learning_rate", self.learning_rate, 0.0, 1.0, lo_open=True)
+        _check(n, "entropy_cost", self.entropy_cost, 0.0, 1.0)
+        _check(n, "discounting", self.discounting, 0.0, 1.0, lo_open=True)
+        _check(n, "reward_scaling", self.reward_scaling, 0.0, 1e6, lo_open=True)
+        for field in ("policy_hidden", "value_hidden"):
+            sizes = getattr(self, field)
+            if not sizes or any(not isinstance(s, int) or not 1 <= s <= 4096 for s in sizes):
+                raise ValueError(f"{n}.{field} must be layer sizes in [1, 4096]; got {sizes!r}")
+
+    def to_json(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self), default=str))
+
+
+PPO_PRESETS: dict[str, tuple[str, PPOConfig]] = {
+    "gpu": ("the real run on one GPU (default)", PPOConfig()),
+    "quick": ("a CPU smoke run: 64 falls of 0.6 s at 25 Hz, 8192 steps",
+              PPOConfig(env=EnvConfig(control_hz=25.0, duration_s=0.6), num_timesteps=8192, num_envs=64, unroll_length=8,
+                        batch_size=32, num_minibatches=4, num_updates_per_batch=4, learning_rate=1e-3,
+                        policy_hidden=(32, 32), value_hidden=(64, 64), num_evals=2, num_eval_envs=64)),
+}
+"""train_ppo.py's ``--preset`` choices: (description, config)."""
+

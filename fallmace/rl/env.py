@@ -1,0 +1,166 @@
+"""The pushed fall as a reinforcement-learning environment in MJX, in the Brax / MuJoCo Playground shape.
+
+``FallEnv.reset(key)`` draws a randomised start (``falls.random_starts``: stance,
+push force, duration, point, direction, perturbed joints), holds the stance while
+the push acts (the push phase every controller of ``eval.py --full-body`` sees)
+and returns a ``State``; ``FallEnv.step(state, action)`` applies joint position
+targets for one control period. Both are pure, jittable and vmappable; Brax's
+wrappers and PPO (``fallmace.rl.ppo``) take the env as it is (duck-typed: it has
+``reset``, ``step``, ``observation_size`` and ``action_size``).
+
+Reward: the decrease of the running maximum of the 20 ms whole-body impulse
+(``contacts.ImpulseMeter``, the meter of ``eval.py --full-body``) over the control
+period, so that an episode's return telescopes to minus the fall's max impulse
+(N s); optional terms subtract the rise of the head's peak acceleration (weighted,
+N s per G) and a penalty the first time the torso passes upside down (a fall over
+the head, ``rollout.tumbled``). docs/rl.md gives the observation's layout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from fallmace.body import falls, rollout
+from fallmace.body.projection import project
+from fallmace.body.scene import Scene
+from fallmace.rl.config import EnvConfig
+
+
+@struct.dataclass
+class State:
+    """One environment's state (Brax's ``envs.State`` fields)."""
+
+    pipeline_state: rollout.FallSim
+    obs: jax.Array
+    """(observation_size,) what the robot senses (``observe``)."""
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict = struct.field(default_factory=dict)
+    info: dict = struct.field(default_factory=dict)
+
+
+def feet_parts(scene: Scene) -> np.ndarray:
+    """The body parts that touch the floor in some stance at rest (the feet): the parts with contact flags."""
+    touching = np.zeros(scene.n_parts, bool)
+    for st in range(len(scene.spec.stances)):
+        sim = rollout.reset(scene, st, 0.0)
+        touching |= np.asarray(sim.touching0)[:-1]
+    return np.flatnonzero(touching)
+
+
+def observe(scene: Scene, feet, sim: rollout.FallSim) -> jax.Array:
+    """The observation (float32) of a fall's state; layout (docs/rl.md), with nu actuators and P body parts:
+
+    - nu joint angles minus the targets that held the start pose (rad);
+    - nu joint velocities (rad/s, x 0.1);
+    - 3: gravity's direction in the torso's frame (the IMU's tilt);
+    - 3: the torso's angular velocity in its frame (the IMU's gyro, rad/s, x 0.1);
+    - 3: the head accelerometer (G);
+    - len(feet): floor contact flags of the feet;
+    - 1: time since the start (s);
+    - P: the current contact part, one-hot; 4: the projected abstract state about it (theta1 rad, dtheta1 rad/s
+      x 0.1, r1 m x 5, dr1 m/s), an estimate from the joint angles and the IMU.
+    """
+    m, d = scene.mjx_model, sim.data
+    act = jnp.asarray(scene.mj_model.actuator_trnid[:, 0])
+    q = d.qpos[jnp.asarray(scene.mj_model.jnt_qposadr)[act]]
+    dq = d.qvel[jnp.asarray(scene.mj_model.jnt_dofadr)[act]]
+    rot = d.xmat[scene.torso_body]
+    gravity = rot.T @ jnp.asarray([0.0, 0.0, -1.0])
+    gyro = d.qvel[3:6]  # the free joint's angular velocity, in the torso's frame
+    accel = d.sensordata[scene.imu_adr: scene.imu_adr + 3] / rollout.GRAVITY
+    touch = (sim.forces[jnp.asarray(feet)] > rollout.TOUCH_N).astype(jnp.float32)
+    s = project(scene, d, sim.contact)
+    abstract = jnp.stack([s.theta1, 0.1 * s.dtheta1, 5.0 * s.r1, s.dr1])
+    contact = jax.nn.one_hot(sim.contact, scene.n_parts)
+    del m
+    obs = jnp.concatenate([q - sim.ctrl0, 0.1 * dq, gravity, 0.1 * gyro, accel, touch, d.time[None], contact, abstract])
+    return jnp.nan_to_num(obs.astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def observation_size(scene: Scene, feet) -> int:
+    nu = scene.mj_model.nu
+    return 2 * nu + 9 + len(feet) + 1 + scene.n_parts + 4
+
+
+def targets(scene: Scene, sim: rollout.FallSim, action, scale: float) -> jax.Array:
+    """(nu,) actuator targets of an action in [-1, 1]^nu: offsets of ``scale`` rad from the start pose's targets,
+    clipped to the actuators' control ranges."""
+    lo, hi = jnp.asarray(scene.mj_model.actuator_ctrlrange, jnp.float32).T
+    return jnp.clip(sim.ctrl0 + scale * jnp.clip(action, -1.0, 1.0), lo, hi)
+
+
+def settled(sim: rollout.FallSim, speed: float) -> jax.Array:
+    """The fall is over: after the push, every joint (and the free joint) slower than ``speed`` (rad/s, m/s)."""
+    return (sim.data.time > sim.push_s) & (jnp.abs(sim.data.qvel).max() < speed)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FallEnv:
+    """The fall environment of a robot's scene (static; hashable by identity, as the scene)."""
+
+    scene: Scene
+    config: EnvConfig = EnvConfig()
+    feet: np.ndarray = dataclasses.field(default=None)
+
+    def __post_init__(self):
+        if self.feet is None:
+            object.__setattr__(self, "feet", feet_parts(self.scene))
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control step."""
+        return max(1, int(round(1.0 / (self.config.control_hz * self.scene.dt))))
+
+    @property
+    def episode_steps(self) -> int:
+        """Control steps from the push's end to ``duration_s``."""
+        hold = self.config.random.push_s_max
+        return int(np.ceil((self.config.duration_s - hold) / (self.substeps * self.scene.dt)))
+
+    @property
+    def observation_size(self) -> int:
+        return observation_size(self.scene, self.feet)
+
+    @property
+    def action_size(self) -> int:
+        return self.scene.mj_model.nu
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    def reset(self, rng) -> State:
+        """A randomised start, pushed with the stance held until the push phase's end (``push_s_max``)."""
+        start = jax.tree.map(lambda x: x[0], falls.random_starts(self.scene, rng, 1, self.config.random))
+        sim = falls.pushed_sim(self.scene, start, self.config.random.push_s_max)
+        zero = jnp.float32(0.0)
+        info = {"max_window": zero, "peak_g": zero, "tumbled": jnp.bool_(False)}
+        metrics = {"max_impulse": zero, "head_peak_g": zero, "tumbled": zero}
+        return State(pipeline_state=sim, obs=observe(self.scene, self.feet, sim), reward=zero, done=zero,
+                     metrics=metrics, info=info)
+
+    def step(self, state: State, action) -> State:
+        """One control period with the targets of ``action`` (nu,) in [-1, 1]."""
+        cfg, sim = self.config, state.pipeline_state
+        ctrl = targets(self.scene, sim, action, cfg.action_scale)
+        sim = jax.lax.fori_loop(0, self.substeps, lambda _, s: rollout.step(self.scene, s, ctrl, log_contacts=False), sim)
+        finite = jnp.all(jnp.isfinite(sim.data.qpos))
+        window, peak = sim.meter.max_window, sim.peak_accel_g
+        tumbled = rollout.tumbled(sim.max_pitch)
+        info = state.info
+        reward = -(window - info["max_window"]) - cfg.head_weight * (peak - info["peak_g"])
+        reward = reward - cfg.tumble_penalty * (tumbled & ~info["tumbled"])
+        reward = jnp.where(finite, reward, 0.0).astype(jnp.float32)
+        done = (~finite) | settled(sim, cfg.settle_speed) | (sim.data.time >= cfg.duration_s - 0.5 * self.scene.dt)
+        # Per-step increments: Brax's episode metrics sum them to the fall's max impulse, head peak and tumble flag.
+        metrics = {**state.metrics, "max_impulse": window - info["max_window"], "head_peak_g": peak - info["peak_g"],
+                   "tumbled": (tumbled & ~info["tumbled"]).astype(jnp.float32)}
+        info = {**info, "max_window": window, "peak_g": peak, "tumbled": tumbled}
+        return state.replace(pipeline_state=sim, obs=observe(self.scene, self.feet, sim), reward=reward,
+                             done=done.astype(jnp.float32), metrics=metrics, info=info)

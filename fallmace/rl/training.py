@@ -1,0 +1,145 @@
+"""A PPO run of the fall environment: the run directory, the metrics log, checkpoints and the numpy export.
+
+``run_ppo`` trains as ``PPOConfig`` says and writes, in the run directory:
+config.json (the resolved config), metrics.jsonl (one row per evaluation),
+checkpoint.msgpack (the latest parameters and their step, written atomically),
+joint_policy.npz (the deterministic policy for ``fallmace.deploy.joint_policy``),
+training_curve.png and summary.json. ``resume`` continues from the checkpoint
+for the steps that are left.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import time
+
+import jax
+import numpy as np
+from flax import serialization
+
+from fallmace.body.scene import make_scene
+from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT
+from fallmace.infra.storage import atomic_write
+from fallmace.model.robot import load_robot
+from fallmace.rl import ppo
+from fallmace.rl.config import PPOConfig
+from fallmace.rl.env import FallEnv
+
+CHECKPOINT = "checkpoint.msgpack"
+EXPORT = "joint_policy.npz"
+METRICS = "metrics.jsonl"
+
+
+def make_env(cfg: PPOConfig) -> FallEnv:
+    return FallEnv(make_scene(load_robot(cfg.robot)), cfg.env)
+
+
+def export(path: pathlib.Path, env: FallEnv, params) -> None:
+    """The deterministic policy (``ppo.export_arrays``) and what a robot needs to run it, in one ``.npz``."""
+    arrays = ppo.export_arrays(params)
+    m = env.scene.mj_model
+    meta = {"format": JOINT_POLICY_FORMAT, "robot": env.scene.spec.name, "observation_size": env.observation_size,
+            "action_size": env.action_size, "n_layers": sum(k.startswith("w") for k in arrays),
+            "action_scale": env.config.action_scale, "control_hz": env.config.control_hz,
+            "feet": [env.scene.spec.part_names[i] for i in env.feet],
+            "actuators": [m.actuator(i).name for i in range(m.nu)], "ctrl_range": m.actuator_ctrlrange.tolist()}
+
+    def write(f):
+        np.savez(f, __meta__=np.asarray(json.dumps(meta, sort_keys=True)), **arrays)
+
+    atomic_write(path, write)
+
+
+def initial_params(env: FallEnv, cfg: PPOConfig):
+    """The untrained parameters (Brax's initialisation at ``cfg.seed``): the template a checkpoint restores into."""
+    import dataclasses
+
+    return ppo.train(env, dataclasses.replace(cfg, num_timesteps=0))[1]
+
+
+def save_checkpoint(run_dir: pathlib.Path, step: int, params, identity: dict) -> None:
+    blob = serialization.to_bytes({"params": jax.device_get(params)})
+    head = json.dumps({"step": int(step), "identity": identity}).encode()
+    atomic_write(run_dir / CHECKPOINT, lambda f: f.write(len(head).to_bytes(8, "little") + head + blob))
+
+
+def load_checkpoint(run_dir: pathlib.Path, template, identity: dict):
+    """(step, params) of the run's checkpoint; a corrupt one, or one of another config, is refused."""
+    path = run_dir / CHECKPOINT
+    try:
+        raw = path.read_bytes()
+        n = int.from_bytes(raw[:8], "little")
+        head = json.loads(raw[8: 8 + n])
+        params = serialization.from_bytes({"params": template}, raw[8 + n:])["params"]
+    except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
+        raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(e).__name__}: {e})") from e
+    if head["identity"] != identity:
+        raise ValueError(f"checkpoint {path} was written by another configuration; not resumed")
+    return head["step"], params
+
+
+def identity(cfg: PPOConfig) -> dict:
+    """The fields a checkpoint must share to be resumed (not paths, names or progress)."""
+    d = cfg.to_json()
+    for k in ("out_dir", "run_name", "cache_dir", "progress"):
+        d.pop(k)
+    return d
+
+
+def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=print) -> dict:
+    """Train (or continue) the run in ``run_dir``; returns the summary (also written to summary.json)."""
+    import dataclasses
+
+    env = make_env(cfg)
+    ident = identity(cfg)
+    start_step, restore, train_s = 0, None, 0.0
+    rows: list[dict] = []
+    if resume:
+        start_step, restore = load_checkpoint(run_dir, initial_params(env, cfg), ident)
+        summary_path = run_dir / "summary.json"
+        train_s = json.loads(summary_path.read_text()).get("train_s", 0.0) if summary_path.is_file() else 0.0
+        if (run_dir / METRICS).is_file():
+            rows = [json.loads(line) for line in (run_dir / METRICS).read_text().splitlines() if line.strip()]
+            rows = [r for r in rows if r["step"] <= start_step]
+    left = cfg.num_timesteps - start_step
+    t0 = time.perf_counter()
+    state = {"params": restore, "step": start_step}
+
+    def progress(step, metrics):
+        row = {"step": int(start_step + step), "wall_s": round(train_s + time.perf_counter() - t0, 2)}
+        row |= {k.removeprefix("eval/"): float(v) for k, v in metrics.items() if k.startswith("eval/")}
+        rows.append(row)
+        atomic_write(run_dir / METRICS, lambda f: f.write("".join(json.dumps(r) + "\n" for r in rows).encode()))
+        if cfg.progress:
+            log(f"step {row['step']:>10}  mean max impulse {row.get('episode_max_impulse', float('nan')):.3f} N s  "
+                f"head {row.get('episode_head_peak_g', float('nan')):.1f} G  "
+                f"tumbles {row.get('episode_tumbled', float('nan')):.1%}  ({row['wall_s']:.0f} s)", flush=True)
+
+    def params_fn(step, make_policy, params):
+        state["params"], state["step"] = params, start_step + int(step)
+        save_checkpoint(run_dir, state["step"], params, ident)
+        export(run_dir / EXPORT, env, params)
+
+    if left > 0:
+        _, params, _ = ppo.train(env, dataclasses.replace(cfg, num_timesteps=left), progress, params_fn, restore)
+        state["params"], state["step"] = params, cfg.num_timesteps
+        save_checkpoint(run_dir, state["step"], params, ident)
+        export(run_dir / EXPORT, env, params)
+    train_s += time.perf_counter() - t0
+    last = rows[-1] if rows else {}
+    summary = {"env_steps": int(state["step"]), "train_s": round(train_s, 1), "device": jax.devices()[0].device_kind,
+               "eval_mean_max_impulse": last.get("episode_max_impulse"), "eval_head_peak_g": last.get("episode_head_peak_g"),
+               "eval_tumble_rate": last.get("episode_tumbled"), "control_hz": cfg.env.control_hz,
+               "episode_steps": env.episode_steps, "observation_size": env.observation_size, "action_size": env.action_size}
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _curve(run_dir, rows)
+    return summary
+
+
+def _curve(run_dir: pathlib.Path, rows: list[dict]) -> None:
+    if not rows:
+        return
+    from fallmace.infra.plots import ppo_curve
+
+    ppo_curve(run_dir / "training_curve.png", rows)
