@@ -1,4 +1,4 @@
-"""Train a joint-space fall policy end to end in MJX with Brax's PPO (docs/rl.md).
+"""Train a joint-space fall policy end to end in MJX with Brax's PPO (docs/rl.md); --resume RUN_DIR continues a run.
 
 Each episode is a randomised pushed fall of the full robot (stance, push force,
 duration, point and, with --env.random.push-angle-max, direction); the policy

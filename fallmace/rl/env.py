@@ -45,11 +45,19 @@ class State:
 
 
 def feet_parts(scene: Scene) -> np.ndarray:
-    """The body parts that touch the floor in some stance at rest (the feet): the parts with contact flags."""
+    """The body parts that touch the floor in some stance at rest (the feet): the parts with contact flags
+    (CPU MuJoCo on the keyframes, as ``rollout.reset`` judges a touch)."""
+    import mujoco
+
+    from fallmace.body.contacts import part_forces_cpu
+
+    m = scene.mj_model
+    d = mujoco.MjData(m)
     touching = np.zeros(scene.n_parts, bool)
     for st in range(len(scene.spec.stances)):
-        sim = rollout.reset(scene, st, 0.0)
-        touching |= np.asarray(sim.touching0)[:-1]
+        d.qpos[:], d.ctrl[:] = scene.stance_qpos[st], scene.stance_ctrl[st]
+        mujoco.mj_forward(m, d)
+        touching |= part_forces_cpu(scene, d)[:-1] > rollout.TOUCH_N
     return np.flatnonzero(touching)
 
 

@@ -50,6 +50,25 @@ def network_factory(cfg: PPOConfig):
                              value_hidden_layer_sizes=tuple(cfg.value_hidden))
 
 
+def make_networks(env, cfg: PPOConfig):
+    """Brax's PPO networks for ``env`` at ``cfg``'s sizes, with the observation normaliser ``ppo.train`` uses."""
+    from brax.training.acme import running_statistics
+
+    return network_factory(cfg)(env.observation_size, env.action_size,
+                                preprocess_observations_fn=running_statistics.normalize)
+
+
+def init_params(env, cfg: PPOConfig, key):
+    """Fresh parameters (normaliser, policy, value) in ``ppo.train``'s layout, built without the environment (the
+    template a checkpoint restores into)."""
+    from brax.training.acme import running_statistics
+
+    nets = make_networks(env, cfg)
+    k1, k2 = jax.random.split(key)
+    norm = running_statistics.init_state(jax.ShapeDtypeStruct((env.observation_size,), jnp.float32))
+    return norm, nets.policy_network.init(k1), nets.value_network.init(k2)
+
+
 def train(env, cfg: PPOConfig, progress_fn=None, params_fn=None, restore_params=None):
     """Brax's ``ppo.train`` on ``env`` with ``cfg``: (make_policy, params (normaliser, policy, value), metrics).
     ``progress_fn(step, metrics)`` is called at each evaluation, ``params_fn(step, make_policy, params)`` too."""

@@ -51,13 +51,6 @@ def export(path: pathlib.Path, env: FallEnv, params) -> None:
     atomic_write(path, write)
 
 
-def initial_params(env: FallEnv, cfg: PPOConfig):
-    """The untrained parameters (Brax's initialisation at ``cfg.seed``): the template a checkpoint restores into."""
-    import dataclasses
-
-    return ppo.train(env, dataclasses.replace(cfg, num_timesteps=0))[1]
-
-
 def save_checkpoint(run_dir: pathlib.Path, step: int, params, identity: dict) -> None:
     blob = serialization.to_bytes({"params": jax.device_get(params)})
     head = json.dumps({"step": int(step), "identity": identity}).encode()
@@ -96,7 +89,7 @@ def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=pri
     start_step, restore, train_s = 0, None, 0.0
     rows: list[dict] = []
     if resume:
-        start_step, restore = load_checkpoint(run_dir, initial_params(env, cfg), ident)
+        start_step, restore = load_checkpoint(run_dir, ppo.init_params(env, cfg, jax.random.PRNGKey(0)), ident)
         summary_path = run_dir / "summary.json"
         train_s = json.loads(summary_path.read_text()).get("train_s", 0.0) if summary_path.is_file() else 0.0
         if (run_dir / METRICS).is_file():
