@@ -74,19 +74,19 @@ def observe(scene: Scene, feet, sim: rollout.FallSim) -> jax.Array:
     - P: the current contact part, one-hot; 4: the projected abstract state about it (theta1 rad, dtheta1 rad/s
       x 0.1, r1 m x 5, dr1 m/s), an estimate from the joint angles and the IMU.
     """
-    m, d = scene.mjx_model, sim.data
+    d = sim.data
     act = jnp.asarray(scene.mj_model.actuator_trnid[:, 0])
     q = d.qpos[jnp.asarray(scene.mj_model.jnt_qposadr)[act]]
     dq = d.qvel[jnp.asarray(scene.mj_model.jnt_dofadr)[act]]
     rot = d.xmat[scene.torso_body]
     gravity = rot.T @ jnp.asarray([0.0, 0.0, -1.0])
-    gyro = d.qvel[3:6]  # the free joint's angular velocity, in the torso's frame
+    free = int(scene.mj_model.jnt_dofadr[scene.mj_model.body_jntadr[scene.torso_body]])
+    gyro = d.qvel[free + 3: free + 6]  # the free joint's angular velocity, in the torso's frame
     accel = d.sensordata[scene.imu_adr: scene.imu_adr + 3] / rollout.GRAVITY
     touch = (sim.forces[jnp.asarray(feet)] > rollout.TOUCH_N).astype(jnp.float32)
     s = project(scene, d, sim.contact)
     abstract = jnp.stack([s.theta1, 0.1 * s.dtheta1, 5.0 * s.r1, s.dr1])
     contact = jax.nn.one_hot(sim.contact, scene.n_parts)
-    del m
     obs = jnp.concatenate([q - sim.ctrl0, 0.1 * dq, gravity, 0.1 * gyro, accel, touch, d.time[None], contact, abstract])
     return jnp.nan_to_num(obs.astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)
 
