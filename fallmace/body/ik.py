@@ -68,6 +68,9 @@ def _extended(m, groups, arms, hand_sites, base_qpos, n: int = 121) -> np.ndarra
     d = mujoco.MjData(m)
     out = np.full(len(groups), np.nan)
     arm_joints = [m.joint(j).id for g, a in zip(groups, arms) if a for j in g]
+    # Per hand site, the root-most arm joint on its chain (the shoulder): its anchor is where the reach is measured.
+    shoulders = [min((j for j in arm_joints if _moves(m, j, int(s))), key=lambda j: _depth(m, int(m.jnt_bodyid[j])))
+                 for s in hand_sites]
     for i, (g, arm) in enumerate(zip(groups, arms)):
         if not arm:
             continue
@@ -79,12 +82,7 @@ def _extended(m, groups, arms, hand_sites, base_qpos, n: int = 121) -> np.ndarra
             for j in g:
                 d.qpos[m.joint(j).qposadr[0]] = v
             mujoco.mj_kinematics(m, d)
-            dist = 0.0
-            for s in hand_sites:
-                chain = [j for j in arm_joints if _moves(m, j, int(s))]
-                root = min(chain, key=lambda j: _depth(m, int(m.jnt_bodyid[j])))
-                dist += np.linalg.norm(d.site_xpos[s] - d.xanchor[root])
-            reach.append(dist)
+            reach.append(sum(np.linalg.norm(d.site_xpos[s] - d.xanchor[r]) for s, r in zip(hand_sites, shoulders)))
         reach = np.asarray(reach)
         if reach.max() - reach.min() > 1e-4:
             out[i] = grid[int(np.argmax(reach))]

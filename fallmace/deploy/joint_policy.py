@@ -11,10 +11,11 @@ targets held in between.
 
 from __future__ import annotations
 
-import json
 import pathlib
 
 import numpy as np
+
+from fallmace.infra.export_format import read_export
 
 JOINT_POLICY_FORMAT = "fallmace-joint-policy-1"
 """``meta["format"]`` of a ``joint_policy.npz``; a file with another tag is refused."""
@@ -44,9 +45,7 @@ class JointPolicy:
     @classmethod
     def load(cls, path: str | pathlib.Path) -> JointPolicy:
         try:
-            with np.load(path, allow_pickle=False) as z:
-                meta = json.loads(str(z["__meta__"]))
-                arrays = {k: z[k] for k in z.files if k != "__meta__"}
+            arrays, meta = read_export(path)
         except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
             raise ValueError(f"joint-policy export {path} is unreadable or corrupt ({type(e).__name__}: {e})") from e
         return cls(arrays, meta)

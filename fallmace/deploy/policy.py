@@ -12,13 +12,12 @@ reachability test; its default 0 is the strictest.
 
 from __future__ import annotations
 
-import json
 import pathlib
 
 import numpy as np
 
 from fallmace.deploy.action_filter import ActionFilter
-from fallmace.infra.export_format import EXPORT_FORMAT
+from fallmace.infra.export_format import EXPORT_FORMAT, read_export
 
 
 class Policy:
@@ -48,9 +47,7 @@ class Policy:
 
     @classmethod
     def load(cls, path: str | pathlib.Path) -> Policy:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["__meta__"]))
-            arrays = {k: z[k] for k in z.files if k != "__meta__"}
+        arrays, meta = read_export(path)
         return cls(arrays, meta)
 
     def features(self, c1, theta1, dtheta1, r1, dr1) -> np.ndarray:

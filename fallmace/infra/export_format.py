@@ -11,6 +11,26 @@ EXPORT_FORMAT = "fallmace-policy-3"
 """``meta["format"]`` of a ``policy.npz``; a file with another tag is refused (3: the whole input normalisation is saved)."""
 
 
+def read_export(path) -> tuple[dict[str, np.ndarray], dict]:
+    """(arrays, meta) of an ``.npz`` export whose ``__meta__`` entry holds its JSON meta (errors propagate)."""
+    import json
+
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["__meta__"]))
+        arrays = {k: z[k] for k in z.files if k != "__meta__"}
+    return arrays, meta
+
+
+def export_writer(arrays: dict, meta: dict, **json_kw):
+    """A ``write(binary_file)`` for ``storage.atomic_write``: ``arrays`` and the JSON ``meta`` as one ``.npz``."""
+    import json
+
+    def write(f):
+        np.savez(f, __meta__=np.asarray(json.dumps(meta, sort_keys=True, **json_kw)), **arrays)
+
+    return write
+
+
 def offsets(n: int, window: float) -> np.ndarray:
     """n odd offsets evenly over [-window, window], the middle one exactly 0 (the action filter's candidate axes)."""
     half = n // 2

@@ -9,7 +9,7 @@ import pathlib
 import jax
 import numpy as np
 
-from fallmace.infra.export_format import EXPORT_FORMAT
+from fallmace.infra.export_format import EXPORT_FORMAT, export_writer, read_export
 from fallmace.infra.storage import atomic_write
 
 FORMAT = "fallmace-checkpoint-1"
@@ -83,11 +83,7 @@ def export_policy(path: pathlib.Path, params: dict, spec, model, net) -> None:
     }
     arrays |= {k: np.asarray(getattr(model, k)) for k in ("successors", "theta2_lo", "theta2_hi", "theta2_hat", "edge_index",
                                                           "occupancy", "table_lo", "table_hi")}
-
-    def write(f):
-        np.savez(f, __meta__=np.asarray(json.dumps(meta, sort_keys=True)), **arrays)
-
-    atomic_write(path, write)
+    atomic_write(path, export_writer(arrays, meta))
 
 
 def load_exported_params(path: pathlib.Path) -> tuple[dict, dict]:
@@ -95,9 +91,7 @@ def load_exported_params(path: pathlib.Path) -> tuple[dict, dict]:
     import re
 
     try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["__meta__"]))
-            arrays = {k: z[k] for k in z.files if k != "__meta__"}
+        arrays, meta = read_export(path)
     except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
         raise CheckpointError(f"policy export {path} is unreadable or corrupt ({type(e).__name__}: {e})") from e
     if meta.get("format") != EXPORT_FORMAT:

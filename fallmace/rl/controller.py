@@ -17,6 +17,7 @@ from flax import struct
 from fallmace.body import falls, rollout
 from fallmace.body.scene import Scene
 from fallmace.deploy.joint_policy import JointPolicy
+from fallmace.infra.export_format import read_export
 from fallmace.rl.env import observe, targets
 
 
@@ -60,17 +61,20 @@ def joint_policy_control(scene: Scene, sim: rollout.FallSim, cs: JointState, inp
 
 def load_inputs(path, scene: Scene) -> JointPolicyInputs:
     """The controller inputs of a ``joint_policy.npz``; refused if exported for another robot or actuator set."""
-    policy = JointPolicy.load(path)
-    meta, m = policy.meta, scene.mj_model
+    try:
+        arrays, meta = read_export(path)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
+        raise ValueError(f"joint-policy export {path} is unreadable or corrupt ({type(e).__name__}: {e})") from e
+    policy = JointPolicy(arrays, meta)  # validates the format and the shapes
+    m = scene.mj_model
     actuators = [m.actuator(i).name for i in range(m.nu)]
     if meta["robot"] != scene.spec.name or meta["actuators"] != actuators:
         raise ValueError(f"{path} was exported for robot {meta['robot']!r} with actuators {meta['actuators']}, "
                          f"not {scene.spec.name!r} with {actuators}")
     feet = tuple(scene.spec.part_names.index(p) for p in meta["feet"])
-    with np.load(path, allow_pickle=False) as z:
-        arrays = {k: jnp.asarray(z[k]) for k in z.files if k != "__meta__"}
-    return JointPolicyInputs(arrays=arrays, feet=feet, substeps=max(1, int(round(policy.control_dt / scene.dt))),
-                             action_scale=policy.action_scale, n_layers=meta["n_layers"], action_size=meta["action_size"])
+    return JointPolicyInputs(arrays={k: jnp.asarray(v) for k, v in arrays.items()}, feet=feet,
+                             substeps=max(1, int(round(policy.control_dt / scene.dt))), action_scale=policy.action_scale,
+                             n_layers=meta["n_layers"], action_size=meta["action_size"])
 
 
 def joint_policy_falls(scene: Scene, sims, inputs: JointPolicyInputs, **kw):

@@ -10,16 +10,17 @@ for the steps that are left.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import time
 
 import jax
-import numpy as np
 from flax import serialization
 
 from fallmace.body.scene import make_scene
 from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT
+from fallmace.infra.export_format import export_writer
 from fallmace.infra.storage import atomic_write
 from fallmace.model.robot import load_robot
 from fallmace.rl import ppo
@@ -44,11 +45,7 @@ def export(path: pathlib.Path, env: FallEnv, params) -> None:
             "action_scale": env.config.action_scale, "control_hz": env.config.control_hz,
             "feet": [env.scene.spec.part_names[i] for i in env.feet],
             "actuators": [m.actuator(i).name for i in range(m.nu)], "ctrl_range": m.actuator_ctrlrange.tolist()}
-
-    def write(f):
-        np.savez(f, __meta__=np.asarray(json.dumps(meta, sort_keys=True)), **arrays)
-
-    atomic_write(path, write)
+    atomic_write(path, export_writer(arrays, meta))
 
 
 def save_checkpoint(run_dir: pathlib.Path, step: int, params, identity: dict) -> None:
@@ -82,8 +79,6 @@ def identity(cfg: PPOConfig) -> dict:
 
 def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=print) -> dict:
     """Train (or continue) the run in ``run_dir``; returns the summary (also written to summary.json)."""
-    import dataclasses
-
     env = make_env(cfg)
     ident = identity(cfg)
     start_step, restore, train_s = 0, None, 0.0
