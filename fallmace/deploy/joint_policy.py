@@ -38,6 +38,7 @@ class JointPolicy:
         self.action_size: int = meta["action_size"]
         self.action_scale: float = meta["action_scale"]
         self.control_dt: float = 1.0 / meta["control_hz"]
+        self.obs_clip: float = np.inf if meta.get("obs_clip") is None else float(meta["obs_clip"])
         self.ctrl_lo, self.ctrl_hi = np.asarray(meta["ctrl_range"], np.float64).T
         if self.mean.shape != (meta["observation_size"],) or self.layers[-1][0].shape[1] != 2 * self.action_size:
             raise ValueError("joint-policy export: array shapes disagree with its meta")
@@ -55,7 +56,7 @@ class JointPolicy:
         obs = np.asarray(obs, np.float64)
         if obs.shape[-1] != self.mean.shape[0] or not np.all(np.isfinite(obs)):
             raise ValueError(f"observation must be finite with {self.mean.shape[0]} entries; got shape {obs.shape}")
-        h = (obs - self.mean) / self.std
+        h = np.clip((obs - self.mean) / self.std, -self.obs_clip, self.obs_clip)
         for i, (w, b) in enumerate(self.layers):
             h = h @ w + b
             if i < len(self.layers) - 1:

@@ -49,6 +49,9 @@ class PPOConfig:
 
     robot: str = "bioloidgp"
     """Robot: a folder name under fallmace/robots/ or a path to a robot folder."""
+    trainer: str = "jax"
+    """PPO implementation: jax (``fallmace.rl.jaxppo``, plain jit/vmap/scan; runs everywhere) or brax (Brax's
+    ``ppo.train``; hangs on CPU jaxlib 0.10, docs/rl.md)."""
     seed: int = 0
     """Seed of the starts, the network and the exploration."""
     env: EnvConfig = EnvConfig()
@@ -68,6 +71,12 @@ class PPOConfig:
     """Adam step size."""
     entropy_cost: float = 1e-3
     """Entropy bonus weight."""
+    clipping_epsilon: float = 0.3
+    """PPO's ratio clip (Brax's default)."""
+    gae_lambda: float = 0.95
+    """Generalised advantage estimation's lambda."""
+    max_grad_norm: float = 1.0
+    """Global gradient-norm clip (jax trainer)."""
     discounting: float = 0.995
     """Discount per control step (close to 1: the return is the fall's max impulse)."""
     reward_scaling: float = 10.0
@@ -100,7 +109,12 @@ class PPOConfig:
             raise ValueError(f"{n}.batch_size x num_minibatches ({self.batch_size} x {self.num_minibatches}) must be a "
                              f"multiple of num_envs ({self.num_envs})")
         _check(n, "learning_rate", self.learning_rate, 0.0, 1.0, lo_open=True)
+        if self.trainer not in ("jax", "brax"):
+            raise ValueError(f"{n}.trainer must be 'jax' or 'brax'; got {self.trainer!r}")
         _check(n, "entropy_cost", self.entropy_cost, 0.0, 1.0)
+        _check(n, "clipping_epsilon", self.clipping_epsilon, 0.0, 1.0, lo_open=True)
+        _check(n, "gae_lambda", self.gae_lambda, 0.0, 1.0)
+        _check(n, "max_grad_norm", self.max_grad_norm, 0.0, 1e6, lo_open=True)
         _check(n, "discounting", self.discounting, 0.0, 1.0, lo_open=True)
         _check(n, "reward_scaling", self.reward_scaling, 0.0, 1e6, lo_open=True)
         for field in ("policy_hidden", "value_hidden"):

@@ -32,6 +32,8 @@ class JointPolicyInputs:
     action_scale: float = struct.field(pytree_node=False)
     n_layers: int = struct.field(pytree_node=False)
     action_size: int = struct.field(pytree_node=False)
+    obs_clip: float = struct.field(pytree_node=False, default=float("inf"))
+    """Bound of the normalised observation (inf: unclipped)."""
 
 
 @struct.dataclass
@@ -45,7 +47,7 @@ class JointState:
 def action(inputs: JointPolicyInputs, obs) -> jax.Array:
     """(nu,) the deterministic action in [-1, 1] (``JointPolicy.action`` in JAX)."""
     a = inputs.arrays
-    h = (obs - a["obs_mean"]) / a["obs_std"]
+    h = jnp.clip((obs - a["obs_mean"]) / a["obs_std"], -inputs.obs_clip, inputs.obs_clip)
     for i in range(inputs.n_layers):
         h = h @ a[f"w{i}"] + a[f"b{i}"]
         if i < inputs.n_layers - 1:
@@ -74,7 +76,8 @@ def load_inputs(path, scene: Scene) -> JointPolicyInputs:
     feet = tuple(scene.spec.part_names.index(p) for p in meta["feet"])
     return JointPolicyInputs(arrays={k: jnp.asarray(v) for k, v in arrays.items()}, feet=feet,
                              substeps=max(1, int(round(policy.control_dt / scene.dt))), action_scale=policy.action_scale,
-                             n_layers=meta["n_layers"], action_size=meta["action_size"])
+                             n_layers=meta["n_layers"], action_size=meta["action_size"],
+                             obs_clip=policy.obs_clip)
 
 
 def joint_policy_falls(scene: Scene, sims, inputs: JointPolicyInputs, **kw):

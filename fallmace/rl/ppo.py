@@ -84,6 +84,8 @@ def train(env, cfg: PPOConfig, progress_fn=None, params_fn=None, restore_params=
                          num_envs=cfg.num_envs, unroll_length=cfg.unroll_length, batch_size=cfg.batch_size,
                          num_minibatches=cfg.num_minibatches, num_updates_per_batch=cfg.num_updates_per_batch,
                          learning_rate=cfg.learning_rate, entropy_cost=cfg.entropy_cost, discounting=cfg.discounting,
+                         clipping_epsilon=cfg.clipping_epsilon, gae_lambda=cfg.gae_lambda,
+                         max_grad_norm=cfg.max_grad_norm,
                          reward_scaling=cfg.reward_scaling, normalize_observations=True, num_evals=cfg.num_evals,
                          num_eval_envs=cfg.num_eval_envs, deterministic_eval=True, seed=cfg.seed,
                          network_factory=network_factory(cfg), restore_params=restore_params, **kw)

@@ -23,7 +23,7 @@ from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT
 from fallmace.infra.export_format import export_writer
 from fallmace.infra.storage import atomic_write
 from fallmace.model.robot import load_robot
-from fallmace.rl import ppo
+from fallmace.rl import jaxppo, ppo
 from fallmace.rl.config import PPOConfig
 from fallmace.rl.env import FallEnv
 
@@ -36,12 +36,13 @@ def make_env(cfg: PPOConfig) -> FallEnv:
     return FallEnv(make_scene(load_robot(cfg.robot)), cfg.env)
 
 
-def export(path: pathlib.Path, env: FallEnv, params) -> None:
-    """The deterministic policy (``ppo.export_arrays``) and what a robot needs to run it, in one ``.npz``."""
+def export(path: pathlib.Path, env: FallEnv, params, obs_clip: float | None = jaxppo.OBS_CLIP) -> None:
+    """The deterministic policy (``ppo.export_arrays``) and what a robot needs to run it, in one ``.npz``;
+    ``obs_clip``: the bound of the normalised observation (None: unclipped, Brax's trainer)."""
     arrays = ppo.export_arrays(params)
     m = env.scene.mj_model
     meta = {"format": JOINT_POLICY_FORMAT, "robot": env.scene.spec.name, "observation_size": env.observation_size,
-            "action_size": env.action_size, "n_layers": sum(k.startswith("w") for k in arrays),
+            "action_size": env.action_size, "n_layers": sum(k.startswith("w") for k in arrays), "obs_clip": obs_clip,
             "action_scale": env.config.action_scale, "control_hz": env.config.control_hz,
             "feet": [env.scene.spec.part_names[i] for i in env.feet],
             "actuators": [m.actuator(i).name for i in range(m.nu)], "ctrl_range": m.actuator_ctrlrange.tolist()}
@@ -77,6 +78,13 @@ def identity(cfg: PPOConfig) -> dict:
     return d
 
 
+def _template(env: FallEnv, cfg: PPOConfig):
+    """The pytree a checkpoint of ``cfg``'s trainer restores into."""
+    if cfg.trainer == "brax":
+        return ppo.init_params(env, cfg, jax.random.PRNGKey(0))
+    return jaxppo.init_state(env, cfg, jax.random.PRNGKey(0))
+
+
 def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=print) -> dict:
     """Train (or continue) the run in ``run_dir``; returns the summary (also written to summary.json)."""
     env = make_env(cfg)
@@ -84,19 +92,18 @@ def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=pri
     start_step, restore, train_s = 0, None, 0.0
     rows: list[dict] = []
     if resume:
-        start_step, restore = load_checkpoint(run_dir, ppo.init_params(env, cfg, jax.random.PRNGKey(0)), ident)
+        start_step, restore = load_checkpoint(run_dir, _template(env, cfg), ident)
         summary_path = run_dir / "summary.json"
         train_s = json.loads(summary_path.read_text()).get("train_s", 0.0) if summary_path.is_file() else 0.0
         if (run_dir / METRICS).is_file():
             rows = [json.loads(line) for line in (run_dir / METRICS).read_text().splitlines() if line.strip()]
             rows = [r for r in rows if r["step"] <= start_step]
-    left = cfg.num_timesteps - start_step
     t0 = time.perf_counter()
-    state = {"params": restore, "step": start_step}
+    state = {"step": start_step}
 
-    def progress(step, metrics):
-        row = {"step": int(start_step + step), "wall_s": round(train_s + time.perf_counter() - t0, 2)}
-        row |= {k.removeprefix("eval/"): float(v) for k, v in metrics.items() if k.startswith("eval/")}
+    def record(step, metrics):
+        row = {"step": int(step), "wall_s": round(train_s + time.perf_counter() - t0, 2)}
+        row |= {k: float(v) for k, v in metrics.items()}
         rows.append(row)
         atomic_write(run_dir / METRICS, lambda f: f.write("".join(json.dumps(r) + "\n" for r in rows).encode()))
         if cfg.progress:
@@ -104,22 +111,39 @@ def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=pri
                 f"head {row.get('episode_head_peak_g', float('nan')):.1f} G  "
                 f"tumbles {row.get('episode_tumbled', float('nan')):.1%}  ({row['wall_s']:.0f} s)", flush=True)
 
-    def params_fn(step, make_policy, params):
-        state["params"], state["step"] = params, start_step + int(step)
-        save_checkpoint(run_dir, state["step"], params, ident)
-        export(run_dir / EXPORT, env, params)
+    def keep(step, tree, params):
+        state["step"] = int(step)
+        save_checkpoint(run_dir, step, tree, ident)
+        export(run_dir / EXPORT, env, params, None if cfg.trainer == "brax" else jaxppo.OBS_CLIP)
 
-    if left > 0:
-        _, params, _ = ppo.train(env, dataclasses.replace(cfg, num_timesteps=left), progress, params_fn, restore)
-        state["params"], state["step"] = params, cfg.num_timesteps
-        save_checkpoint(run_dir, state["step"], params, ident)
-        export(run_dir / EXPORT, env, params)
+    if cfg.trainer == "brax":
+        left = cfg.num_timesteps - start_step
+        if left > 0:
+            def progress(step, metrics):
+                record(start_step + step, {k.removeprefix("eval/"): v for k, v in metrics.items()
+                                           if k.startswith("eval/")})
+
+            def params_fn(step, make_policy, params):
+                keep(start_step + int(step), params, params)
+
+            _, params, _ = ppo.train(env, dataclasses.replace(cfg, num_timesteps=left), progress, params_fn, restore)
+            keep(cfg.num_timesteps, params, params)
+    else:
+        def on_eval(step, metrics, ts):
+            record(step, metrics)
+            keep(step, ts, jaxppo.export_params(ts))
+
+        ts = jaxppo.train(env, cfg, on_eval, restore)
+        if int(ts.step) != state["step"]:
+            keep(int(ts.step), ts, jaxppo.export_params(ts))
     train_s += time.perf_counter() - t0
     last = rows[-1] if rows else {}
-    summary = {"env_steps": int(state["step"]), "train_s": round(train_s, 1), "device": jax.devices()[0].device_kind,
-               "eval_mean_max_impulse": last.get("episode_max_impulse"), "eval_head_peak_g": last.get("episode_head_peak_g"),
-               "eval_tumble_rate": last.get("episode_tumbled"), "control_hz": cfg.env.control_hz,
-               "episode_steps": env.episode_steps, "observation_size": env.observation_size, "action_size": env.action_size}
+    summary = {"trainer": cfg.trainer, "env_steps": int(state["step"]), "train_s": round(train_s, 1),
+               "device": jax.devices()[0].device_kind, "eval_mean_max_impulse": last.get("episode_max_impulse"),
+               "eval_head_peak_g": last.get("episode_head_peak_g"), "eval_tumble_rate": last.get("episode_tumbled"),
+               "initial_eval_mean_max_impulse": rows[0].get("episode_max_impulse") if rows else None,
+               "control_hz": cfg.env.control_hz, "episode_steps": env.episode_steps,
+               "observation_size": env.observation_size, "action_size": env.action_size}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     _curve(run_dir, rows)
     return summary

@@ -1,0 +1,300 @@
+"""A compact PPO (Schulman et al. 2017) in the PureJaxRL style: the trainer of ``train_ppo.py`` by default.
+
+Why not Brax's PPO alone: on the 2-core CPU this project is tested on (jaxlib
+0.10.2), Brax's trainer hangs in jaxlib's batched LAPACK kernels (docs/rl.md);
+the same MJX step under plain ``jit``/``vmap``/``scan`` does not. So the training
+loop is written here with those alone, and ``--trainer brax`` keeps Brax's PPO
+for machines where it runs (``fallmace.rl.ppo``).
+
+It is Brax's PPO in shape, so that both trainers share one export, controller and
+evaluation: a tanh-squashed diagonal Gaussian policy and a value function (swish
+MLPs whose layers are named ``hidden_<i>``), a running observation normaliser
+(mean and std), generalised advantage estimation, the clipped surrogate
+objective with an entropy bonus, and Brax's batch layout (each update collects
+``batch_size * num_minibatches`` segments of ``unroll_length`` control steps,
+then ``num_updates_per_batch`` epochs of ``num_minibatches`` minibatches).
+Differences: an ended fall restarts from a pool of fresh starts drawn at each
+evaluation interval (Brax returns each environment to its first start), and the
+normalised observation is clipped to +-``OBS_CLIP``.
+
+``train`` alternates jitted rollouts and jitted updates (``Trainer``), and
+``num_evals`` times evaluates the deterministic policy on one fixed set of
+``num_eval_envs`` falls and calls ``on_eval(step, metrics, state)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from fallmace.rl.config import PPOConfig
+
+OBS_CLIP = 10.0
+"""Normalised observations are clipped to +-this (a flag constant in training cannot blow up the first layer)."""
+STD_MIN = 1e-2
+"""Floor of the normaliser's std (observation units)."""
+SCALE_MIN = 1e-3
+"""Floor of the policy Gaussian's std (pre-tanh action units), as Brax's ``NormalTanhDistribution``."""
+EVAL_SEED = 1_000_003
+"""``fold_in`` of the run's seed that gives the fixed evaluation falls (disjoint from the training draws)."""
+
+
+class MLP(nn.Module):
+    """Dense layers ``hidden_0 ..`` with swish between them (Brax's ``networks.MLP`` layout)."""
+
+    sizes: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, x):
+        for i, size in enumerate(self.sizes):
+            x = nn.Dense(size, name=f"hidden_{i}", kernel_init=nn.initializers.lecun_uniform())(x)
+            if i < len(self.sizes) - 1:
+                x = nn.swish(x)
+        return x
+
+
+@struct.dataclass
+class Normalizer:
+    """Running mean and variance of the observations (Chan et al.'s parallel update)."""
+
+    count: jax.Array
+    mean: jax.Array
+    """(O,)"""
+    summed_var: jax.Array
+    """(O,) the sum of squared deviations."""
+    std: jax.Array
+    """(O,) sqrt(summed_var / count), floored at ``STD_MIN``."""
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a run continues from (the checkpoint)."""
+
+    policy: dict
+    value: dict
+    normalizer: Normalizer
+    opt_state: optax.OptState
+    step: jax.Array
+    """Environment (control) steps so far."""
+    key: jax.Array
+
+
+def normalizer_init(size: int) -> Normalizer:
+    z = jnp.zeros(size, jnp.float32)
+    return Normalizer(count=jnp.float32(0.0), mean=z, summed_var=z, std=jnp.ones(size, jnp.float32))
+
+
+def normalizer_update(n: Normalizer, obs) -> Normalizer:
+    """``n`` updated with the observations ``obs`` (..., O)."""
+    x = obs.reshape(-1, obs.shape[-1])
+    m = jnp.float32(x.shape[0])
+    count = n.count + m
+    batch_mean = x.mean(0)
+    delta = batch_mean - n.mean
+    mean = n.mean + delta * m / count
+    summed_var = n.summed_var + ((x - batch_mean) ** 2).sum(0) + delta**2 * n.count * m / count
+    std = jnp.maximum(jnp.sqrt(summed_var / count), STD_MIN)
+    return Normalizer(count=count, mean=mean, summed_var=summed_var, std=std)
+
+
+def normalize(n: Normalizer, obs):
+    return jnp.clip((obs - n.mean) / n.std, -OBS_CLIP, OBS_CLIP)
+
+
+def _networks(cfg: PPOConfig, action_size: int):
+    return MLP(tuple(cfg.policy_hidden) + (2 * action_size,)), MLP(tuple(cfg.value_hidden) + (1,))
+
+
+def optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.learning_rate))
+
+
+def init_state(env, cfg: PPOConfig, key) -> TrainState:
+    """Fresh parameters, normaliser and optimiser state for ``env`` (``observation_size``, ``action_size``)."""
+    policy_net, value_net = _networks(cfg, env.action_size)
+    k_pol, k_val, k_run = jax.random.split(key, 3)
+    dummy = jnp.zeros((env.observation_size,), jnp.float32)
+    policy, value = policy_net.init(k_pol, dummy), value_net.init(k_val, dummy)
+    return TrainState(policy=policy, value=value, normalizer=normalizer_init(env.observation_size),
+                      opt_state=optimizer(cfg).init((policy, value)), step=jnp.int32(0), key=k_run)
+
+
+def gaussian(policy_net, params, obs_n):
+    """(loc, scale) (..., nu) of the pre-tanh Gaussian."""
+    out = policy_net.apply(params, obs_n)
+    loc, raw = jnp.split(out, 2, axis=-1)
+    return loc, jax.nn.softplus(raw) + SCALE_MIN
+
+
+def log_prob(u, loc, scale):
+    """Log density of the pre-tanh sample ``u`` (the tanh's Jacobian cancels in PPO's ratio)."""
+    return jnp.sum(-0.5 * ((u - loc) / scale) ** 2 - jnp.log(scale) - 0.5 * math.log(2 * math.pi), axis=-1)
+
+
+def entropy(scale):
+    return jnp.sum(0.5 + 0.5 * math.log(2 * math.pi) + jnp.log(scale), axis=-1)
+
+
+def gae(rewards, dones, values, last_value, gamma: float, lam: float):
+    """(advantages, value targets), each (T, N), from rewards, dones, values (T, N) and the bootstrap (N,)."""
+
+    def back(carry, x):
+        adv, next_value = carry
+        r, d, v = x
+        delta = r + gamma * next_value * (1.0 - d) - v
+        adv = delta + gamma * lam * (1.0 - d) * adv
+        return (adv, v), adv
+
+    _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value), (rewards, dones, values), reverse=True)
+    return adv, adv + values
+
+
+def _tree_where(mask, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), a, b)
+
+
+class Trainer:
+    """PPO of ``cfg`` on ``env`` (a ``FallEnv`` or anything with its ``reset``/``step``/sizes/``episode_steps``).
+
+    Three jitted functions, each compiled once: ``reset`` (a batch of starts), ``collect`` (a rollout of
+    ``horizon`` control steps, stochastic or deterministic) and ``learn`` (advantages and the epochs of minibatch
+    SGD). Evaluation reuses ``collect``, so the MJX step is compiled twice in all (the push phase and the control
+    period); on a CPU that compilation, not the stepping, is most of a small run's time.
+    """
+
+    def __init__(self, env, cfg: PPOConfig):
+        self.env, self.cfg = env, cfg
+        self.policy_net, self.value_net = _networks(cfg, env.action_size)
+        self.opt = optimizer(cfg)
+        self.horizon = cfg.batch_size * cfg.num_minibatches // cfg.num_envs * cfg.unroll_length
+        """Control steps per update and environment (Brax's batch layout)."""
+        self.steps_per_update = self.horizon * cfg.num_envs
+        self.reset = jax.jit(jax.vmap(env.reset))
+        self.collect = jax.jit(self._collect)
+        self.learn = jax.jit(self._learn)
+
+    def updates_left(self, step: int) -> int:
+        return max(0, math.ceil((self.cfg.num_timesteps - step) / self.steps_per_update))
+
+    def _collect(self, ts: TrainState, env_state, pool, key, explore):
+        """``horizon`` control steps of the batch ``env_state``; an ended fall restarts from a random entry of
+        ``pool`` (a batch of starts). ``explore`` 1: sampled actions, 0: the deterministic policy (tanh of the mean).
+        Returns (env_state, (obs, pre-tanh actions, log-probs, rewards, dones, metrics)), each (horizon, N, ...)."""
+        n = env_state.obs.shape[0]
+
+        def step(state, k):
+            k_act, k_pick = jax.random.split(k)
+            loc, scale = gaussian(self.policy_net, ts.policy, normalize(ts.normalizer, state.obs))
+            u = loc + explore * scale * jax.random.normal(k_act, loc.shape)
+            nxt = jax.vmap(self.env.step)(state, jnp.tanh(u))
+            fresh = jax.tree.map(lambda p: p[jax.random.randint(k_pick, (n,), 0, p.shape[0])], pool)
+            done = nxt.done > 0
+            out = (state.obs, u, log_prob(u, loc, scale), nxt.reward, done.astype(jnp.float32), nxt.metrics)
+            return _tree_where(done, fresh, nxt), out
+
+        return jax.lax.scan(step, env_state, jax.random.split(key, self.horizon))
+
+    def _loss(self, params, batch):
+        cfg = self.cfg
+        policy, value = params
+        obs_n, u, logp_old, adv, target = batch
+        loc, scale = gaussian(self.policy_net, policy, obs_n)
+        ratio = jnp.exp(log_prob(u, loc, scale) - logp_old)
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clipping_epsilon, 1 + cfg.clipping_epsilon) * adv)
+        v = self.value_net.apply(value, obs_n)[..., 0]
+        value_loss = 0.5 * jnp.mean((v - target) ** 2)
+        return -surrogate.mean() + 0.5 * value_loss - cfg.entropy_cost * entropy(scale).mean()
+
+    def _learn(self, ts: TrainState, traj, last_obs, key):
+        """One PPO update from a stochastic ``collect``'s trajectory and the observation after it."""
+        cfg = self.cfg
+        obs, u, logp, rewards, dones, _ = traj
+        obs_n = normalize(ts.normalizer, obs)
+        values = self.value_net.apply(ts.value, obs_n)[..., 0]
+        last = self.value_net.apply(ts.value, normalize(ts.normalizer, last_obs))[..., 0]
+        adv, target = gae(cfg.reward_scaling * rewards, dones, values, last, cfg.discounting, cfg.gae_lambda)
+        data = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), (obs_n, u, logp, adv, target))
+        size = data[0].shape[0] // cfg.num_minibatches
+
+        def epoch(carry, k):
+            def minibatch(carry, idx):
+                params, opt_state = carry
+                grads = jax.grad(self._loss)(params, jax.tree.map(lambda x: x[idx], data))
+                updates, opt_state = self.opt.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), None
+
+            perm = jax.random.permutation(k, data[0].shape[0])[: size * cfg.num_minibatches]
+            return jax.lax.scan(minibatch, carry, perm.reshape(cfg.num_minibatches, size))[0], None
+
+        (params, opt_state), _ = jax.lax.scan(epoch, ((ts.policy, ts.value), ts.opt_state),
+                                              jax.random.split(key, cfg.num_updates_per_batch))
+        return ts.replace(policy=params[0], value=params[1], opt_state=opt_state,
+                          normalizer=normalizer_update(ts.normalizer, obs), step=ts.step + self.steps_per_update)
+
+    def run_updates(self, ts: TrainState, n_updates: int):
+        """``n_updates`` updates, every environment starting from a fresh pool of ``num_envs`` starts:
+        (state, mean return of the falls that ended)."""
+        key, k_pool = jax.random.split(ts.key)
+        pool = self.reset(jax.random.split(k_pool, self.cfg.num_envs))
+        env_state, returns, ended = pool, 0.0, 0.0
+        for _ in range(n_updates):
+            key, k_col, k_learn = jax.random.split(key, 3)
+            env_state, traj = self.collect(ts, env_state, pool, k_col, 1.0)
+            ts = self.learn(ts, traj, env_state.obs, k_learn)
+            returns, ended = returns + float(traj[3].sum()), ended + float(traj[4].sum())
+        return ts.replace(key=key), returns / max(ended, 1.0)
+
+    # --- evaluation: the deterministic policy on fixed falls ---------------------------------------------------------
+    def eval_starts(self):
+        """The fixed evaluation falls (``num_eval_envs`` starts, from the seed, disjoint from training's)."""
+        key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), EVAL_SEED)
+        return self.reset(jax.random.split(key, self.cfg.num_eval_envs))
+
+    def evaluate(self, ts: TrainState, starts) -> dict[str, float]:
+        """Means over the falls ``starts`` of each episode's max impulse, head peak, tumble flag and return (Brax's
+        ``eval/episode_*`` names), the deterministic action (tanh of the mean) throughout, each fall counted up to
+        its end."""
+        env_state, chunks = starts, []
+        for _ in range(math.ceil(self.env.episode_steps / self.horizon)):
+            env_state, traj = self.collect(ts, env_state, starts, jax.random.PRNGKey(0), 0.0)
+            chunks.append(jax.device_get((traj[3], traj[4], traj[5])))
+        rewards, dones = (np.concatenate([c[i] for c in chunks])[: self.env.episode_steps] for i in (0, 1))
+        metrics = {k: np.concatenate([c[2][k] for c in chunks])[: self.env.episode_steps] for k in chunks[0][2]}
+        alive = np.cumsum(np.concatenate([np.zeros_like(dones[:1]), dones[:-1]]), axis=0) == 0  # up to the first end
+        sums = {"reward": rewards, **metrics}
+        return {f"episode_{k}": float((v * alive).sum(0).mean()) for k, v in sums.items()}
+
+
+def train(env, cfg: PPOConfig, on_eval: Callable | None = None, restore: TrainState | None = None) -> TrainState:
+    """PPO from ``restore`` (or fresh parameters) for the steps of ``cfg.num_timesteps`` that are left, evaluating
+    ``cfg.num_evals`` times (and once before a fresh run); ``on_eval(step, metrics, state)`` after each."""
+    trainer = Trainer(env, cfg)
+    ts = init_state(env, cfg, jax.random.PRNGKey(cfg.seed)) if restore is None else restore
+    starts = trainer.eval_starts()
+    total = trainer.updates_left(0)
+    done_updates = total - trainer.updates_left(int(ts.step))
+    bounds = np.unique(np.linspace(0, total, cfg.num_evals + 1).round().astype(int))
+    if restore is None and on_eval is not None:
+        on_eval(0, trainer.evaluate(ts, starts), ts)
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        n = int(hi - max(lo, done_updates))
+        if n <= 0:
+            continue
+        ts, mean_return = trainer.run_updates(ts, n)
+        metrics = trainer.evaluate(ts, starts) | {"train_return": mean_return}
+        if on_eval is not None:
+            on_eval(int(ts.step), metrics, ts)
+    return ts
+
+
+def export_params(ts: TrainState):
+    """(normaliser, policy, value) in Brax's parameter layout, for ``ppo.export_arrays``."""
+    return ts.normalizer, ts.policy, ts.value
