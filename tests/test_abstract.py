@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from fallmace.model import abstract as ab
 from fallmace.model.abstract import Action, FallState, fall_without_stopper, free_phase, impact, phase
@@ -218,3 +220,123 @@ def test_check_state_names_the_field(model):
                                   ("t", -1.0, "FallState.t")]:
         with pytest.raises(ValueError, match=message):
             check_state(good.replace(**{field: jnp.asarray(value)}), model.n_parts)
+
+
+# ----------------------------------------------------------------------------- states outside the domain
+
+BAD_FLOATS = (np.nan, np.inf, -np.inf)
+_phase_jit = jax.jit(phase)
+_replay_jit = jax.jit(simulate_fall)
+_no_stopper_jit = jax.jit(fall_without_stopper)
+
+
+def _landing(spec, model):
+    """A state on the last body part with an action that lands its stopper: (state, c2, action), shapes (1,)."""
+    last = model.n_parts - 1
+    s = FallState(c1=jnp.full((4000,), last, jnp.int32), theta1=jnp.full(4000, 0.1), dtheta1=jnp.full(4000, 2.0),
+                  r1=jnp.full(4000, 0.18), dr1=jnp.zeros(4000), t=jnp.zeros(4000))
+    succ = np.nonzero(np.asarray(model.successors)[last])[0]
+    rng = np.random.default_rng(0)
+    c2 = jnp.asarray(rng.choice(succ, 4000), jnp.int32)
+    lo, hi = ab.action_box(model, s.c1, c2)
+    a = Action.from_array(lo + jnp.asarray(rng.uniform(0, 1, (4000, 3)), jnp.float32) * (hi - lo))
+    _, tr = _phase_jit(model, s, c2, a)
+    i = int(np.argmax(np.asarray(tr.landed)))
+    assert bool(tr.landed[i])
+    one = lambda x: x[i : i + 1]  # noqa: E731
+    return jax.tree.map(one, s), one(c2), jax.tree.map(one, a)
+
+
+@pytest.fixture(scope="module")
+def landing(spec, model):
+    return _landing(spec, model)
+
+
+def _corrupted(s0, cases):
+    """A batch: s0 (shape (1,)) once per (field, value) of ``cases``, that field set to that value."""
+    cols = {f: np.repeat(np.asarray(getattr(s0, f)), len(cases)) for f in ("c1", "theta1", "dtheta1", "r1", "dr1", "t")}
+    for k, (field, value) in enumerate(cases):
+        cols[field][k] = value
+    return FallState(**{f: jnp.asarray(v) for f, v in cols.items()})
+
+
+def test_non_finite_states_are_invalid_never_a_perfect_score(spec, model, landing):
+    """theta1 = NaN used to score impulse 0 and reward 1 (a perfect fall); every non-finite field now flags the
+    state INVALID_STATE with a NaN impulse, in one phase, a replayed plan, and the no-stopper rule."""
+    s0, c2, a = landing
+    cases = [(f, bad) for f in ("theta1", "dtheta1", "r1", "dr1", "t") for bad in BAD_FLOATS]
+    s = _corrupted(s0, [("theta1", float(s0.theta1[0]))] + cases)  # row 0: the valid state itself
+    n = len(cases) + 1
+    c2, a = jnp.repeat(c2, n), jax.tree.map(lambda x: jnp.repeat(x, n), a)
+    _, tr = _phase_jit(model, s, c2, a)
+    assert bool(tr.landed[0]) and np.isfinite(float(tr.impulse[0])) and not int(tr.reasons[0])
+    bad = slice(1, None)
+    assert (np.asarray(tr.reasons)[bad] & ab.INVALID_STATE).all()
+    assert not np.asarray(tr.feasible)[bad].any() and np.asarray(tr.done)[bad].all() and not np.asarray(tr.landed)[bad].any()
+    assert not np.asarray(tr.stopped)[bad].any() and not np.asarray(tr.failed)[bad].any()
+    assert np.isnan(np.asarray(tr.impulse)[bad]).all()
+    parts = jnp.stack([c2, jnp.full_like(c2, -1)])
+    plan = jax.tree.map(lambda x: jnp.stack([x, jnp.zeros_like(x)]), a)
+    for p in (parts, jnp.full_like(parts, -1)):  # the plan, and no contact at all (the no-stopper rule)
+        r = _replay_jit(model, s, p, plan)
+        assert bool(r.valid[0]) and np.isfinite(float(r.max_impulse[0]))
+        assert not np.asarray(r.valid)[bad].any() and np.isnan(np.asarray(r.max_impulse)[bad]).all()
+        assert np.isnan(np.asarray(r.min_reward)[bad]).all()
+        assert not np.asarray(r.stopped)[bad].any() and not np.asarray(r.failed)[bad].any()
+    j, stopped = _no_stopper_jit(model, s)
+    rows = [k + 1 for k, (f, _) in enumerate(cases) if f in ("theta1", "dtheta1", "r1")]
+    assert np.isnan(np.asarray(j)[rows]).all() and not np.asarray(stopped)[rows].any()
+
+
+def test_part_index_out_of_range_never_wraps_or_clamps(spec, model, landing):
+    """c1 = -1 used to act as the last part (and c1 = P as the last part, clamped); now both are invalid states. A
+    c2 outside [0, P) is not an edge."""
+    s0, c2, a = landing
+    last, n_parts = int(s0.c1[0]), model.n_parts
+    assert last == n_parts - 1
+    c1s = [last, -1, n_parts, -n_parts - 1]
+    s = _corrupted(s0, [("c1", c) for c in c1s])
+    _, tr = _phase_jit(model, s, jnp.repeat(c2, 4), jax.tree.map(lambda x: jnp.repeat(x, 4), a))
+    assert bool(tr.landed[0]) and np.isfinite(float(tr.impulse[0]))
+    assert (np.asarray(tr.reasons)[1:] & ab.INVALID_STATE).all() and np.isnan(np.asarray(tr.impulse)[1:]).all()
+    assert not np.asarray(tr.landed)[1:].any()
+    c2s = jnp.asarray([int(c2[0]), int(c2[0]) - n_parts, int(c2[0]) + n_parts], jnp.int32)
+    _, tr = _phase_jit(model, jax.tree.map(lambda x: jnp.repeat(x, 3), s0), c2s, jax.tree.map(lambda x: jnp.repeat(x, 3), a))
+    assert bool(tr.landed[0]) and (np.asarray(tr.reasons)[1:] & ab.NOT_AN_EDGE).all() and not np.asarray(tr.landed)[1:].any()
+
+
+def _bad_value(field, n_parts):
+    """A value outside the model's domain for ``field``: non-finite, or for c1 a part index outside [0, P)."""
+    if field == "c1":
+        return st.one_of(st.integers(-(10**6), -1), st.integers(n_parts, 10**6))
+    return st.sampled_from(BAD_FLOATS)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data(), field=st.sampled_from(["c1", "theta1", "dtheta1", "r1", "dr1", "t"]), i=st.integers(0, 63))
+def test_any_invalid_entry_is_flagged_and_unscored_the_rest_unchanged(model, data, field, i):
+    """Property: in a batch of valid states, corrupting one entry of one field (a non-finite value; for c1 a part
+    index below 0 or at least P) flags exactly that state invalid, scores it NaN, and leaves the others' outcome
+    as it was."""
+    bad = data.draw(_bad_value(field, model.n_parts))
+    s, c2, a = _batch64(model)
+    col = np.asarray(getattr(s, field)).copy()
+    col[i] = bad
+    _, ref = _phase_jit(model, s, c2, a)
+    _, tr = _phase_jit(model, s.replace(**{field: jnp.asarray(col)}), c2, a)
+    invalid = (np.asarray(tr.reasons) & ab.INVALID_STATE) != 0
+    assert invalid[i] and invalid.sum() == 1
+    assert np.isnan(np.asarray(tr.impulse)[i]) and not np.asarray(tr.stopped)[i] and not np.asarray(tr.failed)[i]
+    keep = np.arange(64) != i
+    np.testing.assert_array_equal(np.asarray(tr.impulse)[keep], np.asarray(ref.impulse)[keep])
+    np.testing.assert_array_equal(np.asarray(tr.reasons)[keep], np.asarray(ref.reasons)[keep])
+
+
+_BATCH = {}
+
+
+def _batch64(model):
+    if "b" not in _BATCH:
+        _BATCH["b"] = random_states_actions(jax.random.key(11), 64, model.n_parts,
+                                            jnp.asarray(np.argwhere(np.asarray(model.successors))))
+    return _BATCH["b"]

@@ -1,13 +1,29 @@
 """The exported MACE policy with numpy alone (no JAX): for deployment on a robot.
 
     policy = Policy.load("runs/<run>/policy.npz")
-    part, action = policy(c1, theta1, dtheta1, r1, dr1, t)   # scalars or arrays
+    part, action = policy(c1, theta1, dtheta1, r1, dr1, t)   # scalars or arrays of one broadcast shape
+
+The inputs are the abstract model's state at the start of a contact phase (``docs/model.md``), in SI units:
+
+    c1       int    the current contact, an index into ``policy.parts``, in [0, len(policy.parts))
+    theta1   rad    rod angle from the vertical, forward positive, in [-pi/2, pi/2]
+    dtheta1  rad/s  rod angular velocity, in (-1000, 1000); <= 0 means the fall is over (the body rotates back)
+    r1       m      pivot-to-COM rod length, in (0, 10); the robot's own range is ``policy.r_range``
+    dr1      m/s    radial COM velocity, in (-1000, 1000); default 0
+    t        s      time since the fall began, in [0, inf); default 0, the strictest for the filter
+
+Every value must be finite, c1 an integer (1.7, -1, a bool or a string are refused, never truncated or wrapped),
+and the shapes must broadcast together. A bad input raises one ``InputError`` (a ``ValueError``;
+``InputTypeError``, also a ``TypeError``, for a wrong type) naming the field, the allowed range and the first
+bad value, and no action is returned: the caller must not act on that query (keep the last command or the robot's
+own safe behaviour) and fix its state estimate. States with dtheta1 <= 0 (already over) or r1 outside
+``policy.r_range`` (the rod lengths the robot's kinematic tables cover) are accepted, but the model has no fall to
+plan there: the action means nothing.
 
 ``part`` is the next contact body part (index into ``policy.parts``, -1 if c1
 has no successor) and ``action`` its (theta2 rad, delta s, rdot m/s), after the
 action filter (``fallmace.deploy.action_filter``; ``apply_filter=False`` gives the network's
-own action). ``t`` is the time since the fall began (s), used by the filter's
-reachability test; its default 0 is the strictest.
+own action). ``t`` is used by the filter's reachability test.
 """
 
 from __future__ import annotations
@@ -18,6 +34,9 @@ import numpy as np
 
 from fallmace.deploy.action_filter import ActionFilter
 from fallmace.infra.export_format import EXPORT_FORMAT, read_export
+from fallmace.infra.state_domain import InputError, InputTypeError, check_fields
+
+__all__ = ["InputError", "InputTypeError", "Policy"]
 
 
 class Policy:
@@ -44,6 +63,8 @@ class Policy:
         self.critic = {n: layer("critic", n) for n in meta["layers"]["critic"]}
         self.actor = {n: layer("actor", n) for n in meta["layers"]["actor"]}
         self.filter = ActionFilter(arrays, meta)
+        self.r_range: tuple[float, float] = (float(self.filter.table_lo[0]), float(self.filter.table_hi[0]))
+        """(lo, hi) rod lengths (m) the robot's kinematic tables cover; from an r1 far outside, no stopper lands."""
 
     @classmethod
     def load(cls, path: str | pathlib.Path) -> Policy:
@@ -76,14 +97,25 @@ class Policy:
         k, b = self.actor["out"]
         return np.einsum("...ni,nio->...no", h, k) + b
 
+    def check_inputs(self, c1, theta1, dtheta1, r1, dr1=0.0, t=0.0) -> tuple[np.ndarray, ...]:
+        """The inputs as numpy arrays (c1 int64, the others float64; shapes as given, which broadcast together); a
+        state outside the contract of the module docstring raises ``InputError`` naming the field."""
+        fields = check_fields(dict(c1=c1, theta1=theta1, dtheta1=dtheta1, r1=r1, dr1=dr1, t=t), self.n_parts,
+                              "Policy: ", self.parts)
+        return tuple(fields.values())
+
     def __call__(self, c1, theta1, dtheta1, r1, dr1=0.0, t=0.0, apply_filter: bool = True):
         """The next contact part (-1: no successor) and its action (..., 3) for states of any batch shape.
 
+        The inputs are checked first (``check_inputs``): a bad one raises ``InputError`` and no action is returned.
         With the filter, and the export's ``action_filter.fallback``, a choice whose filtered action would end the
         fall on the torso in the abstract model gives way to the best-valued successor whose action does not (the
         JAX policy's ``mace._safe_choice``). Only the states that need it try the other experts."""
+        c1, theta1, dtheta1, r1, dr1, t = self.check_inputs(c1, theta1, dtheta1, r1, dr1, t)
+        shape = np.broadcast_shapes(*(np.shape(z) for z in (c1, theta1, dtheta1, r1, dr1, t)))
+        if 0 in shape:  # an empty batch: nothing to act on
+            return np.zeros(shape, np.int64), np.zeros((*shape, 3))
         x = self.features(c1, theta1, dtheta1, r1, dr1)
-        c1 = np.asarray(c1, int)
         mask = self.successors[c1][..., : self.n_experts]
         v = np.where(mask, self.values(x), -np.inf)
         raw = self.raw_actions(x)

@@ -14,23 +14,36 @@ import numpy as np
 from fallmace import paper
 from fallmace.evaluation import compare as evaluation
 from fallmace.experiment import TrainedRun
+from fallmace.infra.state_domain import InputError, InputTypeError, check_fields
 from fallmace.model.abstract import FallState
 from fallmace.model.fall import STATE_FIELDS, PlannedFalls
-from fallmace.model.initial import check_state, push_to_dtheta1
+from fallmace.model.initial import push_to_dtheta1
 from fallmace.model.robot import RobotSpec
 from fallmace.planning.planner import load_planner
 
 
 def read_states(path: str | pathlib.Path, spec: RobotSpec) -> FallState:
-    """Initial states from an ``.npz`` (one row per case; see eval.py's description); refused with the reason."""
+    """Initial states from an ``.npz`` (one row per case; see eval.py's description); refused with the reason
+    (an ``InputError`` naming the field where a field is at fault)."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise ValueError(f"--states {path}: no such file")
+    with open(path, "rb") as f:
+        start = f.read(512)
+    head = start[:4]
+    if head != b"PK\x03\x04":  # every .npz is a zip archive
+        kind = ("a single .npy array" if head == b"\x93NUM" else "an empty file" if not head
+                else "a text file" if _is_text(start) else "another kind of file")
+        raise ValueError(f"--states {path}: not an .npz archive (it is {kind}); write one named array per field with "
+                         "numpy.savez(path, c1=..., theta1=..., dtheta1=..., r1=...)")
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
         raise ValueError(f"--states {path}: not a readable .npz ({type(e).__name__}: {e})") from e
+    if "c1" in data and data["c1"].dtype.kind in "US":
+        raise InputTypeError(f"--states {path}: c1 holds strings; give part indices in c1, or the part names in c1_name "
+                             f"(known: {', '.join(spec.part_names)})")
     if "c1" not in data and "c1_name" in data:
         try:
             data["c1"] = np.array([spec.part_index(str(n)) for n in np.atleast_1d(data["c1_name"])])
@@ -40,20 +53,46 @@ def read_states(path: str | pathlib.Path, spec: RobotSpec) -> FallState:
     if missing:
         raise ValueError(f"--states {path}: missing field(s) {', '.join(missing)}; expected 1-D arrays c1 (or c1_name), "
                          "theta1, dtheta1, r1 and optionally dr1, t")
-    n = len(np.atleast_1d(data["theta1"]))
+    given = [f for f in STATE_FIELDS if f in data]
+    for f in given:  # each field on its own first, so that a malformed one is the one named
+        v = np.asarray(data[f])
+        if v.ndim != 1:
+            raise InputError(f"--states {path}: {f} must be a 1-D array (one row per state); got shape {v.shape}")
+        if len(v) == 0:
+            raise InputError(f"--states {path}: {f} is empty; the file must hold at least one state")
+    n = len(data["theta1"])
+    for f in given:
+        if len(data[f]) != n:
+            raise InputError(f"--states {path}: {f} has {len(data[f])} rows, theta1 {n}; every field needs one row per state")
     for f in STATE_FIELDS:
         data.setdefault(f, np.zeros(n))
-        v = np.asarray(data[f])
-        if v.ndim != 1 or len(v) != n or n == 0:
-            raise ValueError(f"--states {path}: {f} must be a 1-D array of {n} rows like theta1; got shape {v.shape}")
-        if not np.issubdtype(v.dtype, np.number):
-            raise ValueError(f"--states {path}: {f} must be numeric; got {v.dtype}")
+    check_fields({f: data[f] for f in STATE_FIELDS}, len(spec.parts), f"--states {path}: ", spec.part_names)
     state = FallState(c1=np.asarray(data["c1"]), **{f: np.asarray(data[f], np.float32) for f in STATE_FIELDS[1:]})
-    try:
-        check_state(state, len(spec.parts))
-    except ValueError as e:
-        raise ValueError(f"--states {path}: {e}") from None
     return state.replace(c1=state.c1.astype(np.int32))
+
+
+def _is_text(start: bytes) -> bool:
+    try:
+        text = start.decode("utf-8")
+    except UnicodeDecodeError:
+        return False
+    return all(c.isprintable() or c in "\n\r\t" for c in text)
+
+
+def outside_domain(state: FallState, r_range: tuple[float, float]) -> list[str]:
+    """Warnings, each with a count, for states the model accepts but has no fall to plan for: dtheta1 <= 0 (already
+    rotating back: both methods score a stop, impulse 0) and r1 outside ``r_range``, the rod lengths (m) the robot's
+    kinematic tables cover (no stopper can land from far outside)."""
+    w, r = np.asarray(state.dtheta1), np.asarray(state.r1)
+    n, lo, hi = len(w), *r_range
+    out = []
+    if (k := int(np.sum(w <= 0))) > 0:
+        out.append(f"{k} of {n} states have dtheta1 <= 0: the fall is already over (the body rotates back), so both "
+                   "methods score them a stop with impulse 0 (reward 1)")
+    if (k := int(np.sum((r < lo) | (r > hi)))) > 0:
+        out.append(f"{k} of {n} states have r1 outside the robot's range [{lo:.3g}, {hi:.3g}] m (the rod lengths its "
+                   "kinematic tables cover): a stopper lands only where the rod is back in range at impact")
+    return out
 
 
 def paper_case_states(spec: RobotSpec) -> tuple[list[dict], FallState]:

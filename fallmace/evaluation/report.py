@@ -10,7 +10,7 @@ import numpy as np
 
 from fallmace import paper
 from fallmace.evaluation import compare as evaluation
-from fallmace.evaluation.cases import dp_tables_seconds, read_states, strategies, sweep, write_cases, write_csv
+from fallmace.evaluation.cases import dp_tables_seconds, outside_domain, read_states, strategies, sweep, write_cases, write_csv
 from fallmace.experiment import TrainedRun
 from fallmace.infra import plots as report
 from fallmace.model.initial import fixed_states
@@ -25,9 +25,14 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
                          f"known: {', '.join(run.experiment.spec.part_names)}")
     finetuned = finetuned_policy(run, config) if config.full_body else None
     joint = joint_policy(run, config) if config.full_body else None
+    state_warnings = []
     if config.states:
         states = read_states(config.states, run.experiment.spec)
         source = f"states from {config.states}"
+        model = run.experiment.model
+        state_warnings = outside_domain(states, (float(model.table_lo[0]), float(model.table_hi[0])))
+        for w in state_warnings:
+            log(f"eval.py: warning: --states {config.states}: {w}")
     else:
         states = fixed_states(run.experiment.start, config.seed, config.n_cases)
         source = f"{config.n_cases} states of N0, seed {config.seed}"
@@ -39,7 +44,7 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
                                       config.timing_repeats)
     summary["dp_tables_s"] = dp_tables_seconds(run) if config.time_tables else None
     summary |= {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "states": source,
-                "run_dir": str(run.run_dir)}
+                "state_warnings": state_warnings, "run_dir": str(run.run_dir)}
     write_cases(out / "cases.csv", names, states, falls)
     title = f"{run.experiment.spec.name}: {summary['n_cases']} falls"
     report.reward_histogram(out / "reward_histogram.png", falls["policy"].min_reward, falls["dp"].min_reward, title)
@@ -110,6 +115,7 @@ def markdown(summary: dict, strat: list[dict], sweep_rows: list[dict] | None) ->
     s, P = summary, paper.ABSTRACT_RESULTS
     lines = [f"# Policy against DP ({s['n_cases']} falls, {s['device']})", "",
              f"States: {s['states']}. Run: `{s['run_dir']}`.", "",
+             *(f"**Warning:** {w}." for w in s.get("state_warnings", [])), *([""] if s.get("state_warnings") else []),
              "| | MACE policy | DP | paper (policy / DP) |", "|---|---|---|---|",
              f"| mean reward | {s['policy_mean_reward']:.4f} | {s['dp_mean_reward']:.4f} | "
              f"{P['policy_mean_reward']} / {P['dp_mean_reward']} |",

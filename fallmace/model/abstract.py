@@ -33,9 +33,11 @@ NO_GROUND_HIT = 8  # the stopper does not reach the ground: cos(theta1 + theta2)
 NOT_IN_TABLE = 16  # (r1, r2, theta2) is outside the edge's kinematic table
 UNREACHABLE = 32  # |theta2 - theta2_hat| >= (t + delta) * reach_rate
 NO_IMPACT = 64  # the tip does not move down (ydot2 >= 0), so there is no impact
+INVALID_STATE = 128  # the state is not in the model's domain (``valid_state``): nothing is scored (impulse NaN)
 REASONS = {NOT_AN_EDGE: "not an edge", OUT_OF_BOX: "outside the action box", ROD_COLLAPSE: "rod collapses",
            NO_GROUND_HIT: "stopper misses the ground", NOT_IN_TABLE: "not in the kinematic table",
-           UNREACHABLE: "unreachable in time", NO_IMPACT: "tip not moving down"}
+           UNREACHABLE: "unreachable in time", NO_IMPACT: "tip not moving down",
+           INVALID_STATE: "invalid state (not finite, or c1 not a body part)"}
 
 
 @struct.dataclass
@@ -171,6 +173,19 @@ def wrap_once(a):
     return jnp.where(a > jnp.pi, a - 2 * jnp.pi, jnp.where(a <= -jnp.pi, a + 2 * jnp.pi, a))
 
 
+def valid_state(model: FallModel, state: FallState):
+    """Whether a state is one the model can score: every field finite and c1 a body part index in [0, P).
+
+    An invalid state is never scored as a fall: ``phase`` flags it ``INVALID_STATE`` (infeasible, done, neither
+    stopped nor failed) with a NaN impulse, and ``fall_without_stopper`` gives it a NaN impulse; a negative or
+    too large c1 never wraps or clamps to another part. Concrete states are refused earlier, with the field named,
+    by ``initial.check_state``.
+    """
+    finite = (jnp.isfinite(state.theta1) & jnp.isfinite(state.dtheta1) & jnp.isfinite(state.r1) & jnp.isfinite(state.dr1)
+              & jnp.isfinite(state.t))
+    return finite & (state.c1 >= 0) & (state.c1 < model.n_parts)
+
+
 def reward(impulse):
     """Per-contact reward r = 1 / (1 + j)."""
     return 1.0 / (1.0 + impulse)
@@ -265,15 +280,17 @@ def fall_without_stopper(model: FallModel, state: FallState):
     Energy conservation of the point mass gives the angular velocity when the rod
     lies flat, dtheta_f^2 = dtheta1^2 + 2 g cos(theta1) / r1, and the torso impulse
     j_fail = m r1 dtheta_f. A body behind its pivot (theta1 < 0) without the energy
-    to pass the vertical rotates back instead: stopped, no impulse.
+    to pass the vertical rotates back instead: stopped, no impulse. A state with a
+    non-finite theta1, dtheta1 or r1 has no fall: impulse NaN, not stopped.
     Returns (impulse, stopped).
     """
     g, th, w, r = model.gravity, state.theta1, state.dtheta1, state.r1
     safe_r = jnp.maximum(r, 1e-6)
+    finite = jnp.isfinite(th) & jnp.isfinite(w) & jnp.isfinite(r)
     passes = (th >= 0) | (w**2 > 2 * g * (1 - jnp.cos(th)) / safe_r)
-    stopped = (w <= 0) | ~passes
+    stopped = finite & ((w <= 0) | ~passes)
     w_flat = jnp.sqrt(jnp.maximum(w**2 + 2 * g * jnp.cos(th) / safe_r, 0.0))
-    return jnp.where(stopped, 0.0, model.mass * r * w_flat), stopped
+    return jnp.where(stopped, 0.0, jnp.where(finite, model.mass * r * w_flat, jnp.nan)), stopped
 
 
 # ----------------------------------------------------------------------------- the stopper
@@ -362,14 +379,19 @@ def phase(model: FallModel, state: FallState, c2, action: Action) -> tuple[FallS
     the ground, (r1, r2, theta2) lie in the kinematic table, theta2 be reachable in
     time, and the tip move down. An infeasible action is flagged (``reasons``) and
     scored as a fall with no stopper from ``state`` (``fall_without_stopper``).
-    A state that already has dtheta1 <= 0 is stopped: the fall is over.
+    A state that already has dtheta1 <= 0 is stopped: the fall is over. A state
+    outside the model's domain (``valid_state``: not finite, or c1 not a part) is
+    flagged ``INVALID_STATE``: infeasible, done, neither stopped nor failed, and
+    its impulse is NaN (never a score); a c2 that is not a part index is not an edge.
     """
     c1, c2 = state.c1, jnp.asarray(c2, jnp.int32)
     rdot = action.rdot
+    valid = valid_state(model, state)
     # The free phase depends on (state, c2, delta, rdot) only, and runs on their broadcast shape: a
     # batch of theta2 candidates per delta (``filter_action``) shares one free phase.
     motion = (
-        jnp.where(model.successors[c1, c2], 0, NOT_AN_EDGE)
+        jnp.where(model.successors[c1, c2] & (c2 >= 0) & (c2 < model.n_parts), 0, NOT_AN_EDGE)
+        | jnp.where(valid, 0, INVALID_STATE)
         | jnp.where(in_motion_box(model, action.delta, rdot), 0, OUT_OF_BOX)
         | jnp.where(state.r1 + jnp.minimum(rdot, 0.0) * action.delta >= model.min_rod_length, 0, ROD_COLLAPSE)
     )
@@ -392,12 +414,13 @@ def phase(model: FallModel, state: FallState, c2, action: Action) -> tuple[FallS
     feasible = reasons == 0
     j_free, free_stopped = fall_without_stopper(model, state)
 
-    already = state.dtheta1 <= 0
+    already = valid & (state.dtheta1 <= 0)
     landed = feasible & reaches_impact & ~already
     after_impact_stopped = dth <= 0
-    stopped = already | jnp.where(feasible, in_stopped | (landed & after_impact_stopped), free_stopped)
-    failed = ~already & jnp.where(feasible, in_failed, ~free_stopped)
+    stopped = already | (valid & jnp.where(feasible, in_stopped | (landed & after_impact_stopped), free_stopped))
+    failed = valid & ~already & jnp.where(feasible, in_failed, ~free_stopped)
     impulse = jnp.where(already, 0.0, jnp.where(feasible, jnp.where(landed, j, jnp.where(in_failed, j_in_fail, 0.0)), j_free))
+    impulse = jnp.where(valid, impulse, jnp.nan)
     done = stopped | failed | ~feasible
 
     landed_state = end.replace(c1=jnp.broadcast_to(c2, jnp.broadcast_shapes(jnp.shape(c2), end.c1.shape)),

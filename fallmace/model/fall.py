@@ -16,7 +16,16 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace.model.abstract import Action, FallModel, FallState, fall_without_stopper, phase, reward
+from fallmace.model.abstract import (
+    INVALID_STATE,
+    Action,
+    FallModel,
+    FallState,
+    fall_without_stopper,
+    phase,
+    reward,
+    valid_state,
+)
 
 
 @struct.dataclass
@@ -45,6 +54,9 @@ class FallResult:
     """The fall ended by rotating back (success)."""
     failed: jax.Array
     """The fall ended lying flat (torso impact)."""
+    valid: jax.Array
+    """Every state of the fall was in the model's domain (``abstract.valid_state``). An invalid fall is not scored:
+    its max impulse (and so its reward) is NaN, and it is neither stopped nor failed."""
 
     @property
     def min_reward(self) -> jax.Array:
@@ -64,7 +76,8 @@ def simulate_fall(model: FallModel, state: FallState, parts, actions: Action) ->
     batch shape ``...`` of the state. Contacts after the fall is over are ignored;
     a negative part ends the plan there. If the plan ends before the fall is over,
     the body falls on with no stopper (``fall_without_stopper``), the same rule as
-    an infeasible action.
+    an infeasible action. A fall from, or through, a state outside the model's
+    domain (``abstract.valid_state``) is flagged invalid and scores NaN.
     """
 
     def step(carry, plan):
@@ -88,10 +101,11 @@ def simulate_fall(model: FallModel, state: FallState, parts, actions: Action) ->
     j_end, end_stopped = fall_without_stopper(model, last)
     terminal = jnp.where(over, 0.0, j_end)
     states = jax.tree.map(lambda b, x: jnp.concatenate([b, x[None]], 0), before, last)
+    valid = valid_state(model, state) & ~jnp.any((reasons & INVALID_STATE) != 0, 0)
     return FallResult(
         impulses=impulses, taken=taken, landed=landed, feasible=feasible, reasons=reasons, ends_fall=ends_fall, states=states,
-        terminal_impulse=terminal, max_impulse=jnp.maximum(max_j, terminal),
-        stopped=stopped | (~over & end_stopped), failed=failed | (~over & ~end_stopped),
+        terminal_impulse=terminal, max_impulse=jnp.where(valid, jnp.maximum(max_j, terminal), jnp.nan),
+        stopped=valid & (stopped | (~over & end_stopped)), failed=valid & (failed | (~over & ~end_stopped)), valid=valid,
     )
 
 

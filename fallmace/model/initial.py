@@ -8,6 +8,7 @@ import numpy as np
 from flax import struct
 
 from fallmace.config import StartConfig
+from fallmace.infra.state_domain import check_fields
 from fallmace.model.abstract import FallState
 from fallmace.model.robot import RobotSpec
 
@@ -84,20 +85,7 @@ def push_to_dtheta1(spec: RobotSpec, stance: str, force: float, duration: float 
 
 
 def check_state(state: FallState, n_parts: int) -> None:
-    """Refuse, with a message naming the field, a concrete state outside the model's domain."""
-    fields = {name: np.asarray(getattr(state, name)) for name in ("c1", "theta1", "dtheta1", "r1", "dr1", "t")}
-    rules = {
-        "theta1": (lambda v: np.abs(v) <= np.pi / 2, "[-pi/2, pi/2] rad (the rod above the ground)"),
-        "r1": (lambda v: (v > 0) & (v < 10.0), "(0, 10) m"),
-        "dtheta1": (lambda v: np.abs(v) < 1e3, "(-1000, 1000) rad/s"),
-        "dr1": (lambda v: np.abs(v) < 1e3, "(-1000, 1000) m/s"),
-        "t": (lambda v: v >= 0, "[0, inf) s"),
-        "c1": (lambda v: (v >= 0) & (v < n_parts) & (v == np.round(v)), f"integers in [0, {n_parts})"),
-    }
-    for name, (ok, allowed) in rules.items():
-        v = fields[name]
-        bad = ~np.isfinite(v) | ~ok(np.where(np.isfinite(v), v, 0))
-        if bad.any():
-            where = np.argwhere(bad)[0] if v.ndim else ()
-            raise ValueError(f"FallState.{name} must be finite and in {allowed}; "
-                             f"got {v[tuple(where)]!r} at index {tuple(int(i) for i in where)}")
+    """Refuse, with an ``InputError`` naming the field, a concrete state outside the model's domain
+    (``fallmace.infra.state_domain``)."""
+    check_fields({name: np.asarray(getattr(state, name)) for name in ("c1", "theta1", "dtheta1", "r1", "dr1", "t")}, n_parts,
+                 "FallState.")
