@@ -110,8 +110,9 @@ def _write(path, **arrays):
 
 
 @pytest.mark.parametrize("case, message", [
-    ("missing", "missing field"), ("shape", "1-D array"), ("nan", "theta1 must be finite"), ("c1", "c1 must be finite and in"),
-    ("nofile", "no such file"), ("garbage", "not a readable"),
+    ("missing", "missing field"), ("shape", "1-D array"), ("nan", "theta1 must be finite"),
+    ("c1", "c1 must be an integer part index"),
+    ("nofile", "no such file"), ("garbage", "not an .npz archive"),
 ])
 def test_malformed_states_are_refused(evaluated, tmp_path, case, message):
     run_dir, _, cache = evaluated

@@ -19,7 +19,7 @@ LAYERS = {
     "fallmace.evaluation": 6,
     "fallmace.apps": 7,
 }
-DEPLOY_MAY_IMPORT = ("fallmace.deploy", "fallmace.infra.export_format")
+DEPLOY_MAY_IMPORT = ("fallmace.deploy", "fallmace.infra.export_format", "fallmace.infra.state_domain")
 NOT_IN_DEPLOY = ("jax", "flax", "optax", "mujoco", "brax")
 
 

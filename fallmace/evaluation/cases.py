@@ -41,6 +41,9 @@ def read_states(path: str | pathlib.Path, spec: RobotSpec) -> FallState:
             data = {k: z[k] for k in z.files}
     except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
         raise ValueError(f"--states {path}: not a readable .npz ({type(e).__name__}: {e})") from e
+    raw = [k for k, v in data.items() if not isinstance(v, np.ndarray)]
+    if raw:  # numpy hands back the bytes of a zip member that is no .npy array
+        raise ValueError(f"--states {path}: not a readable .npz (member(s) {', '.join(raw)} are not .npy arrays)")
     if "c1" in data and data["c1"].dtype.kind in "US":
         raise InputTypeError(f"--states {path}: c1 holds strings; give part indices in c1, or the part names in c1_name "
                              f"(known: {', '.join(spec.part_names)})")
