@@ -14,7 +14,9 @@ render them later with ``python -m fallmace.evaluation.full_body_report RUN_DIR/
 --states FILE.npz holds one row per case: 1-D arrays ``c1`` (int, index into
 the robot's body parts, or ``c1_name`` strings instead), ``theta1`` (rad),
 ``dtheta1`` (rad/s), ``r1`` (m), and optionally ``dr1`` (m/s) and ``t`` (s),
-which default to 0.
+which default to 0. A malformed field or a value outside the model's domain is
+refused with one line naming it; states with dtheta1 <= 0 or r1 outside the
+robot's range are scored with a warning that counts them.
 """
 
 from __future__ import annotations
