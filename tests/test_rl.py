@@ -2,6 +2,9 @@
 direction, the numpy export's parity with Brax's policy and the JAX controller, and the eval controller against the
 environment."""
 
+import dataclasses
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,6 +14,9 @@ from fallmace.body import falls
 from fallmace.rl.config import PPO_PRESETS, EnvConfig
 
 QUICK = PPO_PRESETS["quick"][1]
+TINY = dataclasses.replace(QUICK, trainer="jax", num_envs=16, batch_size=16, num_minibatches=4, unroll_length=5,
+                           num_eval_envs=16, num_timesteps=2 * 320, num_evals=2)
+"""The CPU test setting of the own PPO: 16 falls of the quick preset's environment, 320 control steps per update."""
 
 
 @pytest.fixture(scope="module")
@@ -112,8 +118,6 @@ def test_checkpoints_round_trip_and_refuse_corrupt_or_foreign_ones(env, tmp_path
     assert step == 4096
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(back)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    import dataclasses
-
     with pytest.raises(ValueError, match="another configuration"):
         load_checkpoint(tmp_path, template, identity(dataclasses.replace(QUICK, learning_rate=0.5)))
     (tmp_path / CHECKPOINT).write_bytes((tmp_path / CHECKPOINT).read_bytes()[:100])
@@ -181,3 +185,123 @@ def test_env_steps_without_nan_its_return_is_minus_the_max_impulse_and_eval_repl
     end_s = float(sims.data.time[0]) + env.episode_steps * env.substeps * env.scene.dt  # where the episode's steps end
     ref, _ = controller.joint_policy_falls(env.scene, sims, inputs, duration_s=end_s)
     np.testing.assert_allclose(max_window[2:], np.asarray(ref.max_window_impulse), rtol=2e-3, atol=2e-3)
+
+
+# --- fallmace.rl.jaxppo: the project's own PPO -------------------------------------------------------------------------
+
+
+def test_gae_equals_a_plain_loop():
+    """Generalised advantage estimation (``jaxppo.gae``) against the textbook backward loop, with episode ends."""
+    from fallmace.rl.jaxppo import gae
+
+    rng = np.random.default_rng(0)
+    t, n, gamma, lam = 7, 3, 0.9, 0.8
+    r, v, last = rng.normal(size=(t, n)), rng.normal(size=(t, n)), rng.normal(size=n)
+    d = (rng.random((t, n)) < 0.3).astype(np.float32)
+    adv, target = gae(jnp.asarray(r), jnp.asarray(d), jnp.asarray(v), jnp.asarray(last), gamma, lam)
+    ref = np.zeros((t, n))
+    for j in range(n):
+        running, next_v = 0.0, last[j]
+        for i in reversed(range(t)):
+            delta = r[i, j] + gamma * next_v * (1 - d[i, j]) - v[i, j]
+            running = delta + gamma * lam * (1 - d[i, j]) * running
+            ref[i, j], next_v = running, v[i, j]
+    np.testing.assert_allclose(np.asarray(adv), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(target), ref + v, rtol=1e-5, atol=1e-6)
+
+
+def test_normalizer_is_the_mean_and_std_of_everything_seen():
+    from fallmace.rl.jaxppo import STD_MIN, normalizer_init, normalizer_update
+
+    rng = np.random.default_rng(1)
+    batches = [rng.normal(3.0, 2.0, size=(k, 4, 5)) for k in (1, 6, 3)]
+    batches[1][..., 4] = 7.0  # a constant entry: its std is floored
+    n = normalizer_init(5)
+    for b in batches:
+        n = normalizer_update(n, jnp.asarray(b, jnp.float32))
+    seen = np.concatenate([b.reshape(-1, 5) for b in batches])
+    np.testing.assert_allclose(np.asarray(n.mean), seen.mean(0), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(n.std), np.maximum(seen.std(0), STD_MIN), rtol=1e-4)
+    assert float(n.count) == len(seen)
+
+
+def test_jaxppo_export_matches_its_deterministic_policy_and_checkpoints_round_trip(env, tmp_path):
+    """The numpy export and the eval controller give the trainer's deterministic action (tanh of the Gaussian's
+    mean after the clipped normaliser), here on observations far outside the normaliser's spread; the whole
+    training state round-trips through a checkpoint."""
+    from fallmace.deploy.joint_policy import JointPolicy
+    from fallmace.rl import controller, jaxppo
+    from fallmace.rl.training import export, identity, load_checkpoint, save_checkpoint
+
+    cfg = dataclasses.replace(QUICK, trainer="jax")
+    ts = jaxppo.init_state(env, cfg, jax.random.PRNGKey(3))
+    seen = jax.random.normal(jax.random.PRNGKey(4), (64, env.observation_size)) * 0.5 + 0.2
+    ts = ts.replace(normalizer=jaxppo.normalizer_update(ts.normalizer, seen))
+    export(tmp_path / "p.npz", env, jaxppo.export_params(ts))
+    obs = jax.random.normal(jax.random.PRNGKey(5), (16, env.observation_size)) * 8.0  # beyond OBS_CLIP sigmas
+    policy_net, _ = jaxppo._networks(cfg, env.action_size)
+    loc, _ = jaxppo.gaussian(policy_net, ts.policy, jaxppo.normalize(ts.normalizer, obs))
+    ref = np.tanh(np.asarray(loc))
+    assert np.abs(ref).max() > 0.05
+    np.testing.assert_allclose(JointPolicy.load(tmp_path / "p.npz").action(np.asarray(obs)), ref, atol=1e-5)
+    inputs = controller.load_inputs(tmp_path / "p.npz", env.scene)
+    np.testing.assert_allclose(np.asarray(jax.vmap(lambda o: controller.action(inputs, o))(obs)), ref, atol=1e-5)
+
+    save_checkpoint(tmp_path, 1234, ts, identity(cfg))
+    step, back = load_checkpoint(tmp_path, jaxppo.init_state(env, cfg, jax.random.PRNGKey(0)), identity(cfg))
+    assert step == 1234
+    for a, b in zip(jax.tree.leaves(ts), jax.tree.leaves(back)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.fixture(scope="module")
+def tiny_trainer(env):
+    """``jaxppo.Trainer`` at ``TINY``: its jitted reset, rollout and update, compiled once for the module's tests."""
+    from fallmace.rl import jaxppo
+
+    return jaxppo.Trainer(env, TINY)
+
+
+def test_a_tiny_ppo_run_lowers_the_max_impulse_of_its_falls(env, tiny_trainer):
+    """Ten PPO updates (3,200 control steps) on 16 fixed falls lower their mean max impulse under the deterministic
+    policy by at least 5% from the freshly initialised policy's (measured: 0.811 -> 0.72-0.74 N s)."""
+    from fallmace.rl import jaxppo
+
+    tr = tiny_trainer
+    starts = tr.eval_starts()
+    ts0 = jaxppo.init_state(env, TINY, jax.random.PRNGKey(0))
+    before = tr.evaluate(ts0, starts)
+    ts, mean_return = tr.run_updates(ts0, 10, pool=starts)
+    after = tr.evaluate(ts, starts)
+    assert int(ts.step) == 10 * tr.steps_per_update == 3200
+    assert np.isfinite(mean_return) and mean_return < 0
+    assert before["episode_max_impulse"] > 0.3  # real falls
+    np.testing.assert_allclose(before["episode_reward"], -before["episode_max_impulse"], rtol=1e-5)
+    assert after["episode_max_impulse"] <= 0.95 * before["episode_max_impulse"], (before, after)
+
+
+def test_a_ppo_run_interrupted_after_its_first_checkpoint_resumes_to_the_same_policy(tmp_path, tiny_trainer):
+    """``run_ppo`` at TINY (two updates, an evaluation after each): stopped by an error after its first checkpoint,
+    then resumed, it ends with the parameters of an uninterrupted run, one metrics row per evaluation and a
+    loadable export."""
+    from fallmace.deploy.joint_policy import JointPolicy
+    from fallmace.infra.cli import write_config
+    from fallmace.rl.training import CHECKPOINT, EXPORT, METRICS, run_ppo
+
+    def stop_at_second(line, **_):
+        if line.split()[1] == "640":  # the second evaluation's line, after the first checkpoint
+            raise KeyboardInterrupt
+
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    for d in (whole, cut):
+        write_config(TINY, d / "config.json")
+    run_ppo(TINY, whole, log=lambda *a, **k: None)
+    with pytest.raises(KeyboardInterrupt):
+        run_ppo(TINY, cut, log=stop_at_second)
+    summary = run_ppo(TINY, cut, resume=True, log=lambda *a, **k: None)
+    rows = [json.loads(line) for line in (cut / METRICS).read_text().splitlines()]
+    assert [r["step"] for r in rows] == [0, 320, 640]
+    assert summary["env_steps"] == 640 and summary["trainer"] == "jax"
+    a, b = ((d / CHECKPOINT).read_bytes() for d in (whole, cut))
+    assert a == b  # the same parameters, optimiser state, normaliser and key
+    JointPolicy.load(cut / EXPORT)

@@ -128,6 +128,9 @@ class PPOConfig:
 
 PPO_PRESETS: dict[str, tuple[str, PPOConfig]] = {
     "gpu": ("the real run on one GPU (default)", PPOConfig()),
+    "cpu": ("a real run on a CPU's cores: 64 falls at a time, 600,000 steps (hours on 2 cores; the GPU run's env)",
+            PPOConfig(num_timesteps=600_000, num_envs=64, unroll_length=10, batch_size=64, num_minibatches=4,
+                      learning_rate=1e-3, num_evals=30, num_eval_envs=64)),
     "quick": ("a CPU smoke run: 64 falls of 0.6 s at 25 Hz, 8192 steps",
               PPOConfig(env=EnvConfig(control_hz=25.0, duration_s=0.6), num_timesteps=8192, num_envs=64, unroll_length=8,
                         batch_size=32, num_minibatches=4, num_updates_per_batch=4, learning_rate=1e-3,

@@ -239,11 +239,11 @@ class Trainer:
         return ts.replace(policy=params[0], value=params[1], opt_state=opt_state,
                           normalizer=normalizer_update(ts.normalizer, obs), step=ts.step + self.steps_per_update)
 
-    def run_updates(self, ts: TrainState, n_updates: int):
-        """``n_updates`` updates, every environment starting from a fresh pool of ``num_envs`` starts:
-        (state, mean return of the falls that ended)."""
+    def run_updates(self, ts: TrainState, n_updates: int, pool=None):
+        """``n_updates`` updates, every environment starting from ``pool`` (a batch of ``num_envs`` starts; default: a
+        fresh draw): (state, mean return of the falls that ended)."""
         key, k_pool = jax.random.split(ts.key)
-        pool = self.reset(jax.random.split(k_pool, self.cfg.num_envs))
+        pool = self.reset(jax.random.split(k_pool, self.cfg.num_envs)) if pool is None else pool
         env_state, returns, ended = pool, 0.0, 0.0
         for _ in range(n_updates):
             key, k_col, k_learn = jax.random.split(key, 3)
