@@ -282,9 +282,11 @@ class TrainConfig:
     run_name: str = ""
     """Run directory name under out_dir (default: a timestamp)."""
     resume: str = ""
-    """A run directory to continue from its last checkpoint (its config.json is used; other flags are ignored)."""
+    """A run directory to continue from its last checkpoint, as its config.json says; beside it only
+    --learner.iterations (to train on), --cache-dir and --[no-]progress may be given, other flags are refused."""
     cache_dir: str = ""
-    """Cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)."""
+    """Cache of derived robot tables (default: the cache root, $FALLMACE_CACHE or ~/.cache/fallmace, whose jax/ holds
+    JAX's compiled code)."""
     progress: bool = True
     """Show a progress bar."""
     learner: LearnerConfig = LearnerConfig()
@@ -310,6 +312,23 @@ class TrainConfig:
         for k in ("out_dir", "run_name", "resume", "cache_dir", "progress"):
             d.pop(k)
         return json.loads(json.dumps(d, default=str))
+
+
+RESUMABLE = ("learner.iterations",)
+"""The ``TrainConfig`` fields (dotted) that a resume may change: ``train.py --resume RUN --learner.iterations N``."""
+
+
+def drop_fields(config: dict, dotted: tuple[str, ...]) -> dict:
+    """A copy of the nested (JSON) dict ``config`` without the (dotted) keys ``dotted``."""
+    out = json.loads(json.dumps(config, default=str))
+    for name in dotted:
+        *path, last = name.split(".")
+        node = out
+        for k in path:
+            node = node.get(k) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(last, None)
+    return out
 
 
 PRESETS = {
@@ -406,7 +425,8 @@ class EvalConfig:
     time_tables: bool = True
     """Rebuild the DP tables once, uncached, to report dp_tables_s."""
     cache_dir: str = ""
-    """Cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)."""
+    """Cache of derived robot tables (default: the cache root, $FALLMACE_CACHE or ~/.cache/fallmace, whose jax/ holds
+    JAX's compiled code)."""
 
     def __post_init__(self):
         self.validate()

@@ -25,6 +25,7 @@ from fallmace.model.abstract import FallModel, make_model
 from fallmace.model.feasibility import KinematicTables, load_tables
 from fallmace.model.initial import StartDistribution, make_start_distribution
 from fallmace.model.robot import RobotSpec, load_robot
+from fallmace.planning import dp
 from fallmace.planning.dp import longest_path
 from fallmace.planning.planner import Planner, load_planner
 
@@ -71,14 +72,71 @@ class Experiment:
         return FullBody(scene=scene, kin=ik.make_kinematics(scene))
 
 
+class InfeasibleConfig(ValueError):
+    """A config that cannot run on this machine or contradicts itself; ``problems`` holds one line per reason."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = problems
+        super().__init__("; ".join(problems))
+
+
+def feasibility_problems(config: TrainConfig, spec: RobotSpec, host_bytes: int, device_bytes: int) -> list[str]:
+    """What stops ``config`` from running for robot ``spec`` on a machine of ``host_bytes`` of memory and
+    ``device_bytes`` per device, found before any heavy work: a minibatch or DP seed larger than the buffer, and
+    the estimated memory of the kinematic tables, the DP grids and search, and a training iteration."""
+    from fallmace.learning import learner
+    from fallmace.model.feasibility import table_bytes
+
+    problems, lc = [], config.learner
+    if lc.minibatch > lc.buffer_size:
+        problems.append(f"LearnerConfig.minibatch ({lc.minibatch}) must be at most LearnerConfig.buffer_size "
+                        f"({lc.buffer_size})")
+    if config.n_tuples > lc.buffer_size:
+        problems.append(f"LearnerConfig.buffer_size ({lc.buffer_size}) must hold the TrainConfig.n_tuples "
+                        f"({config.n_tuples}) DP tuples that seed it")
+    af = config.action_filter
+    dp_host, dp_device = dp.memory_bytes(len(spec.part_names), int(spec.successors.sum(1).max()), config.dp)
+    train_device = learner.memory_bytes(lc, spec.n_experts, longest_path(spec.successors) + 1,
+                                        af.n_theta2 * af.n_delta if af.window > 0 else 1, config.seeds)
+    needs = (("the kinematic tables", table_bytes(len(spec.edges), config.tables), host_bytes, "host",
+              "TableConfig.r_bins, theta2_bins or n_samples"),
+             ("the DP value tables", dp_host, host_bytes, "host", "DPConfig.n_theta1, n_dtheta1, n_r1 or n_rdot"),
+             ("the DP search", dp_device, device_bytes, "device",
+              "DPConfig.batch, n_rdot, n_theta2 or the value-table grid"),
+             ("a training iteration", train_device, device_bytes, "device",
+              "LearnerConfig.buffer_size, minibatch, rollouts or eval_states, or TrainConfig.seeds"))
+    for what, need, have, where, lower in needs:
+        if need > have:
+            problems.append(f"{what} need about {_gib(need)} of {where} memory, more than the {_gib(have)} here; "
+                            f"lower {lower}")
+    return problems
+
+
+def check_feasible(config: TrainConfig, spec: RobotSpec | None = None) -> RobotSpec:
+    """Refuse (``InfeasibleConfig``) a config that ``feasibility_problems`` finds cannot run here; cheap (loads the
+    robot's MJCF, builds nothing). Returns the robot spec."""
+    from fallmace.infra.runtime import machine_memory
+
+    spec = load_robot(config.robot) if spec is None else spec
+    problems = feasibility_problems(config, spec, *machine_memory())
+    if problems:
+        raise InfeasibleConfig(problems)
+    return spec
+
+
+def _gib(n: int) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**27 else f"{n / 2**20:.0f} MiB"
+
+
 def build_experiment(config: TrainConfig, table_progress: Callable[[str, int, int], None] | None = None, mesh=None) -> Experiment:
     """The robot spec, its kinematic tables, the abstract model, N0, the DP planner and the MACE network of ``config``.
 
+    Refused first (``InfeasibleConfig``) if it cannot run here (``check_feasible``).
     Derived tables come from the cache (``config.cache_dir``) when their keys match, else they are built and cached;
     ``table_progress(part_name, i, n)`` reports each DP value table built; ``mesh`` shards the DP sweeps.
     """
     cache = config.cache_dir or None
-    spec = load_robot(config.robot)
+    spec = check_feasible(config)
     tables = load_tables(spec, config.tables, cache)
     model = make_model(spec, tables, config.model)
     progress = None if table_progress is None else (lambda c, i, n: table_progress(spec.part_names[c], i, n))
@@ -94,8 +152,11 @@ def read_config(run_dir: str | pathlib.Path) -> TrainConfig:
         raise ValueError(f"{run_dir} is not a run directory (no {CONFIG_FILE}); train one with train.py")
     try:
         data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: unreadable or truncated ({type(e).__name__}: {e})") from None
+    try:
         return from_dict(TrainConfig, data)
-    except (json.JSONDecodeError, TypeError, ValueError) as e:
+    except (TypeError, ValueError) as e:
         raise ValueError(f"{path}: not a valid run config ({e})") from None
 
 

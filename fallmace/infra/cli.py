@@ -39,9 +39,35 @@ def parse_plain(cls: type[T], args: Sequence[str] | None = None, description: st
 
 
 def write_config(config, path: pathlib.Path) -> None:
-    """Write the resolved config as JSON (nested dataclasses become objects)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(dataclasses.asdict(config), indent=2, default=str) + "\n")
+    """Write the resolved config as JSON (nested dataclasses become objects), atomically."""
+    from fallmace.infra.storage import atomic_write
+
+    text = json.dumps(dataclasses.asdict(config), indent=2, default=str) + "\n"
+    atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def given_fields(cls, args: Sequence[str]) -> set[str]:
+    """The (dotted) fields of the config dataclass ``cls`` that the command line ``args`` sets (``--learner.iterations
+    40``, ``--no-progress``: 'learner.iterations', 'progress'); also 'preset' where ``--preset`` is given."""
+    import typing
+
+    def names(c, prefix=""):
+        hints = typing.get_type_hints(c)
+        for f in dataclasses.fields(c):
+            if dataclasses.is_dataclass(hints[f.name]):
+                yield from names(hints[f.name], f"{prefix}{f.name}.")
+            else:
+                yield prefix + f.name
+
+    fields, out = set(names(cls)) | {"preset"}, set()
+    for token in args:
+        if not token.startswith("--"):
+            continue
+        name = token[2:].split("=", 1)[0].replace("-", "_")
+        head, _, last = name.rpartition(".")
+        negated = (f"{head}." if head else "") + last.removeprefix("no_")
+        out |= {n for n in (name, negated) if n in fields}
+    return out
 
 
 def from_dict(cls, data: dict, where: str = ""):

@@ -9,6 +9,7 @@ import pathlib
 import jax
 import numpy as np
 
+from fallmace.config import drop_fields
 from fallmace.infra.export_format import EXPORT_FORMAT, export_writer, read_export
 from fallmace.infra.storage import atomic_write
 
@@ -17,6 +18,10 @@ FORMAT = "fallmace-checkpoint-1"
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used: unreadable, corrupt, or from another configuration."""
+
+
+class CorruptCheckpoint(CheckpointError):
+    """A checkpoint file that cannot be read (truncated, damaged, not a checkpoint)."""
 
 
 def _leaves(tree) -> dict[str, np.ndarray]:
@@ -39,7 +44,7 @@ def save_checkpoint(path: pathlib.Path, state, config: dict, extra: dict | None 
 def load_checkpoint(path: pathlib.Path, template, config: dict, ignore: tuple[str, ...] = ()) -> tuple[object, dict]:
     """Read a checkpoint into the structure of ``template``; refuse a corrupt or mismatched one.
 
-    ``config`` must equal the checkpoint's, except the top-level keys in ``ignore``.
+    ``config`` must equal the checkpoint's, except the keys in ``ignore`` (dotted for nested ones: "learner.iterations").
     Returns (state, extra).
     """
     path = pathlib.Path(path)
@@ -48,11 +53,10 @@ def load_checkpoint(path: pathlib.Path, template, config: dict, ignore: tuple[st
             meta = json.loads(str(z["__meta__"]))
             arrays = [z[f"leaf{i}"] for i in range(len(meta["names"]))]
     except Exception as e:
-        raise CheckpointError(f"checkpoint {path} is unreadable or corrupt ({type(e).__name__}: {e})") from None
+        raise CorruptCheckpoint(f"checkpoint {path} is unreadable or corrupt ({type(e).__name__}: {e})") from None
     if meta.get("format") != FORMAT:
-        raise CheckpointError(f"checkpoint {path} has format {meta.get('format')!r}, expected {FORMAT!r}")
-    mine = {k: v for k, v in config.items() if k not in ignore}
-    theirs = {k: v for k, v in meta["config"].items() if k not in ignore}
+        raise CorruptCheckpoint(f"checkpoint {path} has format {meta.get('format')!r}, expected {FORMAT!r}")
+    mine, theirs = drop_fields(config, ignore), drop_fields(meta["config"], ignore)
     if json.loads(json.dumps(mine, default=str)) != theirs:
         diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
         raise CheckpointError(f"checkpoint {path} was written with another configuration (differs in: {', '.join(diff)})")

@@ -283,6 +283,20 @@ def update(net, model: FallModel, config: LearnerConfig, mesh, ts: TrainState, t
     return new, metrics
 
 
+BUFFER_ROW_BYTES = 4 * (2 * len(STATE_FIELDS) + 3 + 3)
+"""One buffer row: state and next state, the action, part, reward and done flag (bytes)."""
+
+
+def memory_bytes(config: LearnerConfig, n_experts: int, depth: int, filter_candidates: int, seeds: int = 1) -> int:
+    """Device memory of a training iteration (bytes, an estimate): the buffer (with the copy an insert makes), a
+    minibatch through every expert's hidden layers forward and backward, and the rollouts' and evaluations' greedy
+    queries over the action filter's candidates at each contact."""
+    buffer = 2 * BUFFER_ROW_BYTES * config.buffer_size
+    minibatch = 4 * 4 * config.minibatch * n_experts * (3 * mace.HIDDEN_ACTOR + mace.HIDDEN_CRITIC)
+    queries = 64 * max(config.rollouts, config.eval_states) * depth * n_experts * max(filter_candidates, 1)
+    return seeds * (buffer + minibatch + queries)
+
+
 def make_iteration(net, model, start, config: LearnerConfig, depth: int, mesh=None, seeds: int = 0, chunk: int = 0,
                    unroll: bool = False):
     """The jitted iteration: (TrainState, key) -> (TrainState, metrics), sharded over ``mesh`` (default: every

@@ -8,7 +8,10 @@ function of its config and seed and resumes exactly from any checkpoint.
 from __future__ import annotations
 
 import json
+import os
 import pathlib
+import signal
+import threading
 import time
 
 import jax
@@ -17,16 +20,18 @@ import numpy as np
 from flax import struct
 
 from fallmace import paper
-from fallmace.config import LearnerConfig
+from fallmace.config import RESUMABLE, LearnerConfig
 from fallmace.infra import sharding
 from fallmace.infra.plots import training_curve
 from fallmace.infra.storage import atomic_write
 from fallmace.learning import learner
-from fallmace.learning.checkpoint import export_policy, load_checkpoint, save_checkpoint
+from fallmace.learning.checkpoint import CheckpointError, CorruptCheckpoint, export_policy, load_checkpoint, save_checkpoint
 from fallmace.model.initial import fixed_states, sample_initial_states
 from fallmace.planning.planner import experience, load_experience, save_experience
 
 CHECKPOINT = "checkpoint.npz"
+PREVIOUS_CHECKPOINT = "checkpoint.prev.npz"
+"""The checkpoint before the last one: the resume falls back on it when the newest is missing or damaged."""
 METRICS = "metrics.jsonl"
 EXPERIENCE = "dp_experience.npz"
 
@@ -40,7 +45,8 @@ class TrainResult:
     untrained_params: dict
     """The parameters before the first iteration (same layout)."""
     train_s: float = struct.field(pytree_node=False)
-    """Wall time of the iterations of this process (s), compilation included."""
+    """Wall time of the iterations (s), compilation included, summed over the run's resumes (each checkpoint carries
+    the sum so far; the work a kill loses after the last checkpoint is not counted)."""
     first_iteration_s: float | None = struct.field(pytree_node=False)
     """Wall time of the first iteration of this process (s; None if none ran): mostly compilation."""
     dp_eval_reward: float = struct.field(pytree_node=False)
@@ -122,11 +128,16 @@ def train(exp, run_dir: pathlib.Path, resume: bool = False, progress: bool = Tru
     key = seed_keys(seed, seeds)
     state = initial_state(net, config, tuples, key, stacked)
     untrained = jax.tree.map(np.array, state.params)  # a copy: the iterations donate the state
-    history, ckpt = [], run_dir / CHECKPOINT
+    history, ckpt, prior_s = [], run_dir / CHECKPOINT, 0.0
     if resume:
-        state, extra = load_checkpoint(ckpt, state, config_json)
-        history = extra.get("history", [])
-        log(f"resumed from {ckpt} at iteration {iteration_of(state)}")
+        state, extra, path = load_latest_checkpoint(run_dir, state, config_json, log)
+        history, prior_s = extra.get("history", []), float(extra.get("train_s", 0.0))
+        if iteration_of(state) > config.iterations:
+            raise CheckpointError(f"{path} is at iteration {iteration_of(state)}, beyond LearnerConfig.iterations "
+                                  f"({config.iterations}); pass at least that many")
+        if path != ckpt and writer:  # the newest is damaged or missing: the previous one becomes the newest
+            os.replace(path, ckpt)
+        log(f"resumed from {path} at iteration {iteration_of(state)}")
     mesh = sharding.global_mesh()
     state = sharding.replicate(state, mesh)
     step = learner.make_iteration(net, exp.model, exp.start, config, depth, mesh, seeds=seeds if stacked else 0)
@@ -134,12 +145,20 @@ def train(exp, run_dir: pathlib.Path, resume: bool = False, progress: bool = Tru
     eval_states = fixed_states(exp.start, paper.EVAL_SEED, config.eval_states)
     dp_reward = float(np.mean(exp.planner.falls(eval_states).min_reward))
     metrics_path = run_dir / METRICS
+    saved = iteration_of(state) if resume else -1  # the iteration of the newest checkpoint on disk
     if writer:
-        truncate_metrics(metrics_path, iteration_of(state))
+        kept = truncate_metrics(metrics_path, saved if resume else 0)
+        missing = sorted(set(range(1, iteration_of(state) + 1)) - set(kept))
+        if missing:
+            log(f"warning: {metrics_path} lacks the rows of iterations {_ranges(missing)} (written by an earlier "
+                f"version's Ctrl-C); they cannot be recovered")
 
     def checkpoint():
-        if writer:
-            save_checkpoint(ckpt, state, config_json, {"history": history})
+        nonlocal saved
+        if writer and iteration_of(state) != saved:
+            extra = {"history": history, "train_s": prior_s + time.perf_counter() - t_start}
+            save_rotating(run_dir, state, config_json, extra)
+        saved = iteration_of(state)
 
     bar = None
     if progress and writer:
@@ -147,40 +166,50 @@ def train(exp, run_dir: pathlib.Path, resume: bool = False, progress: bool = Tru
 
         bar = tqdm(total=config.iterations, initial=iteration_of(state), desc="train", unit="it", dynamic_ncols=True)
     t_start, compile_s = time.perf_counter(), None
+    logged = iteration_of(state)  # the iteration of the last row in metrics.jsonl; the state is that iteration's
+    interrupt = DeferredInterrupt()
     try:
-        while iteration_of(state) < config.iterations:
-            it = iteration_of(state)
+        while logged < config.iterations:
+            it = logged
             t0 = time.perf_counter()
-            state, m = step(state, sharding.replicate_key(iteration_key(key, it, stacked), mesh))
+            new, m = step(state, sharding.replicate_key(iteration_key(key, it, stacked), mesh))
             m = {k: float(np.mean(v)) for k, v in m.items()}  # the mean over seeds
             if compile_s is None:
                 compile_s = time.perf_counter() - t0
             row = {"iteration": it + 1, **m}
             if (it + 1) % config.eval_every == 0 or it == 0 or it + 1 == config.iterations:
-                max_j, min_r = evaluate_on_mesh(*sharding.replicate((state.params, eval_states), mesh))
+                max_j, min_r = evaluate_on_mesh(*sharding.replicate((new.params, eval_states), mesh))
                 per_seed = np.mean(np.asarray(min_r), -1)
                 row |= {"eval_reward": float(np.mean(per_seed)), "eval_max_impulse": float(np.mean(max_j))}
                 if stacked:
                     row["eval_reward_seeds"] = [float(v) for v in per_seed]
-                history.append([it + 1, row["eval_reward"]])
             if writer:
                 with metrics_path.open("a") as f:
                     f.write(json.dumps(row) + "\n")
+            state, logged = new, it + 1
+            if "eval_reward" in row:
+                history.append([it + 1, row["eval_reward"]])
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(T=f"{m['temperature']:.2f}", eval=f"{history[-1][1]:.3f}" if history else "-",
                                 dp=f"{dp_reward:.3f}")
             if (it + 1) % config.checkpoint_every == 0:
                 checkpoint()
+            if interrupt.requested:
+                raise KeyboardInterrupt
     except KeyboardInterrupt:
-        checkpoint()
-        log(f"\ninterrupted: checkpoint at iteration {iteration_of(state)} in {ckpt}; continue with --resume {run_dir}")
+        try:  # the state of the last logged iteration, unless a second Ctrl-C came while a step consumed it
+            checkpoint()
+            log(f"\ninterrupted: checkpoint at iteration {saved} in {ckpt}; continue with --resume {run_dir}")
+        except RuntimeError:
+            log(f"\ninterrupted mid-iteration: --resume {run_dir} continues from the last checkpoint")
         raise
     finally:
+        interrupt.restore()
         if bar is not None:
             bar.close()
     checkpoint()
-    train_s = time.perf_counter() - t_start
+    train_s = prior_s + time.perf_counter() - t_start
     result = TrainResult(params=jax.tree.map(np.asarray, state.params), untrained_params=untrained, train_s=train_s,
                          first_iteration_s=compile_s, dp_eval_reward=dp_reward, seed=seed, seeds=seeds)
     if writer:
@@ -195,20 +224,89 @@ def train(exp, run_dir: pathlib.Path, resume: bool = False, progress: bool = Tru
     return result
 
 
-def truncate_metrics(path: pathlib.Path, iteration: int) -> None:
-    """Keep the rows of ``metrics.jsonl`` up to ``iteration`` (the checkpoint's): after a crash a resume repeats the
-    later iterations, and their rows must not appear twice. A torn last line is dropped too."""
+class DeferredInterrupt:
+    """While installed (from construction to ``restore``), a first Ctrl-C (SIGINT) only sets ``requested``: the loop
+    finishes the iteration, logs its row, checkpoints and stops there, so the checkpoint and ``metrics.jsonl`` agree. A
+    second Ctrl-C interrupts at once. Off the main thread (where signals cannot be handled) it does nothing."""
+
+    def __init__(self):
+        self.requested = False
+        self._old = None
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def restore(self) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
+
+
+def save_rotating(run_dir: pathlib.Path, state, config: dict, extra: dict) -> None:
+    """Write ``CHECKPOINT``, keeping the one it replaces as ``PREVIOUS_CHECKPOINT`` (a kill between the two renames
+    leaves the previous one alone, which ``load_latest_checkpoint`` then uses)."""
+    ckpt = run_dir / CHECKPOINT
+    if ckpt.is_file():
+        os.replace(ckpt, run_dir / PREVIOUS_CHECKPOINT)
+    save_checkpoint(ckpt, state, config, extra)
+
+
+def load_latest_checkpoint(run_dir: pathlib.Path, template, config: dict, log=print) -> tuple[object, dict, pathlib.Path]:
+    """(state, extra, path) of the run's newest readable checkpoint: ``CHECKPOINT``, or, when it is missing or damaged,
+    ``PREVIOUS_CHECKPOINT`` (said with a message). A checkpoint of another configuration (``RESUMABLE`` aside) is
+    refused, not passed over; no checkpoint at all is refused with what to do."""
+    paths = [run_dir / CHECKPOINT, run_dir / PREVIOUS_CHECKPOINT]
+    if not any(p.is_file() for p in paths):
+        raise CheckpointError(f"{run_dir} holds no checkpoint ({CHECKPOINT}): the run stopped before its first one; "
+                              f"start it again without --resume")
+    problems = []
+    for path in paths:
+        if not path.is_file():
+            problems.append(f"{path} is missing")
+            continue
+        try:
+            state, extra = load_checkpoint(path, template, config, ignore=RESUMABLE)
+        except CorruptCheckpoint as e:
+            problems.append(str(e))
+            continue
+        if problems:
+            log(f"{problems[0]}; resuming from the previous checkpoint {path}")
+        return state, extra, path
+    raise CorruptCheckpoint("; ".join(problems))
+
+
+def truncate_metrics(path: pathlib.Path, iteration: int) -> list[int]:
+    """Keep the rows of ``metrics.jsonl`` up to ``iteration`` (the checkpoint's; 0 for a fresh start), each iteration's
+    first: after a crash a resume repeats the later iterations, and their rows must not appear twice. A torn line is
+    dropped too. Returns the iterations kept."""
     if not path.is_file():
-        return
-    kept = []
+        return []
+    kept, lines = [], []
     for line in path.read_text().splitlines():
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
             continue
-        if isinstance(row, dict) and row.get("iteration", 0) <= iteration:
-            kept.append(line)
-    atomic_write(path, lambda f: f.write("".join(k + "\n" for k in kept).encode()))
+        it = row.get("iteration") if isinstance(row, dict) else None
+        if isinstance(it, int) and 0 < it <= iteration and it not in kept:
+            kept.append(it)
+            lines.append(line)
+    atomic_write(path, lambda f: f.write("".join(k + "\n" for k in lines).encode()))
+    return kept
+
+
+def _ranges(values: list[int]) -> str:
+    """'1-3, 7' for [1, 2, 3, 7]."""
+    out, start = [], values[0]
+    for a, b in zip(values, [*values[1:], None]):
+        if b != a + 1:
+            out.append(f"{start}-{a}" if a != start else str(a))
+            start = b
+    return ", ".join(out)
 
 
 def iteration_of(state) -> int:

@@ -15,14 +15,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import pathlib
 
 import mujoco
 import numpy as np
 
 from fallmace.config import TableConfig
-from fallmace.infra.storage import atomic_savez, read_cache
+from fallmace.infra.storage import atomic_savez, cache_root, read_cache
 from fallmace.model.robot import PosePoints, RobotSpec, stopper_angle
 
 CACHE_VERSION = 1
@@ -46,13 +45,6 @@ class KinematicTables:
     def sizes(self) -> np.ndarray:
         """(E,) occupied cells per edge."""
         return self.occupancy.reshape(len(self.edges), -1).sum(1)
-
-
-def default_cache_dir() -> pathlib.Path:
-    """``$FALLMACE_CACHE`` if set, else ``$XDG_CACHE_HOME/fallmace`` (``~/.cache/fallmace``)."""
-    if "FALLMACE_CACHE" in os.environ:
-        return pathlib.Path(os.environ["FALLMACE_CACHE"])
-    return pathlib.Path(os.environ.get("XDG_CACHE_HOME", pathlib.Path.home() / ".cache")) / "fallmace"
 
 
 def cache_key(spec: RobotSpec, config: TableConfig) -> str:
@@ -114,6 +106,13 @@ def dilate(occupancy: np.ndarray, cells: int) -> np.ndarray:
     return out
 
 
+def table_bytes(n_edges: int, config: TableConfig) -> int:
+    """Peak host memory of ``build_tables`` (bytes, an estimate): the (E, r, r, theta2) occupancy grids with the
+    copies that ``dilate`` makes, and the sampled (n_samples, E, 3) edge triples with their bin indices."""
+    cells = n_edges * config.r_bins**2 * config.theta2_bins
+    return 5 * cells + 8 * config.n_samples * n_edges * 3 * 3
+
+
 def build_tables(spec: RobotSpec, config: TableConfig = TableConfig()) -> KinematicTables:
     """Build the tables from random poses (no cache)."""
     model = spec.load_model()
@@ -142,7 +141,7 @@ def load_tables(spec: RobotSpec, config: TableConfig = TableConfig(),
                 cache_dir: str | pathlib.Path | None = None) -> KinematicTables:
     """The robot's tables: from the cache when its key matches, else built and cached."""
     key = cache_key(spec, config)
-    path = pathlib.Path(cache_dir or default_cache_dir()) / f"{spec.name}-kinematic-{key[:16]}.npz"
+    path = pathlib.Path(cache_dir or cache_root()) / f"{spec.name}-kinematic-{key[:16]}.npz"
     cached = read_cache(path, key, "kinematic-table")
     shape = (len(spec.edges), config.r_bins, config.r_bins, config.theta2_bins)
     if cached is not None and np.array_equal(cached["edges"], spec.edges) and cached["occupancy"].shape == shape:

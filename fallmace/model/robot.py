@@ -280,7 +280,10 @@ def load_robot(robot: str | pathlib.Path = "bioloidgp") -> RobotSpec:
     mjcf_path = folder / _require(data, "mjcf", "the file")
     if not mjcf_path.is_file():
         raise RobotSpecError(f"{DATA_FILE}: mjcf {mjcf_path.name!r} not found in {folder}")
-    model = mujoco.MjModel.from_xml_path(str(mjcf_path))
+    try:
+        model = mujoco.MjModel.from_xml_path(str(mjcf_path))
+    except ValueError as e:  # MuJoCo's parse and compile errors
+        raise RobotSpecError(f"{mjcf_path}: MuJoCo cannot load this MJCF ({' '.join(str(e).split())})") from None
     forward = np.asarray(data.get("forward", [1.0, 0.0, 0.0]), float)
     up = np.asarray(data.get("up", [0.0, 0.0, 1.0]), float)
     forward, up = forward / np.linalg.norm(forward), up / np.linalg.norm(up)

@@ -359,6 +359,22 @@ def map_batches(fn, state: FallState, batch: int, mesh=None):
     return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
 
 
+SEARCH_BYTES_PER_CANDIDATE = 128
+"""Working memory of the search per (state, rod speed, stopper, angle) candidate (bytes): ~32 float32 temporaries."""
+
+
+def memory_bytes(n_parts: int, max_successors: int, config: DPConfig) -> tuple[int, int]:
+    """(host, device) peak memory of ``build_value_tables`` and of planning (bytes, an estimate). The host holds the
+    grid states, the value tables and a landing table (G, n_rdot); the device the value and landing tables and one
+    batch's search over ``batch`` x ``n_rdot`` x successors x ``n_theta2`` candidates."""
+    grid = config.n_theta1 * config.n_dtheta1 * config.n_r1
+    tables = 4 * n_parts * grid
+    landing = 4 * grid * config.n_rdot
+    host = tables + landing + grid * 4 * (3 + 6)
+    search = SEARCH_BYTES_PER_CANDIDATE * config.batch * config.n_rdot * max(max_successors, 1) * config.n_theta2
+    return host, tables + landing + search
+
+
 def build_value_tables(model: FallModel, successors: np.ndarray, config: DPConfig, r_lo: float, r_hi: float,
                        progress=None, mesh=None) -> ValueTables:
     """Fill the value tables, one sweep per contact in reverse topological order.

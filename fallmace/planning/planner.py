@@ -12,10 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from fallmace.config import DPConfig
-from fallmace.infra.storage import atomic_savez, read_cache
+from fallmace.infra.storage import atomic_savez, cache_root, read_cache
 from fallmace.model.abstract import Action, FallModel, FallState
 from fallmace.model.fall import FallResult, PlannedFalls, record, replay, transitions, tuples
-from fallmace.model.feasibility import KinematicTables, default_cache_dir
+from fallmace.model.feasibility import KinematicTables
 from fallmace.planning import dp
 
 CACHE_VERSION = 2
@@ -115,7 +115,7 @@ def load_planner(model: FallModel, kin: KinematicTables, config: DPConfig = DPCo
     if dp.topological_order(successors) is None:
         raise ValueError("the contact graph has a cycle; the DP needs an acyclic graph")
     key = tables_key(model, kin, config)
-    path = pathlib.Path(cache_dir or default_cache_dir()) / f"{name}-dp-{key[:16]}.npz"
+    path = pathlib.Path(cache_dir or cache_root()) / f"{name}-dp-{key[:16]}.npz"
     r_lo, r_hi = kin.config.r_min, kin.config.r_max
     terminal = ~successors.any(1)
     shape = (len(successors), config.n_theta1, config.n_dtheta1, config.n_r1)
@@ -149,12 +149,16 @@ def load_experience(path: pathlib.Path) -> tuple[dict[str, np.ndarray], dict]:
     """Read ``save_experience``'s file; refuses a file without the expected arrays."""
     needed = {"action", "part", "reward", "done"} | {f"{p}_{f}" for p in ("s", "next")
                                                      for f in ("c1", "theta1", "dtheta1", "r1", "dr1", "t")}
-    with np.load(path, allow_pickle=False) as z:
-        missing = needed - set(z.files)
-        if missing:
-            raise ValueError(f"{path}: not a DP experience file (missing {', '.join(sorted(missing))})")
-        tuples = {k: z[k] for k in z.files if k != "meta"}
-        meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = needed - set(z.files)
+            tuples = {k: z[k] for k in z.files if k != "meta"} if not missing else {}
+            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
+    except Exception as e:  # noqa: BLE001 - truncated, damaged or not an npz: refused alike, with the file
+        raise ValueError(f"{path}: unreadable or truncated DP experience file ({type(e).__name__}: {e}); delete it "
+                         f"and a resume rebuilds it from the run's seed") from None
+    if missing:
+        raise ValueError(f"{path}: not a DP experience file (missing {', '.join(sorted(missing))})")
     n = len(tuples["reward"])
     bad = [k for k, v in tuples.items() if len(v) != n]
     if bad:
