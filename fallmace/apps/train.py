@@ -50,7 +50,7 @@ def _main(config: TrainConfig) -> pathlib.Path:
     from fallmace.infra.cli import write_config
     from fallmace.infra.runtime import enable_compilation_cache
     from fallmace.learning.mace import parameter_count
-    from fallmace.learning.training import CHECKPOINT, PREVIOUS_CHECKPOINT, is_writer, train
+    from fallmace.learning.training import CHECKPOINT, PREVIOUS_CHECKPOINT, is_writer, saved_iteration, train
     from fallmace.model.describe import describe_robot
 
     writer = is_writer()
@@ -62,6 +62,10 @@ def _main(config: TrainConfig) -> pathlib.Path:
         if not ((run_dir / CHECKPOINT).is_file() or (run_dir / PREVIOUS_CHECKPOINT).is_file()):
             raise ValueError(f"{run_dir} holds no checkpoint ({CHECKPOINT}): the run stopped before its first one; "
                              f"start it again without --resume, with its flags and --run-name {run_dir.name}")
+        done = saved_iteration(run_dir)
+        if done is not None and done > config.learner.iterations:
+            raise ValueError(f"{run_dir}'s checkpoint is at iteration {done}, beyond LearnerConfig.iterations "
+                             f"({config.learner.iterations}); pass at least that many")
     else:
         run_dir = config.out_dir / (config.run_name or datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     check_feasible(config)  # before any heavy work, and before a run directory exists

@@ -227,12 +227,14 @@ def train(exp, run_dir: pathlib.Path, resume: bool = False, progress: bool = Tru
 class DeferredInterrupt:
     """While installed (from construction to ``restore``), a first Ctrl-C (SIGINT) only sets ``requested``: the loop
     finishes the iteration, logs its row, checkpoints and stops there, so the checkpoint and ``metrics.jsonl`` agree. A
-    second Ctrl-C interrupts at once. Off the main thread (where signals cannot be handled) it does nothing."""
+    second Ctrl-C interrupts at once. Where SIGINT has another handler, or is ignored, or off the main thread (where
+    signals cannot be handled), it does nothing."""
 
     def __init__(self):
         self.requested = False
         self._old = None
-        if threading.current_thread() is threading.main_thread():
+        main = threading.current_thread() is threading.main_thread()
+        if main and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
             self._old = signal.signal(signal.SIGINT, self._handle)
 
     def _handle(self, signum, frame):
@@ -277,6 +279,18 @@ def load_latest_checkpoint(run_dir: pathlib.Path, template, config: dict, log=pr
             log(f"{problems[0]}; resuming from the previous checkpoint {path}")
         return state, extra, path
     raise CorruptCheckpoint("; ".join(problems))
+
+
+def saved_iteration(run_dir: pathlib.Path) -> int | None:
+    """The iteration of the run's newest readable checkpoint (its ``iteration`` leaf alone is read), None if none."""
+    for path in (run_dir / CHECKPOINT, run_dir / PREVIOUS_CHECKPOINT):
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                names = json.loads(str(z["__meta__"]))["names"]
+                return int(np.max(z[f"leaf{names.index('.iteration')}"]))
+        except Exception:  # noqa: BLE001 - missing or damaged: the next one, as load_latest_checkpoint does
+            continue
+    return None
 
 
 def truncate_metrics(path: pathlib.Path, iteration: int) -> list[int]:
