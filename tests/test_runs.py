@@ -62,8 +62,9 @@ def with_step_hook(monkeypatch, hook):
         step = real(*args, **kwargs)
 
         def wrapped(state, key):
+            reached = int(state.iteration) + 1  # read before the step consumes (donates) the state
             out = step(state, key)
-            hook(int(state.iteration) + 1)
+            hook(reached)
             return out
 
         return wrapped
@@ -180,11 +181,11 @@ def test_damaged_newest_checkpoint_falls_back_with_a_message(tmp_path):
 
     state = {"w": jnp.zeros(3), "iteration": jnp.int32(0)}
     for it in (1, 2):
-        training.save_rotating(tmp_path, state | {"w": jnp.full(3, it), "iteration": jnp.int32(it)}, {"a": 1}, {})
+        training.save_rotating(tmp_path, state | {"w": jnp.full(3, float(it)), "iteration": jnp.int32(it)}, {"a": 1}, {})
     (tmp_path / "checkpoint.npz").write_bytes((tmp_path / "checkpoint.npz").read_bytes()[:300])
     said = []
     got, _, path = training.load_latest_checkpoint(tmp_path, state, {"a": 1}, said.append)
-    assert int(got["iteration"]) == 1 and path.name == "checkpoint.prev.npz"
+    assert int(got["iteration"]) == 1 and float(got["w"][0]) == 1.0 and path.name == "checkpoint.prev.npz"
     assert "checkpoint.npz is unreadable or corrupt" in said[0] and "resuming from the previous checkpoint" in said[0]
     with pytest.raises(training.CheckpointError, match="another configuration"):  # a mismatch is not passed over
         training.load_latest_checkpoint(tmp_path, state, {"a": 2}, said.append)
@@ -199,7 +200,7 @@ def test_resume_applies_iterations_and_refuses_other_flags(tiny_run, table_cache
     run_dir = tmp_path / "more"
     shutil.copytree(full_dir, run_dir)
     for flags, refused in ((["--learner.learning-rate", "0.5"], "--learner.learning-rate"), (["--seed", "3"], "--seed"),
-                           (["--preset", "quick"], "--preset"), (["--no-action-filter.fallback"], "--action-filter.fallback")):
+                           (["--preset", "quick"], "--preset"), (["--action-filter.no-fallback"], "--action-filter.fallback")):
         with pytest.raises(SystemExit, match=rf"{refused} cannot change on a resume"):
             train.parse_cli(["--resume", str(run_dir), *flags])
     config = train.parse_cli(["--resume", str(run_dir), "--learner.iterations", "6", "--no-progress"])
