@@ -68,8 +68,8 @@ def _main(config: TrainConfig) -> pathlib.Path:
                              f"({config.learner.iterations}); pass at least that many")
     else:
         run_dir = config.out_dir / (config.run_name or datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
-    check_feasible(config)  # before any heavy work, and before a run directory exists
     enable_compilation_cache()
+    check_feasible(config)  # before any heavy work, and before a run directory exists
     created = not run_dir.exists()
     lock = DirectoryLock(run_dir) if writer else None
     try:
