@@ -107,7 +107,7 @@ def feasibility_problems(config: TrainConfig, spec: RobotSpec, host_bytes: int, 
               "LearnerConfig.buffer_size, minibatch, rollouts or eval_states, or TrainConfig.seeds"))
     for what, need, have, where, lower in needs:
         if need > have:
-            problems.append(f"{what} need about {_gib(need)} of {where} memory, more than the {_gib(have)} here; "
+            problems.append(f"{what}: about {_gib(need)} of {where} memory needed, more than the {_gib(have)} here; "
                             f"lower {lower}")
     return problems
 

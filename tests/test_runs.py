@@ -220,7 +220,7 @@ def test_feasibility_problems_name_fields_and_memory(spec):
     assert feasibility_problems(TrainConfig(), spec, 16 * gib, 16 * gib) == []
     big_tables = TrainConfig(tables=TableConfig(r_bins=1000, theta2_bins=1000))
     (p,) = feasibility_problems(big_tables, spec, 16 * gib, 16 * gib)
-    assert "kinematic tables need about" in p and "host memory" in p and "TableConfig.r_bins" in p
+    assert "kinematic tables: about" in p and "host memory" in p and "TableConfig.r_bins" in p
     big_grid = TrainConfig(dp=DPConfig(n_theta1=5000, n_dtheta1=5000, n_r1=500))
     problems = feasibility_problems(big_grid, spec, 16 * gib, 16 * gib)
     assert any("DP value tables" in p and "DPConfig.n_theta1" in p for p in problems)
@@ -234,7 +234,7 @@ def test_feasibility_problems_name_fields_and_memory(spec):
 @pytest.mark.parametrize("flags, message", [
     (["--learner.minibatch", "1000000"], "LearnerConfig.minibatch (1000000) must be at most"),
     (["--learner.buffer-size", "10"], "LearnerConfig.buffer_size (10) must hold the TrainConfig.n_tuples (100)"),
-    (["--tables.r-bins", "1000", "--tables.theta2-bins", "1000"], "the kinematic tables need about"),
+    (["--tables.r-bins", "1000", "--tables.theta2-bins", "1000"], "the kinematic tables: about"),
 ])
 def test_train_refuses_before_any_heavy_work(tmp_path, table_cache, monkeypatch, flags, message):
     """One line per problem, no traceback, nothing built, no run directory."""
