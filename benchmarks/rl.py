@@ -1,17 +1,22 @@
-"""The fall environment's throughput: control steps per second of ``FallEnv.step``, batched, random actions.
+"""The fall environment's throughput (control steps per second of ``FallEnv.step``, batched, random actions) and
+PPO's training throughput (``jaxppo.Trainer``: control steps per second of whole updates, rollout and SGD).
 
-    python benchmarks/rl.py [--batches 64] [--steps 10] [--preset quick|gpu] [--out FILE.json]
+    python benchmarks/rl.py [--batches 64] [--steps 10] [--preset quick|cpu|gpu] [--ppo-updates 3] [--out FILE.json]
 
 For each batch size: ``reset`` (timed apart, compile included: it runs the push
 phase) and ``--steps`` control steps in one jitted ``lax.scan`` under random
 actions in [-1, 1], timed after its compile (the best of two). Each control
 step is ``substeps`` physics steps (40 at the quick preset's 25 Hz, 20 at the
-default 50 Hz); physics steps per second are reported beside.
+default 50 Hz); physics steps per second are reported beside. With ``--ppo-updates N``, for each
+batch size the preset's PPO at ``num_envs`` = batch (``batch_size`` = batch,
+``num_minibatches`` 4: four segments of ``unroll_length`` per fall and update)
+runs one update (compile) and then N, timed.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -22,11 +27,29 @@ from fallmace.rl.config import PPO_PRESETS
 from fallmace.rl.training import make_env
 
 
+def ppo_throughput(env, cfg, n_updates: int) -> dict:
+    """Wall time of ``n_updates`` PPO updates (after a first, compiling one) of ``cfg`` on ``env``."""
+    from fallmace.rl import jaxppo
+
+    tr = jaxppo.Trainer(env, cfg)
+    ts = jaxppo.init_state(env, cfg, jax.random.PRNGKey(0))
+    t0 = time.perf_counter()
+    ts, _ = tr.run_updates(ts, 1)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ts, _ = tr.run_updates(ts, n_updates)
+    jax.block_until_ready(ts.step)
+    per = (time.perf_counter() - t0) / n_updates
+    return {"ppo_steps_per_update": tr.steps_per_update, "ppo_update_s": per, "ppo_first_update_s": first,
+            "ppo_env_steps_per_s": tr.steps_per_update / per}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--batches", type=int, nargs="+", default=[64])
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--preset", choices=list(PPO_PRESETS), default="quick")
+    ap.add_argument("--ppo-updates", type=int, default=0, help="timed PPO updates per batch size (0: none)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     enable_compilation_cache()
@@ -58,9 +81,15 @@ def main() -> None:
         sps = b * args.steps / wall
         row = {"batch": b, "control_steps": args.steps, "substeps": env.substeps, "wall_s": wall, "env_steps_per_s": sps,
                "physics_steps_per_s": sps * env.substeps, "reset_s_with_compile": reset_s, "first_call_s": first}
-        rows.append(row)
         print(f"batch {b:6d}: {sps:10.0f} env steps/s ({sps * env.substeps:12.0f} physics steps/s); "
               f"reset {reset_s:.1f} s, first call {first:.1f} s (compile)", flush=True)
+        if args.ppo_updates:
+            row |= ppo_throughput(env, dataclasses.replace(PPO_PRESETS[args.preset][1], num_envs=b, batch_size=b,
+                                                           num_minibatches=4), args.ppo_updates)
+            print(f"batch {b:6d}: PPO {row['ppo_env_steps_per_s']:10.0f} env steps/s of training "
+                  f"({row['ppo_update_s']:.2f} s per update of {row['ppo_steps_per_update']} steps; first "
+                  f"{row['ppo_first_update_s']:.1f} s)", flush=True)
+        rows.append(row)
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"device": jax.devices()[0].device_kind, "preset": args.preset, "rows": rows,

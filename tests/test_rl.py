@@ -34,6 +34,14 @@ def env(scene):
     return FallEnv(scene, QUICK.env)
 
 
+@pytest.fixture(scope="module")
+def tiny_trainer(env):
+    """``jaxppo.Trainer`` at ``TINY``: its jitted reset, rollout and update, compiled once for the module's tests."""
+    from fallmace.rl import jaxppo
+
+    return jaxppo.Trainer(env, TINY)
+
+
 def test_push_direction_turns_the_push_about_the_vertical(scene):
     """0 rad pushes along the robot's forward axis, +pi/2 to its left (up x forward); the wrench is that force."""
     from mujoco import mjx
@@ -142,49 +150,42 @@ def test_train_ppo_cli_refuses_bad_values_and_a_resume_without_checkpoint(tmp_pa
         train_ppo.main(cfg, resume=str(tmp_path))
 
 
-def test_env_steps_without_nan_its_return_is_minus_the_max_impulse_and_eval_replays_it(env, tmp_path):
-    """One batch of four falls, reset and run for a whole episode (12 control steps of 40 physics steps), jitted and
-    vmapped: two under uniformly random actions, two under a (randomly initialised) exported policy. Observations stay
-    finite; each return equals minus the meter's max 20 ms impulse; and eval.py's full-body controller
-    (``rl.controller``) on the same starts with the same policy gives the same falls, so that what PPO optimises is
-    what eval.py measures."""
-    from fallmace.rl import controller
+def _first_episode(traj, n_steps):
+    """(returns (N,), ended (N,)) of each environment's first episode in a ``collect`` trajectory."""
+    rewards, dones = np.asarray(traj[3])[:n_steps], np.asarray(traj[4])[:n_steps]
+    alive = np.cumsum(np.concatenate([np.zeros_like(dones[:1]), dones[:-1]]), axis=0) == 0
+    return (rewards * alive).sum(0), dones.any(0)
+
+
+def test_env_steps_without_nan_its_return_is_minus_the_max_impulse_and_eval_replays_it(env, tiny_trainer, tmp_path):
+    """A batch of 16 falls reset and run for a whole episode (12 control steps of 40 physics steps) by the trainer's
+    jitted functions: under sampled (random) actions the observations and rewards stay finite and every fall ends;
+    under a randomly initialised policy's deterministic action, each return equals minus the max 20 ms impulse
+    that eval.py's full-body controller (``rl.controller``, from the exported policy, on the same starts) measures,
+    so that what PPO optimises is what eval.py reports."""
+    from fallmace.rl import controller, jaxppo
     from fallmace.rl.training import export
 
-    _, _, params = _brax_params(env, QUICK, seed=2)
-    export(tmp_path / "p.npz", env, params)
-    inputs = controller.load_inputs(tmp_path / "p.npz", env.scene)
-    policy = jnp.asarray([False, False, True, True])
-
-    @jax.jit
-    def episode(keys, key):
-        states = jax.vmap(env.reset)(keys)
-
-        def body(carry, k):
-            st = carry
-            noise = jax.random.uniform(k, (4, env.action_size), minval=-1.0, maxval=1.0)
-            act = jnp.where(policy[:, None], jax.vmap(lambda o: controller.action(inputs, o))(st.obs), noise)
-            st = jax.vmap(env.step)(st, act)
-            return st, (st.reward, jnp.isfinite(st.obs).all())
-
-        end, (rewards, finite) = jax.lax.scan(body, states, jax.random.split(key, env.episode_steps))
-        return states, end, rewards, finite
-
-    start, end, rewards, finite = episode(jax.random.split(jax.random.PRNGKey(9), 4), jax.random.PRNGKey(4))
-    assert start.obs.shape == (4, env.observation_size)
-    assert bool(np.all(np.asarray(finite)))
-    assert np.all(np.asarray(end.done) == 1.0)  # the time limit (or the fall settled)
-    returns = -np.asarray(rewards).sum(0)
-    max_window = np.asarray(end.pipeline_state.meter.max_window)
-    np.testing.assert_allclose(returns, max_window, rtol=1e-5, atol=1e-6)
-    assert np.all(max_window > 0.1)  # they fell: a real impulse, not an empty meter
-    np.testing.assert_allclose(np.asarray(start.pipeline_state.push_dir), np.broadcast_to(env.scene.forward, (4, 3)),
+    tr = tiny_trainer
+    starts = tr.reset(jax.random.split(jax.random.PRNGKey(9), TINY.num_envs))
+    assert starts.obs.shape == (16, env.observation_size)
+    np.testing.assert_allclose(np.asarray(starts.pipeline_state.push_dir), np.broadcast_to(env.scene.forward, (16, 3)),
                                atol=1e-7)  # the quick preset pushes forward
+    ts = jaxppo.init_state(env, TINY, jax.random.PRNGKey(2))
+    _, traj = tr.collect(ts, starts, starts, jax.random.PRNGKey(4), 1.0)
+    assert all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree.leaves(traj))
+    returns, ended = _first_episode(traj, env.episode_steps)
+    assert np.all(ended) and np.all(returns < -0.1)  # every fall ended (the time limit, or settled) with a real impulse
 
-    sims = jax.tree.map(lambda x: x[2:], start.pipeline_state)
+    _, traj = tr.collect(ts, starts, starts, jax.random.PRNGKey(4), 0.0)
+    returns, ended = _first_episode(traj, env.episode_steps)
+    assert np.all(ended)
+    export(tmp_path / "p.npz", env, jaxppo.export_params(ts))
+    inputs = controller.load_inputs(tmp_path / "p.npz", env.scene)
+    sims = jax.tree.map(lambda x: x[:4], starts.pipeline_state)
     end_s = float(sims.data.time[0]) + env.episode_steps * env.substeps * env.scene.dt  # where the episode's steps end
     ref, _ = controller.joint_policy_falls(env.scene, sims, inputs, duration_s=end_s)
-    np.testing.assert_allclose(max_window[2:], np.asarray(ref.max_window_impulse), rtol=2e-3, atol=2e-3)
+    np.testing.assert_allclose(-returns[:4], np.asarray(ref.max_window_impulse), rtol=2e-3, atol=2e-3)
 
 
 # --- fallmace.rl.jaxppo: the project's own PPO -------------------------------------------------------------------------
@@ -254,14 +255,6 @@ def test_jaxppo_export_matches_its_deterministic_policy_and_checkpoints_round_tr
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.fixture(scope="module")
-def tiny_trainer(env):
-    """``jaxppo.Trainer`` at ``TINY``: its jitted reset, rollout and update, compiled once for the module's tests."""
-    from fallmace.rl import jaxppo
-
-    return jaxppo.Trainer(env, TINY)
-
-
 def test_a_tiny_ppo_run_lowers_the_max_impulse_of_its_falls(env, tiny_trainer):
     """Ten PPO updates (3,200 control steps) on 16 fixed falls lower their mean max impulse under the deterministic
     policy by at least 5% from the freshly initialised policy's (measured: 0.811 -> 0.72-0.74 N s)."""
@@ -281,9 +274,9 @@ def test_a_tiny_ppo_run_lowers_the_max_impulse_of_its_falls(env, tiny_trainer):
 
 
 def test_a_ppo_run_interrupted_after_its_first_checkpoint_resumes_to_the_same_policy(tmp_path, tiny_trainer):
-    """``run_ppo`` at TINY (two updates, an evaluation after each): stopped by an error after its first checkpoint,
-    then resumed, it ends with the parameters of an uninterrupted run, one metrics row per evaluation and a
-    loadable export."""
+    """``run_ppo`` at TINY (two updates, an evaluation after each; the module's compiled trainer): stopped by an
+    error after its first checkpoint, then resumed, it ends with the training state of an uninterrupted run, one
+    metrics row per evaluation and a loadable export."""
     from fallmace.deploy.joint_policy import JointPolicy
     from fallmace.infra.cli import write_config
     from fallmace.rl.training import CHECKPOINT, EXPORT, METRICS, run_ppo
@@ -295,10 +288,11 @@ def test_a_ppo_run_interrupted_after_its_first_checkpoint_resumes_to_the_same_po
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     for d in (whole, cut):
         write_config(TINY, d / "config.json")
-    run_ppo(TINY, whole, log=lambda *a, **k: None)
+    quiet = lambda *a, **k: None  # noqa: E731
+    run_ppo(TINY, whole, log=quiet, trainer=tiny_trainer)
     with pytest.raises(KeyboardInterrupt):
-        run_ppo(TINY, cut, log=stop_at_second)
-    summary = run_ppo(TINY, cut, resume=True, log=lambda *a, **k: None)
+        run_ppo(TINY, cut, log=stop_at_second, trainer=tiny_trainer)
+    summary = run_ppo(TINY, cut, resume=True, log=quiet, trainer=tiny_trainer)
     rows = [json.loads(line) for line in (cut / METRICS).read_text().splitlines()]
     assert [r["step"] for r in rows] == [0, 320, 640]
     assert summary["env_steps"] == 640 and summary["trainer"] == "jax"

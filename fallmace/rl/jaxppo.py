@@ -273,10 +273,14 @@ class Trainer:
         return {f"episode_{k}": float((v * alive).sum(0).mean()) for k, v in sums.items()}
 
 
-def train(env, cfg: PPOConfig, on_eval: Callable | None = None, restore: TrainState | None = None) -> TrainState:
+def train(env, cfg: PPOConfig, on_eval: Callable | None = None, restore: TrainState | None = None,
+          trainer: Trainer | None = None) -> TrainState:
     """PPO from ``restore`` (or fresh parameters) for the steps of ``cfg.num_timesteps`` that are left, evaluating
-    ``cfg.num_evals`` times (and once before a fresh run); ``on_eval(step, metrics, state)`` after each."""
-    trainer = Trainer(env, cfg)
+    ``cfg.num_evals`` times (and once before a fresh run); ``on_eval(step, metrics, state)`` after each.
+    ``trainer``: a ``Trainer(env, cfg)`` whose compiled functions to reuse (default: a new one)."""
+    trainer = Trainer(env, cfg) if trainer is None else trainer
+    if trainer.env is not env or trainer.cfg != cfg:
+        raise ValueError("train: the trainer was built for another environment or configuration")
     ts = init_state(env, cfg, jax.random.PRNGKey(cfg.seed)) if restore is None else restore
     starts = trainer.eval_starts()
     total = trainer.updates_left(0)

@@ -85,9 +85,10 @@ def _template(env: FallEnv, cfg: PPOConfig):
     return jaxppo.init_state(env, cfg, jax.random.PRNGKey(0))
 
 
-def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=print) -> dict:
-    """Train (or continue) the run in ``run_dir``; returns the summary (also written to summary.json)."""
-    env = make_env(cfg)
+def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=print, trainer=None) -> dict:
+    """Train (or continue) the run in ``run_dir``; returns the summary (also written to summary.json). ``trainer``:
+    a ``jaxppo.Trainer`` of ``cfg`` to reuse (its compiled functions; the jax trainer only)."""
+    env = make_env(cfg) if trainer is None else trainer.env
     ident = identity(cfg)
     start_step, restore, train_s = 0, None, 0.0
     rows: list[dict] = []
@@ -133,7 +134,7 @@ def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=pri
             record(step, metrics)
             keep(step, ts, jaxppo.export_params(ts))
 
-        ts = jaxppo.train(env, cfg, on_eval, restore)
+        ts = jaxppo.train(env, cfg, on_eval, restore, trainer)
         if int(ts.step) != state["step"]:
             keep(int(ts.step), ts, jaxppo.export_params(ts))
     train_s += time.perf_counter() - t0
