@@ -299,3 +299,19 @@ def test_a_ppo_run_interrupted_after_its_first_checkpoint_resumes_to_the_same_po
     a, b = ((d / CHECKPOINT).read_bytes() for d in (whole, cut))
     assert a == b  # the same parameters, optimiser state, normaliser and key
     JointPolicy.load(cut / EXPORT)
+
+
+def test_batched_steps_in_chunks_what_vmap_steps_at_once():
+    """``jaxppo.batched`` (the CPU's chunked stepping) equals ``vmap`` for batches below, at and above the chunk,
+    divisible by it or not."""
+    from fallmace.rl.jaxppo import batched
+
+    def f(a, tree):
+        return a * 2.0 + tree["b"].sum(), {"c": tree["b"] - a[0]}
+
+    for n in (3, 8, 16, 24, 30):
+        a = jnp.arange(n * 3.0).reshape(n, 3)
+        tree = {"b": jnp.linspace(0.0, 1.0, n * 4).reshape(n, 4)}
+        got, ref = jax.jit(batched(f, 8))(a, tree), jax.vmap(f)(a, tree)
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

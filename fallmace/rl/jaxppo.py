@@ -44,6 +44,30 @@ SCALE_MIN = 1e-3
 """Floor of the policy Gaussian's std (pre-tanh action units), as Brax's ``NormalTanhDistribution``."""
 EVAL_SEED = 1_000_003
 """``fold_in`` of the run's seed that gives the fixed evaluation falls (disjoint from the training draws)."""
+CPU_CHUNK = 32
+"""On the CPU, a batch of environments is stepped in chunks of at most this many (``lax.map`` over vmapped chunks).
+jaxlib 0.10's batched LAPACK kernels (the Cholesky factorisations of MJX's step) split a large batch over the
+intra-op thread pool and block on it; two of them running at once on a 2-thread pool deadlock (seen at 64 falls
+per call, never at 32 or fewer). Chunks small enough to run inline avoid it; GPUs step the whole batch at once."""
+
+
+def batched(f, chunk: int | None):
+    """``f`` mapped over the leading axis (n) of its arguments: ``vmap``, or where n > ``chunk`` a ``lax.map`` over
+    vmapped chunks of the largest divisor of n that is at most ``chunk``."""
+    vf = jax.vmap(f)
+    if chunk is None:
+        return vf
+
+    def mapped(*xs):
+        n = jax.tree.leaves(xs)[0].shape[0]
+        if n <= chunk:
+            return vf(*xs)
+        c = max(d for d in range(1, chunk + 1) if n % d == 0)
+        split = jax.tree.map(lambda x: x.reshape((n // c, c) + x.shape[1:]), xs)
+        out = jax.lax.map(lambda x: vf(*x), split)
+        return jax.tree.map(lambda y: y.reshape((n,) + y.shape[2:]), out)
+
+    return mapped
 
 
 class MLP(nn.Module):
@@ -176,7 +200,9 @@ class Trainer:
         self.horizon = cfg.batch_size * cfg.num_minibatches // cfg.num_envs * cfg.unroll_length
         """Control steps per update and environment (Brax's batch layout)."""
         self.steps_per_update = self.horizon * cfg.num_envs
-        self.reset = jax.jit(jax.vmap(env.reset))
+        self.chunk = CPU_CHUNK if jax.default_backend() == "cpu" else None
+        self.step_batch = batched(env.step, self.chunk)
+        self.reset = jax.jit(batched(env.reset, self.chunk))
         self.collect = jax.jit(self._collect)
         self.learn = jax.jit(self._learn)
 
@@ -193,7 +219,7 @@ class Trainer:
             k_act, k_pick = jax.random.split(k)
             loc, scale = gaussian(self.policy_net, ts.policy, normalize(ts.normalizer, state.obs))
             u = loc + explore * scale * jax.random.normal(k_act, loc.shape)
-            nxt = jax.vmap(self.env.step)(state, jnp.tanh(u))
+            nxt = self.step_batch(state, jnp.tanh(u))
             fresh = jax.tree.map(lambda p: p[jax.random.randint(k_pick, (n,), 0, p.shape[0])], pool)
             done = nxt.done > 0
             out = (state.obs, u, log_prob(u, loc, scale), nxt.reward, done.astype(jnp.float32), nxt.metrics)
