@@ -315,3 +315,18 @@ def test_batched_steps_in_chunks_what_vmap_steps_at_once():
         got, ref = jax.jit(batched(f, 8))(a, tree), jax.vmap(f)(a, tree)
         for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_train_ppo_refuses_a_run_directory_another_writer_holds(tmp_path):
+    """A PPO run directory is claimed like train.py's (``storage.DirectoryLock``): a held one is refused, untouched."""
+    import train_ppo
+    from fallmace.infra.storage import DirectoryLock
+
+    held = DirectoryLock(tmp_path / "busy")
+    try:
+        cfg = dataclasses.replace(TINY, out_dir=str(tmp_path), run_name="busy")
+        with pytest.raises(SystemExit, match="busy is in use by"):
+            train_ppo.main(cfg)
+        assert sorted(p.name for p in (tmp_path / "busy").iterdir()) == [held.path.name]
+    finally:
+        held.release()
