@@ -295,6 +295,7 @@ def test_a_ppo_run_interrupted_after_its_first_checkpoint_resumes_to_the_same_po
     summary = run_ppo(TINY, cut, resume=True, log=quiet, trainer=tiny_trainer)
     rows = [json.loads(line) for line in (cut / METRICS).read_text().splitlines()]
     assert [r["step"] for r in rows] == [0, 320, 640]
+    assert rows[0]["unplanned_episode_max_impulse"] > 0.3  # the same falls with the start pose held, for reference
     assert summary["env_steps"] == 640 and summary["trainer"] == "jax"
     a, b = ((d / CHECKPOINT).read_bytes() for d in (whole, cut))
     assert a == b  # the same parameters, optimiser state, normaliser and key

@@ -128,4 +128,7 @@ def ppo_curve(path: pathlib.Path, rows: list[dict], title: str = "") -> None:
     fig, ax = _axes()
     steps = [r["step"] for r in rows]
     ax.plot(steps, [r.get("episode_max_impulse", float("nan")) for r in rows], marker="o", ms=3, label="PPO policy")
+    base = rows[0].get("unplanned_episode_max_impulse")
+    if base is not None:
+        ax.axhline(base, color="0.5", ls="--", lw=1, label="Unplanned (the same falls, start pose held)")
     _finish(path, fig, ax, "environment steps", "mean max impulse (N s)", title, {"fontsize": 8})

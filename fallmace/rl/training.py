@@ -143,6 +143,7 @@ def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=pri
                "device": jax.devices()[0].device_kind, "eval_mean_max_impulse": last.get("episode_max_impulse"),
                "eval_head_peak_g": last.get("episode_head_peak_g"), "eval_tumble_rate": last.get("episode_tumbled"),
                "initial_eval_mean_max_impulse": rows[0].get("episode_max_impulse") if rows else None,
+               "unplanned_eval_mean_max_impulse": rows[0].get("unplanned_episode_max_impulse") if rows else None,
                "control_hz": cfg.env.control_hz, "episode_steps": env.episode_steps,
                "observation_size": env.observation_size, "action_size": env.action_size}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
