@@ -116,8 +116,18 @@ def test_lock_of_a_live_process_refused_of_a_dead_one_taken_over(tmp_path):
     assert not (tmp_path / ".lock").exists()
 
 
+@pytest.fixture
+def default_sigint():
+    """Python's own Ctrl-C handler while the test runs, as in a fresh train.py process (the whole suite's earlier
+    tests import libraries that may replace it, and ``training.DeferredInterrupt`` then stands aside)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 @pytest.mark.parametrize("at", [2, 3], ids=["between-checkpoints", "at-a-checkpoint"])
-def test_sigint_then_resume_equals_uninterrupted(tiny_run, table_cache, monkeypatch, tmp_path, at, capsys):
+def test_sigint_then_resume_equals_uninterrupted(tiny_run, table_cache, monkeypatch, tmp_path, at, capsys,
+                                                 default_sigint):
     """A real SIGINT while iteration ``at`` computes (checkpoints every 3): the iteration finishes and is logged, the
     checkpoint is its state; the resume logs the rest once; train_s sums both parts."""
     full_dir, _ = tiny_run

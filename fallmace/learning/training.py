@@ -294,9 +294,9 @@ def saved_iteration(run_dir: pathlib.Path) -> int | None:
 
 
 def truncate_metrics(path: pathlib.Path, iteration: int) -> list[int]:
-    """Keep the rows of ``metrics.jsonl`` up to ``iteration`` (the checkpoint's; 0 for a fresh start), each iteration's
-    first: after a crash a resume repeats the later iterations, and their rows must not appear twice. A torn line is
-    dropped too. Returns the iterations kept."""
+    """Keep the rows of ``metrics.jsonl`` up to ``iteration`` (the checkpoint's; 0 for a fresh start, which keeps only
+    an iteration-0 row: fine-tuning's starting validation), each iteration's first: after a crash a resume repeats
+    the later iterations, and their rows must not appear twice. A torn line is dropped too. Returns the iterations kept."""
     if not path.is_file():
         return []
     kept, lines = [], []
@@ -306,7 +306,7 @@ def truncate_metrics(path: pathlib.Path, iteration: int) -> list[int]:
         except json.JSONDecodeError:
             continue
         it = row.get("iteration") if isinstance(row, dict) else None
-        if isinstance(it, int) and 0 < it <= iteration and it not in kept:
+        if isinstance(it, int) and 0 <= it <= iteration and it not in kept:
             kept.append(it)
             lines.append(line)
     atomic_write(path, lambda f: f.write("".join(k + "\n" for k in lines).encode()))
