@@ -152,9 +152,10 @@ def test_train_ppo_cli_refuses_bad_values_and_a_resume_without_checkpoint(tmp_pa
 
 def _first_episode(traj, n_steps):
     """(returns (N,), ended (N,)) of each environment's first episode in a ``collect`` trajectory."""
+    from fallmace.rl.jaxppo import first_episode
+
     rewards, dones = np.asarray(traj[3])[:n_steps], np.asarray(traj[4])[:n_steps]
-    alive = np.cumsum(np.concatenate([np.zeros_like(dones[:1]), dones[:-1]]), axis=0) == 0
-    return (rewards * alive).sum(0), dones.any(0)
+    return (rewards * first_episode(dones)).sum(0), dones.any(0)
 
 
 def test_env_steps_without_nan_its_return_is_minus_the_max_impulse_and_eval_replays_it(env, tiny_trainer, tmp_path):

@@ -20,7 +20,7 @@ import shutil
 import sys
 
 from fallmace.config import PRESETS, RESUMABLE, TrainConfig, drop_fields
-from fallmace.infra.storage import DirectoryInUse, DirectoryLock, atomic_write, remove_temporaries
+from fallmace.infra.storage import DirectoryInUse, atomic_write, claim_directory
 
 
 def main(config: TrainConfig) -> pathlib.Path:
@@ -71,13 +71,8 @@ def _main(config: TrainConfig) -> pathlib.Path:
     enable_compilation_cache()
     check_feasible(config)  # before any heavy work, and before a run directory exists
     created = not run_dir.exists()
-    lock = DirectoryLock(run_dir) if writer else None
+    lock = claim_directory(run_dir, log) if writer else None
     try:
-        if lock is not None and lock.took_over:
-            log(f"{run_dir}: taking over the lock of {lock.took_over}, which is no longer running")
-        if writer:
-            for tmp in remove_temporaries(run_dir):
-                log(f"removed {tmp}, left by a write that was killed")
         if not config.resume:
             if (run_dir / CHECKPOINT).exists() or (run_dir / PREVIOUS_CHECKPOINT).exists():
                 raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} or another --run-name")

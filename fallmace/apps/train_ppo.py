@@ -24,7 +24,7 @@ def main(config: PPOConfig, resume: str = "") -> pathlib.Path:
     from fallmace.experiment import CONFIG_FILE
     from fallmace.infra.cli import from_dict, write_config
     from fallmace.infra.runtime import enable_compilation_cache
-    from fallmace.infra.storage import DirectoryInUse, DirectoryLock, remove_temporaries
+    from fallmace.infra.storage import DirectoryInUse, claim_directory
     from fallmace.rl.training import CHECKPOINT, run_ppo
 
     enable_compilation_cache()
@@ -42,14 +42,10 @@ def main(config: PPOConfig, resume: str = "") -> pathlib.Path:
     else:
         run_dir = pathlib.Path(config.out_dir) / (config.run_name or datetime.datetime.now().strftime("ppo-%Y%m%d-%H%M%S"))
     try:
-        lock = DirectoryLock(run_dir)  # one writer per run directory (docs/training.md)
+        lock = claim_directory(run_dir)  # one writer per run directory (docs/training.md)
     except DirectoryInUse as e:
         raise SystemExit(f"train_ppo.py: {e}") from None
     try:
-        if lock.took_over:
-            print(f"{run_dir}: taking over the lock of {lock.took_over}, which is no longer running")
-        for tmp in remove_temporaries(run_dir):
-            print(f"removed {tmp}, left by a write that was killed")
         if not resume:
             if (run_dir / CHECKPOINT).exists():
                 raise SystemExit(f"{run_dir} already holds a run; pass --resume {run_dir} or another --run-name")

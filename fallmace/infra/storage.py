@@ -145,6 +145,17 @@ def _same_file(fd: int, path: pathlib.Path) -> bool:
     return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
 
 
+def claim_directory(directory: pathlib.Path, log=print) -> DirectoryLock:
+    """``DirectoryLock(directory)``, saying when it takes over a dead holder's lock, then the leftover ``.tmp`` files of
+    killed writes removed (each said): how an entry point claims its run directory."""
+    lock = DirectoryLock(directory)
+    if lock.took_over:
+        log(f"{directory}: taking over the lock of {lock.took_over}, which is no longer running")
+    for tmp in remove_temporaries(directory):
+        log(f"removed {tmp}, left by a write that was killed")
+    return lock
+
+
 def remove_temporaries(directory: pathlib.Path) -> list[pathlib.Path]:
     """Delete the ``*.tmp`` files that ``atomic_write`` left in ``directory`` when killed mid-write; call it only while
     holding the directory's lock (no other writer). Returns the files removed."""

@@ -180,6 +180,12 @@ def gae(rewards, dones, values, last_value, gamma: float, lam: float):
     return adv, adv + values
 
 
+def first_episode(dones):
+    """(T, N) mask of each environment's first episode in a rollout whose ended falls restart: the steps up to and
+    including its first end (``dones`` (T, N), numpy)."""
+    return np.cumsum(np.concatenate([np.zeros_like(dones[:1]), dones[:-1]]), axis=0) == 0
+
+
 def _tree_where(mask, a, b):
     return jax.tree.map(lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), a, b)
 
@@ -275,8 +281,8 @@ class Trainer:
             key, k_col, k_learn = jax.random.split(key, 3)
             env_state, traj = self.collect(ts, env_state, pool, k_col, 1.0)
             ts = self.learn(ts, traj, env_state.obs, k_learn)
-            returns, ended = returns + float(traj[3].sum()), ended + float(traj[4].sum())
-        return ts.replace(key=key), returns / max(ended, 1.0)
+            returns, ended = returns + traj[3].sum(), ended + traj[4].sum()  # on the device: no sync per update
+        return ts.replace(key=key), float(returns) / max(float(ended), 1.0)
 
     # --- evaluation: the deterministic policy on fixed falls ---------------------------------------------------------
     def eval_starts(self):
@@ -294,7 +300,7 @@ class Trainer:
             chunks.append(jax.device_get((traj[3], traj[4], traj[5])))
         rewards, dones = (np.concatenate([c[i] for c in chunks])[: self.env.episode_steps] for i in (0, 1))
         metrics = {k: np.concatenate([c[2][k] for c in chunks])[: self.env.episode_steps] for k in chunks[0][2]}
-        alive = np.cumsum(np.concatenate([np.zeros_like(dones[:1]), dones[:-1]]), axis=0) == 0  # up to the first end
+        alive = first_episode(dones)
         sums = {"reward": rewards, **metrics}
         return {f"episode_{k}": float((v * alive).sum(0).mean()) for k, v in sums.items()}
 
