@@ -54,12 +54,11 @@ class ActionFilter:
 
         Whole steps of dt, then the remainder, freezing at the first stop or
         failure (as ``abstract.free_phase``). The trajectory depends on the state
-        and rdot only, so it is integrated once, as far as the longest delta,
-        and each delta reads its whole-step state from it.
+        and rdot only, so it is integrated once, as far as the longest delta
+        (or until every state has stopped or failed), and each delta reads its
+        whole-step state from it.
         """
         shape = np.broadcast_shapes(np.shape(theta), np.shape(dtheta), np.shape(r), np.shape(rdot))
-        y = tuple(np.broadcast_to(np.asarray(x, np.float64), shape).copy() for x in (theta, dtheta, r))
-        stopped, failed = y[1] <= 0, np.zeros(shape, bool)
         delta = np.asarray(delta, np.float64)
         n_whole = np.minimum(np.floor(delta / self.dt + 1e-4), self.n_substeps).astype(np.int64)
         rest = np.maximum(delta - n_whole * self.dt, 0.0)
@@ -67,23 +66,28 @@ class ActionFilter:
         n_max = int(n_whole.max(initial=0))
         out_shape = np.broadcast_shapes(shape, delta.shape)
         idx = np.broadcast_to(n_whole, out_shape)
-        if y[0].size == 1:  # one state (a robot's query): the trajectory in Python floats, far cheaper per step
-            traj, flags = self._scalar_trajectory(*(float(x.reshape(-1)[0]) for x in y), float(np.reshape(rdot, -1)[0]), n_max)
-            y = tuple(np.asarray(traj)[idx, i] for i in range(3))
-            stopped, failed = (np.asarray(flags)[idx, i] for i in range(2))
+        if math.prod(shape) == 1:  # one state (a robot's query): the trajectory in Python floats, far cheaper per step
+            one = lambda x: float(np.reshape(x, -1)[0])  # noqa: E731
+            traj = self._scalar_trajectory(one(theta), one(dtheta), one(r), one(rdot), n_max)
+            y = tuple(traj[i][idx] for i in range(3))
+            stopped, failed = traj[3][idx], traj[4][idx]
         else:
+            y = tuple(np.broadcast_to(np.asarray(x, np.float64), shape).copy() for x in (theta, dtheta, r))
+            stopped, failed = y[1] <= 0, np.zeros(shape, bool)
             traj, flags = [y], [(stopped, failed)]
             for _ in range(n_max):
                 active = ~stopped & ~failed
-                if active.any():
-                    new = self._integrate(y, rdot, self.dt)
-                    now_failed = active & (np.abs(new[0]) > HALF_PI)
-                    now_stopped = active & ~now_failed & (new[1] <= 0)
-                    y = tuple(np.where(active, n, o) for n, o in zip(new, y))
-                    stopped, failed = stopped | now_stopped, failed | now_failed
+                if not active.any():  # every state is frozen: the rest of the trajectory repeats the last entry
+                    break
+                new = self._integrate(y, rdot, self.dt)
+                now_failed = active & (np.abs(new[0]) > HALF_PI)
+                now_stopped = active & ~now_failed & (new[1] <= 0)
+                y = tuple(np.where(active, n, o) for n, o in zip(new, y))
+                stopped, failed = stopped | now_stopped, failed | now_failed
                 traj.append(y)
                 flags.append((stopped, failed))
-            pick = lambda seq: np.take_along_axis(np.stack([np.broadcast_to(x, out_shape) for x in seq]), idx[None], 0)[0]  # noqa: E731
+            at = np.minimum(idx, len(traj) - 1)[None]
+            pick = lambda seq: np.take_along_axis(np.stack([np.broadcast_to(x, out_shape) for x in seq]), at, 0)[0]  # noqa: E731
             y = tuple(pick([t[i] for t in traj]) for i in range(3))
             stopped, failed = pick([f[0] for f in flags]), pick([f[1] for f in flags])
         active = ~stopped & ~failed & (rest > 0)
@@ -94,22 +98,33 @@ class ActionFilter:
         return y, stopped | now_stopped, failed | now_failed
 
     def _scalar_trajectory(self, theta, dtheta, r, rdot, n):
-        """The free phase's whole-step states of one state: n + 1 (theta, dtheta, r) and (stopped, failed)."""
+        """The free phase's whole-step states of one state, steps 0..n: arrays theta, dtheta, r, stopped, failed (n + 1,).
+
+        The loop ends at the first stop or failure; the frozen state fills the rest."""
         g, dt = self.gravity, self.dt
         stopped, failed = dtheta <= 0, False
-        traj, flags = [(theta, dtheta, r)], [(stopped, failed)]
-        for _ in range(n):
-            if not (stopped or failed):
-                if self.integrator == "euler":
-                    theta, dtheta, r = (theta + dt * dtheta, dtheta + dt * (g * math.sin(theta) - 2.0 * rdot * dtheta) / r,
-                                        r + dt * rdot)
-                else:
-                    theta, dtheta, r = (float(v) for v in self._integrate((theta, dtheta, r), rdot, dt))
-                failed = abs(theta) > HALF_PI
-                stopped = not failed and dtheta <= 0
-            traj.append((theta, dtheta, r))
-            flags.append((stopped, failed))
-        return traj, flags
+        ths, ws, rs = [theta], [dtheta], [r]
+        k = 0
+        while k < n and not (stopped or failed):
+            if self.integrator == "euler":
+                theta, dtheta, r = (theta + dt * dtheta, dtheta + dt * ((g * math.sin(theta) - 2.0 * rdot * dtheta) / r),
+                                    r + dt * rdot)
+            else:
+                theta, dtheta, r = (float(v) for v in self._integrate((theta, dtheta, r), rdot, dt))
+            failed = abs(theta) > HALF_PI
+            stopped = not failed and dtheta <= 0
+            ths.append(theta)
+            ws.append(dtheta)
+            rs.append(r)
+            k += 1
+        m = len(ths)
+        pad = n + 1 - m
+        out = [np.array(ths + [theta] * pad), np.array(ws + [dtheta] * pad), np.array(rs + [r] * pad)]
+        flags = np.zeros(n + 1, bool)
+        flags[m - 1:] = True  # the last integrated state on carries the final flag
+        out.append(flags if stopped else np.zeros(n + 1, bool))
+        out.append(flags if failed else np.zeros(n + 1, bool))
+        return out
 
     def _in_table(self, c1, c2, r1, r2, theta2):
         _, n_r, _, n_t = self.occupancy.shape
@@ -117,8 +132,9 @@ class ActionFilter:
         for x, lo, hi, n in ((r1, self.table_lo[0], self.table_hi[0], n_r), (r2, self.table_lo[1], self.table_hi[1], n_r),
                              (theta2, self.table_lo[2], self.table_hi[2], n_t)):
             f = np.floor((x - lo) / (hi - lo) * n)
-            inside = inside & (f >= 0) & (f < n)
-            idx.append(np.clip(np.nan_to_num(f), 0, n - 1).astype(np.int64))
+            ok = (f >= 0) & (f < n)  # False for a non-finite x
+            inside = inside & ok
+            idx.append(np.where(ok, f, 0).astype(np.int64))
         e = self.edge_index[c1, c2]
         return inside & (e >= 0) & self.occupancy[np.maximum(e, 0), idx[0], idx[1], idx[2]]
 
@@ -142,13 +158,14 @@ class ActionFilter:
         # shape so that one state's trajectory serves every delta.
         safe_rdot = np.where(np.abs(rdot) <= self.rdot_max, rdot, 0.0)
         (th, dth, r), stopped, failed = self.free_phase(theta1, dtheta1, r1, np.where(moves, delta, 0.0), safe_rdot)
-        phi_s = np.sin(th) * np.cos(theta2) + np.cos(th) * np.sin(theta2)
-        phi_c = np.cos(th) * np.cos(theta2) - np.sin(th) * np.sin(theta2)
-        y1 = r * np.cos(th)
+        sin_t, cos_t, sin_2, cos_2 = np.sin(th), np.cos(th), np.sin(theta2), np.cos(theta2)
+        phi_s = sin_t * cos_2 + cos_t * sin_2
+        phi_c = cos_t * cos_2 - sin_t * sin_2
+        y1 = r * cos_t
         hits = (phi_c < -1e-6) & (y1 > 0)
         r2 = np.where(hits, y1 / -np.where(hits, phi_c, -1.0), 0.0)
         hits = hits & (r2 > 0)
-        ydot1 = rdot * np.cos(th) - r * np.sin(th) * dth
+        ydot1 = rdot * cos_t - r * sin_t * dth
         ydot2 = ydot1 - r2 * phi_s * dth
         wrapped = np.pi - np.mod(np.pi - (theta2 - self.theta2_hat[c1, c2]), 2 * np.pi)
         reachable = np.abs(wrapped) < (t + delta) * self.reach_rate
@@ -167,8 +184,15 @@ class ActionFilter:
 
     def nearest_feasible(self, c1, theta1, dtheta1, r1, t, c2, action: np.ndarray) -> np.ndarray:
         """(..., 3) actions -> the nearest feasible (theta2, delta) on the candidate grid; rdot kept."""
+        return self.filter(c1, theta1, dtheta1, r1, t, c2, action)[0]
+
+    def filter(self, c1, theta1, dtheta1, r1, t, c2, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``nearest_feasible`` and whether the returned action is ``safe``: (action (..., 3), safe (...,)).
+
+        The grid's outcome gives both: the nearest feasible candidate is safe unless its free phase lays the body
+        flat; where no candidate is feasible the action (itself a candidate) is returned, and it is not safe."""
         if self.window == 0:
-            return action
+            return action, self.safe(c1, theta1, dtheta1, r1, t, c2, action[..., 0], action[..., 1], action[..., 2])
         c1, c2 = np.asarray(c1, np.int64), np.asarray(c2, np.int64)
         lo_t, hi_t = self.theta2_lo[c1, c2], self.theta2_hi[c1, c2]
         span_t, span_d = np.maximum(hi_t - lo_t, 1e-12), self.delta_max - self.delta_min
@@ -177,10 +201,11 @@ class ActionFilter:
         g = lambda x: np.asarray(x)[..., None, None]  # noqa: E731
         theta2 = np.clip(g(a_t) + off_t * g(span_t), g(lo_t), g(hi_t))  # (..., 1, n_theta2)
         delta = np.clip(a_d[..., None, None] + off_d[:, None] * span_d, self.delta_min, self.delta_max)  # (..., n_delta, 1)
-        ok = self.feasible(g(c1), g(theta1), g(dtheta1), g(r1), g(t), g(c2), theta2, delta, g(a_r))
+        ok, failed = self.outcome(g(c1), g(theta1), g(dtheta1), g(r1), g(t), g(c2), theta2, delta, g(a_r))
         dist = ((theta2 - g(a_t)) / g(span_t)) ** 2 + ((delta - g(a_d)) / span_d) ** 2
         dist = np.where(ok, dist, np.inf).reshape(*ok.shape[:-2], -1)
         best = np.argmin(dist, -1)[..., None]
-        found = np.isfinite(np.min(dist, -1))
+        found = np.isfinite(np.take_along_axis(dist, best, -1)[..., 0])
         pick = lambda x: np.take_along_axis(np.broadcast_to(x, ok.shape).reshape(dist.shape), best, -1)[..., 0]  # noqa: E731
-        return np.stack([np.where(found, pick(theta2), a_t), np.where(found, pick(delta), a_d), a_r], -1)
+        filtered = np.stack([np.where(found, pick(theta2), a_t), np.where(found, pick(delta), a_d), a_r], -1)
+        return filtered, found & ~pick(failed)

@@ -33,8 +33,9 @@ import pathlib
 import numpy as np
 
 from fallmace.deploy.action_filter import ActionFilter
+from fallmace.deploy.one_state import OneStateFilter
 from fallmace.infra.export_format import EXPORT_FORMAT, read_export
-from fallmace.infra.state_domain import InputError, InputTypeError, check_fields
+from fallmace.infra.state_domain import InputError, InputTypeError, check_fields, check_scalars
 
 __all__ = ["InputError", "InputTypeError", "Policy"]
 
@@ -62,7 +63,25 @@ class Policy:
 
         self.critic = {n: layer("critic", n) for n in meta["layers"]["critic"]}
         self.actor = {n: layer("actor", n) for n in meta["layers"]["actor"]}
+        # The critics fused: their hidden layers side by side as one (h, n h) matrix, their outputs as (n, h) rows.
+        (k_s, b_s), (k_h, b_h), (k_o, b_o) = (self.critic[n] for n in ("shared", "hidden", "out"))
+        n, h, o = k_h.shape
+        self._critic = (k_s, b_s, np.ascontiguousarray(k_h.transpose(1, 0, 2).reshape(h, n * o)), b_h.reshape(n * o),
+                        np.ascontiguousarray(k_o[..., 0]), b_o[..., 0])
+        self._actor = [tuple((k[e], b[e]) for k, b in (self.actor[name] for name in ("hidden0", "hidden1", "hidden2", "out")))
+                       for e in range(self.n_experts)]
+        """Each expert's actor layers [(kernel, bias), ...]: a query runs the chosen expert's only."""
+        self._onehot = np.eye(self.n_parts)
+        self._mid, self._half = self.norm[:, 0], self.norm[:, 1]
         self.filter = ActionFilter(arrays, meta)
+        self._one_filter = OneStateFilter(self.filter) if self.filter.window > 0 else None
+        n_e = self.n_experts
+        self._box = np.stack([np.stack(np.broadcast_arrays(self.theta2_lo[:, :n_e], self.delta_range[0], -self.rdot_max), -1),
+                              np.stack(np.broadcast_arrays(self.theta2_hi[:, :n_e], self.delta_range[1], self.rdot_max), -1)])
+        """(2, n_parts, n_experts, 3) float64 lo and hi of each edge's action box (theta2, delta, rdot)."""
+        self._succ = [[int(e) for e in np.nonzero(row[:n_e])[0]] for row in self.successors]
+        """Each part's successor experts, ascending."""
+        self._fallback = bool(meta["action_filter"].get("fallback", False))
         self.r_range: tuple[float, float] = (float(self.filter.table_lo[0]), float(self.filter.table_hi[0]))
         """(lo, hi) rod lengths (m) the robot's kinematic tables cover; from an r1 far outside, no stopper lands."""
 
@@ -72,30 +91,36 @@ class Policy:
         return cls(arrays, meta)
 
     def features(self, c1, theta1, dtheta1, r1, dr1) -> np.ndarray:
-        c1 = np.asarray(c1, int)
-        onehot = np.eye(self.n_parts)[c1]
-        (t_mid, t_half), (r_mid, r_half), (v_mid, v_half), (w_mid, w_half) = self.norm
-        cont = np.stack(np.broadcast_arrays((np.asarray(theta1) - t_mid) / t_half, (np.asarray(r1) - r_mid) / r_half,
-                                            (np.asarray(dr1) - v_mid) / v_half, (np.asarray(dtheta1) - w_mid) / w_half), -1)
-        return np.concatenate([onehot, cont], -1)
+        """(..., n_parts + 4) network inputs: c1 one-hot, then theta1, r1, dr1, dtheta1 normalised."""
+        cont = (np.stack(np.broadcast_arrays(theta1, r1, dr1, dtheta1), -1) - self._mid) / self._half
+        onehot = self._onehot[np.asarray(c1, int)]
+        shape = np.broadcast_shapes(onehot.shape[:-1], cont.shape[:-1])
+        return np.concatenate([np.broadcast_to(onehot, (*shape, self.n_parts)), np.broadcast_to(cont, (*shape, 4))], -1)
 
     def values(self, x: np.ndarray) -> np.ndarray:
-        """(..., n) critic values."""
-        k, b = self.critic["shared"]
-        h = np.tanh(x @ k + b)
-        k, b = self.critic["hidden"]
-        h = np.tanh(np.einsum("...i,nio->...no", h, k) + b)
-        k, b = self.critic["out"]
-        return (np.einsum("...ni,nio->...no", h, k) + b)[..., 0]
+        """(..., n) critic values of features ``x`` (..., n_parts + 4)."""
+        k_s, b_s, k_h, b_h, k_o, b_o = self._critic
+        h = np.tanh(np.tanh(x @ k_s + b_s) @ k_h + b_h)
+        return (h.reshape(*h.shape[:-1], *k_o.shape) * k_o).sum(-1) + b_o
+
+    def expert_actions(self, x: np.ndarray, experts: np.ndarray) -> np.ndarray:
+        """(B, 3) unsquashed outputs of actor ``experts[i]`` (B,) on features ``x[i]`` (B, n_parts + 4): one pass per
+        distinct expert over its rows."""
+        out = np.empty((len(experts), 3))
+        for e in np.unique(experts):
+            rows = experts == e
+            h = x[rows]
+            *hidden, (k, b) = self._actor[e]
+            for kh, bh in hidden:
+                h = np.tanh(h @ kh + bh)
+            out[rows] = h @ k + b
+        return out
 
     def raw_actions(self, x: np.ndarray) -> np.ndarray:
-        """(..., n, 3) unsquashed actor outputs."""
-        h = np.broadcast_to(x[..., None, :], (*x.shape[:-1], self.n_experts, x.shape[-1]))
-        for name in ("hidden0", "hidden1", "hidden2"):
-            k, b = self.actor[name]
-            h = np.tanh(np.einsum("...ni,nio->...no", h, k) + b)
-        k, b = self.actor["out"]
-        return np.einsum("...ni,nio->...no", h, k) + b
+        """(..., n, 3) unsquashed outputs of every actor."""
+        flat = x.reshape(-1, x.shape[-1])
+        each = [self.expert_actions(flat, np.full(len(flat), e)) for e in range(self.n_experts)]
+        return np.stack(each, -2).reshape(*x.shape[:-1], self.n_experts, 3)
 
     def check_inputs(self, c1, theta1, dtheta1, r1, dr1=0.0, t=0.0) -> tuple[np.ndarray, ...]:
         """The inputs as numpy arrays (c1 int64, the others float64; shapes as given, which broadcast together); a
@@ -110,50 +135,83 @@ class Policy:
         The inputs are checked first (``check_inputs``): a bad one raises ``InputError`` and no action is returned.
         With the filter, and the export's ``action_filter.fallback``, a choice whose filtered action would end the
         fall on the torso in the abstract model gives way to the best-valued successor whose action does not (the
-        JAX policy's ``mace._safe_choice``). Only the states that need it try the other experts."""
+        JAX policy's ``mace._safe_choice``). Only the chosen expert's actor runs, and only the states that need the
+        fallback try the other experts, in the order of their values."""
+        if self._one_filter is not None or not apply_filter:  # one state in Python numbers: a robot's query
+            one = check_scalars(dict(c1=c1, theta1=theta1, dtheta1=dtheta1, r1=r1, dr1=dr1, t=t), self.n_parts)
+            if one is not None:
+                return self._one(*one.values(), apply_filter)
         c1, theta1, dtheta1, r1, dr1, t = self.check_inputs(c1, theta1, dtheta1, r1, dr1, t)
         shape = np.broadcast_shapes(*(np.shape(z) for z in (c1, theta1, dtheta1, r1, dr1, t)))
+        if shape == () and (self._one_filter is not None or not apply_filter):  # one state given as arrays
+            return self._one(int(c1), float(theta1), float(dtheta1), float(r1), float(dr1), float(t), apply_filter)
         if 0 in shape:  # an empty batch: nothing to act on
             return np.zeros(shape, np.int64), np.zeros((*shape, 3))
-        x = self.features(c1, theta1, dtheta1, r1, dr1)
-        mask = self.successors[c1][..., : self.n_experts]
+        c1, theta1, dtheta1, r1, dr1, t = (np.broadcast_to(z, shape).reshape(-1) for z in (c1, theta1, dtheta1, r1, dr1, t))
+        x = self.features(c1, theta1, dtheta1, r1, dr1)  # (B, n_parts + 4): the batch is flat from here
+        mask = self.successors[c1][:, : self.n_experts]
         v = np.where(mask, self.values(x), -np.inf)
-        raw = self.raw_actions(x)
         part = np.argmax(v, -1)
-        action = self._action(c1, theta1, dtheta1, r1, t, part, raw, apply_filter)
+        state = (c1, theta1, dtheta1, r1, t)
+        action, safe = self._action(state, part, self.expert_actions(x, part), apply_filter)
+        has = mask.any(-1)
         if apply_filter and self.meta["action_filter"].get("fallback", False):
-            b0 = np.broadcast_shapes(np.shape(c1), np.shape(theta1), np.shape(dtheta1), np.shape(r1), np.shape(t))
-            b = b0 or (1,)  # one state: a batch of one, squeezed back at the end
-            state = [np.broadcast_to(np.asarray(z), b0).reshape(b) for z in (c1, theta1, dtheta1, r1, t)]
-            part, action = np.broadcast_to(part, b0).reshape(b).copy(), np.broadcast_to(action, (*b0, 3)).reshape(*b, 3).copy()
-            raw = np.broadcast_to(raw, (*b0, *raw.shape[-2:])).reshape(*b, *raw.shape[-2:])
-            v = np.broadcast_to(v, (*b0, v.shape[-1])).reshape(*b, v.shape[-1])
-            has = np.broadcast_to(mask.any(-1), b0).reshape(b)
-            bad = has & ~self.filter.safe(*state, part, action[..., 0], action[..., 1], action[..., 2])
-            if bad.any():
-                idx = np.nonzero(bad)
-                sub = [z[idx] for z in state]
-                order = np.argsort(-v[idx], -1, kind="stable")  # experts by value, best first
-                found = np.zeros(len(idx[0]), bool)
+            bad = np.nonzero(has & ~safe)[0]
+            if len(bad):
+                order = np.argsort(-v[bad], -1, kind="stable")  # experts by value, best first
+                found = np.zeros(len(bad), bool)
                 for k in range(order.shape[-1]):
                     cand = order[:, k]
-                    ok = np.isfinite(np.take_along_axis(v[idx], cand[:, None], -1)[:, 0]) & ~found
+                    # the chosen expert itself (its action is not safe) and the masked ones are skipped
+                    ok = np.isfinite(v[bad, cand]) & ~found & (cand != part[bad])
                     if not ok.any():
                         continue
-                    a = self._action(sub[0], sub[1], sub[2], sub[3], sub[4], cand, raw[idx], True)
-                    ok &= self.filter.safe(*sub, cand, a[..., 0], a[..., 1], a[..., 2])
-                    rows = tuple(i[ok] for i in idx)
-                    part[rows], action[rows] = cand[ok], a[ok]
-                    found |= ok
-            part, action = part.reshape(b0), action.reshape(*b0, 3)
-        return np.where(mask.any(-1), part, -1), action
+                    rows, cand = bad[ok], cand[ok]
+                    a, ok_safe = self._action(tuple(z[rows] for z in state), cand, self.expert_actions(x[rows], cand), True)
+                    part[rows[ok_safe]], action[rows[ok_safe]] = cand[ok_safe], a[ok_safe]
+                    found[np.nonzero(ok)[0][ok_safe]] = True
+        return np.where(has, part, -1).reshape(shape), action.reshape(*shape, 3)
 
-    def _action(self, c1, theta1, dtheta1, r1, t, part, raw, apply_filter: bool) -> np.ndarray:
-        """Expert ``part``'s action from the raw outputs (..., n, 3): squashed into its box, then filtered."""
-        raw = np.take_along_axis(raw, np.asarray(part)[..., None, None], -2)[..., 0, :]
-        lo = np.stack(np.broadcast_arrays(self.theta2_lo[c1, part], self.delta_range[0], -self.rdot_max), -1)
-        hi = np.stack(np.broadcast_arrays(self.theta2_hi[c1, part], self.delta_range[1], self.rdot_max), -1)
+    def _one(self, c1: int, theta1: float, dtheta1: float, r1: float, dr1: float, t: float, apply_filter: bool):
+        """``__call__`` of one state, the same arithmetic without the batch's bookkeeping: the chosen expert's actor
+        and the filter's nearest-first search (``one_state.OneStateFilter``)."""
+        x = np.zeros(self.n_parts + 4)
+        x[c1] = 1.0
+        x[self.n_parts:] = (np.array([theta1, r1, dr1, dtheta1]) - self._mid) / self._half
+        succ = self._succ[c1]
+        v = self.values(x).tolist()
+        part = max(succ, key=v.__getitem__) if succ else 0  # the first of equal maxima, as argmax
+        action, safe = self._one_action(x, c1, dtheta1, theta1, r1, t, part, apply_filter)
+        has = bool(succ)
+        if has and not safe and apply_filter and self._fallback:
+            for cand in sorted(succ, key=lambda e: -v[e]):  # successors by value, best first (stable, as argsort)
+                if cand != part:
+                    a, ok = self._one_action(x, c1, dtheta1, theta1, r1, t, cand, True)
+                    if ok:
+                        part, action = cand, a
+                        break
+        return np.asarray(part if has else -1), action
+
+    def _one_action(self, x, c1, dtheta1, theta1, r1, t, part, apply_filter: bool) -> tuple[np.ndarray, bool]:
+        """``_action`` of one state: expert ``part``'s action (3,) and whether it is safe."""
+        h = x
+        *hidden, (k, b) = self._actor[part]
+        for kh, bh in hidden:
+            h = np.tanh(h @ kh + bh)
+        lo, hi = self._box[0, c1, part], self._box[1, c1, part]
+        action = lo + (np.tanh(h @ k + b) + 1.0) / 2.0 * (hi - lo)
+        if not apply_filter:
+            return action, False
+        a_t, a_d, a_r = action.tolist()
+        theta2, delta, safe = self._one_filter.filter(c1, theta1, dtheta1, r1, t, part, a_t, a_d, a_r)
+        return np.array([theta2, delta, a_r]), safe
+
+    def _action(self, state, part, raw, apply_filter: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Expert ``part``'s (B,) action from its raw outputs (B, 3), squashed into its box, then filtered; and whether
+        it is safe (``ActionFilter.filter``; all False without the filter)."""
+        c1, theta1, dtheta1, r1, t = state
+        lo, hi = self._box[0, c1, part], self._box[1, c1, part]
         action = lo + (np.tanh(raw) + 1.0) / 2.0 * (hi - lo)
-        if apply_filter:
-            action = self.filter.nearest_feasible(c1, theta1, dtheta1, r1, t, part, action)
-        return action
+        if not apply_filter:
+            return action, np.zeros(len(part), bool)
+        return self.filter.filter(c1, theta1, dtheta1, r1, t, part, action)

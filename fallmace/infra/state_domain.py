@@ -9,6 +9,8 @@ A wrong type raises ``InputTypeError``, a value outside the domain (or not finit
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -21,13 +23,20 @@ class InputTypeError(InputError, TypeError):
 
 
 FLOAT_RANGES = {
-    "theta1": (lambda v: np.abs(v) <= np.pi / 2, "[-pi/2, pi/2] rad (the rod above the ground)"),
-    "dtheta1": (lambda v: np.abs(v) < 1e3, "(-1000, 1000) rad/s"),
-    "r1": (lambda v: (v > 0) & (v < 10.0), "(0, 10) m"),
-    "dr1": (lambda v: np.abs(v) < 1e3, "(-1000, 1000) m/s"),
-    "t": (lambda v: v >= 0, "[0, inf) s"),
+    "theta1": ((-np.pi / 2, np.pi / 2, True, True), "[-pi/2, pi/2] rad (the rod above the ground)"),
+    "dtheta1": ((-1e3, 1e3, False, False), "(-1000, 1000) rad/s"),
+    "r1": ((0.0, 10.0, False, False), "(0, 10) m"),
+    "dr1": ((-1e3, 1e3, False, False), "(-1000, 1000) m/s"),
+    "t": ((0.0, math.inf, True, False), "[0, inf) s"),
 }
-"""The continuous fields of a state: (test of finite values, the allowed range in words). c1 is checked apart."""
+"""The continuous fields of a state: ((lo, hi, lo included, hi included), the allowed range in words); every value
+must also be finite. c1 is checked apart."""
+
+
+def in_range(v, bounds):
+    """Whether ``v`` (a float or an array) lies in ``bounds`` = (lo, hi, lo included, hi included)."""
+    lo, hi, lo_in, hi_in = bounds
+    return ((v >= lo) if lo_in else (v > lo)) & ((v <= hi) if hi_in else (v < hi))
 
 
 def check_fields(fields: dict, n_parts: int, where: str = "", parts: list[str] | None = None) -> dict[str, np.ndarray]:
@@ -40,6 +49,9 @@ def check_fields(fields: dict, n_parts: int, where: str = "", parts: list[str] |
     allowed range, the first bad value and its index, and how many entries are bad. ``parts`` (names) are listed in
     c1's message.
     """
+    fast = check_scalars(fields, n_parts)  # one state as Python numbers (a robot's query)
+    if fast is not None:
+        return {name: np.asarray(v, np.int64 if name == "c1" else np.float64) for name, v in fast.items()}
     c1_allowed = lambda: (
         f"an integer part index in [0, {n_parts})" + (f" ({', '.join(f'{i} {p}' for i, p in enumerate(parts))})" if parts else "")
     )
@@ -62,12 +74,32 @@ def check_fields(fields: dict, n_parts: int, where: str = "", parts: list[str] |
                 raise_first_bad(bad, v, name, c1_allowed(), where, "be")
             out[name] = v.astype(np.int64)
         else:
-            ok, allowed = FLOAT_RANGES[name]
+            bounds, allowed = FLOAT_RANGES[name]
             v = v.astype(np.float64)
-            good = np.isfinite(v) & ok(v)
+            good = np.isfinite(v) & in_range(v, bounds)
             if not good.all():
                 raise_first_bad(~good, v, name, allowed, where, "be finite and in")
             out[name] = v
+    return out
+
+
+def check_scalars(fields: dict, n_parts: int) -> dict | None:
+    """``check_fields`` of one state given as Python ints and floats, without numpy's per-call cost: the fields as
+    Python numbers (c1 an int), or None if any is not a Python number or is bad (``check_fields`` then raises)."""
+    out = {}
+    for name, v in fields.items():
+        if type(v) is not float and type(v) is not int:
+            return None
+        if name == "c1":
+            if type(v) is float and not (math.isfinite(v) and v == round(v)):
+                return None
+            if not 0 <= v < n_parts:
+                return None
+            out[name] = int(v)
+        else:
+            if not (math.isfinite(v) and in_range(v, FLOAT_RANGES[name][0])):
+                return None
+            out[name] = float(v)
     return out
 
 

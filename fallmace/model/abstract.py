@@ -134,6 +134,9 @@ class FallModel:
     integrator: str = struct.field(pytree_node=False, default="euler")
     n_substeps: int = struct.field(pytree_node=False, default=201)
     """Integrator steps of the longest phase: ceil(delta_max / dt) + 1."""
+    unroll: int = struct.field(pytree_node=False, default=1)
+    """Integrator steps per iteration of the free phase's loop: more means fewer iterations (on a GPU each costs a
+    launch and a sync) for more code; the same arithmetic, the same results."""
 
     @property
     def n_parts(self) -> int:
@@ -262,13 +265,27 @@ def free_phase(model: FallModel, state: FallState, delta, rdot):
     def step(carry, k):
         (theta, dtheta, r, t), stopped, failed, j_fail = carry
         h = jnp.where(k < n_whole, dt, jnp.where(k == n_whole, rest, 0.0))
-        active = ~stopped & ~failed & (h > 0)
+        active = ~stopped & ~failed & (h > 0) & (k < model.n_substeps)
         (nt, nd, nr), now_failed, now_stopped, j_cross = advance(model, theta, dtheta, r, rdot, h)
         now_failed, now_stopped = active & now_failed, active & now_stopped
         y = tuple(jnp.where(active, new, old) for new, old in zip((nt, nd, nr, t + h), (theta, dtheta, r, t)))
-        return (y, stopped | now_stopped, failed | now_failed, jnp.where(now_failed, j_cross, j_fail)), None
+        return y, stopped | now_stopped, failed | now_failed, jnp.where(now_failed, j_cross, j_fail)
 
-    ((theta, dtheta, r, t), stopped, failed, j_fail), _ = jax.lax.scan(step, carry0, jnp.arange(model.n_substeps))
+    # Step k is a no-op once k passes an entry's steps (h = 0) or the entry has stopped or failed, so the loop
+    # ends at the last step any entry needs, or when every entry is frozen: the same result as all n_substeps.
+    n_steps = jnp.minimum(jnp.max(n_whole + (rest > 0)), model.n_substeps).astype(jnp.int32)
+
+    def going(loop):
+        k, (_, stopped, failed, _) = loop
+        return (k < n_steps) & ~jnp.all(stopped | failed)
+
+    def steps(loop):
+        k, carry = loop
+        for i in range(model.unroll):
+            carry = step(carry, k + i)
+        return k + model.unroll, carry
+
+    _, ((theta, dtheta, r, t), stopped, failed, j_fail) = jax.lax.while_loop(going, steps, (jnp.int32(0), carry0))
     end = state.replace(c1=jnp.broadcast_to(state.c1, shape), theta1=theta, dtheta1=dtheta, r1=r,
                         dr1=jnp.broadcast_to(rdot, shape), t=t)
     return end, stopped, failed, j_fail
