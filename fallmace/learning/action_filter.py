@@ -36,10 +36,18 @@ def filter_action(model: FallModel, config: ActionFilterConfig, state: FallState
     Returns (action, feasible): the filtered action (the given one where it is
     feasible or nothing near it is) and whether the returned action is feasible.
     """
+    action, feasible, _ = filter_action_outcome(model, config, state, c2, action)
+    return action, feasible
+
+
+def filter_action_outcome(model: FallModel, config: ActionFilterConfig, state: FallState, c2,
+                          action: Action) -> tuple[Action, jax.Array, jax.Array]:
+    """``filter_action`` and the returned action's ``failed`` (the body lies flat before its stopper lands), from
+    the same candidate phases: (action, feasible, failed), as ``phase`` of the returned action would give them."""
     c2 = jnp.asarray(c2, jnp.int32)
     if config.window == 0:
         _, tr = phase(model, state, c2, action)
-        return action, tr.feasible
+        return action, tr.feasible, tr.failed
     theta2, delta, span = candidates(model, config, state.c1, c2, action)
     grid = lambda x: jnp.asarray(x)[..., None, None]  # noqa: E731
     _, tr = phase(model, jax.tree.map(grid, state), grid(c2), Action(theta2, delta, grid(action.rdot)))
@@ -50,4 +58,8 @@ def filter_action(model: FallModel, config: ActionFilterConfig, state: FallState
     pick_t = jnp.take_along_axis(jnp.broadcast_to(theta2, tr.feasible.shape).reshape(dist.shape), best[..., None], -1)[..., 0]
     pick_d = jnp.take_along_axis(jnp.broadcast_to(delta, tr.feasible.shape).reshape(dist.shape), best[..., None], -1)[..., 0]
     out = Action(theta2=jnp.where(found, pick_t, action.theta2), delta=jnp.where(found, pick_d, action.delta), rdot=action.rdot)
-    return out, found
+    # Where nothing is feasible the action itself (the middle candidate) is returned: infeasible, and its failed is
+    # the no-stopper fall's, which the middle candidate holds.
+    middle = (config.n_delta // 2) * config.n_theta2 + config.n_theta2 // 2
+    failed = jnp.take_along_axis(tr.failed.reshape(dist.shape), jnp.where(found, best, middle)[..., None], -1)[..., 0]
+    return out, found, failed

@@ -26,8 +26,8 @@ import numpy as np
 from flax import struct
 
 from fallmace.config import ActionFilterConfig
-from fallmace.learning.action_filter import filter_action
-from fallmace.model.abstract import Action, FallModel, FallState, action_box, phase
+from fallmace.learning.action_filter import filter_action, filter_action_outcome
+from fallmace.model.abstract import Action, FallModel, FallState, action_box
 
 HIDDEN_CRITIC = 32
 HIDDEN_ACTOR = 128
@@ -217,11 +217,9 @@ def _safe_choice(net: MACE, model: FallModel, state: FallState, mask, v, acts):
     body flat (a torso impact), else the plain greedy choice. Returns (part (...,), Action (...,))."""
     experts = jnp.arange(net.n_experts)
     each = jax.tree.map(lambda x: x[..., None], state)  # (..., 1) against the experts' axis
-    a_all = Action.from_array(acts)  # (..., n)
-    if net.action_filter.window > 0:
-        a_all, _ = filter_action(model, net.action_filter, each, experts, a_all)
-    _, tr = phase(model, each, experts, a_all)
-    safe = mask & tr.feasible & ~tr.failed
+    # The filter's candidate phases give the chosen candidate's outcome: no second phase of the filtered actions.
+    a_all, feasible, failed = filter_action_outcome(model, net.action_filter, each, experts, Action.from_array(acts))
+    safe = mask & feasible & ~failed
     greedy = jnp.argmax(jnp.where(mask, v, -jnp.inf), -1)
     part = jnp.where(safe.any(-1), jnp.argmax(jnp.where(safe, v, -jnp.inf), -1), greedy)
     pick = lambda x: jnp.take_along_axis(x, part[..., None], -1)[..., 0]  # noqa: E731
