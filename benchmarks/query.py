@@ -153,8 +153,9 @@ def jax_rows(run, rows, repeats: int, unrolls: list[int]) -> dict:
     return {name: stats_ms(v) for name, v in lat.items()}
 
 
-def batched(run, policy, states: FallState, repeats: int) -> dict:
-    """States per second of one call on the whole batch: numpy ``Policy``, JAX policy, DP search."""
+def batched(run, policy, states: FallState, repeats: int, baseline=None) -> dict:
+    """States per second of one call on the whole batch: numpy ``Policy`` (and the baseline's), JAX policy, DP
+    search."""
     exp = run.experiment
     planner = exp.planner
     act = jax.jit(lambda p, x: mace.act(exp.net, exp.model, p, x)[:2])
@@ -163,6 +164,8 @@ def batched(run, policy, states: FallState, repeats: int) -> dict:
     dev = jax.tree.map(jnp.asarray, states)
     fns = {"numpy policy": lambda: policy(*host), "jax policy": lambda: jax.block_until_ready(act(run.params, dev)),
            "dp": lambda: jax.block_until_ready(search(dev))}
+    if baseline is not None:
+        fns["baseline numpy policy"] = lambda: baseline(*host)
     out = {}
     for name, fn in fns.items():
         fn()
@@ -205,7 +208,7 @@ def main() -> None:
     if not args.no_jax:
         every = jax.tree.map(lambda *x: np.concatenate(x), *sets.values())
         pick = np.random.default_rng(0).choice(len(every.c1), args.batch, replace=len(every.c1) < args.batch)
-        report["batched"] = batched(run, policy, jax.tree.map(lambda x: x[pick], every), args.repeats + 2)
+        report["batched"] = batched(run, policy, jax.tree.map(lambda x: x[pick], every), args.repeats + 2, baseline)
         report["batched"]["batch"] = args.batch
         print("batched", json.dumps(report["batched"]), flush=True)
     print(markdown(report))

@@ -63,11 +63,15 @@ class Policy:
 
         self.critic = {n: layer("critic", n) for n in meta["layers"]["critic"]}
         self.actor = {n: layer("actor", n) for n in meta["layers"]["actor"]}
-        # The critics fused: their hidden layers side by side as one (h, n h) matrix, their outputs as (n, h) rows.
+        # The critics fused: their hidden layers side by side as one (h, n h) matrix, their outputs one block-diagonal
+        # (n h, n) matrix.
         (k_s, b_s), (k_h, b_h), (k_o, b_o) = (self.critic[n] for n in ("shared", "hidden", "out"))
         n, h, o = k_h.shape
+        k_out = np.zeros((n * o, n))  # block diagonal: critic e's output weights in column e
+        for e in range(n):
+            k_out[e * o:(e + 1) * o, e] = k_o[e, :, 0]
         self._critic = (k_s, b_s, np.ascontiguousarray(k_h.transpose(1, 0, 2).reshape(h, n * o)), b_h.reshape(n * o),
-                        np.ascontiguousarray(k_o[..., 0]), b_o[..., 0])
+                        k_out, b_o[..., 0])
         self._actor = [tuple((k[e], b[e]) for k, b in (self.actor[name] for name in ("hidden0", "hidden1", "hidden2", "out")))
                        for e in range(self.n_experts)]
         """Each expert's actor layers [(kernel, bias), ...]: a query runs the chosen expert's only."""
@@ -100,8 +104,7 @@ class Policy:
     def values(self, x: np.ndarray) -> np.ndarray:
         """(..., n) critic values of features ``x`` (..., n_parts + 4)."""
         k_s, b_s, k_h, b_h, k_o, b_o = self._critic
-        h = np.tanh(np.tanh(x @ k_s + b_s) @ k_h + b_h)
-        return (h.reshape(*h.shape[:-1], *k_o.shape) * k_o).sum(-1) + b_o
+        return np.tanh(np.tanh(x @ k_s + b_s) @ k_h + b_h) @ k_o + b_o
 
     def expert_actions(self, x: np.ndarray, experts: np.ndarray) -> np.ndarray:
         """(B, 3) unsquashed outputs of actor ``experts[i]`` (B,) on features ``x[i]`` (B, n_parts + 4): one pass per
