@@ -214,13 +214,23 @@ def act(net: MACE, model: FallModel, params, state: FallState, key=None, tempera
 def _safe_choice(net: MACE, model: FallModel, state: FallState, mask, v, acts):
     """The greedy choice with the fallback of ``ActionFilterConfig.fallback``: every expert's filtered action and its
     one contact phase in the abstract model; the best-valued successor whose phase neither is infeasible nor lays the
-    body flat (a torso impact), else the plain greedy choice. Returns (part (...,), Action (...,))."""
-    experts = jnp.arange(net.n_experts)
-    each = jax.tree.map(lambda x: x[..., None], state)  # (..., 1) against the experts' axis
-    # The filter's candidate phases give the chosen candidate's outcome: no second phase of the filtered actions.
-    a_all, feasible, failed = filter_action_outcome(model, net.action_filter, each, experts, Action.from_array(acts))
-    safe = mask & feasible & ~failed
+    body flat (a torso impact), else the plain greedy choice. Returns (part (...,), Action (...,)).
+
+    The greedy expert's own filtered action is tried first; only if some state's is not safe are all experts' tried
+    (``lax.cond``: one candidate grid instead of n_experts for the usual query, the same result)."""
     greedy = jnp.argmax(jnp.where(mask, v, -jnp.inf), -1)
-    part = jnp.where(safe.any(-1), jnp.argmax(jnp.where(safe, v, -jnp.inf), -1), greedy)
-    pick = lambda x: jnp.take_along_axis(x, part[..., None], -1)[..., 0]  # noqa: E731
-    return part, jax.tree.map(pick, a_all)
+    chosen = Action.from_array(jnp.take_along_axis(acts, greedy[..., None, None], -2)[..., 0, :])
+    # The filter's candidate phases give the chosen candidate's outcome: no second phase of the filtered action.
+    a_greedy, feasible, failed = filter_action_outcome(model, net.action_filter, state, greedy, chosen)
+    settled = ~mask.any(-1) | (feasible & ~failed)  # no successor, or the greedy choice is safe: it stands
+
+    def every_expert():
+        experts = jnp.arange(net.n_experts)
+        each = jax.tree.map(lambda x: x[..., None], state)  # (..., 1) against the experts' axis
+        a_all, feasible, failed = filter_action_outcome(model, net.action_filter, each, experts, Action.from_array(acts))
+        safe = mask & feasible & ~failed
+        part = jnp.where(safe.any(-1), jnp.argmax(jnp.where(safe, v, -jnp.inf), -1), greedy)
+        pick = lambda x: jnp.take_along_axis(x, part[..., None], -1)[..., 0]  # noqa: E731
+        return part, jax.tree.map(pick, a_all)
+
+    return jax.lax.cond(jnp.all(settled), lambda: (greedy, a_greedy), every_expert)
