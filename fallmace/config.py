@@ -75,10 +75,10 @@ class TableConfig:
     """Random poses drawn to fill the tables."""
     seed: int = 0
     """Seed of the pose sampler."""
-    r_min: float = 0.05
-    """Lower edge of the r1 and r2 axes (m)."""
-    r_max: float = 0.20
-    """Upper edge of the r1 and r2 axes (m)."""
+    r_min: float | None = None
+    """Lower edge of the r1 and r2 axes (m); default the robot's (robot.toml's [feasibility] r_range, 0.05 m)."""
+    r_max: float | None = None
+    """Upper edge of the r1 and r2 axes (m); default the robot's (robot.toml's [feasibility] r_range, 0.20 m)."""
     r_bins: int = 30
     """Bins of the r1 and r2 axes."""
     theta2_min: float = 0.0
@@ -97,14 +97,24 @@ class TableConfig:
     def validate(self) -> TableConfig:
         n = type(self).__name__
         _check(n, "n_samples", self.n_samples, 1, 10_000_000)
-        _check(n, "r_min", self.r_min, 0.0, self.r_max, hi_open=True)
-        _check(n, "r_max", self.r_max, self.r_min, 10.0, lo_open=True)
+        if self.r_min is not None:
+            _check(n, "r_min", self.r_min, 0.0, 10.0 if self.r_max is None else self.r_max, hi_open=True)
+        if self.r_max is not None:
+            _check(n, "r_max", self.r_max, 0.0 if self.r_min is None else self.r_min, 10.0, lo_open=True)
         _check(n, "r_bins", self.r_bins, 1, 1000)
         _check(n, "theta2_min", self.theta2_min, 0.0, self.theta2_max, hi_open=True)
         _check(n, "theta2_max", self.theta2_max, self.theta2_min, math.pi, lo_open=True)
         _check(n, "theta2_bins", self.theta2_bins, 1, 1000)
         _check(n, "dilation", self.dilation, 0, 10)
         return self
+
+    def with_r_range(self, r_range: tuple[float, float]) -> TableConfig:
+        """This config with the r axes' unset edges taken from ``r_range`` (m), the robot's."""
+        lo = r_range[0] if self.r_min is None else self.r_min
+        hi = r_range[1] if self.r_max is None else self.r_max
+        if not lo < hi:
+            raise ValueError(f"TableConfig: the r axes' edges must satisfy r_min < r_max; got [{lo}, {hi}] m")
+        return dataclasses.replace(self, r_min=lo, r_max=hi)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -346,9 +356,9 @@ class RandomFallsConfig:
     """Randomised full-body falls (``body.falls.random_starts``): stance, push, push point and pose all jittered."""
 
     push_min: float = 1.0
-    """Smallest push (N), along the robot's forward axis at the back of the torso."""
+    """Smallest push (N), along the robot's forward axis at the back of the torso, times the robot's push_scale."""
     push_max: float = 8.0
-    """Largest push (N)."""
+    """Largest push (N), times the robot's push_scale."""
     push_s_min: float = 0.05
     """Shortest push (s)."""
     push_s_max: float = 0.15
@@ -398,8 +408,9 @@ class EvalConfig:
     """Falls per sweep cell (the stance's N0 spread in theta1 and r1 at a fixed angular velocity)."""
     full_body: bool = False
     """Also evaluate in MJX on the full robot: stance x push under Unplanned, DP and the policy (full_body/)."""
-    pushes: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
-    """Pushes of the full-body sweep (N, on the back of the torso for 0.1 s)."""
+    pushes: tuple[float, ...] = ()
+    """Pushes of the full-body sweep (N, on the back of the torso for 0.1 s); default 1, 2, ..., 8 N times the
+    robot's push_scale (robot.toml; the BioloidGP's 1)."""
     finetuned: str = ""
     """A fine-tuned run directory (finetune.py's output) whose policy the full-body evaluation runs beside the
     abstract-only one (default: RUN_DIR/finetune where it holds a policy.npz; 'none': skip)."""
@@ -436,7 +447,7 @@ class EvalConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or not lo <= value <= 10_000_000:
                 raise ValueError(f"EvalConfig.{name} must be an integer in [{lo}, 10000000]; got {value!r}")
-        if not self.pushes or any(not 0 <= f <= 100 for f in self.pushes):
+        if any(not 0 <= f <= 100 for f in self.pushes):
             raise ValueError(f"EvalConfig.pushes must be forces in [0, 100] N; got {self.pushes!r}")
         if not self.sweep_dtheta1 or any(not 0 < w < 50 for w in self.sweep_dtheta1):
             raise ValueError(f"EvalConfig.sweep_dtheta1 must be values in (0, 50) rad/s; got {self.sweep_dtheta1!r}")

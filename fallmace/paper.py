@@ -15,6 +15,10 @@ TEST_SEED = 2018
 CASES = (("two_feet", 3.0), ("unbalanced", 5.0), ("one_foot", 6.0))
 """The 2017 paper's three hardware cases: (stance, push on the back of the torso in N, for 0.1 s)."""
 
+SWEEP_PUSHES = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
+"""The full-body sweep's pushes for the BioloidGP (N, 0.1 s on the back of the torso): the span of the 2017 cases,
+from no fall to a hard one; other robots scale them by their ``push_scale``."""
+
 TABLE_I = {("two_feet", 3.0): (0.90, 0.58, 0.53), ("unbalanced", 5.0): (2.50, 0.53, 0.45), ("one_foot", 6.0): (2.10, 0.45, 0.43)}
 """The 2017 paper's Table I: max impulse (N s) of Unplanned, DP and the policy in each case. Its hardware head
 accelerations (Unplanned against policy: 5.7 / 2.9 G at 3 N from two feet, 6.4 / 2.3 G at 5 N from one foot)

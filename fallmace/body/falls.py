@@ -183,7 +183,8 @@ def random_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig) -> Starts:
     sites = np.asarray(scene.part_sites)[pivots]  # (n_stances, S) the pivot's sites per stance
     k = jax.random.split(key, 5)
     stance = jax.random.randint(k[0], (n,), 0, len(scene.spec.stances)).astype(jnp.int32)
-    push = jax.random.uniform(k[1], (n,), minval=cfg.push_min, maxval=cfg.push_max)
+    scale = scene.spec.push_scale  # the config's pushes are the BioloidGP's (RandomFallsConfig)
+    push = jax.random.uniform(k[1], (n,), minval=cfg.push_min * scale, maxval=cfg.push_max * scale)
     push_s = jax.random.uniform(k[2], (n,), minval=cfg.push_s_min, maxval=cfg.push_s_max)
     offset = cfg.push_offset_m * jax.random.normal(k[3], (n, 3))
     # The direction's own key (folded in): the other draws stay those of forward-only sets.

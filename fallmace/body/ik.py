@@ -34,6 +34,8 @@ class Kinematics:
 
     group_qposadr: np.ndarray
     """(G, J) qpos addresses of each group's joints (padded with -1)."""
+    group_sign: np.ndarray
+    """(G, J) each joint's angle is its group's value times this (+-1; ``FeasibilitySampler.joint_signs``)."""
     lo: np.ndarray
     """(G,) lower limit of each group (the tightest of its joints)."""
     hi: np.ndarray
@@ -60,7 +62,7 @@ def _moves(m, joint: int, site: int) -> bool:
     return target == body
 
 
-def _extended(m, groups, arms, hand_sites, base_qpos, n: int = 121) -> np.ndarray:
+def _extended(m, groups, signs, arms, hand_sites, base_qpos, lo, hi, n: int = 121) -> np.ndarray:
     """(G,) per arm group the value (on an n-point grid of its range, the rest at ``base_qpos``) that puts the hands
     farthest from their shoulders (the root-most arm joint's anchor); NaN where the distance does not change."""
     import mujoco
@@ -71,16 +73,15 @@ def _extended(m, groups, arms, hand_sites, base_qpos, n: int = 121) -> np.ndarra
     # Per hand site, the root-most arm joint on its chain (the shoulder): its anchor is where the reach is measured.
     shoulders = [min((j for j in arm_joints if _moves(m, j, int(s))), key=lambda j: _depth(m, int(m.jnt_bodyid[j])))
                  for s in hand_sites]
-    for i, (g, arm) in enumerate(zip(groups, arms)):
+    for i, (g, sg, arm) in enumerate(zip(groups, signs, arms)):
         if not arm:
             continue
-        lo, hi = max(m.joint(j).range[0] for j in g), min(m.joint(j).range[1] for j in g)
-        grid = np.linspace(lo, hi, n)
+        grid = np.linspace(lo[i], hi[i], n)
         reach = []
         for v in grid:
             d.qpos[:] = base_qpos
-            for j in g:
-                d.qpos[m.joint(j).qposadr[0]] = v
+            for j, s in zip(g, sg):
+                d.qpos[m.joint(j).qposadr[0]] = s * v
             mujoco.mj_kinematics(m, d)
             reach.append(sum(np.linalg.norm(d.site_xpos[s] - d.xanchor[r]) for s, r in zip(hand_sites, shoulders)))
         reach = np.asarray(reach)
@@ -99,20 +100,23 @@ def _depth(m, body: int) -> int:
 def make_kinematics(scene: Scene, brace: bool = False) -> Kinematics:
     """The IK's static pieces of ``scene``; ``brace``: ``Kinematics.brace``."""
     m = scene.mj_model
-    groups = scene.spec.sampler.joint_groups
+    from fallmace.model.feasibility import group_range
+
+    groups, signs = scene.spec.sampler.joint_groups, scene.spec.sampler.joint_signs
     width = max(len(g) for g in groups)
     adr = np.full((len(groups), width), -1, np.int32)
+    sign = np.ones((len(groups), width))
     lo, hi = np.zeros(len(groups)), np.zeros(len(groups))
-    for i, g in enumerate(groups):
-        joints = [m.joint(n) for n in g]
-        adr[i, : len(g)] = [j.qposadr[0] for j in joints]
-        lo[i], hi[i] = max(j.range[0] for j in joints), min(j.range[1] for j in joints)
+    for i, (g, sg) in enumerate(zip(groups, signs)):
+        adr[i, : len(g)] = [m.joint(n).qposadr[0] for n in g]
+        sign[i, : len(g)] = sg
+        lo[i], hi[i] = group_range(m, g, sg)
     act = np.asarray([m.jnt_qposadr[m.actuator_trnid[a, 0]] for a in range(m.nu)], np.int32)
     names = scene.spec.part_names
     hand_sites = scene.part_sites[names.index("hands")] if "hands" in names else np.zeros(0, np.int32)
     arms = np.asarray([any(_moves(m, m.joint(n).id, int(s)) for n in g for s in hand_sites) for g in groups], bool)
-    extended = _extended(m, groups, arms, hand_sites, np.asarray(scene.stance_qpos)[0])
-    return Kinematics(group_qposadr=adr, lo=lo, hi=hi, actuator_qposadr=act, moves_hands=arms, extended=extended,
+    extended = _extended(m, groups, signs, arms, hand_sites, np.asarray(scene.stance_qpos)[0], lo, hi)
+    return Kinematics(group_qposadr=adr, group_sign=sign, lo=lo, hi=hi, actuator_qposadr=act, moves_hands=arms, extended=extended,
                       hands=names.index("hands") if "hands" in names else -1, brace=brace)
 
 
@@ -120,7 +124,7 @@ def pose(kin: Kinematics, base_qpos, z) -> jax.Array:
     """qpos (nq,) with the groups' joints set to z (G,), the root upright at the origin."""
     q = jnp.asarray(base_qpos).at[:7].set(jnp.asarray([0, 0, 0, 1, 0, 0, 0], jnp.float32))
     adr = jnp.asarray(kin.group_qposadr)
-    values = jnp.broadcast_to(z[:, None], adr.shape)
+    values = z[:, None] * jnp.asarray(kin.group_sign, z.dtype)
     return q.at[jnp.where(adr >= 0, adr, q.shape[0])].set(values, mode="drop")
 
 

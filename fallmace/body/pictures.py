@@ -54,11 +54,12 @@ def gl_available() -> tuple[bool, str]:
 
 
 def filmstrip(path: pathlib.Path, model: mujoco.MjModel, qpos: np.ndarray, times: np.ndarray, forward=(0.0, -1.0, 0.0),
-              every_s: float = 0.1, until_s: float = 1.0, size=(260, 240), distance: float = 0.6) -> None:
+              every_s: float = 0.1, until_s: float = 1.0, size=(260, 240), distance: float = 0.6,
+              height: float = 0.12) -> None:
     """Frames of a fall every ``every_s`` seconds up to ``until_s``, side by side, into one PNG.
 
     A side camera (looking along the lateral axis, square to ``forward``, which points to the right) at
-    ``distance`` metres from the COM's ground track 12 cm above the floor, following the COM along the floor.
+    ``distance`` metres from the COM's ground track ``height`` metres above the floor, following the COM along the floor.
     """
     from PIL import Image  # matplotlib's dependency
 
@@ -76,7 +77,7 @@ def filmstrip(path: pathlib.Path, model: mujoco.MjModel, qpos: np.ndarray, times
         for k in picks:
             d.qpos[:] = qpos[k]
             mujoco.mj_forward(model, d)
-            cam.lookat[:] = (d.subtree_com[0][0], d.subtree_com[0][1], 0.12)
+            cam.lookat[:] = (d.subtree_com[0][0], d.subtree_com[0][1], height)
             r.update_scene(d, camera=cam)
             frames.append(r.render())
     Image.fromarray(np.concatenate(frames, 1)).save(path)

@@ -11,13 +11,12 @@ import time
 import jax
 import numpy as np
 
-from fallmace import paper
 from fallmace.evaluation import compare as evaluation
 from fallmace.experiment import TrainedRun
 from fallmace.infra.state_domain import InputError, InputTypeError, check_fields
 from fallmace.model.abstract import FallState
 from fallmace.model.fall import STATE_FIELDS, PlannedFalls
-from fallmace.model.initial import push_to_dtheta1
+from fallmace.model.initial import push_to_dtheta1, robot_cases
 from fallmace.model.robot import RobotSpec
 from fallmace.planning.planner import load_planner
 
@@ -101,7 +100,7 @@ def outside_domain(state: FallState, r_range: tuple[float, float]) -> list[str]:
 def paper_case_states(spec: RobotSpec) -> tuple[list[dict], FallState]:
     """The three 2017 cases as initial states (the push estimate of docs/model.md)."""
     rows, states = [], []
-    for stance, force in paper.CASES:
+    for stance, force in robot_cases(spec):
         s = spec.stances[spec.stance_index(stance)]
         w = push_to_dtheta1(spec, stance, force)
         rows.append({"stance": stance, "push_N": force, "dtheta1": w})

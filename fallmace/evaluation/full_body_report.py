@@ -17,6 +17,7 @@ from fallmace.evaluation import full_body as evaluate
 from fallmace.evaluation import transfer
 from fallmace.evaluation.cases import write_csv
 from fallmace.infra import plots
+from fallmace.model.initial import robot_cases, sweep_pushes
 
 TRACES = "traces_2017.npz"
 """The 2017 cases' traces (per controller: qpos (3, T, nq), time (3, T)), for filmstrips and replays."""
@@ -27,19 +28,22 @@ def write_traces(path: pathlib.Path, labels: list[str], traces: dict, robot: str
     np.savez_compressed(path, cases=np.asarray(labels), controllers=np.asarray(list(traces)), robot=np.asarray(robot), **arrays)
 
 
-def render_filmstrips(out: pathlib.Path, mj_model, forward=(0.0, -1.0, 0.0)) -> list[str]:
-    """Filmstrip PNGs of the 2017 cases from ``out/traces_2017.npz`` (needs GL); returns their file names."""
+def render_filmstrips(out: pathlib.Path, scene) -> list[str]:
+    """Filmstrip PNGs of the 2017 cases from ``out/traces_2017.npz`` (needs GL) of ``scene``'s robot, framed by its
+    camera settings (``RobotSpec.camera_distance``, ``camera_height``); returns their file names."""
+    spec = scene.spec
     names = []
     with np.load(out / TRACES) as z:
         for c in z["controllers"]:
             for i, label in enumerate(z["cases"]):
                 name = f"filmstrip_{str(label).replace(' ', '_')}_{c}.png"
-                pictures.filmstrip(out / name, mj_model, z[f"{c}_qpos"][i], z[f"{c}_time"][i], forward)
+                pictures.filmstrip(out / name, scene.mj_model, z[f"{c}_qpos"][i], z[f"{c}_time"][i], scene.forward,
+                                   distance=spec.camera_distance, height=spec.camera_height)
                 names.append(name)
     return names
 
 
-def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = True, log=print,
+def full_body(run, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bool = True, log=print,
               finetuned: dict | None = None, random_falls: int = 0, random_seed: int = paper.TEST_SEED,
               random: RandomFallsConfig = RandomFallsConfig(), settle: str = "stance",
               last_parts: tuple[str, ...] = (), joint=None) -> dict:
@@ -54,6 +58,7 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     spec = run.experiment.spec
     body = run.experiment.body
     stance_names = [st.name for st in spec.stances]
+    pushes, cases = sweep_pushes(spec, pushes), robot_cases(spec)
     ctrl = {"settle": settle, "last_parts": tuple(spec.part_index(p) for p in last_parts), "joint": joint}
     # The sweep: every stance x push, one batch per controller.
     stance = np.repeat(np.arange(len(spec.stances)), len(pushes))
@@ -71,8 +76,8 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     if random_falls:
         summary["random"] = random_set(run, out, random_falls, random_seed, random, finetuned, log, **ctrl)
     # The 2017 cases with traces: Table I, impulse profiles, filmstrips.
-    cs = np.asarray([spec.stance_index(s) for s, _ in paper.CASES])
-    cp = np.asarray([f for _, f in paper.CASES], np.float32)
+    cs = np.asarray([spec.stance_index(s) for s, _ in cases])
+    cp = np.asarray([f for _, f in cases], np.float32)
     res, traces, s0c = evaluate.run_scenarios(run, cs, cp, trace=True, finetuned=finetuned, **ctrl)
     table = evaluate.scenario_rows(spec, cs, cp, res, s0c)
     for r in table:
@@ -82,8 +87,8 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     write_csv(out / "table1.csv", table)
     summary["table1"] = table
     summary["push_mapping"] = [{"stance": s, "push_N": f, "theta1": float(s0c.theta1[i]), "dtheta1": float(s0c.dtheta1[i]),
-                                "r1": float(s0c.r1[i]), "dr1": float(s0c.dr1[i])} for i, (s, f) in enumerate(paper.CASES)]
-    labels = [f"{s} {f:.0f}N" for s, f in paper.CASES]
+                                "r1": float(s0c.r1[i]), "dr1": float(s0c.dr1[i])} for i, (s, f) in enumerate(cases)]
+    labels = [f"{s} {f:.0f}N" for s, f in cases]
     tr = {c: {k: np.asarray(v) for k, v in t.items()} for c, t in traces.items()}
     pictures.impulse_profiles(out / "impulse_profiles.png", labels, tr)
     write_traces(out / TRACES, labels, tr, str(run.experiment.config.robot))
@@ -92,7 +97,7 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...], render: bool = 
     if render:
         ok, why = pictures.gl_available()
         if ok:
-            summary["filmstrips"] = render_filmstrips(out, body.scene.mj_model, body.scene.forward)
+            summary["filmstrips"] = render_filmstrips(out, body.scene)
         else:
             log(f"filmstrips skipped: {why} "
                 f"(render them later where GL works: python -m fallmace.evaluation.full_body_report {out})")
@@ -248,7 +253,7 @@ def main(argv=None) -> None:
     with np.load(out / TRACES) as z:
         robot = str(z["robot"])
     scene = make_scene(load_robot(robot))
-    names = render_filmstrips(out, scene.mj_model, scene.forward)
+    names = render_filmstrips(out, scene)
     summary_path = out / "full_body.json"
     if summary_path.is_file():
         summary = json.loads(summary_path.read_text())

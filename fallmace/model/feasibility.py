@@ -47,7 +47,13 @@ class KinematicTables:
         return self.occupancy.reshape(len(self.edges), -1).sum(1)
 
 
+def resolved(spec: RobotSpec, config: TableConfig) -> TableConfig:
+    """``config`` with the r axes' unset edges taken from the robot (``FeasibilitySampler.r_range``)."""
+    return config.with_r_range(spec.sampler.r_range)
+
+
 def cache_key(spec: RobotSpec, config: TableConfig) -> str:
+    config = resolved(spec, config)
     payload = json.dumps({"model": spec.model_hash, "tables": dataclasses.asdict(config), "version": CACHE_VERSION},
                          sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()
@@ -59,14 +65,19 @@ def sample_poses(spec: RobotSpec, model: mujoco.MjModel, config: TableConfig) ->
                                             spec.stances[spec.stance_index(spec.sampler.stance)].keyframe)]
     rng = np.random.default_rng(config.seed)
     qpos = np.tile(base, (config.n_samples, 1))
-    for group in spec.sampler.joint_groups:
-        joint = model.joint(group[0])
-        lo, hi = joint.range
+    for group, signs in zip(spec.sampler.joint_groups, spec.sampler.joint_signs):
+        lo, hi = group_range(model, group, signs)
         mid, half = (lo + hi) / 2, spec.sampler.range_fraction * (hi - lo) / 2
         values = rng.uniform(mid - half, mid + half, config.n_samples)
-        for name in group:
-            qpos[:, model.joint(name).qposadr[0]] = values
+        for name, sign in zip(group, signs):
+            qpos[:, model.joint(name).qposadr[0]] = sign * values
     return qpos
+
+
+def group_range(model: mujoco.MjModel, group, signs) -> tuple[float, float]:
+    """The range (rad) of a joint group's shared value: where every joint, times its sign, is within its limits."""
+    ranges = [sorted(s * model.joint(j).range) for j, s in zip(group, signs)]
+    return max(r[0] for r in ranges), min(r[1] for r in ranges)
 
 
 def edge_triples(spec: RobotSpec, poses: np.ndarray) -> np.ndarray:
@@ -115,6 +126,7 @@ def table_bytes(n_edges: int, config: TableConfig) -> int:
 
 def build_tables(spec: RobotSpec, config: TableConfig = TableConfig()) -> KinematicTables:
     """Build the tables from random poses (no cache)."""
+    config = resolved(spec, config)
     model = spec.load_model()
     triples = edge_triples(spec, sample_poses(spec, model, config))
     r1, r2, th = triples[..., 0], triples[..., 1], triples[..., 2]
@@ -140,6 +152,7 @@ def build_tables(spec: RobotSpec, config: TableConfig = TableConfig()) -> Kinema
 def load_tables(spec: RobotSpec, config: TableConfig = TableConfig(),
                 cache_dir: str | pathlib.Path | None = None) -> KinematicTables:
     """The robot's tables: from the cache when its key matches, else built and cached."""
+    config = resolved(spec, config)
     key = cache_key(spec, config)
     path = pathlib.Path(cache_dir or cache_root()) / f"{spec.name}-kinematic-{key[:16]}.npz"
     cached = read_cache(path, key, "kinematic-table")

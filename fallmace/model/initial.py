@@ -71,6 +71,20 @@ def stance_state(spec: RobotSpec, stance: str, dtheta1: float) -> FallState:
     return FallState(c1=jnp.int32(s.contact), theta1=f(s.theta1), dtheta1=f(dtheta1), r1=f(s.r1), dr1=f(0.0), t=f(0.0))
 
 
+def robot_cases(spec: RobotSpec) -> tuple[tuple[str, float], ...]:
+    """The 2017 cases for this robot: (stance, push N) with the paper's pushes times the robot's ``push_scale``."""
+    from fallmace import paper
+
+    return tuple((stance, float(force * spec.push_scale)) for stance, force in paper.CASES)
+
+
+def sweep_pushes(spec: RobotSpec, pushes: tuple[float, ...] = ()) -> tuple[float, ...]:
+    """The full-body sweep's pushes (N): ``pushes`` where given, else ``paper.SWEEP_PUSHES`` times ``push_scale``."""
+    from fallmace import paper
+
+    return tuple(pushes) if pushes else tuple(float(f * spec.push_scale) for f in paper.SWEEP_PUSHES)
+
+
 def push_to_dtheta1(spec: RobotSpec, stance: str, force: float, duration: float = 0.1) -> float:
     """The push estimate of docs/model.md: dtheta1 = F duration h / (m r1^2 + I), with h the push height.
 

@@ -61,6 +61,11 @@ class FeasibilitySampler:
     """Joints are drawn uniformly in this middle fraction of their range."""
     joint_groups: tuple[tuple[str, ...], ...]
     """Joints drawn together (one shared value per group)."""
+    joint_signs: tuple[tuple[float, ...], ...] = ()
+    """Per group, +-1 per joint: each joint's angle is the group's value times its sign, so that a group's joints
+    mirror each other about the sagittal plane (derived from the MJCF's joint axes; the first joint's is +1)."""
+    r_range: tuple[float, float] = (0.05, 0.20)
+    """Default lower and upper edges of the tables' r1 and r2 axes (m), where ``TableConfig`` leaves them unset."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -91,6 +96,13 @@ class RobotSpec:
     sampler: FeasibilitySampler
     forward: np.ndarray
     up: np.ndarray
+    push_scale: float = 1.0
+    """Factor on the pushes (N) of the paper's cases and of the default full-body sweep (``robot.toml``'s
+    ``push_scale``; the BioloidGP's 1)."""
+    camera_distance: float = 0.6
+    """Filmstrip camera: distance from the COM's ground track (m)."""
+    camera_height: float = 0.12
+    """Filmstrip camera: height of the point it looks at (m)."""
 
     @property
     def part_names(self) -> tuple[str, ...]:
@@ -174,6 +186,19 @@ def _named_id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
                  mujoco.mjtObj.mjOBJ_JOINT: "joint", mujoco.mjtObj.mjOBJ_KEY: "keyframe"}[kind]
         raise RobotSpecError(f"{DATA_FILE} names {label} {name!r}, which the MJCF does not have")
     return i
+
+
+def mirror_signs(model: mujoco.MjModel, group, forward: np.ndarray, up: np.ndarray) -> tuple[float, ...]:
+    """+-1 per joint of ``group``: the sign that makes its angle turn the joint as the mirror image (about the
+    sagittal plane) of the first joint turned by the same value, from the world joint axes in the zero pose."""
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    lateral = np.cross(up, forward)
+    lateral /= np.linalg.norm(lateral)
+    axes = [data.xaxis[_named_id(model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in group]
+    mirrored = -(axes[0] - 2 * (axes[0] @ lateral) * lateral)  # an axis is a pseudovector: a mirror flips it
+    return tuple(1.0 if k == 0 else (1.0 if a @ mirrored >= 0 else -1.0) for k, a in enumerate(axes))
 
 
 # ----------------------------------------------------------------------------- loading
@@ -315,10 +340,19 @@ def load_robot(robot: str | pathlib.Path = "bioloidgp") -> RobotSpec:
         raise RobotSpecError(f"{DATA_FILE}: [stances] is empty")
 
     feas = _require(data, "feasibility", "the file")
+    groups = tuple(tuple(g) for g in _require(feas, "joint_groups", "[feasibility]"))
+    for group in groups:
+        for j in group:
+            _named_id(model, mujoco.mjtObj.mjOBJ_JOINT, j)
+    r_range = tuple(float(v) for v in feas.get("r_range", FeasibilitySampler.r_range))
+    if len(r_range) != 2 or not 0 <= r_range[0] < r_range[1]:
+        raise RobotSpecError(f"{DATA_FILE}: [feasibility] r_range must be [lo, hi] with 0 <= lo < hi (m); got {list(r_range)}")
     sampler = FeasibilitySampler(
         stance=_require(feas, "stance", "[feasibility]"),
         range_fraction=float(feas.get("range_fraction", 0.5)),
-        joint_groups=tuple(tuple(g) for g in _require(feas, "joint_groups", "[feasibility]")),
+        joint_groups=groups,
+        joint_signs=tuple(mirror_signs(model, g, forward, up) for g in groups),
+        r_range=r_range,
     )
     stance_names = [s.name for s in stances]
     for key in ("stance", "reachability_stance"):
@@ -327,9 +361,6 @@ def load_robot(robot: str | pathlib.Path = "bioloidgp") -> RobotSpec:
                                  f"known: {', '.join(stance_names)}")
     if not 0 < sampler.range_fraction <= 1:
         raise RobotSpecError(f"{DATA_FILE}: [feasibility] range_fraction must be in (0, 1]; got {sampler.range_fraction}")
-    for group in sampler.joint_groups:
-        for j in group:
-            _named_id(model, mujoco.mjtObj.mjOBJ_JOINT, j)
 
     # theta2_hat(c1, c2): angles in the reference pose of c1 (its stance, else the fallback).
     fallback = feas.get("reachability_stance", sampler.stance)
@@ -339,6 +370,10 @@ def load_robot(robot: str | pathlib.Path = "bioloidgp") -> RobotSpec:
         com, pts = points(_keyframe_qpos(model, ref.keyframe))
         theta2_hat[c1] = wrap_angle(stopper_angle(pts[c1], com, pts))
 
+    push_scale = float(data.get("push_scale", 1.0))
+    if not 0 < push_scale < 100:
+        raise RobotSpecError(f"{DATA_FILE}: push_scale must be in (0, 100); got {push_scale}")
+    camera = data.get("camera", {})
     zero = _zero_qpos(model)
     com0, pts0 = points(zero)
     return RobotSpec(
@@ -358,4 +393,7 @@ def load_robot(robot: str | pathlib.Path = "bioloidgp") -> RobotSpec:
         sampler=sampler,
         forward=forward,
         up=up,
+        push_scale=push_scale,
+        camera_distance=float(camera.get("distance", 0.6)),
+        camera_height=float(camera.get("height", 0.12)),
     )
