@@ -89,11 +89,11 @@ def test_mirrored_groups_give_mirrored_arms(op3, mj_model):
     from fallmace.model.feasibility import sample_poses
 
     d = mujoco.MjData(mj_model)
-    l, r = mj_model.site("site_l_hand").id, mj_model.site("site_r_hand").id
+    left, right = mj_model.site("site_l_hand").id, mj_model.site("site_r_hand").id
     for qpos in sample_poses(op3, mj_model, TableConfig(n_samples=5)):
         d.qpos[:] = qpos
         mujoco.mj_kinematics(mj_model, d)
-        np.testing.assert_allclose(d.site_xpos[l][[0, 2]], d.site_xpos[r][[0, 2]], atol=1e-6)
+        np.testing.assert_allclose(d.site_xpos[left][[0, 2]], d.site_xpos[right][[0, 2]], atol=1e-6)
 
 
 def test_mjx_matches_cpu_mujoco_on_a_pushed_fall(op3):
