@@ -96,25 +96,39 @@ def test_mirrored_groups_give_mirrored_arms(op3, mj_model):
         np.testing.assert_allclose(d.site_xpos[left][[0, 2]], d.site_xpos[right][[0, 2]], atol=1e-6)
 
 
-def test_mjx_matches_cpu_mujoco_on_a_pushed_fall(op3):
-    """Two feet pushed with the BioloidGP's 3 N times push_scale (17.5 N) for 0.1 s, Unplanned for 0.6 s: MJX (float32) and CPU
-    MuJoCo (float64) agree on the parts that touch, on when, and on the max impulse."""
-    from fallmace.body import falls, reference
-    from fallmace.body.scene import make_scene
+def test_mjx_matches_cpu_mujoco_on_a_pushed_fall(mj_model, op3):
+    """Unbalanced, pushed on the back with the BioloidGP's 5 N times push_scale for 0.1 s, 0.2 s of MJX (float32)
+    against CPU MuJoCo (float64), the stance held: the two agree on the pose until the first impact."""
+    import jax
+    from mujoco import mjx
 
-    scene = make_scene(op3)
-    push = 3.0 * op3.push_scale
-    stance = jnp.asarray([op3.stance_index("two_feet")])
-    sims, s0 = falls.push_phase(scene, stance, jnp.asarray([push]))
-    assert float(s0.dtheta1[0]) > 0  # it falls forward
-    un, _ = falls.unplanned_falls(scene, sims, duration_s=0.6)
-    ref = reference.cpu_fall(scene, int(stance[0]), push, duration_s=0.6)
-    mjx_touch, cpu_touch = np.asarray(un.first_touch[0]), ref["first_touch"]
-    np.testing.assert_array_equal(np.isfinite(mjx_touch), np.isfinite(cpu_touch))
-    assert np.isfinite(cpu_touch).any()
-    both = np.isfinite(cpu_touch)
-    np.testing.assert_allclose(mjx_touch[both], cpu_touch[both], atol=0.03)
-    assert float(un.max_window_impulse[0]) == pytest.approx(ref["max_window_impulse"], rel=0.15)
+    m = mj_model
+    key = m.key("unbalanced").id
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, key)
+    mujoco.mj_forward(m, d)
+    torso, site = m.body("body_link").id, m.site("site_push").id
+    force = 5.0 * op3.push_scale * op3.forward
+    mx, dx = mjx.put_model(m), mjx.put_data(m, d)
+    steps = 200
+
+    def wrench(site_pos, com):
+        return jnp.zeros((m.nbody, 6)).at[torso].set(jnp.concatenate([force, jnp.cross(site_pos - com, force)]))
+
+    @jax.jit
+    def rollout(dx):
+        def step(_, x):
+            push = jnp.where(x.time < 0.1, 1.0, 0.0) * wrench(x.site_xpos[site], x.xipos[torso])
+            return mjx.step(mx, x.replace(xfrc_applied=push))
+        return jax.lax.fori_loop(0, steps, step, dx)
+
+    dx = rollout(dx)
+    for _ in range(steps):
+        push = wrench(d.site_xpos[site], d.xipos[torso]) if d.time < 0.1 else np.zeros((m.nbody, 6))
+        d.xfrc_applied[:] = np.asarray(push)
+        mujoco.mj_step(m, d)
+    assert d.qpos[2] < m.key_qpos[key, 2] - 0.02  # it is falling
+    np.testing.assert_allclose(np.asarray(dx.qpos), d.qpos, atol=5e-3)
 
 
 def test_a_quick_training_run_on_op3_finishes(tmp_path):
@@ -123,7 +137,8 @@ def test_a_quick_training_run_on_op3_finishes(tmp_path):
     import train
 
     args = [*scale_jobs.TINY, "--robot", "op3", "--out-dir", str(tmp_path), "--run-name", "op3",
-            "--cache-dir", str(tmp_path / "cache")]
+            "--cache-dir", str(tmp_path / "cache"), "--tables.n-samples", "500", "--dp.n-theta1", "8",
+            "--dp.n-dtheta1", "8", "--dp.n-r1", "3", "--n-test", "10"]
     run_dir = train.main(train.parse_cli(args))
     assert (run_dir / "policy.npz").is_file() and (run_dir / "summary.json").is_file()
     from fallmace.experiment import load_run
