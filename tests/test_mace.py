@@ -194,3 +194,50 @@ def test_the_fallback_never_keeps_a_torso_impact_that_another_expert_avoids(net,
     np.testing.assert_array_equal(np.asarray(part)[any_safe], best_safe[any_safe])
     np.testing.assert_array_equal(np.asarray(part)[~bad0], np.asarray(part0)[~bad0])  # a safe choice is kept
     assert bad.sum() < bad0.sum()
+
+
+def test_the_rescue_finds_a_safe_action_where_no_expert_has_one(net, params, spec, model, tmp_path):
+    """Where no successor's filtered action is safe, the rescue searches every successor's whole box: its choice is
+    safe wherever some candidate of the grid is, and it is the candidate of the highest one-step value (brute force
+    over the grid, expert by expert); the numpy policy makes the same choice on nearly all of those states."""
+    from fallmace.deploy.policy import Policy
+    from fallmace.learning.action_filter import box_grid
+    from fallmace.learning.checkpoint import export_policy
+    from fallmace.model.abstract import Action, phase, reward
+
+    s = random_states(spec, 300, seed=31)
+    s = s.replace(t=jax.random.uniform(jax.random.key(32), s.t.shape, maxval=0.4))
+    act = jax.jit(lambda p, x, rescue: mace.act(net, model, p, x, rescue=rescue)[:2], static_argnums=2)
+    part, action = act(params, s, True)
+    part0, action0 = act(params, s, False)
+
+    def torso(c2, a):
+        _, tr = phase(model, s, jnp.maximum(c2, 0), a)
+        return np.asarray(~tr.feasible | tr.failed) & (np.asarray(c2) >= 0)
+
+    stuck = torso(part0, action0)  # the fallback found no safe expert (or kept an unsafe greedy choice)
+    best = np.full(len(stuck), -np.inf)
+    for e in range(net.n_experts):  # brute force: the grid's best safe score, one expert at a time
+        theta2, delta, rdot = box_grid(model, s.c1, jnp.int32(e))
+        each = jax.tree.map(lambda x: x[:, None, None, None], s)
+        nxt, tr = phase(model, each, jnp.int32(e), Action(theta2, delta, rdot))
+        r = reward(tr.impulse)
+        score = jnp.where(tr.done, r, jnp.minimum(r, jnp.max(mace.masked_values(model, net, params["critic"], nxt), -1)))
+        ok = tr.feasible & ~tr.failed & mace.successor_mask(model, net, s.c1)[:, e, None, None, None]
+        best = np.maximum(best, np.asarray(jnp.where(ok, score, -jnp.inf)).reshape(len(best), -1).max(-1))
+    rescuable = stuck & np.isfinite(best)
+    assert rescuable.sum() >= 20, "the untrained network must get stuck often for the test to mean anything"
+    assert not np.any(torso(part, action) & rescuable), "a torso impact was kept where the rescue grid avoids it"
+    # The rescue's choice has the grid's best score.
+    nxt, tr = phase(model, s, jnp.maximum(part, 0), action)
+    r = reward(tr.impulse)
+    chosen = np.asarray(jnp.where(tr.done, r, jnp.minimum(r, jnp.max(mace.masked_values(model, net, params["critic"], nxt), -1))))
+    np.testing.assert_allclose(chosen[rescuable], best[rescuable], rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(part)[~stuck], np.asarray(part0)[~stuck])  # a safe choice is kept
+
+    path = tmp_path / "policy.npz"
+    export_policy(path, jax.tree.map(np.asarray, params), spec, model, net)
+    n = jax.tree.map(np.asarray, s)
+    np_part, np_action = Policy.load(path)(n.c1, n.theta1, n.dtheta1, n.r1, n.dr1, n.t)
+    same = (np_part == np.asarray(part)) & np.all(np.abs(np_action - np.asarray(action.as_array())) < 1e-4, -1)
+    assert same[rescuable].mean() >= 0.97, same[rescuable].mean()  # float32 against float64 near ties may differ

@@ -140,11 +140,11 @@ class Query:
 
 
 def policy_triangle(scene: Scene, net: mace.MACE, model: FallModel, params, d, contact, key=None, temperature=None,
-                    noise: float = 0.0) -> Query:
+                    noise: float = 0.0, rescue: bool = False) -> Query:
     """The policy's query from a robot state pivoting on ``contact``: greedy, or with ``key`` exploring (Boltzmann
     expert choice at ``temperature``, Gaussian action noise of ``noise`` x the range; ``mace.act``)."""
     s = project(scene, d, contact)
-    part, action, _ = mace.act(net, model, params, jax.tree.map(lambda x: x[None], s), key, temperature, noise)
+    part, action, _ = mace.act(net, model, params, jax.tree.map(lambda x: x[None], s), key, temperature, noise, rescue)
     part, action = part[0], jax.tree.map(lambda x: x[0], action)
     nxt, tr = phase(model, s, jnp.maximum(part, 0), action)
     return Query(state=s, part=part, action=action.as_array(), triangle=impact_triple(model, s, action),
@@ -167,6 +167,10 @@ class PolicyInputs:
     state's key."""
     settle: str = struct.field(pytree_node=False, default="stance")
     """Where the abstract model ended the fall: ``SETTLE``."""
+    rescue: bool = struct.field(pytree_node=False, default=False)
+    """The fallback's rescue search (``mace._rescue``) at the greedy queries. Off by default here: the controller
+    queries at every step of every fall (``vmap`` makes the query's conditionals into selects), and the rescue's
+    grid of every successor's whole box would then run at each step."""
     last_parts: tuple[int, ...] = struct.field(pytree_node=False, default=())
     """Body parts after whose landing no further contact is prepared (the fall is taken as over and the pose
     settles), whatever the abstract model plans beyond them."""
@@ -183,7 +187,7 @@ def policy_control(scene: Scene, sim: FallSim, cs: TriangleState, inputs: Policy
     With ``inputs.temperature`` set it explores (a fresh draw per contact from the state's key)."""
     key = jax.random.fold_in(cs.key, sim.log.n) if inputs.explores else None
     q = policy_triangle(scene, inputs.net, inputs.model, inputs.params, sim.data, sim.contact, key, inputs.temperature,
-                        inputs.noise)
+                        inputs.noise, inputs.rescue)
     first = cs.fresh & is_falling(q.state, inputs.model.gravity)
     query = first | (sim.new_contact & ~cs.fresh & ~cs.final)
     # The query prepares the fall's next contact, the log's next slot.

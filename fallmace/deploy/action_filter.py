@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from fallmace.infra.export_format import offsets
+from fallmace.infra.export_format import RESCUE_N_DELTA, RESCUE_N_RDOT, RESCUE_N_THETA2, offsets, rescue_axis
 
 HALF_PI = np.pi / 2
 
@@ -173,6 +173,47 @@ class ActionFilter:
         already = np.asarray(dtheta1) <= 0
         feasible = already | (moves & in_box & (stopped | failed | at_impact))
         return feasible, ~already & np.where(feasible, failed, ~self.rotates_back(theta1, dtheta1, r1))
+
+    def landing(self, c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot):
+        """``abstract.phase`` of the action for contact c2 (broadcast shapes), as far as the rescue search needs it:
+        (safe, done, impulse (N s), the state after the impact (theta1, dtheta1, r1, dr1)) where safe is feasible and
+        not lying flat before the stopper lands. The impulse and state are the phase's where safe, else unspecified."""
+        c1, c2 = np.asarray(c1, np.int64), np.asarray(c2, np.int64)
+        moves = (self.successors[c1, c2] & (delta >= self.delta_min) & (delta <= self.delta_max)
+                 & (np.abs(rdot) <= self.rdot_max) & (r1 + np.minimum(rdot, 0.0) * delta >= self.min_rod_length))
+        in_box = (theta2 >= self.theta2_lo[c1, c2]) & (theta2 <= self.theta2_hi[c1, c2])
+        (th, dth, r), stopped, failed = self.free_phase(theta1, dtheta1, r1, np.where(moves, delta, 0.0), rdot)
+        sin_t, cos_t, sin_2, cos_2 = np.sin(th), np.cos(th), np.sin(theta2), np.cos(theta2)
+        phi_s = sin_t * cos_2 + cos_t * sin_2
+        phi_c = cos_t * cos_2 - sin_t * sin_2
+        y1 = r * cos_t
+        hits = (phi_c < -1e-6) & (y1 > 0)
+        r2 = np.where(hits, y1 / -np.where(hits, phi_c, -1.0), 0.0)
+        hits = hits & (r2 > 0)
+        dx = r2 * phi_s
+        xdot1, ydot1 = rdot * sin_t + r * cos_t * dth, rdot * cos_t - r * sin_t * dth
+        ydot2 = ydot1 - dx * dth
+        wrapped = np.pi - np.mod(np.pi - (theta2 - self.theta2_hat[c1, c2]), 2 * np.pi)
+        reachable = np.abs(wrapped) < (t + delta) * self.reach_rate
+        at_impact = hits & self._in_table(c1, c2, r, r2, theta2) & reachable & (ydot2 < 0)
+        already = np.asarray(dtheta1) <= 0
+        safe = already | (moves & in_box & ~failed & (stopped | at_impact))
+        landed = safe & ~already & ~stopped
+        j = -ydot2 / (1.0 / self.mass + dx**2 / self.inertia)
+        new_dtheta = dth - dx * j / self.inertia
+        impulse = np.where(landed, j, 0.0)
+        done = ~landed | (new_dtheta <= 0)
+        new_theta = np.pi - np.mod(np.pi - (th + theta2 - np.pi), 2 * np.pi)  # wrapped to (-pi, pi]
+        new_dr = -(xdot1 * phi_s + (ydot1 + j / self.mass) * phi_c)
+        return safe, done, impulse, (new_theta, new_dtheta, r2, new_dr)
+
+    def rescue_grid(self, c1, c2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rescue search's candidates over the whole box of edge c1 -> c2 (``learning.action_filter.box_grid``):
+        theta2 (..., 1, 1, T), delta (1, D, 1), rdot (R, 1, 1)."""
+        theta2 = rescue_axis(self.theta2_lo[c1, c2], self.theta2_hi[c1, c2], RESCUE_N_THETA2)[..., None, None, :]
+        delta = rescue_axis(self.delta_min, self.delta_max, RESCUE_N_DELTA)[None, :, None]
+        rdot = rescue_axis(-self.rdot_max, self.rdot_max, RESCUE_N_RDOT)[:, None, None]
+        return theta2, delta, rdot
 
     def rotates_back(self, theta1, dtheta1, r1):
         """With no stopper, the body rotates back instead of lying flat (``abstract.fall_without_stopper``)."""

@@ -173,6 +173,10 @@ class Policy:
                     a, ok_safe = self._action(tuple(z[rows] for z in state), cand, self.expert_actions(x[rows], cand), True)
                     part[rows[ok_safe]], action[rows[ok_safe]] = cand[ok_safe], a[ok_safe]
                     found[np.nonzero(ok)[0][ok_safe]] = True
+                for i in bad[~found]:  # no successor is safe: the rescue search, one state at a time (rare)
+                    rescued = self._rescue(*(z[i] for z in state))
+                    if rescued is not None:
+                        part[i], action[i] = rescued
         return np.where(has, part, -1).reshape(shape), action.reshape(*shape, 3)
 
     def _one(self, c1: int, theta1: float, dtheta1: float, r1: float, dr1: float, t: float, apply_filter: bool):
@@ -193,7 +197,35 @@ class Policy:
                     if ok:
                         part, action = cand, a
                         break
+            else:  # no successor is safe: the rescue search
+                rescued = self._rescue(c1, theta1, dtheta1, r1, t)
+                if rescued is not None:
+                    part, action = rescued
         return np.asarray(part if has else -1), action
+
+    def _rescue(self, c1, theta1, dtheta1, r1, t) -> tuple[int, np.ndarray] | None:
+        """The fallback's last resort where no successor's filtered action is safe (the JAX policy's
+        ``mace._rescue``): each successor's whole box on the rescue grid in one contact phase; of the safe candidates
+        the one of the highest one-step value, its reward where the model ends the fall there, else min(reward,
+        max_j V_j(s')). Returns (part, action (3,)), or None where no candidate is safe."""
+        f = self.filter
+        succ = np.asarray(self._succ[int(c1)], np.int64)
+        if not len(succ):
+            return None
+        e = succ[:, None, None, None]
+        theta2, delta, rdot = f.rescue_grid(int(c1), e[..., 0, 0, 0])
+        safe, done, impulse, (th, dth, r, dr) = f.landing(c1, theta1, dtheta1, r1, t, e, theta2, delta, rdot)
+        shape = safe.shape
+        th, dth, r, dr, done, impulse = (np.broadcast_to(z, shape) for z in (th, dth, r, dr, done, impulse))
+        x = self.features(np.broadcast_to(e, shape), th, dth, r, dr)
+        v_next = np.max(np.where(self.successors[np.broadcast_to(e, shape)][..., : self.n_experts], self.values(x), -np.inf), -1)
+        rew = 1.0 / (1.0 + impulse)
+        score = np.where(safe, np.where(done, rew, np.minimum(rew, v_next)), -np.inf).reshape(-1)
+        best = int(np.argmax(score))
+        if not np.isfinite(score[best]):
+            return None
+        pick = lambda z: float(np.broadcast_to(z, shape).reshape(-1)[best])  # noqa: E731
+        return int(np.broadcast_to(e, shape).reshape(-1)[best]), np.array([pick(theta2), pick(delta), pick(rdot)])
 
     def _one_action(self, x, c1, dtheta1, theta1, r1, t, part, apply_filter: bool) -> tuple[np.ndarray, bool]:
         """``_action`` of one state: expert ``part``'s action (3,) and whether it is safe."""

@@ -35,3 +35,16 @@ def offsets(n: int, window: float) -> np.ndarray:
     """n odd offsets evenly over [-window, window], the middle one exactly 0 (the action filter's candidate axes)."""
     half = n // 2
     return (np.arange(n) - half) / max(half, 1) * window
+
+
+RESCUE_N_THETA2 = 21
+"""theta2 candidates of the fallback's rescue search, evenly over each successor's whole box (both ends included)."""
+RESCUE_N_DELTA = 21
+"""delta candidates of the rescue search, likewise."""
+RESCUE_N_RDOT = 3
+"""rdot candidates of the rescue search, evenly over [-rdot_max, rdot_max]."""
+
+
+def rescue_axis(lo, hi, n: int) -> np.ndarray:
+    """(..., n) candidates evenly over [lo, hi] (both included), the rescue search's axes (broadcast lo, hi)."""
+    return np.asarray(lo)[..., None] + (np.asarray(hi) - np.asarray(lo))[..., None] * np.linspace(0.0, 1.0, n)

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from fallmace.config import ActionFilterConfig
-from fallmace.infra.export_format import offsets
+from fallmace.infra.export_format import RESCUE_N_DELTA, RESCUE_N_RDOT, RESCUE_N_THETA2, offsets
 from fallmace.model.abstract import Action, FallModel, FallState, action_box, phase
 
 
@@ -63,3 +63,13 @@ def filter_action_outcome(model: FallModel, config: ActionFilterConfig, state: F
     middle = (config.n_delta // 2) * config.n_theta2 + config.n_theta2 // 2
     failed = jnp.take_along_axis(tr.failed.reshape(dist.shape), jnp.where(found, best, middle)[..., None], -1)[..., 0]
     return out, found, failed
+
+
+def box_grid(model: FallModel, c1, c2) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The rescue search's candidates over the whole box of edge c1 -> c2, evenly spaced with both ends included
+    (``export_format.rescue_axis``): theta2 (..., 1, 1, RESCUE_N_THETA2), delta (..., 1, RESCUE_N_DELTA, 1) and rdot
+    (RESCUE_N_RDOT, 1, 1), the grid's axes (rdot, delta, theta2) last."""
+    lo, hi = action_box(model, c1, c2)
+    axis = lambda i, n: lo[..., i, None] + (hi - lo)[..., i, None] * jnp.linspace(0.0, 1.0, n)  # noqa: E731
+    rdot = model.rdot_max * jnp.linspace(-1.0, 1.0, RESCUE_N_RDOT)
+    return axis(0, RESCUE_N_THETA2)[..., None, None, :], axis(1, RESCUE_N_DELTA)[..., None, :, None], rdot[:, None, None]

@@ -26,8 +26,8 @@ import numpy as np
 from flax import struct
 
 from fallmace.config import ActionFilterConfig
-from fallmace.learning.action_filter import filter_action, filter_action_outcome
-from fallmace.model.abstract import Action, FallModel, FallState, action_box
+from fallmace.learning.action_filter import box_grid, filter_action, filter_action_outcome
+from fallmace.model.abstract import Action, FallModel, FallState, action_box, phase, reward
 
 HIDDEN_CRITIC = 32
 HIDDEN_ACTOR = 128
@@ -178,14 +178,16 @@ def boltzmann_probabilities(v, mask, temperature):
     return w / jnp.maximum(w.sum(-1, keepdims=True), 1e-30)
 
 
-def act(net: MACE, model: FallModel, params, state: FallState, key=None, temperature=None, noise: float = 0.0):
+def act(net: MACE, model: FallModel, params, state: FallState, key=None, temperature=None, noise: float = 0.0,
+        rescue: bool = True):
     """Choose the next body part and action of each state.
 
     Greedy (``key`` None): the successor with the highest critic. Otherwise the
     expert is drawn with Boltzmann probabilities at ``temperature`` and Gaussian
     noise of ``noise`` x the range is added to its action, clipped to the box.
     Then the action filter (``net.action_filter``) makes an infeasible action feasible
-    where a feasible one lies near it.
+    where a feasible one lies near it; a greedy query with the filter's ``fallback`` avoids a torso impact where
+    another expert's action, or with ``rescue`` another action of a successor's whole box, does (``_safe_choice``).
     Returns (part (...,) int32, -1 where c1 has no successor; Action; values (..., n)).
     """
     mask = successor_mask(model, net, state.c1)
@@ -198,7 +200,7 @@ def act(net: MACE, model: FallModel, params, state: FallState, key=None, tempera
         probs = boltzmann_probabilities(v, mask, temperature)
         part = jax.random.categorical(k_sel, jnp.log(jnp.maximum(probs, 1e-30)), -1)
     if key is None and net.action_filter.fallback:
-        part, action = _safe_choice(net, model, state, mask, v, acts)
+        part, action = _safe_choice(net, model, state, mask, v, acts, params["critic"] if rescue else None)
     else:
         chosen = jnp.take_along_axis(acts, part[..., None, None], -2)[..., 0, :]
         if key is not None and noise > 0:
@@ -211,13 +213,14 @@ def act(net: MACE, model: FallModel, params, state: FallState, key=None, tempera
     return part, action, v
 
 
-def _safe_choice(net: MACE, model: FallModel, state: FallState, mask, v, acts):
+def _safe_choice(net: MACE, model: FallModel, state: FallState, mask, v, acts, critic_params=None):
     """The greedy choice with the fallback of ``ActionFilterConfig.fallback``: every expert's filtered action and its
     one contact phase in the abstract model; the best-valued successor whose phase neither is infeasible nor lays the
-    body flat (a torso impact), else the plain greedy choice. Returns (part (...,), Action (...,)).
+    body flat (a torso impact). Where no successor's is safe and ``critic_params`` are given, the rescue search
+    (``_rescue``); where that finds nothing either, the plain greedy choice. Returns (part (...,), Action (...,)).
 
-    The greedy expert's own filtered action is tried first; only if some state's is not safe are all experts' tried
-    (``lax.cond``: one candidate grid instead of n_experts for the usual query, the same result)."""
+    The greedy expert's own filtered action is tried first; only if some state's is not safe are all experts' tried,
+    and only if some state has no safe expert the rescue (``lax.cond``: the usual query pays for one candidate grid)."""
     greedy = jnp.argmax(jnp.where(mask, v, -jnp.inf), -1)
     chosen = Action.from_array(jnp.take_along_axis(acts, greedy[..., None, None], -2)[..., 0, :])
     # The filter's candidate phases give the chosen candidate's outcome: no second phase of the filtered action.
@@ -231,6 +234,52 @@ def _safe_choice(net: MACE, model: FallModel, state: FallState, mask, v, acts):
         safe = mask & feasible & ~failed
         part = jnp.where(safe.any(-1), jnp.argmax(jnp.where(safe, v, -jnp.inf), -1), greedy)
         pick = lambda x: jnp.take_along_axis(x, part[..., None], -1)[..., 0]  # noqa: E731
-        return part, jax.tree.map(pick, a_all)
+        action = jax.tree.map(pick, a_all)
+        if critic_params is None:
+            return part, action
+        stuck = mask.any(-1) & ~safe.any(-1)
+
+        def rescued():
+            found, r_part, r_action = _rescue(net, model, critic_params, state, mask)
+            use = stuck & found
+            return jnp.where(use, r_part, part), jax.tree.map(lambda a, b: jnp.where(use, a, b), r_action, action)
+
+        return jax.lax.cond(jnp.any(stuck), rescued, lambda: (part, action))
 
     return jax.lax.cond(jnp.all(settled), lambda: (greedy, a_greedy), every_expert)
+
+
+RESCUE_CHUNK = 16
+"""States per vectorised chunk of the rescue search (``lax.map``): its grid and the critics on every candidate's next
+state take about 14 MB a state, so a large batch is searched in chunks."""
+
+
+def _rescue(net: MACE, model: FallModel, critic_params, state: FallState, mask):
+    """The fallback's last resort, for states where no successor's filtered action is safe: each successor's whole
+    (theta2, delta, rdot) box on the rescue grid (``action_filter.box_grid``) in one contact phase; of the safe
+    candidates (feasible, the body not flat before the stopper lands) the one of the highest one-step value: its
+    reward where the model ends the fall at that contact, else min(reward, max_j V_j(s')).
+
+    Returns (found (...,), part (...,) int32, Action (...,)); ties go to the first in (expert, rdot, delta, theta2)
+    order. The batch is searched ``RESCUE_CHUNK`` states at a time."""
+    shape = mask.shape[:-1]
+    flat = jax.tree.map(lambda x: jnp.broadcast_to(x, shape).reshape(-1), state)
+    one = lambda xs: _rescue_one(net, model, critic_params, *xs)  # noqa: E731
+    found, part, action = jax.lax.map(one, (flat, mask.reshape(-1, mask.shape[-1])), batch_size=RESCUE_CHUNK)
+    return jax.tree.map(lambda x: x.reshape(shape), (found, part, action))
+
+
+def _rescue_one(net: MACE, model: FallModel, critic_params, state: FallState, mask):
+    """``_rescue`` of one state (no batch axes)."""
+    experts = jnp.arange(net.n_experts)
+    theta2, delta, rdot = box_grid(model, state.c1, experts)  # (n, 1, 1, T), (n, 1, D, 1), (R, 1, 1)
+    nxt, tr = phase(model, state, experts[:, None, None, None], Action(theta2, delta, rdot))
+    r = reward(tr.impulse)
+    score = jnp.where(tr.done, r, jnp.minimum(r, jnp.max(masked_values(model, net, critic_params, nxt), -1)))
+    safe = mask[:, None, None, None] & tr.feasible & ~tr.failed
+    flat = lambda x: jnp.broadcast_to(x, tr.feasible.shape).reshape(-1)  # noqa: E731
+    score = flat(jnp.where(safe, score, -jnp.inf))
+    best = jnp.argmax(score)
+    pick = lambda x: flat(x)[best]  # noqa: E731
+    part = pick(experts[:, None, None, None]).astype(jnp.int32)
+    return jnp.isfinite(score[best]), part, Action(pick(theta2), pick(delta), pick(rdot))
