@@ -400,6 +400,9 @@ class EvalConfig:
     """Held-out states drawn from N0 when no --states file is given."""
     seed: int = paper.TEST_SEED
     """Seed of the held-out states (train.py's final comparison uses 2018, its training curve 2017)."""
+    stance_cases: int = 1000
+    """Held-out states drawn from each stance alone (N0's spread about it, seed ``seed``) for the tail table: the
+    share of the policy's and the DP's falls that end on the torso, per stance (tail.csv); 0 skips it."""
     sweep: bool = False
     """Also sweep stance x initial angular velocity (sweep.csv, sweep.png)."""
     sweep_dtheta1: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0)
@@ -443,7 +446,7 @@ class EvalConfig:
         self.validate()
 
     def validate(self) -> EvalConfig:
-        for name, lo in (("n_cases", 1), ("sweep_states", 1), ("timing_repeats", 1), ("random_falls", 0)):
+        for name, lo in (("n_cases", 1), ("stance_cases", 0), ("sweep_states", 1), ("timing_repeats", 1), ("random_falls", 0)):
             value = getattr(self, name)
             if not isinstance(value, int) or not lo <= value <= 10_000_000:
                 raise ValueError(f"EvalConfig.{name} must be an integer in [{lo}, 10000000]; got {value!r}")

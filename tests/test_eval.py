@@ -13,13 +13,14 @@ from fallmace.experiment import load_run, read_config
 from fallmace.model.fall import replay
 
 OUTPUTS = ("summary.json", "cases.csv", "reward_histogram.png", "impulse_vs_dtheta1.png", "strategies.csv", "report.md",
-           "sweep.csv", "sweep.png")
+           "sweep.csv", "sweep.png", "tail.csv")
 
 
 @pytest.fixture(scope="module")
 def evaluated(tiny_run, table_cache):
     run_dir, _ = tiny_run
-    eval_dir = eval_cli.main(eval_cli.parse_cli([str(run_dir), "--n-cases", "40", "--sweep", "--sweep-dtheta1", "1.0", "3.0",
+    eval_dir = eval_cli.main(eval_cli.parse_cli([str(run_dir), "--n-cases", "40", "--stance-cases", "40", "--sweep",
+                                                 "--sweep-dtheta1", "1.0", "3.0",
                                                  "--sweep-states", "6", "--timing-repeats", "3",
                                                  "--cache-dir", str(table_cache)]))
     return run_dir, eval_dir, table_cache
@@ -54,6 +55,15 @@ def test_every_output_is_written_and_the_summary_matches_the_cases(evaluated):
     assert s["policy_torso_where_dp_avoids_it"] == int((torso["policy"] & ~torso["dp"]).sum())
     assert s["speedup"] == pytest.approx(s["dp_query_s"] / s["policy_query_s"])
     assert s["dp_tables_s"] > 0 and s["policy_query_s"] > 0
+    # The tail by stance: each stance's own held-out states, the policy's and DP's torso endings.
+    with (eval_dir / "tail.csv").open() as fh:
+        tail = list(csv.DictReader(fh))
+    assert [r["stance"] for r in tail] == ["two_feet", "unbalanced", "one_foot"] and s["tail"][0]["n_cases"] == 40
+    for r in tail:
+        for m in ("policy", "dp"):
+            assert 0.0 <= float(r[f"{m}_torso_rate"]) <= 1.0 and 0.0 < float(r[f"{m}_mean_reward"]) <= 1.0
+        assert int(r["policy_torso_where_dp_avoids_it"]) <= round(40 * float(r["policy_torso_rate"]))
+    assert "The tail by stance" in (eval_dir / "report.md").read_text()
     with (eval_dir / "sweep.csv").open() as fh:
         sweep = list(csv.DictReader(fh))
     assert len(sweep) == 3 * 2 and {r["stance"] for r in sweep} == {"two_feet", "unbalanced", "one_foot"}
@@ -94,7 +104,8 @@ def test_train_and_eval_summaries_agree(tiny_run, table_cache, tmp_path):
     policy.npz), so the shared figures agree to float rounding (1e-6)."""
     run_dir, _ = tiny_run
     n_test = read_config(run_dir).n_test
-    args = [str(run_dir), "--n-cases", str(n_test), "--seed", str(paper.TEST_SEED), "--no-time-tables", "--timing-repeats", "1",
+    args = [str(run_dir), "--n-cases", str(n_test), "--stance-cases", "0", "--seed", str(paper.TEST_SEED), "--no-time-tables",
+            "--timing-repeats", "1",
             "--cache-dir", str(table_cache), "--out", str(tmp_path / "eval")]
     out = eval_cli.main(eval_cli.parse_cli(args))
     trained = json.loads((run_dir / "summary.json").read_text())

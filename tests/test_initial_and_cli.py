@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fallmace.config import ModelConfig, StartConfig, TableConfig
-from fallmace.model.initial import make_start_distribution, push_to_dtheta1, sample_initial_states
+from fallmace.model.initial import make_start_distribution, one_stance, push_to_dtheta1, sample_initial_states
 
 
 def test_n0_matches_its_definition(spec):
@@ -28,6 +28,18 @@ def test_n0_matches_its_definition(spec):
     # Unclipped part of N(2, 1): the median stays at 2 rad/s for the [0.2, 4] stances.
     assert np.median(s.dtheta1[~two]) == pytest.approx(2.0, abs=0.05)
     assert (s.dr1 == 0).all() and (s.t == 0).all()
+
+
+def test_one_stance_is_n0_about_that_stance_alone(spec):
+    """The tail's per-stance states: N0's spread about one stance, the same draw as N0's states of that stance."""
+    dist = make_start_distribution(spec)
+    for i, st in enumerate(spec.stances):
+        states, stance = sample_initial_states(one_stance(dist, i), jax.random.key(1), (5_000,))
+        s = jax.tree.map(np.asarray, states)
+        assert (np.asarray(stance) == 0).all() and (s.c1 == st.contact).all()
+        assert s.theta1.mean() == pytest.approx(st.theta1, abs=0.002) and s.r1.mean() == pytest.approx(st.r1, abs=5e-4)
+        lo, hi = st.dtheta1_range
+        assert s.dtheta1.min() >= lo - 1e-6 and s.dtheta1.max() <= hi + 1e-6
 
 
 def test_push_estimate_scale(spec):

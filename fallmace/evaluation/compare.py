@@ -21,7 +21,7 @@ from fallmace import paper
 from fallmace.learning import learner, mace
 from fallmace.model.abstract import FallState
 from fallmace.model.fall import PlannedFalls
-from fallmace.model.initial import fixed_states
+from fallmace.model.initial import fixed_states, one_stance
 from fallmace.planning import dp
 from fallmace.planning.planner import Planner
 
@@ -86,6 +86,20 @@ def training_summary(exp, result, n: int) -> dict:
                         "mean": float(per.mean()), "std": float(per.std(ddof=1)),
                         "min": float(per.min()), "max": float(per.max())}
     return out
+
+
+def stance_tail(exp, params, n: int, seed: int) -> list[dict]:
+    """The tail per stance: ``n`` held-out states of each stance alone (``initial.one_stance``, drawn with ``seed``),
+    the policy's and the DP's falls, and the share of each that ends on the torso (``summarize``'s rates)."""
+    rows = []
+    for i, stance in enumerate(exp.spec.stances):
+        states = fixed_states(one_stance(exp.start, i), seed, n)
+        falls = evaluate_both(exp, params, states)
+        s = summarize(exp.spec.part_names, falls["policy"], falls["dp"])
+        rows.append({"stance": stance.name, "n_cases": n, **{k: s[k] for k in (
+            "policy_torso_rate", "dp_torso_rate", "policy_torso_where_dp_avoids_it", "dp_torso_where_policy_avoids_it",
+            "policy_mean_reward", "dp_mean_reward", "policy_mean_max_impulse", "dp_mean_max_impulse")}})
+    return rows
 
 
 def most_frequent(items: list[str]) -> tuple[str, float]:

@@ -59,6 +59,9 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
                          settle=config.settle, last_parts=config.last_parts, joint=joint)
     strat = strategies(run, body["push_mapping"] if body else None)
     write_csv(out / "strategies.csv", strat)
+    if config.stance_cases:
+        summary["tail"] = evaluation.stance_tail(run.experiment, run.params, config.stance_cases, config.seed)
+        write_csv(out / "tail.csv", summary["tail"])
     sweep_rows = None
     if config.sweep:
         sweep_rows = sweep(run, config.sweep_dtheta1, config.sweep_states, config.seed)
@@ -138,6 +141,13 @@ def markdown(summary: dict, strat: list[dict], sweep_rows: list[dict] | None) ->
               "| stance | push (N) | θ̇1 (rad/s) | method | contacts (impulse N s) | max impulse |", "|---|---|---|---|---|---|"]
     lines += [f"| {r['stance']} | {r['push_N']:.0f} | {r['dtheta1']:.3f} | {r['method']} | {r['contacts']} | "
               f"{r['max_impulse']:.3f} |" for r in strat]
+    if s.get("tail"):
+        lines += ["", f"## The tail by stance ({s['tail'][0]['n_cases']} held-out states of each stance)", "",
+                  "| stance | ends on the torso: policy | DP | policy's that DP avoids | mean reward: policy | DP |",
+                  "|---|---|---|---|---|---|"]
+        lines += [f"| {r['stance']} | {100 * r['policy_torso_rate']:.1f}% | {100 * r['dp_torso_rate']:.1f}% | "
+                  f"{r['policy_torso_where_dp_avoids_it']} | {r['policy_mean_reward']:.4f} | {r['dp_mean_reward']:.4f} |"
+                  for r in s["tail"]]
     if sweep_rows:
         lines += ["", "## Sweep: stance x initial angular velocity", "", "![sweep](sweep.png)", "",
                   "| stance | θ̇1 | push est. (N) | policy max j | DP max j | policy sequence | DP sequence |",
@@ -157,6 +167,8 @@ def terminal_table(summary: dict, strat: list[dict]) -> str:
     lines = [f"{a:26}{_fmt(b):>12}{_fmt(c):>12}" for a, b, c in rows]
     lines.append(f"policy wins {100 * s['policy_win_rate']:.1f}% of {s['n_cases']} ({s['different_sequence_wins']} with another "
                  f"sequence); policy query {s['speedup']:.0f}x faster on {s['device']}")
+    lines += [f"  {r['stance']:10} ends on the torso: policy {100 * r['policy_torso_rate']:.1f}%, DP "
+              f"{100 * r['dp_torso_rate']:.1f}% of {r['n_cases']}" for r in s.get("tail", [])]
     lines.append("the 2017 cases:")
     lines += [f"  {r['stance']:10} {r['push_N']:3.0f} N  {r['method']:6} {r['contacts']}" for r in strat]
     return "\n".join(lines)

@@ -58,6 +58,13 @@ def sample_initial_states(dist: StartDistribution, key: jax.Array, shape=()) -> 
 
 
 
+def one_stance(dist: StartDistribution, stance: int) -> StartDistribution:
+    """N0 restricted to stance index ``stance``: its Gaussian spread about that stance's pivot state alone."""
+    pick = lambda x: x[stance : stance + 1]  # noqa: E731
+    return dist.replace(contact=pick(dist.contact), theta1=pick(dist.theta1), r1=pick(dist.r1),
+                        dtheta1_lo=pick(dist.dtheta1_lo), dtheta1_hi=pick(dist.dtheta1_hi))
+
+
 def fixed_states(dist: StartDistribution, seed: int, n: int) -> FallState:
     """``n`` states of N0 drawn with ``seed``, as numpy arrays: the fixed sets (``fallmace.paper`` seeds)."""
     states, _ = sample_initial_states(dist, jax.random.key(seed), (n,))
