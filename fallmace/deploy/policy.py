@@ -40,6 +40,10 @@ from fallmace.infra.state_domain import InputError, InputTypeError, check_fields
 __all__ = ["InputError", "InputTypeError", "Policy"]
 
 
+RESCUE_CRITIC_CHUNK = 128
+"""Candidates per critic pass of the rescue search (best reward first; it stops once none left can win)."""
+
+
 class Policy:
     def __init__(self, arrays: dict[str, np.ndarray], meta: dict):
         if meta.get("format") != EXPORT_FORMAT:
@@ -213,14 +217,28 @@ class Policy:
         if not len(succ):
             return None
         e = succ[:, None, None, None]
-        theta2, delta, rdot = f.rescue_grid(int(c1), e[..., 0, 0, 0])
-        safe, done, impulse, (th, dth, r, dr) = f.landing(c1, theta1, dtheta1, r1, t, e, theta2, delta, rdot)
-        shape = safe.shape
-        th, dth, r, dr, done, impulse = (np.broadcast_to(z, shape) for z in (th, dth, r, dr, done, impulse))
-        x = self.features(np.broadcast_to(e, shape), th, dth, r, dr)
-        v_next = np.max(np.where(self.successors[np.broadcast_to(e, shape)][..., : self.n_experts], self.values(x), -np.inf), -1)
+        theta2, delta, rdot = f.rescue_grid(int(c1), succ)
+        # One rdot at a time: the free phase of a scalar state and rod speed is one trajectory in Python floats.
+        each = [f.landing(c1, theta1, dtheta1, r1, t, e[:, 0], theta2[:, 0], delta[0], float(rd)) for rd in rdot.ravel()]
+        shape = (len(succ), len(each), delta.shape[1], theta2.shape[-1])
+        stack = lambda z: np.stack([np.broadcast_to(x, (shape[0], *shape[2:])) for x in z], 1)  # noqa: E731
+        safe, done, impulse = (stack([o[i] for o in each]) for i in range(3))
+        th, dth, r, dr = (stack([o[3][i] for o in each]) for i in range(4))
         rew = 1.0 / (1.0 + impulse)
-        score = np.where(safe, np.where(done, rew, np.minimum(rew, v_next)), -np.inf).reshape(-1)
+        score = np.where(safe & done, rew, -np.inf).reshape(-1)
+        # The critics run on the next states of the candidates that go on, best reward first, until no candidate left
+        # can reach the best score (a score is at most its reward): the argmax below is the whole grid's.
+        go_on = np.nonzero((safe & ~done).reshape(-1))[0]
+        go_on = go_on[np.argsort(-rew.reshape(-1)[go_on], kind="stable")]
+        flat_parts = np.broadcast_to(e, shape).reshape(-1)
+        for k in range(0, len(go_on), RESCUE_CRITIC_CHUNK):
+            rows = go_on[k : k + RESCUE_CRITIC_CHUNK]
+            if rew.reshape(-1)[rows[0]] < score.max():
+                break
+            parts = flat_parts[rows]
+            x = self.features(parts, *(z.reshape(-1)[rows] for z in (th, dth, r, dr)))
+            v_next = np.max(np.where(self.successors[parts][:, : self.n_experts], self.values(x), -np.inf), -1)
+            score[rows] = np.minimum(rew.reshape(-1)[rows], v_next)
         best = int(np.argmax(score))
         if not np.isfinite(score[best]):
             return None
