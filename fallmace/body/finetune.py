@@ -133,6 +133,12 @@ def make_iteration(setting: Setting):
                    out_shardings=sharding.replicated(setting.mesh))
 
 
+def place_state(ts: learner.TrainState, mesh) -> learner.TrainState:
+    """The state replicated over ``mesh``, as the iterations return it: the iteration and the validation rollout then
+    compile once for the whole run, not again when the first iteration's output comes back."""
+    return jax.device_put(ts, sharding.replicated(mesh))
+
+
 def greedy_max_impulses(scene: Scene, kin, net, model, params, sims, duration_s: float, settle: str = "stance"):
     """(B,) measured max impulse and (B,) tumble flags of the greedy policy on pushed falls ``sims``."""
     summary, _ = falls.policy_falls(scene, kin, net, model, params, sims, settle, duration_s=duration_s)
@@ -166,13 +172,16 @@ def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> d
     scene, kin, net, model = body.scene, body.kin, exp.net, exp.model
     mesh = sharding.make_mesh()
     step = make_iteration(Setting(scene=scene, kin=kin, net=net, config=config, mesh=mesh))
-    sims_v, n_v = validation_falls(scene, config, mesh)
+    pushed = {}  # the validation falls, pushed when first needed (a finished run's resume needs none)
     # Train on the validation falls themselves (fresh exploration each iteration), or on fresh randomised falls.
     fixed = (jax.tree.map(jnp.asarray, validation_starts(scene, config)),) if config.fixed_falls else ()
 
     def validate(params) -> tuple[float, float]:
-        j, tumbles = greedy_max_impulses(scene, kin, net, model, params, sims_v, config.duration_s, config.settle)
-        return float(np.mean(np.asarray(j)[:n_v])), float(np.mean(np.asarray(tumbles)[:n_v]))
+        if not pushed:
+            pushed["sims"], pushed["n"] = validation_falls(scene, config, mesh)
+        j, tumbles = greedy_max_impulses(scene, kin, net, model, params, pushed["sims"], config.duration_s, config.settle)
+        n = pushed["n"]
+        return float(np.mean(np.asarray(j)[:n])), float(np.mean(np.asarray(tumbles)[:n]))
 
     ts = init_state(run.params, config)
     ckpt, metrics_path = out / CHECKPOINT, out / METRICS
@@ -181,7 +190,8 @@ def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> d
         best = extra["best"] | {"params": best_params}
         start_score, start_tumbles = extra["start"]
         log(f"resumed from {ckpt} at iteration {int(ts.iteration)}")
-    else:
+    ts = place_state(ts, mesh)
+    if not config.resume:
         start_score, start_tumbles = validate(ts.params)
         best = {"score": start_score, "tumbles": start_tumbles, "iteration": 0,
                 "params": jax.tree.map(np.asarray, ts.params)}
