@@ -144,7 +144,7 @@ def finetune_row(run, n: int) -> dict:
     setting = finetune.Setting(scene=exp.body.scene, kin=exp.body.kin, net=exp.net, config=config,
                                mesh=sharding.make_mesh())
     step = finetune.make_iteration(setting)
-    ts = finetune.init_state(run.params, config)
+    ts = finetune.place_state(finetune.init_state(run.params, config), setting.mesh)  # as the iterations return it
     t0 = time.perf_counter()
     ts, m = step(exp.model, ts, jax.random.PRNGKey(0))
     jax.block_until_ready(m)

@@ -80,7 +80,7 @@ FIXED = {"iterations": 4, "falls": 4, "eval_falls": 4, "fixed_falls": True, "dur
 the policy kept is either the last iterate or the one it started from (no selection among many)."""
 MARGIN = 0.08
 """The fine-tuned policy's mean max impulse on the fixed falls must be at least 8% below its start's (measured on
-the 2-core CPU: 0.9415 -> 0.7782 N s, -17%; -26% after 6 iterations)."""
+the 2-core CPU: 0.9415 -> 0.7817 N s, -17%; -26% after 6 iterations)."""
 
 
 def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run, tmp_path):
