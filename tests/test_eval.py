@@ -151,9 +151,10 @@ def test_given_states_are_evaluated(evaluated, tmp_path):
     path = _write(tmp_path / "s.npz", c1_name=np.array(["r_toe", "toes", "toes"]), theta1=np.array([0.09, -0.2, 0.0]),
                   dtheta1=np.array([2.0, 3.0, 1.5]), r1=np.array([0.19, 0.18, 0.18]))
     out = eval_cli.main(eval_cli.parse_cli([str(run_dir), "--states", str(path), "--cache-dir", str(cache), "--no-time-tables",
-                                            "--timing-repeats", "1", "--out", str(tmp_path / "out")]))
+                                            "--stance-cases", "0", "--timing-repeats", "1", "--out", str(tmp_path / "out")]))
     s = json.loads((out / "summary.json").read_text())
     assert s["n_cases"] == 3 and s["dp_tables_s"] is None
+    assert "tail" not in s and not (out / "tail.csv").exists()  # --stance-cases 0 skips the tail
 
 
 def test_unknown_run_directory_is_refused(tmp_path):
