@@ -240,7 +240,7 @@ def _safe_choice(net: MACE, model: FallModel, state: FallState, mask, v, acts, c
         stuck = mask.any(-1) & ~safe.any(-1)
 
         def rescued():
-            found, r_part, r_action = _rescue(net, model, critic_params, state, mask)
+            found, r_part, r_action = _rescue(net, model, critic_params, state, mask, stuck)
             use = stuck & found
             return jnp.where(use, r_part, part), jax.tree.map(lambda a, b: jnp.where(use, a, b), r_action, action)
 
@@ -250,23 +250,38 @@ def _safe_choice(net: MACE, model: FallModel, state: FallState, mask, v, acts, c
 
 
 RESCUE_CHUNK = 16
-"""States per vectorised chunk of the rescue search (``lax.map``): its grid and the critics on every candidate's next
-state take about 14 MB a state, so a large batch is searched in chunks."""
+"""Stuck states per vectorised chunk of the rescue search: its grid and the critics on every candidate's next state
+take about 14 MB a state, so the stuck states of a large batch are searched in chunks."""
 
 
-def _rescue(net: MACE, model: FallModel, critic_params, state: FallState, mask):
-    """The fallback's last resort, for states where no successor's filtered action is safe: each successor's whole
-    (theta2, delta, rdot) box on the rescue grid (``action_filter.box_grid``) in one contact phase; of the safe
-    candidates (feasible, the body not flat before the stopper lands) the one of the highest one-step value: its
-    reward where the model ends the fall at that contact, else min(reward, max_j V_j(s')).
+def _rescue(net: MACE, model: FallModel, critic_params, state: FallState, mask, stuck):
+    """The fallback's last resort, for the states where no successor's filtered action is safe (``stuck``): each
+    successor's whole (theta2, delta, rdot) box on the rescue grid (``action_filter.box_grid``) in one contact phase;
+    of the safe candidates (feasible, the body not flat before the stopper lands) the one of the highest one-step
+    value: its reward where the model ends the fall at that contact, else min(reward, max_j V_j(s')).
 
-    Returns (found (...,), part (...,) int32, Action (...,)); ties go to the first in (expert, rdot, delta, theta2)
-    order. The batch is searched ``RESCUE_CHUNK`` states at a time."""
+    Returns (found (...,), part (...,) int32, Action (...,)), found False where not stuck; ties go to the first in
+    (expert, rdot, delta, theta2) order. Only the stuck states are searched, ``RESCUE_CHUNK`` at a time."""
     shape = mask.shape[:-1]
     flat = jax.tree.map(lambda x: jnp.broadcast_to(x, shape).reshape(-1), state)
-    one = lambda xs: _rescue_one(net, model, critic_params, *xs)  # noqa: E731
-    found, part, action = jax.lax.map(one, (flat, mask.reshape(-1, mask.shape[-1])), batch_size=RESCUE_CHUNK)
-    return jax.tree.map(lambda x: x.reshape(shape), (found, part, action))
+    masks = mask.reshape(-1, mask.shape[-1])
+    want = jnp.broadcast_to(stuck, shape).reshape(-1)
+    b, c = want.shape[0], RESCUE_CHUNK
+    n = jnp.sum(want)
+    order = jnp.argsort(~want, stable=True)  # the stuck states first, in batch order
+    order = jnp.concatenate([order, jnp.zeros((-b) % c, order.dtype)])
+    one = jax.vmap(lambda s, m: _rescue_one(net, model, critic_params, s, m))
+
+    def chunk(k, out):
+        rows = jax.lax.dynamic_slice(order, (k * c,), (c,))
+        found, part, action = one(jax.tree.map(lambda x: x[rows], flat), masks[rows])
+        rows = jnp.where(k * c + jnp.arange(c) < n, rows, b)  # past the stuck ones: dropped
+        return jax.tree.map(lambda o, x: o.at[rows].set(x, mode="drop"), out, (found, part, action))
+
+    zeros = jnp.zeros(b, jnp.float32)
+    out = (jnp.zeros(b, bool), jnp.zeros(b, jnp.int32), Action(zeros, zeros, zeros))
+    out = jax.lax.fori_loop(0, (n + c - 1) // c, chunk, out)
+    return jax.tree.map(lambda x: x.reshape(shape), out)
 
 
 def _rescue_one(net: MACE, model: FallModel, critic_params, state: FallState, mask):
