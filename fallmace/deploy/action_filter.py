@@ -147,9 +147,10 @@ class ActionFilter:
         feasible, failed = self.outcome(c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot)
         return feasible & ~failed
 
-    def outcome(self, c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot):
-        """(feasible, failed) of the action (theta2, delta, rdot) for contact c2 (broadcast shapes), as
-        ``abstract.phase``'s ``feasible`` and ``failed``."""
+    def _phase(self, c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot):
+        """The terms of ``abstract.phase`` that ``outcome`` and ``landing`` share (broadcast shapes): (ok: the action
+        moves and lies in its box, the free phase's end (theta, dtheta, r), stopped, failed, at_impact, already,
+        (sin, cos) of theta1 + theta2 at the end, r2, and the COM velocity (xdot1, ydot1) there)."""
         c1, c2 = np.asarray(c1, np.int64), np.asarray(c2, np.int64)
         moves = (self.successors[c1, c2] & (delta >= self.delta_min) & (delta <= self.delta_max)
                  & (np.abs(rdot) <= self.rdot_max) & (r1 + np.minimum(rdot, 0.0) * delta >= self.min_rod_length))
@@ -165,41 +166,31 @@ class ActionFilter:
         hits = (phi_c < -1e-6) & (y1 > 0)
         r2 = np.where(hits, y1 / -np.where(hits, phi_c, -1.0), 0.0)
         hits = hits & (r2 > 0)
-        ydot1 = rdot * cos_t - r * sin_t * dth
+        xdot1, ydot1 = rdot * sin_t + r * cos_t * dth, rdot * cos_t - r * sin_t * dth
         ydot2 = ydot1 - r2 * phi_s * dth
         wrapped = np.pi - np.mod(np.pi - (theta2 - self.theta2_hat[c1, c2]), 2 * np.pi)
         reachable = np.abs(wrapped) < (t + delta) * self.reach_rate
         at_impact = hits & self._in_table(c1, c2, r, r2, theta2) & reachable & (ydot2 < 0)
         already = np.asarray(dtheta1) <= 0
-        feasible = already | (moves & in_box & (stopped | failed | at_impact))
+        return moves & in_box, (th, dth, r), stopped, failed, at_impact, already, (phi_s, phi_c), r2, (xdot1, ydot1)
+
+    def outcome(self, c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot):
+        """(feasible, failed) of the action (theta2, delta, rdot) for contact c2 (broadcast shapes), as
+        ``abstract.phase``'s ``feasible`` and ``failed``."""
+        ok, _, stopped, failed, at_impact, already, *_ = self._phase(c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot)
+        feasible = already | (ok & (stopped | failed | at_impact))
         return feasible, ~already & np.where(feasible, failed, ~self.rotates_back(theta1, dtheta1, r1))
 
     def landing(self, c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot):
         """``abstract.phase`` of the action for contact c2 (broadcast shapes), as far as the rescue search needs it:
         (safe, done, impulse (N s), the state after the impact (theta1, dtheta1, r1, dr1)) where safe is feasible and
         not lying flat before the stopper lands. The impulse and state are the phase's where safe, else unspecified."""
-        c1, c2 = np.asarray(c1, np.int64), np.asarray(c2, np.int64)
-        moves = (self.successors[c1, c2] & (delta >= self.delta_min) & (delta <= self.delta_max)
-                 & (np.abs(rdot) <= self.rdot_max) & (r1 + np.minimum(rdot, 0.0) * delta >= self.min_rod_length))
-        in_box = (theta2 >= self.theta2_lo[c1, c2]) & (theta2 <= self.theta2_hi[c1, c2])
-        (th, dth, r), stopped, failed = self.free_phase(theta1, dtheta1, r1, np.where(moves, delta, 0.0), rdot)
-        sin_t, cos_t, sin_2, cos_2 = np.sin(th), np.cos(th), np.sin(theta2), np.cos(theta2)
-        phi_s = sin_t * cos_2 + cos_t * sin_2
-        phi_c = cos_t * cos_2 - sin_t * sin_2
-        y1 = r * cos_t
-        hits = (phi_c < -1e-6) & (y1 > 0)
-        r2 = np.where(hits, y1 / -np.where(hits, phi_c, -1.0), 0.0)
-        hits = hits & (r2 > 0)
-        dx = r2 * phi_s
-        xdot1, ydot1 = rdot * sin_t + r * cos_t * dth, rdot * cos_t - r * sin_t * dth
-        ydot2 = ydot1 - dx * dth
-        wrapped = np.pi - np.mod(np.pi - (theta2 - self.theta2_hat[c1, c2]), 2 * np.pi)
-        reachable = np.abs(wrapped) < (t + delta) * self.reach_rate
-        at_impact = hits & self._in_table(c1, c2, r, r2, theta2) & reachable & (ydot2 < 0)
-        already = np.asarray(dtheta1) <= 0
-        safe = already | (moves & in_box & ~failed & (stopped | at_impact))
+        ok, (th, dth, _), stopped, failed, at_impact, already, (phi_s, phi_c), r2, (xdot1, ydot1) = self._phase(
+            c1, theta1, dtheta1, r1, t, c2, theta2, delta, rdot)
+        safe = already | (ok & ~failed & (stopped | at_impact))
         landed = safe & ~already & ~stopped
-        j = -ydot2 / (1.0 / self.mass + dx**2 / self.inertia)
+        dx = r2 * phi_s
+        j = -(ydot1 - dx * dth) / (1.0 / self.mass + dx**2 / self.inertia)
         new_dtheta = dth - dx * j / self.inertia
         impulse = np.where(landed, j, 0.0)
         done = ~landed | (new_dtheta <= 0)
