@@ -420,6 +420,9 @@ class EvalConfig:
     joint_policy: str = ""
     """A joint-space policy's run directory (train_ppo.py's output, its joint_policy.npz) that the full-body evaluation
     runs as a further controller."""
+    reflex: str = ""
+    """A fall reflex's run directory (train_reflex.py's output, its reflex.npz) that the full-body evaluation runs as a
+    further controller."""
     random_falls: int = 0
     """Also this many randomised full-body falls (random_falls.csv; 1000 in docs/finetune.md, on a GPU)."""
     random_seed: int = paper.TEST_SEED

@@ -171,11 +171,12 @@ def policy_falls(scene: Scene, kin: ik.Kinematics, net, model, params, sims, set
     return continue_falls(scene, policy_control, sims, cs, inputs=inputs, **kw)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 2, 3))
-def random_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig) -> Starts:
-    """``n`` randomised starts (jittable): a uniform stance, push force and duration, a Gaussian push point offset,
-    and the stance's joint angles perturbed (the actuated joints, within their limits; the actuators hold the
-    perturbed pose), the robot re-seated so that its pivot's sites keep the keyframe's height."""
+@functools.partial(jax.jit, static_argnums=(0, 2, 3, 4))
+def random_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig, stance_only: int | None = None) -> Starts:
+    """``n`` randomised starts (jittable): a uniform stance (or all of stance ``stance_only``), push force and
+    duration, a Gaussian push point offset, and the stance's joint angles perturbed (the actuated joints, within
+    their limits; the actuators hold the perturbed pose), the robot re-seated so that its pivot's sites keep the
+    keyframe's height."""
     m = scene.mj_model
     adr = np.asarray(m.jnt_qposadr[m.actuator_trnid[:, 0]])
     lo, hi = np.asarray(m.jnt_range[m.actuator_trnid[:, 0]]).T
@@ -183,6 +184,8 @@ def random_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig) -> Starts:
     sites = np.asarray(scene.part_sites)[pivots]  # (n_stances, S) the pivot's sites per stance
     k = jax.random.split(key, 5)
     stance = jax.random.randint(k[0], (n,), 0, len(scene.spec.stances)).astype(jnp.int32)
+    if stance_only is not None:
+        stance = jnp.full(n, stance_only, jnp.int32)
     scale = scene.spec.push_scale  # the config's pushes are the BioloidGP's (RandomFallsConfig)
     push = jax.random.uniform(k[1], (n,), minval=cfg.push_min * scale, maxval=cfg.push_max * scale)
     push_s = jax.random.uniform(k[2], (n,), minval=cfg.push_s_min, maxval=cfg.push_s_max)

@@ -20,18 +20,21 @@ FINETUNED = "finetuned"
 """The fine-tuned policy's name in the results, where a run has one (``finetune.py``)."""
 JOINT = "joint"
 """The joint-space (PPO) policy's name in the results, where one is given (``train_ppo.py``)."""
+REFLEX = "reflex"
+"""The fall reflex's name in the results, where one is given (``train_reflex.py``)."""
 
 
 def run_scenarios(run, stance: np.ndarray, push: np.ndarray, duration_s: float = falls.DURATION_S, trace: bool = False,
                   mesh=None, start: falls.Starts | None = None, hold_s: float = 0.1, finetuned: dict | None = None,
-                  settle: str = "stance", last_parts: tuple[int, ...] = (), joint=None):
+                  settle: str = "stance", last_parts: tuple[int, ...] = (), joint=None, reflex=None):
     """(B,) scenarios of ``run`` (an ``experiment.TrainedRun``) under the three controllers:
     ({controller: FallSummary}, {controller: trace}, measured s0).
 
     The scenarios are the stances' keyframes pushed for 0.1 s, or ``start`` (``falls.Starts``, e.g. randomised; its
     pose held for ``hold_s`` s). With ``finetuned`` (parameters of the same network) a fourth controller,
     ``FINETUNED``, runs that policy; with ``joint`` (``rl.controller.JointPolicyInputs``) the joint-space policy runs
-    as ``JOINT``. ``settle``: the planning controllers' pose where no contact is being prepared
+    as ``JOINT``; with ``reflex`` (``body.reflex.Reflex``) the fall reflex runs as ``REFLEX``. ``settle``: the
+    planning controllers' pose where no contact is being prepared
     (``controllers.SETTLE``); ``last_parts``: parts after whose landing they plan nothing more. They are sharded
     over ``mesh`` (default: all of this process's devices), padded to
     a multiple of its devices; the padding is dropped from every result.
@@ -55,6 +58,11 @@ def run_scenarios(run, stance: np.ndarray, push: np.ndarray, duration_s: float =
         from fallmace.rl.controller import joint_policy_falls
 
         out[JOINT], traces[JOINT] = joint_policy_falls(body.scene, sims, joint, duration_s=duration_s, trace=trace)
+    if reflex is not None:
+        from fallmace.body.reflex import reflex_falls
+
+        out[REFLEX], traces[REFLEX] = reflex_falls(body.scene, body.kin, reflex, sims, start.stance,
+                                                   exp.model.gravity, duration_s=duration_s, trace=trace)
     real = lambda tree: jax.tree.map(lambda x: np.asarray(x)[:n], tree)  # noqa: E731
     in_order = lambda d: {c: d[c] for c in out}  # noqa: E731  (tree maps sort a dict's keys)
     return in_order(real(out)), (in_order(real(traces)) if trace else traces), real(s0)

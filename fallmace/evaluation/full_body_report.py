@@ -46,20 +46,20 @@ def render_filmstrips(out: pathlib.Path, scene) -> list[str]:
 def full_body(run, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bool = True, log=print,
               finetuned: dict | None = None, random_falls: int = 0, random_seed: int = paper.TEST_SEED,
               random: RandomFallsConfig = RandomFallsConfig(), settle: str = "stance",
-              last_parts: tuple[str, ...] = (), joint=None) -> dict:
+              last_parts: tuple[str, ...] = (), joint=None, reflex=None) -> dict:
     """Run the full-body evaluation of ``run`` into ``out``; returns its summary (also ``full_body.json``).
 
     ``finetuned``: the parameters of a fine-tuned policy, evaluated beside the abstract-only one. ``random_falls``:
     also that many randomised falls (``falls.random_starts`` with ``random``, drawn with ``random_seed``).
     ``settle``: the planning controllers' idle pose (``controllers.SETTLE``); ``last_parts``: the parts after whose
     landing they plan nothing more. ``joint``: a joint-space policy's controller inputs (``rl.controller``), evaluated
-    as a further controller."""
+    as a further controller; ``reflex``: a fall reflex (``body.reflex.Reflex``), likewise."""
     out.mkdir(parents=True, exist_ok=True)
     spec = run.experiment.spec
     body = run.experiment.body
     stance_names = [st.name for st in spec.stances]
     pushes, cases = sweep_pushes(spec, pushes), robot_cases(spec)
-    ctrl = {"settle": settle, "last_parts": tuple(spec.part_index(p) for p in last_parts), "joint": joint}
+    ctrl = {"settle": settle, "last_parts": tuple(spec.part_index(p) for p in last_parts), "joint": joint, "reflex": reflex}
     # The sweep: every stance x push, one batch per controller.
     stance = np.repeat(np.arange(len(spec.stances)), len(pushes))
     push = np.tile(np.asarray(pushes, np.float32), len(spec.stances))
@@ -113,7 +113,7 @@ RANDOM_STARTS = "random_falls.npz"
 
 
 def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig, finetuned=None, log=print,
-               settle: str = "stance", last_parts: tuple[int, ...] = (), joint=None) -> dict:
+               settle: str = "stance", last_parts: tuple[int, ...] = (), joint=None, reflex=None) -> dict:
     """``n`` randomised falls in one batch per controller: ``random_falls.csv``, ``random_falls.npz`` and their
     summary (as the sweep's, with the wall time)."""
     spec, scene = run.experiment.spec, run.experiment.body.scene
@@ -121,7 +121,7 @@ def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig
     np.savez_compressed(out / RANDOM_STARTS, seed=np.asarray(seed), **dataclasses.asdict(start))
     t0 = time.perf_counter()
     results, _, s0 = evaluate.run_scenarios(run, start.stance, start.push, start=start, hold_s=cfg.push_s_max,
-                                            finetuned=finetuned, settle=settle, last_parts=last_parts, joint=joint)
+                                            finetuned=finetuned, settle=settle, last_parts=last_parts, joint=joint, reflex=reflex)
     wall = time.perf_counter() - t0
     rows = evaluate.scenario_rows(spec, start.stance, start.push, results, s0)
     for r, i in zip(rows, np.repeat(np.arange(n), len(results))):
@@ -162,7 +162,7 @@ def targets(summary: dict) -> list[dict]:
 
 
 NAMES = {"unplanned": "Unplanned", "dp": "DP", "policy": "policy (abstract)", evaluate.FINETUNED: "policy (fine-tuned)",
-         evaluate.JOINT: "PPO (joint space)"}
+         evaluate.JOINT: "PPO (joint space)", evaluate.REFLEX: "reflex (joint space, CEM)"}
 
 
 def _set_table(per_stance: dict, controllers: list[str]) -> list[str]:

@@ -25,6 +25,7 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
                          f"known: {', '.join(run.experiment.spec.part_names)}")
     finetuned = finetuned_policy(run, config) if config.full_body else None
     joint = joint_policy(run, config) if config.full_body else None
+    reflex = fall_reflex(run, config) if config.full_body else None
     state_warnings = []
     if config.states:
         states = read_states(config.states, run.experiment.spec)
@@ -56,7 +57,8 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
 
         body = full_body(run, out / "full_body", config.pushes, config.render, log, finetuned=finetuned,
                          random_falls=config.random_falls, random_seed=config.random_seed, random=config.random,
-                         settle=config.settle, last_parts=config.last_parts, joint=joint)
+                         settle=config.settle, last_parts=config.last_parts, joint=joint,
+                         reflex=reflex)
     strat = strategies(run, body["push_mapping"] if body else None)
     write_csv(out / "strategies.csv", strat)
     if config.stance_cases:
@@ -93,6 +95,21 @@ def joint_policy(run, config):
         return load_inputs(path, run.experiment.body.scene)
     except (OSError, ValueError, KeyError) as e:
         raise SystemExit(f"eval.py --joint-policy {config.joint_policy}: {e}") from None
+
+
+def fall_reflex(run, config):
+    """The fall reflex that ``config.reflex`` names (a train_reflex.py run directory or its reflex.npz; None if none)."""
+    if not config.reflex:
+        return None
+    from fallmace.apps.train_reflex import REFLEX_FILE
+    from fallmace.body.reflex import load
+
+    path = pathlib.Path(config.reflex)
+    path = path / REFLEX_FILE if path.is_dir() else path
+    try:
+        return load(path, run.experiment.body.scene)[0]
+    except (OSError, ValueError, KeyError) as e:
+        raise SystemExit(f"eval.py --reflex {config.reflex}: {e}") from None
 
 
 def finetuned_policy(run, config) -> dict | None:

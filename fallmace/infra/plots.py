@@ -132,3 +132,14 @@ def ppo_curve(path: pathlib.Path, rows: list[dict], title: str = "") -> None:
     if base is not None:
         ax.axhline(base, color="0.5", ls="--", lw=1, label="Unplanned (the same falls, start pose held)")
     _finish(path, fig, ax, "environment steps", "mean max impulse (N s)", title, {"fontsize": 8})
+
+
+def reflex_curve(path: pathlib.Path, rows: list[dict], stances, unplanned) -> None:
+    """The reflex search's validation mean max impulse per stance over the iterations, Unplanned's as lines."""
+    fig, ax = _axes()
+    rows = [r for r in rows if "val_max_impulse" in r]
+    for i, name in enumerate(stances):
+        ax.plot([r["iteration"] for r in rows], [r["val_max_impulse"][i] for r in rows], marker="o", ms=3, color=f"C{i}",
+                label=f"reflex, {name}")
+        ax.axhline(unplanned[i], color=f"C{i}", ls="--", lw=1, label=f"Unplanned, {name} ({unplanned[i]:.3f})")
+    _finish(path, fig, ax, "cross-entropy iteration", "validation mean max impulse (N s)", "", {"fontsize": 7})

@@ -1,0 +1,122 @@
+"""A fall reflex: per stance, a short schedule of joint-target keyframes played from the moment the robot falls.
+
+The reflex is a joint-space controller (``rollout.Controller``) with no model
+of the fall: it holds the stance until the projected state is falling
+(``controllers.is_falling``, the detector the MACE policy uses), then sets the
+actuators' targets to keyframe 0 after ``delays[0]`` s, to keyframe 1
+``delays[1]`` s later, and so on, holding the last one. A keyframe is an
+offset (rad) of each of the robot's sagittal joint groups (``robot.toml``'s
+feasibility groups: hip pitch, knee and ankle pitch per leg, shoulder and
+elbow shared by the arms, mirrored as ``ik.Kinematics`` mirrors them) from the
+targets that held the start pose. The schedule is found by
+``body.reflex_search`` (the cross-entropy method over batched MJX falls) and
+stored as ``reflex.npz``: two arrays and a JSON meta, read here and by the
+numpy deployment (``fallmace.deploy.reflex``) alike.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from fallmace.body import falls, ik
+from fallmace.body.controllers import is_falling
+from fallmace.body.projection import project
+from fallmace.body.rollout import FallSim
+from fallmace.body.scene import Scene
+from fallmace.deploy.reflex import REFLEX_FORMAT, ReflexSchedule
+from fallmace.infra.export_format import export_writer
+from fallmace.infra.storage import atomic_write
+
+
+@struct.dataclass
+class Reflex:
+    """The schedule of every stance (numpy or JAX arrays)."""
+
+    poses: jax.Array
+    """(S, K, G) keyframe offsets of the joint groups from the start pose's targets (rad), per stance."""
+    delays: jax.Array
+    """(S, K) s: keyframe 0 starts ``delays[0]`` after the onset, keyframe k ``delays[k]`` after keyframe k - 1."""
+
+
+@struct.dataclass
+class ReflexState:
+    """One fall's reflex (its stance's schedule, as actuator targets) and its onset."""
+
+    targets: jax.Array
+    """(K, nu) the keyframes' actuator targets."""
+    starts: jax.Array
+    """(K,) each keyframe's start after the onset (s)."""
+    onset: jax.Array
+    """Time the fall was detected (s; inf until then)."""
+
+
+@struct.dataclass
+class ReflexInputs:
+    """What the reflex reads besides its state: the fall detector's g (static)."""
+
+    gravity: float = struct.field(pytree_node=False, default=9.8)
+    """The abstract model's g (m/s^2) that ``is_falling`` judges the projected state by."""
+
+
+def reflex_state(kin: ik.Kinematics, qpos0, ctrl0, poses, delays) -> ReflexState:
+    """The state of one fall started from ``qpos0`` (nq,) held by ``ctrl0`` (nu,), with its schedule ``poses`` (K, G)
+    and ``delays`` (K,): each keyframe's targets are ``ctrl0`` moved by the groups' offsets, the groups' values kept
+    within the joints' limits."""
+    z0 = ik.group_values(kin, qpos0)
+    lo, hi = jnp.asarray(kin.lo, z0.dtype), jnp.asarray(kin.hi, z0.dtype)
+    at = lambda z: ik.actuator_targets(kin, qpos0, z)  # noqa: E731
+    targets = jax.vmap(lambda off: ctrl0 + (at(jnp.clip(z0 + off, lo, hi)) - at(z0)))(jnp.asarray(poses, z0.dtype))
+    starts = jnp.cumsum(jnp.maximum(jnp.asarray(delays, z0.dtype), 0.0))
+    return ReflexState(targets=targets, starts=starts, onset=jnp.asarray(jnp.inf, z0.dtype))
+
+
+def reflex_control(scene: Scene, sim: FallSim, cs: ReflexState, inputs: ReflexInputs):
+    """Hold the start pose until the fall is detected, then the keyframe that has started last."""
+    falling = is_falling(project(scene, sim.data, sim.contact), inputs.gravity)
+    onset = jnp.where(jnp.isinf(cs.onset) & falling, sim.data.time, cs.onset)
+    begun = sim.data.time >= onset + cs.starts  # (K,)
+    k = jnp.sum(begun) - 1
+    targets = jnp.where(k >= 0, cs.targets[jnp.maximum(k, 0)], sim.ctrl0)
+    return targets, cs.replace(onset=onset)
+
+
+def reflex_falls(scene: Scene, kin: ik.Kinematics, reflex: Reflex, sims, stance, gravity: float = 9.8, **kw):
+    """The reflex from the pushed falls ``sims`` (their stances ``stance`` (B,)) on: (summaries, traces)."""
+    stance = jnp.asarray(stance, jnp.int32)
+    poses, delays = jnp.asarray(reflex.poses)[stance], jnp.asarray(reflex.delays)[stance]
+    cs = jax.vmap(lambda q, c, p, d: reflex_state(kin, q, c, p, d))(sims.qpos0, sims.ctrl0, poses, delays)
+    return falls.continue_falls(scene, reflex_control, sims, cs, inputs=ReflexInputs(gravity=gravity), **kw)
+
+
+def group_names(scene: Scene) -> list[str]:
+    """Each joint group's name: its joints joined by '+'."""
+    return ["+".join(g) for g in scene.spec.sampler.joint_groups]
+
+
+def save(path, scene: Scene, kin: ik.Kinematics, reflex: Reflex, extra: dict | None = None) -> None:
+    """Write ``reflex.npz`` atomically: the schedule, its actuator target offsets at each stance's keyframe (the
+    numpy deployment's), and a meta naming the robot, its stances and the joint groups."""
+    meta = {"format": REFLEX_FORMAT, "robot": scene.spec.name, "stances": [s.name for s in scene.spec.stances],
+            "groups": group_names(scene), **(extra or {})}
+    poses, delays = np.asarray(reflex.poses, np.float32), np.asarray(reflex.delays, np.float32)
+    at_stance = jax.vmap(lambda q, c, p, d: reflex_state(kin, q, c, p, d).targets)
+    targets = np.asarray(at_stance(jnp.asarray(scene.stance_qpos, jnp.float32), jnp.asarray(scene.stance_ctrl, jnp.float32),
+                                   poses, delays))
+    offsets = (targets - np.asarray(scene.stance_ctrl, np.float32)[:, None]).astype(np.float32)
+    atomic_write(path, export_writer({"poses": poses, "delays": delays, "offsets": offsets}, meta))
+
+
+def load(path, scene: Scene | None = None) -> tuple[Reflex, dict]:
+    """(reflex, meta) of a ``reflex.npz``; refused with a clear message if unreadable, of another format, of
+    inconsistent shapes, or (with ``scene``) written for another robot, stance list or joint groups."""
+    sched = ReflexSchedule.load(path)
+    meta = sched.meta
+    if scene is not None:
+        mine = (scene.spec.name, [st.name for st in scene.spec.stances], group_names(scene))
+        if (meta["robot"], meta["stances"], meta["groups"]) != mine:
+            raise ValueError(f"{path} was written for robot {meta['robot']!r} (stances {meta['stances']}, groups "
+                             f"{meta['groups']}), not {mine[0]!r} (stances {mine[1]}, groups {mine[2]})")
+    return Reflex(poses=sched.poses, delays=sched.delays), meta

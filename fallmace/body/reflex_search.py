@@ -1,0 +1,252 @@
+"""Learning a fall reflex in MJX: the cross-entropy method over each stance's keyframe schedule (``body.reflex``).
+
+Per stance, a Gaussian over the schedule's parameters (K keyframes x G group
+offsets, and K delays) is sampled into ``population`` candidates; each runs the
+same ``falls`` randomised pushed falls of that stance (fresh ones every
+iteration: common random numbers within it, no over-fitting to one set), all
+stances and candidates in one batched MJX rollout. A candidate's cost is the
+mean over its falls of ``max impulse + tumble_penalty x tumbled + head_weight
+x head peak``; the ``elites`` cheapest move the Gaussian (mean and standard
+deviation refitted, the deviation smoothed and floored). The Gaussian's mean
+runs a fixed set of validation falls every ``eval_every`` iterations; the
+schedule with the lowest validation cost is the one kept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fallmace.body import falls, ik, reflex
+from fallmace.body.scene import Scene
+from fallmace.config import RandomFallsConfig, _check
+
+
+@dataclasses.dataclass(frozen=True)
+class ReflexConfig:
+    """train_reflex.py: a fall reflex per stance learned by the cross-entropy method on batched MJX falls."""
+
+    robot: str = "bioloidgp"
+    """Robot: a folder name under fallmace/robots/ or a path to a robot folder."""
+    keyframes: int = 2
+    """Keyframes of each stance's schedule."""
+    iterations: int = 20
+    """Cross-entropy iterations."""
+    population: int = 64
+    """Candidate schedules per stance and iteration."""
+    elites: int = 8
+    """The cheapest candidates that refit the Gaussian."""
+    falls: int = 32
+    """Randomised falls per stance and iteration, each run by every candidate."""
+    eval_falls: int = 32
+    """Validation falls per stance (drawn with ``seed`` + 1, fixed); the schedule kept is the one with the lowest
+    validation cost."""
+    eval_every: int = 1
+    """Iterations between validations of the Gaussian's mean."""
+    fixed_falls: bool = False
+    """Search on the validation falls themselves (``falls`` must equal ``eval_falls``) instead of fresh randomised
+    falls each iteration: fits a reflex to given scenarios (and the tiny CPU test)."""
+    init_pose_std: float = 0.6
+    """Initial standard deviation of the group offsets (rad)."""
+    init_delay_std: float = 0.05
+    """Initial standard deviation of the delays (s)."""
+    init_delays: tuple[float, ...] = (0.0, 0.1)
+    """Initial mean delays (s), one per keyframe (the last value repeats if there are more keyframes)."""
+    min_std: float = 0.02
+    """Floor of every standard deviation (as a fraction of its initial value)."""
+    smoothing: float = 0.3
+    """Weight of the previous standard deviation in each refit (0: the elites' alone)."""
+    tumble_penalty: float = 1.0
+    """Cost (N s) of a fall that goes over the head (``rollout.tumbled``)."""
+    head_weight: float = 0.01
+    """Cost (N s per G) of the head's peak acceleration."""
+    duration_s: float = 1.5
+    """Length of each fall from the push's start (s), as eval.py --full-body's."""
+    random: RandomFallsConfig = RandomFallsConfig()
+    """The randomised falls (as eval.py --full-body --random-falls draws them)."""
+    seed: int = 0
+    """Seed of the falls and of the sampling."""
+    out_dir: str = "runs"
+    """Parent directory of the run directory."""
+    run_name: str = ""
+    """Run directory name (default: reflex-<timestamp>)."""
+    chunk: int = 0
+    """Falls per MJX call (0: every candidate's falls in one batch, as on a GPU). The last chunk is padded to the same
+    size, so one compiled rollout serves them all."""
+    progress: bool = True
+    """Print a line per iteration."""
+
+    def __post_init__(self):
+        n = type(self).__name__
+        for field, lo in (("keyframes", 1), ("iterations", 1), ("population", 2), ("elites", 1), ("falls", 1),
+                          ("eval_falls", 1), ("eval_every", 1)):
+            _check(n, field, getattr(self, field), lo, 1e7)
+        _check(n, "elites", self.elites, 1, self.population - 1)
+        if self.fixed_falls and self.falls != self.eval_falls:
+            raise ValueError(f"{n}.falls must equal eval_falls ({self.eval_falls}) with fixed_falls; got {self.falls}")
+        _check(n, "init_pose_std", self.init_pose_std, 0.0, 3.0, lo_open=True)
+        _check(n, "init_delay_std", self.init_delay_std, 0.0, 1.0, lo_open=True)
+        for d in self.init_delays:
+            _check(n, "init_delays", d, 0.0, 1.0)
+        if not self.init_delays:
+            raise ValueError(f"{n}.init_delays must name at least one delay")
+        _check(n, "min_std", self.min_std, 0.0, 1.0)
+        _check(n, "smoothing", self.smoothing, 0.0, 1.0, hi_open=True)
+        _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
+        _check(n, "head_weight", self.head_weight, 0.0, 10.0)
+        _check(n, "duration_s", self.duration_s, self.random.push_s_max + 0.05, 10.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Gaussian:
+    """The search distribution of every stance (numpy)."""
+
+    mean: np.ndarray
+    """(S, D) the parameters' means: K x G offsets (rad), then K delays (s)."""
+    std: np.ndarray
+    """(S, D) their standard deviations."""
+
+
+def initial(cfg: ReflexConfig, n_stances: int, n_groups: int) -> Gaussian:
+    """The first Gaussian: no offsets, the configured delays; the configured deviations."""
+    k = cfg.keyframes
+    delays = [cfg.init_delays[min(i, len(cfg.init_delays) - 1)] for i in range(k)]
+    mean = np.concatenate([np.zeros(k * n_groups), delays])
+    std = np.concatenate([np.full(k * n_groups, cfg.init_pose_std), np.full(k, cfg.init_delay_std)])
+    return Gaussian(mean=np.tile(mean, (n_stances, 1)), std=np.tile(std, (n_stances, 1)))
+
+
+def unpack(x, keyframes: int, n_groups: int) -> reflex.Reflex:
+    """(..., D) parameters -> the reflex they stand for, (..., K, G) poses and (..., K) delays (clipped at 0)."""
+    x = jnp.asarray(x)
+    poses = x[..., : keyframes * n_groups].reshape(*x.shape[:-1], keyframes, n_groups)
+    return reflex.Reflex(poses=poses, delays=jnp.maximum(x[..., keyframes * n_groups:], 0.0))
+
+
+def stance_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig) -> falls.Starts:
+    """(S x n,) randomised starts, ``n`` of each stance in stance order."""
+    keys = jax.random.split(key, len(scene.spec.stances))
+    parts = [falls.random_starts(scene, keys[s], n, cfg, s) for s in range(len(scene.spec.stances))]
+    return jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
+
+
+def cost(summary: falls.FallSummary, cfg: ReflexConfig) -> np.ndarray:
+    """(B,) per fall: max impulse + tumble penalty + head weight x head peak (N s)."""
+    return (np.asarray(summary.max_window_impulse) + cfg.tumble_penalty * summary.tumbled
+            + cfg.head_weight * np.asarray(summary.peak_accel_g))
+
+
+def run_candidates(scene: Scene, kin: ik.Kinematics, sims, params, n_falls: int, cfg: ReflexConfig):
+    """Every stance's candidates on its falls: ``sims`` (S x F,) pushed falls in stance order, ``params`` (S, P, D).
+    Returns the summaries of the (S x P x F,) falls, candidate-major within each stance."""
+    s, p, _ = params.shape
+    idx = (np.arange(s)[:, None, None] * n_falls + np.arange(n_falls)[None, None, :]) + np.zeros((1, p, 1), int)
+    tiled = jax.tree.map(lambda x: x[idx.reshape(-1)], sims)
+    sched = unpack(np.repeat(params, n_falls, axis=1).reshape(s * p * n_falls, -1), cfg.keyframes, kin.lo.shape[0])
+    cs = jax.vmap(lambda q, c, po, de: reflex.reflex_state(kin, q, c, po, de))(tiled.qpos0, tiled.ctrl0, sched.poses,
+                                                                                sched.delays)
+    return _rollout(scene, tiled, cs, cfg)
+
+
+def _rollout(scene: Scene, sims, cs, cfg: ReflexConfig) -> falls.FallSummary:
+    """The reflex falls of ``sims`` (B,) with controller states ``cs``, in chunks of ``cfg.chunk`` falls."""
+    b = jax.tree.leaves(sims)[0].shape[0]
+    size = cfg.chunk if 0 < cfg.chunk < b else b
+    pieces = []
+    for lo in range(0, b, size):
+        idx = np.minimum(np.arange(lo, lo + size), b - 1)  # the last chunk padded with its last fall
+        pick = lambda tree: jax.tree.map(lambda x: x[idx], tree)  # noqa: E731
+        summary, _ = falls.continue_falls(scene, reflex.reflex_control, pick(sims), pick(cs), duration_s=cfg.duration_s,
+                                          inputs=reflex.ReflexInputs())
+        pieces.append(jax.tree.map(lambda x: np.asarray(x)[: min(size, b - lo)], summary))
+    return jax.tree.map(lambda *x: np.concatenate(x), *pieces)
+
+
+def refit(g: Gaussian, params: np.ndarray, costs: np.ndarray, cfg: ReflexConfig, floor: np.ndarray) -> Gaussian:
+    """The next Gaussian from the (S, P, D) candidates and their (S, P) costs: the elites' mean, the deviation
+    smoothed with the previous one and floored at ``floor`` (S, D)."""
+    order = np.argsort(costs, axis=1)[:, : cfg.elites]
+    elite = np.take_along_axis(params, order[:, :, None], axis=1)
+    std = cfg.smoothing * g.std + (1 - cfg.smoothing) * elite.std(1)
+    return Gaussian(mean=elite.mean(1), std=np.maximum(std, floor))
+
+
+def sample(g: Gaussian, key, population: int) -> np.ndarray:
+    """(S, P, D) candidates; candidate 0 of each stance is the mean itself."""
+    noise = np.array(jax.random.normal(key, (g.mean.shape[0], population, g.mean.shape[1])))
+    noise[:, 0] = 0.0
+    return g.mean[:, None] + g.std[:, None] * noise
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchState:
+    """Where a search stands (numpy; a checkpoint holds it)."""
+
+    iteration: int
+    """Iterations done."""
+    gaussian: Gaussian
+    best: np.ndarray
+    """(S, D) each stance's schedule with the lowest validation cost so far."""
+    best_cost: np.ndarray
+    """(S,) its validation cost (inf before the first validation)."""
+
+
+def start_state(cfg: ReflexConfig, n_stances: int, n_groups: int) -> SearchState:
+    g = initial(cfg, n_stances, n_groups)
+    return SearchState(iteration=0, gaussian=g, best=g.mean.copy(), best_cost=np.full(n_stances, np.inf))
+
+
+def stance_figures(summary: falls.FallSummary, cfg: ReflexConfig, n_stances: int) -> dict:
+    """Per stance (lists of S): mean cost, mean max impulse (N s), mean head peak (G), tumbles, of (S x n,) falls."""
+    shape = (n_stances, -1)
+    return {"cost": cost(summary, cfg).reshape(shape).mean(1).tolist(),
+            "max_impulse": np.asarray(summary.max_window_impulse).reshape(shape).mean(1).tolist(),
+            "head_peak_g": np.asarray(summary.peak_accel_g).reshape(shape).mean(1).tolist(),
+            "tumbles": summary.tumbled.reshape(shape).sum(1).astype(int).tolist()}
+
+
+def validation_falls(scene: Scene, cfg: ReflexConfig):
+    """The fixed validation falls (S x eval_falls,), pushed: drawn with ``seed`` + 1."""
+    start = stance_starts(scene, jax.random.PRNGKey(cfg.seed + 1), cfg.eval_falls, cfg.random)
+    return falls.push_starts(scene, start, cfg.random.push_s_max)[0]
+
+
+def search(scene: Scene, kin: ik.Kinematics, cfg: ReflexConfig, state: SearchState | None = None,
+           on_iteration=None) -> SearchState:
+    """Run the cross-entropy method to ``cfg.iterations`` (from ``state``, a resumed search, if given). After every
+    iteration ``on_iteration(state, metrics)`` is called (metrics: the iteration's figures, a dict); it is the only
+    way back to the caller (progress, metrics file, checkpoint)."""
+    n_st, n_gr = len(scene.spec.stances), kin.lo.shape[0]
+    state = start_state(cfg, n_st, n_gr) if state is None else state
+    floor = cfg.min_std * initial(cfg, n_st, n_gr).std
+    val = validation_falls(scene, cfg)
+    for it in range(state.iteration, cfg.iterations):
+        k_falls, k_sample = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), it))
+        sims = val if cfg.fixed_falls else \
+            falls.push_starts(scene, stance_starts(scene, k_falls, cfg.falls, cfg.random), cfg.random.push_s_max)[0]
+        params = sample(state.gaussian, k_sample, cfg.population)
+        summary = run_candidates(scene, kin, sims, params, cfg.falls, cfg)
+        costs = cost(summary, cfg).reshape(n_st, cfg.population, cfg.falls).mean(-1)
+        g = refit(state.gaussian, params, costs, cfg, floor)
+        metrics = {"iteration": it + 1, "train_cost_mean": costs[:, 0].tolist(), "train_cost_best": costs.min(1).tolist(),
+                   "std_pose": g.std[:, : cfg.keyframes * n_gr].mean(1).tolist()}
+        best, best_cost = state.best, state.best_cost
+        if (it + 1) % cfg.eval_every == 0 or it + 1 == cfg.iterations:
+            fig = stance_figures(run_candidates(scene, kin, val, g.mean[:, None], cfg.eval_falls, cfg), cfg, n_st)
+            better = np.asarray(fig["cost"]) < best_cost
+            best = np.where(better[:, None], g.mean, best)
+            best_cost = np.where(better, fig["cost"], best_cost)
+            metrics |= {f"val_{k}": v for k, v in fig.items()} | {"val_best_cost": best_cost.tolist()}
+        state = SearchState(iteration=it + 1, gaussian=g, best=best, best_cost=best_cost)
+        if on_iteration is not None:
+            on_iteration(state, metrics)
+    return state
+
+
+def unplanned_validation(scene: Scene, cfg: ReflexConfig) -> dict:
+    """The validation falls' figures under Unplanned (the baseline), per stance."""
+    summary, _ = falls.unplanned_falls(scene, validation_falls(scene, cfg), duration_s=cfg.duration_s)
+    return stance_figures(summary, cfg, len(scene.spec.stances))
