@@ -152,3 +152,33 @@ def test_a_tiny_search_on_fixed_falls_beats_unplanned(scene, kin):
     base = rs.unplanned_validation(scene, cfg)["cost"]
     assert np.mean(state.best_cost) < 0.9 * np.mean(base), (state.best_cost, base)
     json.dumps(seen)  # the metrics are plain JSON
+
+
+def test_train_reflex_writes_a_run_resumes_it_and_eval_loads_it(tmp_path, scene):
+    """train_reflex.py's run directory: every file, one metrics line per iteration across a resume, a checkpoint of
+    another configuration refused, bad command-line values refused by name, and eval.py's loader reading the
+    schedule (and refusing a missing one)."""
+    import types
+
+    from fallmace.apps import train_reflex
+    from fallmace.evaluation.report import fall_reflex
+
+    cfg = rs.ReflexConfig(iterations=1, population=6, elites=2, falls=1, eval_falls=1, fixed_falls=True, seed=3,
+                          duration_s=1.2, progress=False, out_dir=str(tmp_path), run_name="r")
+    run = train_reflex.main(cfg)
+    for name in ("config.json", "metrics.jsonl", "checkpoint.npz", "reflex.npz", "reflex_curve.png", "summary.json"):
+        assert (run / name).is_file(), name
+    train_reflex.main(dataclasses.replace(cfg, iterations=2), resume=str(run), given=frozenset({"iterations"}))
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["iterations"] == 2 and len(summary["validation_reflex"]["max_impulse"]) == 3
+    with pytest.raises(ValueError, match="another configuration"):
+        train_reflex.load_checkpoint(run, dataclasses.replace(cfg, head_weight=0.5), 3, 18)
+    with pytest.raises(SystemExit, match="elites"):
+        train_reflex.parse_cli(["--population", "4", "--elites", "4"])
+    fake = types.SimpleNamespace(experiment=types.SimpleNamespace(body=types.SimpleNamespace(scene=scene)))
+    table = fall_reflex(fake, types.SimpleNamespace(reflex=str(run)))
+    assert np.asarray(table.poses).shape == (3, 2, 8)
+    with pytest.raises(SystemExit, match="--reflex"):
+        fall_reflex(fake, types.SimpleNamespace(reflex=str(tmp_path / "none")))

@@ -17,16 +17,17 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
+import os
 import pathlib
 import time
 
 import numpy as np
 
+from fallmace.body.reflex import REFLEX_FILE
 from fallmace.body.reflex_search import ReflexConfig
 
 CHECKPOINT = "checkpoint.npz"
 METRICS = "metrics.jsonl"
-REFLEX_FILE = "reflex.npz"
 
 REFLEX_PRESETS: dict[str, tuple[str, ReflexConfig]] = {
     "gpu": ("the real run on one GPU (default): 64 candidates x 32 falls per stance, 20 iterations", ReflexConfig()),
@@ -121,8 +122,18 @@ def run_reflex(cfg: ReflexConfig, run_dir: pathlib.Path, resume: bool = False, l
     return summary
 
 
-def main(config: ReflexConfig, resume: str = "") -> pathlib.Path:
-    """Run (or resume) a reflex search; returns its run directory."""
+CPU_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
+"""On a CPU, XLA's multi-threaded Eigen pool was seen to wedge (every thread idle, the result never ready) on these
+large vmapped rollouts, twice in two runs; with this flag (single-threaded Eigen) it did not. It changes nothing on
+a GPU. ``main`` adds it unless ``XLA_FLAGS`` already names the setting."""
+
+
+def main(config: ReflexConfig, resume: str = "", given: frozenset[str] = frozenset()) -> pathlib.Path:
+    """Run (or resume) a reflex search; returns its run directory. On ``resume`` the run's own config holds, except
+    ``iterations`` where ``given`` (the fields set on the command line) names it: the search then goes on to it."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" not in flags:  # before JAX starts its CPU backend
+        os.environ["XLA_FLAGS"] = f"{flags} {CPU_EIGEN_FLAG}".strip()
     from fallmace.experiment import CONFIG_FILE
     from fallmace.infra.cli import from_dict, write_config
     from fallmace.infra.runtime import enable_compilation_cache
@@ -137,7 +148,8 @@ def main(config: ReflexConfig, resume: str = "") -> pathlib.Path:
             raise SystemExit(f"--resume {run_dir}: no readable {CONFIG_FILE} ({e})") from None
         if not (run_dir / CHECKPOINT).is_file():
             raise SystemExit(f"--resume {run_dir}: no {CHECKPOINT} to continue from")
-        config = dataclasses.replace(saved, iterations=max(saved.iterations, config.iterations), progress=config.progress)
+        config = dataclasses.replace(saved, iterations=config.iterations if "iterations" in given else saved.iterations,
+                                     progress=config.progress)
     else:
         run_dir = pathlib.Path(config.out_dir) / (config.run_name or datetime.datetime.now().strftime("reflex-%Y%m%d-%H%M%S"))
     try:
@@ -161,19 +173,20 @@ def main(config: ReflexConfig, resume: str = "") -> pathlib.Path:
     return run_dir
 
 
-def parse_cli(args=None) -> tuple[ReflexConfig, str]:
-    """(config, resume) from the command line (``--preset`` picks the defaults); a bad value exits with one line."""
+def parse_cli(args=None) -> tuple[ReflexConfig, str, frozenset[str]]:
+    """(config, resume, the fields the command line sets) from the command line (``--preset`` picks the defaults); a
+    bad value exits with one line."""
     import argparse
     import sys
 
-    from fallmace.infra.cli import parse
+    from fallmace.infra.cli import given_fields, parse
 
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--resume", default="")
     known, rest = pre.parse_known_args(sys.argv[1:] if args is None else list(args))
     config = parse(ReflexConfig, REFLEX_PRESETS, "gpu", rest, description=__doc__.split("\n\n")[0],
                    prog="train_reflex.py")
-    return config, known.resume
+    return config, known.resume, frozenset(given_fields(ReflexConfig, rest))
 
 
 def cli() -> None:

@@ -30,6 +30,9 @@ from fallmace.deploy.reflex import REFLEX_FORMAT, ReflexSchedule
 from fallmace.infra.export_format import export_writer
 from fallmace.infra.storage import atomic_write
 
+REFLEX_FILE = "reflex.npz"
+"""The schedule's file in a train_reflex.py run directory."""
+
 
 @struct.dataclass
 class Reflex:

@@ -101,8 +101,7 @@ def fall_reflex(run, config):
     """The fall reflex that ``config.reflex`` names (a train_reflex.py run directory or its reflex.npz; None if none)."""
     if not config.reflex:
         return None
-    from fallmace.apps.train_reflex import REFLEX_FILE
-    from fallmace.body.reflex import load
+    from fallmace.body.reflex import REFLEX_FILE, load
 
     path = pathlib.Path(config.reflex)
     path = path / REFLEX_FILE if path.is_dir() else path
