@@ -127,56 +127,51 @@ def test_the_numpy_schedule_gives_the_controllers_targets(scene, kin, tmp_path):
 
 
 def test_the_reflex_waits_for_the_fall_and_zero_offsets_are_unplanned(scene, kin):
-    """A reflex with no offsets is Unplanned to the float; a large one changes nothing where the push does not topple
-    the robot (two feet, 1 N: the detector never fires) and changes the fall where it does (one foot, 6 N)."""
+    """A reflex with no offsets is Unplanned (to float32 rounding: 4e-6 N s on the 6 N fall); a large one changes
+    nothing where the push does not topple the robot (two feet, 1 N: the detector never fires) and changes the fall
+    where it does (one foot, 6 N)."""
     start = falls.starts(scene, np.array([0, 2]), np.array([1.0, 6.0], np.float32))
     sims, _ = falls.push_starts(scene, start, 0.1)
     kw = {"duration_s": 0.9}
     base, _ = falls.unplanned_falls(scene, sims, **kw)
     zero, _ = reflex.reflex_falls(scene, kin, _table(scene, kin, 0.0), sims, start.stance, **kw)
     big, _ = reflex.reflex_falls(scene, kin, _table(scene, kin, 0.5), sims, start.stance, **kw)
-    np.testing.assert_allclose(np.asarray(zero.max_window_impulse), np.asarray(base.max_window_impulse), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(zero.max_window_impulse), np.asarray(base.max_window_impulse), rtol=2e-5)
     assert float(base.max_window_impulse[0]) < 0.1  # two feet, 1 N: no fall
     np.testing.assert_allclose(float(big.max_window_impulse[0]), float(base.max_window_impulse[0]), rtol=1e-6)
     assert abs(float(big.max_window_impulse[1]) - float(base.max_window_impulse[1])) > 0.05
 
 
-def test_a_tiny_search_on_fixed_falls_beats_unplanned(scene, kin):
-    """Three iterations of 6 candidates on one fixed fall per stance: the schedule kept lowers the falls' mean cost
-    against Unplanned's (the zero reflex) by at least 10% (measured: see docs/reflex.md)."""
-    cfg = rs.ReflexConfig(iterations=3, population=6, elites=2, falls=1, eval_falls=1, fixed_falls=True, seed=3,
-                          duration_s=1.2, progress=False)
-    seen = []
-    state = rs.search(scene, kin, cfg, on_iteration=lambda st, m: seen.append(m))
-    assert [m["iteration"] for m in seen] == [1, 2, 3] and all("val_cost" in m for m in seen)
-    base = rs.unplanned_validation(scene, cfg)["cost"]
-    assert np.mean(state.best_cost) < 0.9 * np.mean(base), (state.best_cost, base)
-    json.dumps(seen)  # the metrics are plain JSON
-
-
-def test_train_reflex_writes_a_run_resumes_it_and_eval_loads_it(tmp_path, scene):
-    """train_reflex.py's run directory: every file, one metrics line per iteration across a resume, a checkpoint of
-    another configuration refused, bad command-line values refused by name, and eval.py's loader reading the
-    schedule (and refusing a missing one)."""
+def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, capsys):
+    """train_reflex.py on one fixed fall per stance, 6 candidates, 2 iterations then resumed to 3: every file, one
+    metrics line per iteration across the resume, and the schedule kept lowers the falls' mean cost against
+    Unplanned's (the zero reflex) by at least 10% (measured: docs/reflex.md). Then a checkpoint of
+    another configuration is refused, a bad command-line value is refused by name, and eval.py's loader reads the
+    schedule (and refuses a missing one)."""
     import types
 
     from fallmace.apps import train_reflex
     from fallmace.evaluation.report import fall_reflex
 
-    cfg = rs.ReflexConfig(iterations=1, population=6, elites=2, falls=1, eval_falls=1, fixed_falls=True, seed=3,
+    cfg = rs.ReflexConfig(iterations=2, population=6, elites=2, falls=1, eval_falls=1, fixed_falls=True, seed=3,
                           duration_s=1.2, progress=False, out_dir=str(tmp_path), run_name="r")
     run = train_reflex.main(cfg)
     for name in ("config.json", "metrics.jsonl", "checkpoint.npz", "reflex.npz", "reflex_curve.png", "summary.json"):
         assert (run / name).is_file(), name
-    train_reflex.main(dataclasses.replace(cfg, iterations=2), resume=str(run), given=frozenset({"iterations"}))
+    train_reflex.main(dataclasses.replace(cfg, iterations=3), resume=str(run), given=frozenset({"iterations"}))
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert [r["iteration"] for r in rows] == [1, 2]
+    assert [r["iteration"] for r in rows] == [1, 2, 3] and all("val_cost" in r for r in rows)
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["iterations"] == 2 and len(summary["validation_reflex"]["max_impulse"]) == 3
+    assert summary["iterations"] == 3 and len(summary["validation_reflex"]["max_impulse"]) == 3
+    kept, base = np.mean(summary["validation_reflex"]["cost"]), np.mean(summary["validation_unplanned"]["cost"])
+    print(f"tiny reflex search: mean validation cost {base:.3f} (Unplanned) -> {kept:.3f}")
+    assert kept < 0.9 * base, (kept, base)
     with pytest.raises(ValueError, match="another configuration"):
         train_reflex.load_checkpoint(run, dataclasses.replace(cfg, head_weight=0.5), 3, 18)
-    with pytest.raises(SystemExit, match="elites"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
         train_reflex.parse_cli(["--population", "4", "--elites", "4"])
+    assert "ReflexConfig.elites must be in [1, 3]; got 4" in capsys.readouterr().err
     fake = types.SimpleNamespace(experiment=types.SimpleNamespace(body=types.SimpleNamespace(scene=scene)))
     table = fall_reflex(fake, types.SimpleNamespace(reflex=str(run)))
     assert np.asarray(table.poses).shape == (3, 2, 8)
