@@ -55,6 +55,9 @@ class ReflexConfig:
     """Initial standard deviation of the delays (s)."""
     init_delays: tuple[float, ...] = (0.0, 0.1)
     """Initial mean delays (s), one per keyframe (the last value repeats if there are more keyframes)."""
+    init_from: str = ""
+    """A reflex (a train_reflex.py run directory or its reflex.npz) whose schedule is the initial mean, instead of
+    no offsets and ``init_delays``: a search that goes on from an earlier one with fresh deviations."""
     min_std: float = 0.02
     """Floor of every standard deviation (as a fraction of its initial value)."""
     smoothing: float = 0.3
@@ -110,13 +113,23 @@ class Gaussian:
     """(S, D) their standard deviations."""
 
 
-def initial(cfg: ReflexConfig, n_stances: int, n_groups: int) -> Gaussian:
-    """The first Gaussian: no offsets, the configured delays; the configured deviations."""
+def initial(cfg: ReflexConfig, n_stances: int, n_groups: int, scene: Scene | None = None) -> Gaussian:
+    """The first Gaussian: no offsets and the configured delays (or ``cfg.init_from``'s schedule, read for
+    ``scene``); the configured deviations."""
     k = cfg.keyframes
     delays = [cfg.init_delays[min(i, len(cfg.init_delays) - 1)] for i in range(k)]
-    mean = np.concatenate([np.zeros(k * n_groups), delays])
+    mean = np.tile(np.concatenate([np.zeros(k * n_groups), delays]), (n_stances, 1))
+    if cfg.init_from and scene is not None:
+        import pathlib
+
+        path = pathlib.Path(cfg.init_from)
+        start, _ = reflex.load(path / reflex.REFLEX_FILE if path.is_dir() else path, scene)
+        if np.shape(start.poses) != (n_stances, k, n_groups):
+            raise ValueError(f"ReflexConfig.init_from: {cfg.init_from} holds {np.shape(start.poses)} keyframe offsets, "
+                             f"not {(n_stances, k, n_groups)}")
+        mean = np.concatenate([np.asarray(start.poses).reshape(n_stances, -1), np.asarray(start.delays)], 1)
     std = np.concatenate([np.full(k * n_groups, cfg.init_pose_std), np.full(k, cfg.init_delay_std)])
-    return Gaussian(mean=np.tile(mean, (n_stances, 1)), std=np.tile(std, (n_stances, 1)))
+    return Gaussian(mean=mean, std=np.tile(std, (n_stances, 1)))
 
 
 def unpack(x, keyframes: int, n_groups: int) -> reflex.Reflex:
@@ -194,8 +207,8 @@ class SearchState:
     """(S,) its validation cost (inf before the first validation)."""
 
 
-def start_state(cfg: ReflexConfig, n_stances: int, n_groups: int) -> SearchState:
-    g = initial(cfg, n_stances, n_groups)
+def start_state(cfg: ReflexConfig, n_stances: int, n_groups: int, scene: Scene | None = None) -> SearchState:
+    g = initial(cfg, n_stances, n_groups, scene)
     return SearchState(iteration=0, gaussian=g, best=g.mean.copy(), best_cost=np.full(n_stances, np.inf))
 
 
@@ -220,7 +233,7 @@ def search(scene: Scene, kin: ik.Kinematics, cfg: ReflexConfig, state: SearchSta
     iteration ``on_iteration(state, metrics)`` is called (metrics: the iteration's figures, a dict); it is the only
     way back to the caller (progress, metrics file, checkpoint)."""
     n_st, n_gr = len(scene.spec.stances), kin.lo.shape[0]
-    state = start_state(cfg, n_st, n_gr) if state is None else state
+    state = start_state(cfg, n_st, n_gr, scene) if state is None else state
     floor = cfg.min_std * initial(cfg, n_st, n_gr).std
     val = validation_falls(scene, cfg)
     for it in range(state.iteration, cfg.iterations):
