@@ -164,7 +164,8 @@ def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, caps
     summary = json.loads((run / "summary.json").read_text())
     assert summary["iterations"] == 3 and len(summary["validation_reflex"]["max_impulse"]) == 3
     kept, base = np.mean(summary["validation_reflex"]["cost"]), np.mean(summary["validation_unplanned"]["cost"])
-    print(f"tiny reflex search: mean validation cost {base:.3f} (Unplanned) -> {kept:.3f}")
+    with capsys.disabled():
+        print(f"\ntiny reflex search: mean validation cost {base:.3f} (Unplanned) -> {kept:.3f}")
     assert kept < 0.9 * base, (kept, base)
     with pytest.raises(ValueError, match="another configuration"):
         train_reflex.load_checkpoint(run, dataclasses.replace(cfg, head_weight=0.5), 3, 18)
