@@ -14,17 +14,27 @@ and the MACE policy. ``--preset cpu`` is a real run on a CPU's cores,
 
 from __future__ import annotations
 
-import dataclasses
-import datetime
-import json
 import os
-import pathlib
-import time
 
-import numpy as np
+CPU_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
+"""On a CPU, XLA's multi-threaded Eigen pool wedged (every thread idle, the result never ready) in three CPU runs of
+the search, in their first to third iteration; a run with this flag (single-threaded Eigen) in its environment from
+the start went 18 iterations without it. Set in ``main``, after JAX had been imported, the flag did not prevent it,
+so this entry point sets it before anything imports JAX, unless ``XLA_FLAGS`` already names the setting. It changes
+nothing on a GPU."""
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CPU_EIGEN_FLAG}".strip()
 
-from fallmace.body.reflex import REFLEX_FILE
-from fallmace.body.reflex_search import ReflexConfig
+import dataclasses  # noqa: E402  (after the flag)
+import datetime  # noqa: E402
+import json  # noqa: E402
+import pathlib  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from fallmace.body.reflex import REFLEX_FILE  # noqa: E402
+from fallmace.body.reflex_search import ReflexConfig  # noqa: E402
 
 CHECKPOINT = "checkpoint.npz"
 METRICS = "metrics.jsonl"
@@ -122,18 +132,9 @@ def run_reflex(cfg: ReflexConfig, run_dir: pathlib.Path, resume: bool = False, l
     return summary
 
 
-CPU_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
-"""On a CPU, XLA's multi-threaded Eigen pool was seen to wedge (every thread idle, the result never ready) on these
-large vmapped rollouts, twice in two runs; with this flag (single-threaded Eigen) it did not. It changes nothing on
-a GPU. ``main`` adds it unless ``XLA_FLAGS`` already names the setting."""
-
-
 def main(config: ReflexConfig, resume: str = "", given: frozenset[str] = frozenset()) -> pathlib.Path:
     """Run (or resume) a reflex search; returns its run directory. On ``resume`` the run's own config holds, except
     ``iterations`` where ``given`` (the fields set on the command line) names it: the search then goes on to it."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_multi_thread_eigen" not in flags:  # before JAX starts its CPU backend
-        os.environ["XLA_FLAGS"] = f"{flags} {CPU_EIGEN_FLAG}".strip()
     from fallmace.experiment import CONFIG_FILE
     from fallmace.infra.cli import from_dict, write_config
     from fallmace.infra.runtime import enable_compilation_cache
