@@ -17,11 +17,11 @@ from __future__ import annotations
 import os
 
 CPU_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
-"""On a CPU, XLA's multi-threaded Eigen pool wedged (every thread idle, the result never ready) in three CPU runs of
-the search, in their first to third iteration; a run with this flag (single-threaded Eigen) in its environment from
-the start went 18 iterations without it. Set in ``main``, after JAX had been imported, the flag did not prevent it,
-so this entry point sets it before anything imports JAX, unless ``XLA_FLAGS`` already names the setting. It changes
-nothing on a GPU."""
+"""On a CPU the search's process wedged (every XLA thread idle, a result never ready) in four of five runs; this
+known workaround for XLA's CPU Eigen pool (single-threaded Eigen) was set in one run that went 18 iterations and
+in one that wedged after 5: it helps at most, and the checkpoint of every iteration (``--resume``) is what makes a
+wedge harmless (docs/reflex.md). XLA must see it before JAX loads, so this entry point sets it before anything
+imports JAX, unless ``XLA_FLAGS`` already names the setting. It changes nothing on a GPU."""
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CPU_EIGEN_FLAG}".strip()
 
