@@ -20,7 +20,7 @@ CPU_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 """On a CPU the search's process wedged (every XLA thread idle, a result never ready) in four of five runs; this
 known workaround for XLA's CPU Eigen pool (single-threaded Eigen) was set in one run that went 18 iterations and
 in one that wedged after 5: it helps at most, and the checkpoint of every iteration (``--resume``) is what makes a
-wedge harmless (docs/reflex.md). XLA must see it before JAX loads, so this entry point sets it before anything
+wedge harmless (docs/reflex.md). So that XLA sees it however early it reads its flags, this entry point sets it before anything
 imports JAX, unless ``XLA_FLAGS`` already names the setting. It changes nothing on a GPU."""
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CPU_EIGEN_FLAG}".strip()
