@@ -69,6 +69,23 @@ def model(spec, tables):
 
 
 @pytest.fixture(scope="session")
+def scene(spec):
+    """The BioloidGP's MJX scene. One object for the session: the rollouts are jitted with the scene as a static
+    argument (hashed by identity), so the tests that share it share their compiled code."""
+    from fallmace.body.scene import make_scene
+
+    return make_scene(spec)
+
+
+@pytest.fixture(scope="session")
+def kin(scene):
+    """The stopper-triangle IK's static pieces of ``scene``."""
+    from fallmace.body import ik
+
+    return ik.make_kinematics(scene)
+
+
+@pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory, table_cache, request):
     """A 4-iteration train.py run on the quick preset: (run directory, its parent), shared by the training and eval
     tests. Once it has cached the quick preset's tables, the two-process scale test's job starts on them."""

@@ -8,17 +8,6 @@ import pytest
 
 from fallmace.body import contacts, falls, ik, reference
 from fallmace.body.projection import project
-from fallmace.body.scene import make_scene
-
-
-@pytest.fixture(scope="module")
-def scene(spec):
-    return make_scene(spec)
-
-
-@pytest.fixture(scope="module")
-def kin(scene):
-    return ik.make_kinematics(scene)
 
 
 def _rotation(axis, angle):

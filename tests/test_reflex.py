@@ -7,20 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from fallmace.body import falls, ik, reflex
+from fallmace.body import falls, reflex
 from fallmace.body import reflex_search as rs
-
-
-@pytest.fixture(scope="module")
-def scene(spec):
-    from fallmace.body.scene import make_scene
-
-    return make_scene(spec)
-
-
-@pytest.fixture(scope="module")
-def kin(scene):
-    return ik.make_kinematics(scene)
 
 
 def _table(scene, kin, value: float) -> reflex.Reflex:
