@@ -130,18 +130,14 @@ def test_the_reflex_waits_for_the_fall_and_zero_offsets_are_unplanned(scene, kin
     assert abs(float(big.max_window_impulse[1]) - float(base.max_window_impulse[1])) > 0.05
 
 
-def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, capsys, monkeypatch):
+def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, capsys):
     """train_reflex.py on one fixed fall per stance, 6 candidates, 2 iterations then resumed to 3: every file, one
     metrics line per iteration across the resume, and the schedule kept lowers the falls' mean cost against
     Unplanned's (the zero reflex) by at least 10% (measured: docs/reflex.md). Then a checkpoint of
     another configuration is refused, a bad command-line value is refused by name, and eval.py's loader reads the
     schedule (and refuses a missing one)."""
-    import os
     import types
 
-    # The entry point sets XLA_FLAGS for the process it starts (its JAX is loaded later); this process's JAX is loaded
-    # already, and the tests after this one must not inherit the setting in their subprocesses.
-    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
     from fallmace.apps import train_reflex
     from fallmace.evaluation.report import fall_reflex
 

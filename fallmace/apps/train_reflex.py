@@ -14,27 +14,16 @@ and the MACE policy. ``--preset cpu`` is a real run on a CPU's cores,
 
 from __future__ import annotations
 
-import os
+import dataclasses
+import datetime
+import json
+import pathlib
+import time
 
-CPU_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
-"""On a CPU the search's process wedged (every XLA thread idle, a result never ready) in four of five runs; this
-known workaround for XLA's CPU Eigen pool (single-threaded Eigen) was set in one run that went 18 iterations and
-in one that wedged after 5: it helps at most, and the checkpoint of every iteration (``--resume``) is what makes a
-wedge harmless (docs/reflex.md). So that XLA sees it however early it reads its flags, this entry point sets it before anything
-imports JAX, unless ``XLA_FLAGS`` already names the setting. It changes nothing on a GPU."""
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CPU_EIGEN_FLAG}".strip()
+import numpy as np
 
-import dataclasses  # noqa: E402  (after the flag)
-import datetime  # noqa: E402
-import json  # noqa: E402
-import pathlib  # noqa: E402
-import time  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from fallmace.body.reflex import REFLEX_FILE  # noqa: E402
-from fallmace.body.reflex_search import ReflexConfig  # noqa: E402
+from fallmace.body.reflex import REFLEX_FILE
+from fallmace.body.reflex_search import ReflexConfig
 
 CHECKPOINT = "checkpoint.npz"
 METRICS = "metrics.jsonl"
