@@ -30,9 +30,9 @@ METRICS = "metrics.jsonl"
 
 REFLEX_PRESETS: dict[str, tuple[str, ReflexConfig]] = {
     "gpu": ("the real run on one GPU (default): 64 candidates x 32 falls per stance, 20 iterations", ReflexConfig()),
-    "cpu": ("a real run on a CPU's cores: 12 candidates x 4 falls per stance, 12 iterations, 72 falls per MJX call "
-            "(about 20 min on 2 cores)",
-            ReflexConfig(iterations=12, population=12, elites=3, falls=4, eval_falls=6, chunk=72)),
+    "cpu": ("a real run on a CPU's cores: 12 candidates x 4 falls per stance, 12 iterations, 32 falls per MJX call "
+            "(about 12 min on 2 cores)",
+            ReflexConfig(iterations=12, population=12, elites=3, falls=4, eval_falls=6, chunk=32)),
     "quick": ("a smoke run: 4 candidates x 2 falls per stance, 2 iterations",
               ReflexConfig(iterations=2, population=4, elites=2, falls=2, eval_falls=2)),
 }

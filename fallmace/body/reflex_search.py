@@ -78,7 +78,8 @@ class ReflexConfig:
     """Run directory name (default: reflex-<timestamp>)."""
     chunk: int = 0
     """Falls per MJX call (0: every candidate's falls in one batch, as on a GPU). The last chunk is padded to the same
-    size, so one compiled rollout serves them all."""
+    size, so one compiled rollout serves them all. On a CPU keep it at 32 or less: larger calls can deadlock in
+    jaxlib's batched Cholesky kernel (docs/rl.md)."""
     progress: bool = True
     """Print a line per iteration."""
 
