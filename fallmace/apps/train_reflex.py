@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import json
 import pathlib
 import time
@@ -73,18 +74,28 @@ def load_checkpoint(run_dir: pathlib.Path, cfg: ReflexConfig, n_stances: int, n_
                        best=saved["best"], best_cost=saved["best_cost"])
 
 
+@functools.lru_cache(maxsize=4)
+def _scene_and_kinematics(robot: str):
+    """One scene (and IK) per robot in a process. The rollouts are jitted with the scene as a static argument, hashed
+    by identity: a second search in the same process (a resume) then reuses the compiled rollouts instead of reading
+    its own just-written executables back from JAX's persistent cache, which aborted the process on this CPU."""
+    from fallmace.body import ik
+    from fallmace.body.scene import make_scene
+    from fallmace.model.robot import load_robot
+
+    scene = make_scene(load_robot(robot))
+    return scene, ik.make_kinematics(scene)
+
+
 def run_reflex(cfg: ReflexConfig, run_dir: pathlib.Path, resume: bool = False, log=print) -> dict:
     """The search of ``cfg`` in ``run_dir`` (resumed from its checkpoint if ``resume``); returns the summary."""
     import jax
 
-    from fallmace.body import ik, reflex, reflex_search
-    from fallmace.body.scene import make_scene
+    from fallmace.body import reflex, reflex_search
     from fallmace.infra.plots import reflex_curve
     from fallmace.infra.storage import atomic_write
-    from fallmace.model.robot import load_robot
 
-    scene = make_scene(load_robot(cfg.robot))
-    kin = ik.make_kinematics(scene)
+    scene, kin = _scene_and_kinematics(cfg.robot)
     n_st, n_gr = len(scene.spec.stances), kin.lo.shape[0]
     n_params = cfg.keyframes * (n_gr + 1)
     state = load_checkpoint(run_dir, cfg, n_st, n_params) if resume else None
