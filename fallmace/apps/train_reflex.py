@@ -100,7 +100,8 @@ def run_reflex(cfg: ReflexConfig, run_dir: pathlib.Path, resume: bool = False, l
     n_params = cfg.keyframes * (n_gr + 1)
     state = load_checkpoint(run_dir, cfg, n_st, n_params) if resume else None
     t0 = time.time()
-    baseline = reflex_search.unplanned_validation(scene, cfg)
+    val = reflex_search.validation_falls(scene, cfg)  # pushed once: the baseline, the search and the kept schedule
+    baseline = reflex_search.unplanned_validation(scene, cfg, val)
     names = [s.name for s in scene.spec.stances]
 
     def on_iteration(st, metrics):
@@ -109,17 +110,17 @@ def run_reflex(cfg: ReflexConfig, run_dir: pathlib.Path, resume: bool = False, l
             f.write(json.dumps(metrics) + "\n")
         save_checkpoint(run_dir, cfg, st)
         if cfg.progress:
-            val = metrics.get("val_max_impulse")
-            text = " ".join(f"{n} {v:.3f}" for n, v in zip(names, val)) if val else "-"
+            shown = metrics.get("val_max_impulse")
+            text = " ".join(f"{n} {v:.3f}" for n, v in zip(names, shown)) if shown else "-"
             log(f"iteration {st.iteration}/{cfg.iterations}: validation max impulse {text} "
                 f"(Unplanned {' '.join(f'{v:.3f}' for v in baseline['max_impulse'])}), {metrics['wall_s']:.0f} s")
 
-    state = reflex_search.search(scene, kin, cfg, state, on_iteration)
+    state = reflex_search.search(scene, kin, cfg, state, on_iteration, val)
     best = reflex_search.unpack(state.best, cfg.keyframes, n_gr)
     reflex.save(run_dir / REFLEX_FILE, scene, kin, best,
                 {"keyframes": cfg.keyframes, "validation_cost": state.best_cost.tolist()})
     kept = reflex_search.stance_figures(
-        reflex_search.run_candidates(scene, kin, reflex_search.validation_falls(scene, cfg), state.best[:, None],
+        reflex_search.run_candidates(scene, kin, val, state.best[:, None],
                                      cfg.eval_falls, cfg), cfg, n_st)
     rows = [json.loads(line) for line in (run_dir / METRICS).read_text().splitlines() if line.strip()]
     reflex_curve(run_dir / "reflex_curve.png", rows, names, baseline["max_impulse"])

@@ -229,14 +229,15 @@ def validation_falls(scene: Scene, cfg: ReflexConfig):
 
 
 def search(scene: Scene, kin: ik.Kinematics, cfg: ReflexConfig, state: SearchState | None = None,
-           on_iteration=None) -> SearchState:
+           on_iteration=None, val=None) -> SearchState:
     """Run the cross-entropy method to ``cfg.iterations`` (from ``state``, a resumed search, if given). After every
     iteration ``on_iteration(state, metrics)`` is called (metrics: the iteration's figures, a dict); it is the only
-    way back to the caller (progress, metrics file, checkpoint)."""
+    way back to the caller (progress, metrics file, checkpoint). ``val``: the pushed validation falls, if the caller
+    has them already (``validation_falls``)."""
     n_st, n_gr = len(scene.spec.stances), kin.lo.shape[0]
     state = start_state(cfg, n_st, n_gr, scene) if state is None else state
     floor = cfg.min_std * initial(cfg, n_st, n_gr).std
-    val = validation_falls(scene, cfg)
+    val = validation_falls(scene, cfg) if val is None else val
     for it in range(state.iteration, cfg.iterations):
         k_falls, k_sample = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), it))
         sims = val if cfg.fixed_falls else \
@@ -260,7 +261,8 @@ def search(scene: Scene, kin: ik.Kinematics, cfg: ReflexConfig, state: SearchSta
     return state
 
 
-def unplanned_validation(scene: Scene, cfg: ReflexConfig) -> dict:
+def unplanned_validation(scene: Scene, cfg: ReflexConfig, val=None) -> dict:
     """The validation falls' figures under Unplanned (the baseline), per stance."""
-    summary, _ = falls.unplanned_falls(scene, validation_falls(scene, cfg), duration_s=cfg.duration_s)
+    val = validation_falls(scene, cfg) if val is None else val
+    summary, _ = falls.unplanned_falls(scene, val, duration_s=cfg.duration_s)
     return stance_figures(summary, cfg, len(scene.spec.stances))
