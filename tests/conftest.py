@@ -7,10 +7,11 @@ import pathlib
 
 import pytest
 
-from fallmace.infra.runtime import enable_compilation_cache
+from fallmace.infra.runtime import enable_compilation_cache, start_backends
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 enable_compilation_cache(os.environ.get("JAX_COMPILATION_CACHE_DIR") or ROOT / ".cache" / "jax")
+start_backends()  # XLA's CPU pool at one thread: MJX's batched Cholesky deadlocks it otherwise (docs/rl.md)
 
 
 def pytest_collection_finish(session):

@@ -30,12 +30,13 @@ def main(cache_dir: str) -> dict:
     from fallmace.config import PRESETS, DPConfig, LearnerConfig
     from fallmace.experiment import build_experiment
     from fallmace.infra import sharding
-    from fallmace.infra.runtime import enable_compilation_cache
+    from fallmace.infra.runtime import enable_compilation_cache, start_backends
     from fallmace.learning import learner
     from fallmace.model.initial import sample_initial_states
     from fallmace.planning.planner import experience, load_planner
 
     enable_compilation_cache()
+    start_backends()
     out = {"devices": jax.device_count(), "seconds": {}}
     clock = [time.perf_counter()]
 

@@ -25,7 +25,7 @@ def main(config: FinetuneConfig) -> dict:
     from fallmace.body.finetune import CHECKPOINT, run_finetune
     from fallmace.experiment import CONFIG_FILE, load_run
     from fallmace.infra.cli import write_config
-    from fallmace.infra.runtime import enable_compilation_cache
+    from fallmace.infra.runtime import enable_compilation_cache, start_backends
 
     out = output_dir(config)
     if out.resolve() == pathlib.Path(config.run_dir).resolve():
@@ -35,6 +35,7 @@ def main(config: FinetuneConfig) -> dict:
     if config.resume and not (out / CHECKPOINT).exists():
         raise SystemExit(f"--resume: {out} holds no {CHECKPOINT}")
     enable_compilation_cache()
+    start_backends()  # before any JAX computation: MJX's batched Cholesky on the CPU
     try:
         run = load_run(config.run_dir)
     except ValueError as e:

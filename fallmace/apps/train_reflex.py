@@ -138,10 +138,11 @@ def main(config: ReflexConfig, resume: str = "", given: frozenset[str] = frozens
     ``iterations`` where ``given`` (the fields set on the command line) names it: the search then goes on to it."""
     from fallmace.experiment import CONFIG_FILE
     from fallmace.infra.cli import from_dict, write_config
-    from fallmace.infra.runtime import enable_compilation_cache
+    from fallmace.infra.runtime import enable_compilation_cache, start_backends
     from fallmace.infra.storage import DirectoryInUse, claim_directory
 
     enable_compilation_cache()
+    start_backends()  # before any JAX computation: MJX's batched Cholesky on the CPU
     if resume:
         run_dir = pathlib.Path(resume)
         try:

@@ -26,6 +26,38 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> pathlib.P
     return target
 
 
+LAPACK_INLINE_JAXLIB = (0, 11)
+"""The first jaxlib line whose batched LAPACK kernels run each batch inline instead of splitting it over XLA's CPU
+thread pool (docs/rl.md, "The CPU deadlock")."""
+
+
+def start_backends() -> bool:
+    """Start JAX's backends with XLA's CPU thread pool at one thread where jaxlib's batched LAPACK kernels would
+    otherwise deadlock it; returns True where it did so.
+
+    jaxlib before 0.11 splits a batched Cholesky factorisation over that pool and waits for the pieces. MJX's step
+    has two independent factorisations that XLA runs at once, and with a pool of two or more threads each can hold a
+    thread while waiting for pieces that only the other's thread could run: the process stops, at 0% CPU (every
+    batched MJX call of 256 falls on a 2-core CPU did, at its first call). The pool is sized from the process's CPU
+    affinity when the CPU client starts, so the affinity is narrowed to one core for that moment and restored at
+    once: compilation keeps its threads, the pool has one, and each factorisation runs inline. A no-op (False) where
+    the backends have already started or jaxlib is newer. Call it before the first JAX computation."""
+    import jax
+    import jaxlib
+    from jax._src import xla_bridge
+
+    version = tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
+    if version >= LAPACK_INLINE_JAXLIB or xla_bridge.backends_are_initialized() or not hasattr(os, "sched_setaffinity"):
+        return False
+    cores = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(cores)})
+    try:
+        jax.devices()
+    finally:
+        os.sched_setaffinity(0, cores)
+    return True
+
+
 def machine_memory() -> tuple[int, int]:
     """(host, device) memory of this process (bytes): the host's physical memory, or its cgroup limit where lower, and
     the first local JAX device's memory limit (the host's where the device reports none, as on the CPU)."""
