@@ -37,6 +37,36 @@ def pytest_unconfigure(config):
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def release_compiled_code(request):
+    """Drop JAX's compiled programs after each test module. On the CPU every compiled kernel is a few memory
+    mappings of its own (one MJX program: about 670 kernels, 2,000 mappings), freed only with its executable; the
+    suite in one process would pass Linux's default limit of 65,530 mappings (``vm.max_map_count``), past which
+    XLA's next mapping fails and the process dies (docs/rl.md, "The test process's crashes"). What a later module
+    needs again is read back from the persistent cache. The largest count seen is in the summary."""
+    yield
+    import gc
+
+    import jax
+
+    maps = pathlib.Path("/proc/self/maps")
+    if maps.exists():
+        request.config.mapping_counts.append((len(maps.read_text().splitlines()), request.module.__name__))
+    jax.clear_caches()
+    gc.collect()
+
+
+def pytest_configure(config):
+    config.mapping_counts = []
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    if config.mapping_counts:
+        count, module = max(config.mapping_counts)
+        terminalreporter.write_line(f"memory mappings at a module's end: at most {count} ({module}; the limit is "
+                                    f"vm.max_map_count, 65,530 by default)")
+
+
 @pytest.fixture
 def scale_job(request):
     """The background job of the requesting test (``scale_jobs.STARTERS``)."""
