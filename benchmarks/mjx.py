@@ -40,7 +40,7 @@ from fallmace.body.controllers import PolicyInputs, policy_control, policy_trian
 from fallmace.config import PRESETS
 from fallmace.evaluation.compare import median_time
 from fallmace.experiment import build_experiment, load_run
-from fallmace.infra.runtime import enable_compilation_cache, start_backends
+from fallmace.infra.runtime import prepare_mjx_process
 
 PUSH_S = 0.1  # the push phase (s), as falls.push_phase
 
@@ -174,8 +174,7 @@ def main() -> None:
     ap.add_argument("--finetune-falls", type=int, default=0, help="with --run: time a fine-tuning iteration of this many falls")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
-    enable_compilation_cache()
-    start_backends()  # MJX batches on the CPU: docs/rl.md, "The CPU deadlock"
+    prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
     # The robot's experiment: the run's with --run, else the quick preset's (only its robot and MJX scene are used
     # then; its DP tables are the cheapest to build).
     run = load_run(args.run, args.cache_dir or None) if args.run else None

@@ -22,7 +22,7 @@ import time
 
 import jax
 
-from fallmace.infra.runtime import enable_compilation_cache, start_backends
+from fallmace.infra.runtime import prepare_mjx_process
 from fallmace.rl.config import PPO_PRESETS
 from fallmace.rl.training import make_env
 
@@ -52,8 +52,7 @@ def main() -> None:
     ap.add_argument("--ppo-updates", type=int, default=0, help="timed PPO updates per batch size (0: none)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
-    enable_compilation_cache()
-    start_backends()  # MJX batches on the CPU: docs/rl.md, "The CPU deadlock"
+    prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
     env = make_env(PPO_PRESETS[args.preset][1])
     rows = []
     for b in args.batches:

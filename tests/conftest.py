@@ -2,16 +2,14 @@
 the pieces the unit tests test one by one; and ``tiny_run``, a train.py run (wired by ``fallmace.experiment``).
 Tests and workers that need the wired pieces build them with ``fallmace.experiment.build_experiment`` or ``load_run``."""
 
-import os
 import pathlib
 
 import pytest
 
-from fallmace.infra.runtime import enable_compilation_cache, start_backends
+from fallmace.infra.runtime import prepare_mjx_process
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-enable_compilation_cache(os.environ.get("JAX_COMPILATION_CACHE_DIR") or ROOT / ".cache" / "jax")
-start_backends()  # XLA's CPU pool at one thread: MJX's batched Cholesky deadlocks it otherwise (docs/rl.md)
+prepare_mjx_process(ROOT / ".cache" / "jax")  # $JAX_COMPILATION_CACHE_DIR first; XLA's CPU pool at one thread (docs/rl.md)
 
 
 def pytest_collection_finish(session):

@@ -30,13 +30,12 @@ def main(cache_dir: str) -> dict:
     from fallmace.config import PRESETS, DPConfig, LearnerConfig
     from fallmace.experiment import build_experiment
     from fallmace.infra import sharding
-    from fallmace.infra.runtime import enable_compilation_cache, start_backends
+    from fallmace.infra.runtime import prepare_mjx_process
     from fallmace.learning import learner
     from fallmace.model.initial import sample_initial_states
     from fallmace.planning.planner import experience, load_planner
 
-    enable_compilation_cache()
-    start_backends()
+    prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
     out = {"devices": jax.device_count(), "seconds": {}}
     clock = [time.perf_counter()]
 

@@ -29,13 +29,11 @@ PROBE = textwrap.dedent("""
 def test_start_backends_leaves_one_pool_thread_and_the_affinity_as_it_was():
     import json
 
-    import jaxlib
-
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
-    old = tuple(int(p) for p in jaxlib.__version__.split(".")[:2]) < runtime.LAPACK_INLINE_JAXLIB
+    old = runtime.lapack_splits_batches()
     assert got["started"] is old and got["again"] is False  # a second call (backends started) does nothing
     assert got["after"] == got["before"]  # compilation and the rest of the process keep every core
     if old:

@@ -30,11 +30,10 @@ def main(config: EvalConfig) -> pathlib.Path:
     """Evaluate a finished run as ``config`` says; returns the output directory. Bad input exits with one line."""
     from fallmace.evaluation.report import run_evaluation
     from fallmace.experiment import load_run
-    from fallmace.infra.runtime import enable_compilation_cache, start_backends
+    from fallmace.infra.runtime import prepare_mjx_process
 
     try:
-        enable_compilation_cache()
-        start_backends()  # before any JAX computation: MJX's batched Cholesky on the CPU
+        prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
         run = load_run(config.run_dir, config.cache_dir or None)
         out = pathlib.Path(config.out) if config.out else config.run_dir / "eval"
         run_evaluation(run, config, out)

@@ -25,7 +25,7 @@ def main(config: FinetuneConfig) -> dict:
     from fallmace.body.finetune import CHECKPOINT, run_finetune
     from fallmace.experiment import CONFIG_FILE, load_run
     from fallmace.infra.cli import write_config
-    from fallmace.infra.runtime import enable_compilation_cache, start_backends
+    from fallmace.infra.runtime import prepare_mjx_process
 
     out = output_dir(config)
     if out.resolve() == pathlib.Path(config.run_dir).resolve():
@@ -34,8 +34,7 @@ def main(config: FinetuneConfig) -> dict:
         raise SystemExit(f"{out} already holds a fine-tuning run; pass --resume or another --out")
     if config.resume and not (out / CHECKPOINT).exists():
         raise SystemExit(f"--resume: {out} holds no {CHECKPOINT}")
-    enable_compilation_cache()
-    start_backends()  # before any JAX computation: MJX's batched Cholesky on the CPU
+    prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
     try:
         run = load_run(config.run_dir)
     except ValueError as e:

@@ -23,12 +23,11 @@ def main(config: PPOConfig, resume: str = "") -> pathlib.Path:
     """Run (or resume) a PPO run; returns its run directory."""
     from fallmace.experiment import CONFIG_FILE
     from fallmace.infra.cli import from_dict, write_config
-    from fallmace.infra.runtime import enable_compilation_cache, start_backends
+    from fallmace.infra.runtime import prepare_mjx_process
     from fallmace.infra.storage import DirectoryInUse, claim_directory
     from fallmace.rl.training import CHECKPOINT, run_ppo
 
-    enable_compilation_cache()
-    start_backends()  # before any JAX computation: MJX's batched Cholesky on the CPU
+    prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
     if resume:
         run_dir = pathlib.Path(resume)
         import json

@@ -77,8 +77,8 @@ def load_checkpoint(run_dir: pathlib.Path, cfg: ReflexConfig, n_stances: int, n_
 @functools.lru_cache(maxsize=4)
 def _scene_and_kinematics(robot: str):
     """One scene (and IK) per robot in a process. The rollouts are jitted with the scene as a static argument, hashed
-    by identity: a second search in the same process (a resume) then reuses the compiled rollouts instead of reading
-    its own just-written executables back from JAX's persistent cache, which aborted the process on this CPU."""
+    by identity: a second search in the same process (a resume) then reuses the compiled rollouts instead of
+    compiling, or reading back from the persistent cache, a second copy of each."""
     from fallmace.body import ik
     from fallmace.body.scene import make_scene
     from fallmace.model.robot import load_robot
@@ -138,11 +138,10 @@ def main(config: ReflexConfig, resume: str = "", given: frozenset[str] = frozens
     ``iterations`` where ``given`` (the fields set on the command line) names it: the search then goes on to it."""
     from fallmace.experiment import CONFIG_FILE
     from fallmace.infra.cli import from_dict, write_config
-    from fallmace.infra.runtime import enable_compilation_cache, start_backends
+    from fallmace.infra.runtime import prepare_mjx_process
     from fallmace.infra.storage import DirectoryInUse, claim_directory
 
-    enable_compilation_cache()
-    start_backends()  # before any JAX computation: MJX's batched Cholesky on the CPU
+    prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
     if resume:
         run_dir = pathlib.Path(resume)
         try:

@@ -78,8 +78,8 @@ class ReflexConfig:
     """Run directory name (default: reflex-<timestamp>)."""
     chunk: int = 0
     """Falls per MJX call (0: every candidate's falls in one batch, as on a GPU). The last chunk is padded to the same
-    size, so one compiled rollout serves them all. On a CPU keep it at 32 or less: larger calls can deadlock in
-    jaxlib's batched Cholesky kernel (docs/rl.md)."""
+    size, so one compiled rollout serves them all. Smaller calls bound a CPU's memory; train_reflex.py starts JAX so that
+    no call size deadlocks jaxlib's batched Cholesky (docs/rl.md, "The CPU deadlock")."""
     progress: bool = True
     """Print a line per iteration."""
 

@@ -31,6 +31,13 @@ LAPACK_INLINE_JAXLIB = (0, 11)
 thread pool (docs/rl.md, "The CPU deadlock")."""
 
 
+def lapack_splits_batches() -> bool:
+    """Whether this jaxlib splits batched LAPACK kernels over XLA's CPU pool (older than ``LAPACK_INLINE_JAXLIB``)."""
+    import jaxlib
+
+    return tuple(int(p) for p in jaxlib.__version__.split(".")[:2]) < LAPACK_INLINE_JAXLIB
+
+
 def start_backends() -> bool:
     """Start JAX's backends with XLA's CPU thread pool at one thread where jaxlib's batched LAPACK kernels would
     otherwise deadlock it; returns True where it did so.
@@ -43,11 +50,9 @@ def start_backends() -> bool:
     once: compilation keeps its threads, the pool has one, and each factorisation runs inline. A no-op (False) where
     the backends have already started or jaxlib is newer. Call it before the first JAX computation."""
     import jax
-    import jaxlib
     from jax._src import xla_bridge
 
-    version = tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
-    if version >= LAPACK_INLINE_JAXLIB or xla_bridge.backends_are_initialized() or not hasattr(os, "sched_setaffinity"):
+    if not lapack_splits_batches() or xla_bridge.backends_are_initialized() or not hasattr(os, "sched_setaffinity"):
         return False
     cores = os.sched_getaffinity(0)
     os.sched_setaffinity(0, {min(cores)})
@@ -56,6 +61,15 @@ def start_backends() -> bool:
     finally:
         os.sched_setaffinity(0, cores)
     return True
+
+
+def prepare_mjx_process(path: str | os.PathLike | None = None) -> pathlib.Path:
+    """The process-level JAX settings of an entry point that steps MJX batches: the persistent compilation cache
+    (``enable_compilation_cache(path)``, whose directory it returns), then ``start_backends``. Call it before the
+    first JAX computation."""
+    target = enable_compilation_cache(path)
+    start_backends()
+    return target
 
 
 def machine_memory() -> tuple[int, int]:
