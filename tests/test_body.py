@@ -170,6 +170,26 @@ def test_full_body_tables_from_synthetic_falls():
     assert "| a | 3 | policy | hands 0.50 | 0.400 | 0.50 | 3.0 |" in md and "+60%" in md
 
 
+def test_direction_table_bins_pushes_by_sector(tmp_path):
+    """Falls binned into 45° sectors by push direction (the wrap at 180° included), per controller, with the table
+    and the polar plot."""
+    from fallmace.evaluation import full_body as evaluate
+    from fallmace.evaluation import full_body_report as outputs
+    from fallmace.infra import plots
+
+    falls_ = [(10.0, 1.0, 0.5), (-20.0, 2.0, 1.0), (22.5, 3.0, 3.0), (179.0, 4.0, 2.0), (-170.0, 6.0, 1.0)]
+    rows = [{"controller": c, "push_angle_deg": a, "max_impulse": j, "head_peak_g": 10 * j, "tumbled": c == "joint" and a > 170}
+            for a, ju, jj in falls_ for c, j in (("unplanned", ju), ("joint", jj))]
+    d = {e["direction_deg"]: e for e in evaluate.direction_summary(rows)}
+    assert sorted(d) == [-180.0, 0.0, 45.0]  # 22.5° opens the 45° sector; 179° and -170° share the back one
+    assert d[0.0]["n_falls"] == 2 and d[0.0]["mean_max_impulse"] == {"unplanned": 1.5, "joint": 0.75}
+    assert d[-180.0]["mean_max_impulse"]["unplanned"] == pytest.approx(5.0) and d[-180.0]["tumbles"]["joint"] == 1
+    lines = outputs.direction_table(list(d.values()), ["unplanned", "joint"])
+    assert "| -180 | 2 | 5.000 [0] | 1.500 (-70%) [1] |" in lines
+    plots.direction_plot(tmp_path / "d.png", list(d.values()), {"unplanned": "Unplanned", "joint": "PPO"})
+    assert (tmp_path / "d.png").stat().st_size > 1000
+
+
 def test_fall_detection_is_the_energy_test():
     """The policy engages only when the pendulum passes the vertical: dtheta1^2 > 2 g (1 - cos theta1) / r1."""
     from fallmace.body.controllers import is_falling

@@ -109,3 +109,25 @@ def sweep_summary(rows: list[dict]) -> dict:
                    "n_falls": sum(r["controller"] == controllers[0] for r in sub)}
         out[st] |= {f"{c}_reduction_vs_unplanned": 1 - mean[c] / mean["unplanned"] for c in controllers if c != "unplanned"}
     return out
+
+
+def direction_summary(rows: list[dict], sectors: int = 8) -> list[dict]:
+    """Mean max impulse, head peak and tumbles per push-direction sector and controller, from rows with a
+    ``push_angle_deg`` field (0° a push from behind, forward; positive turns it to the robot's left); sectors are
+    ``360/sectors`` wide, centred on multiples of that width, each holding the directions in [centre - width/2,
+    centre + width/2). Each entry: ``{"direction_deg", "n_falls", "mean_max_impulse": {c: ..},
+    "mean_head_peak_g": {c: ..}, "tumbles": {c: ..}}``; empty sectors are left out."""
+    width = 360.0 / sectors
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    out = []
+    for k in range(sectors):
+        centre = ((k * width + 180.0) % 360.0) - 180.0
+        sub = [r for r in rows if -width / 2 <= ((r["push_angle_deg"] - centre + 180.0) % 360.0) - 180.0 < width / 2]
+        if not sub:
+            continue
+        per = {c: [r for r in sub if r["controller"] == c] for c in controllers}
+        out.append({"direction_deg": float(centre), "n_falls": len(per[controllers[0]]),
+                    "mean_max_impulse": {c: float(np.mean([r["max_impulse"] for r in v])) for c, v in per.items()},
+                    "mean_head_peak_g": {c: float(np.mean([r["head_peak_g"] for r in v])) for c, v in per.items()},
+                    "tumbles": {c: int(sum(bool(r["tumbled"]) for r in v)) for c, v in per.items()}})
+    return out

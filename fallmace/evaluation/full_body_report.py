@@ -126,9 +126,15 @@ def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig
     rows = evaluate.scenario_rows(spec, start.stance, start.push, results, s0)
     for r, i in zip(rows, np.repeat(np.arange(n), len(results))):
         r["push_s"], r["push_offset_m"] = float(start.push_s[i]), float(np.linalg.norm(start.push_offset[i]))
+        r["push_angle_deg"] = float(np.degrees(start.push_angle[i]))
     write_csv(out / "random_falls.csv", rows)
     log(f"randomised set: {n} falls x {len(results)} controllers in {wall:.0f} s")
-    return {"n": n, "seed": seed, "config": dataclasses.asdict(cfg), "wall_s": wall, "summary": evaluate.sweep_summary(rows)}
+    summary = {"n": n, "seed": seed, "config": dataclasses.asdict(cfg), "wall_s": wall,
+               "summary": evaluate.sweep_summary(rows)}
+    if cfg.push_angle_max > 0:
+        summary["directions"] = evaluate.direction_summary(rows)
+        plots.direction_plot(out / "directions.png", summary["directions"], {c: NAMES.get(c, c) for c in results})
+    return summary
 
 
 def targets(summary: dict) -> list[dict]:
@@ -178,6 +184,25 @@ def _set_table(per_stance: dict, controllers: list[str]) -> list[str]:
     return lines
 
 
+def direction_table(directions: list[dict], controllers: list[str]) -> list[str]:
+    """Markdown rows of ``evaluate.direction_summary``: per push-direction sector, each controller's mean max impulse
+    with its change against Unplanned, and its tumbles. The DP and the MACE policies plan in the sagittal plane only:
+    off it their figures measure a controller used outside its model."""
+    sagittal = [c for c in controllers if c in ("dp", "policy", evaluate.FINETUNED)]
+    note = (f"{', '.join(NAMES.get(c, c) for c in sagittal)}: sagittal models, used here outside their plane "
+            "(a push within 22.5° of forward is the only sector they model)." if sagittal else "")
+    head = " | ".join(NAMES.get(c, c) for c in controllers)
+    lines = ["Push direction: 0° a push from behind (a forward fall), 90° from the robot's right (a fall to its left), "
+             "180° from the front. Mean max impulse (N s), its change against Unplanned, [tumbles]. " + note, "",
+             f"| direction (°) | falls | {head} |", "|---|---|" + "---|" * len(controllers)]
+    for d in directions:
+        m, t = d["mean_max_impulse"], d["tumbles"]
+        cells = [f"{m[c]:.3f}" + ("" if c == "unplanned" else f" ({100 * (m[c] / m['unplanned'] - 1):+.0f}%)")
+                 + f" [{t[c]}]" for c in controllers]
+        lines.append(f"| {d['direction_deg']:.0f} | {d['n_falls']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def markdown(summary: dict) -> str:
     controllers = summary.get("controllers", list(evaluate.CONTROLLERS))
     lines = ["# Full-body falls (MJX)", "", "## The 2017 cases (Table I)", "",
@@ -206,6 +231,9 @@ def markdown(summary: dict) -> str:
         lines += ["", f"## Randomised set ({r['n']} falls, seed {r['seed']}, {r['wall_s']:.0f} s for all controllers)", "",
                   f"Jitter: {r['config']} (`random_falls.csv`, `random_falls.npz`).", ""]
         lines += _set_table(r["summary"], controllers)
+        if r.get("directions"):
+            lines += ["", "### By push direction", ""] + direction_table(r["directions"], controllers)
+            lines += ["", "![max impulse by push direction](directions.png)"]
     if summary.get("targets"):
         lines += ["", "## Targets", "", "| target | controller | measured | met |", "|---|---|---|---|"]
         lines += [f"| {t['target']} | {t['controller']} | {t['value']} | {'yes' if t['met'] else 'no'} |"

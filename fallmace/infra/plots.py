@@ -143,3 +143,23 @@ def reflex_curve(path: pathlib.Path, rows: list[dict], stances, unplanned) -> No
                 label=f"reflex, {name}")
         ax.axhline(unplanned[i], color=f"C{i}", ls="--", lw=1, label=f"Unplanned, {name} ({unplanned[i]:.3f})")
     _finish(path, fig, ax, "cross-entropy iteration", "validation mean max impulse (N s)", "", {"fontsize": 7})
+
+
+def direction_plot(path: pathlib.Path, directions: list[dict], names: dict) -> None:
+    """Mean max impulse against push direction (polar; 0° a push from behind, counter-clockwise to the robot's
+    left), one closed line per controller, from ``full_body.direction_summary``."""
+    import numpy as np
+
+    plt = _pyplot()
+    fig = plt.figure(figsize=(5, 5), dpi=110)
+    ax = fig.add_subplot(projection="polar")
+    angle = np.radians([d["direction_deg"] for d in directions] + [directions[0]["direction_deg"]])
+    for c, label in names.items():
+        values = [d["mean_max_impulse"][c] for d in directions]
+        ax.plot(angle, values + values[:1], marker="o", ms=3, label=label)
+    ax.set_theta_zero_location("N")
+    ax.set_title("mean max impulse (N s) by push direction", fontsize=9)
+    ax.legend(fontsize=7, loc="lower left", bbox_to_anchor=(-0.1, -0.12))
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
