@@ -11,9 +11,10 @@ from fallmace.body import falls, reflex
 from fallmace.body import reflex_search as rs
 
 
-def _table(scene, kin, value: float) -> reflex.Reflex:
+def _table(scene, kin, value: float, delays=(0.0, 0.1), trigger: str = "time") -> reflex.Reflex:
     s, g = len(scene.spec.stances), kin.lo.shape[0]
-    return reflex.Reflex(poses=np.full((s, 2, g), value, np.float32), delays=np.tile(np.float32([0.0, 0.1]), (s, 1)))
+    return reflex.Reflex(poses=np.full((s, 2, g), value, np.float32), delays=np.tile(np.float32(delays), (s, 1)),
+                         trigger=trigger)
 
 
 # --- pure pieces: the schedule's targets, the CEM's sampling and refit --------------------------------------------------
@@ -62,6 +63,11 @@ def test_the_config_refuses_bad_values_by_name():
         rs.ReflexConfig(fixed_falls=True, falls=3, eval_falls=2)
     with pytest.raises(ValueError, match="duration_s"):
         rs.ReflexConfig(duration_s=0.1)
+    with pytest.raises(ValueError, match="trigger must be one of"):
+        rs.ReflexConfig(trigger="sound")
+    g = rs.initial(rs.ReflexConfig(trigger="pitch", init_pitch=(0.2, 0.3), init_pitch_std=0.1), 3, 8)
+    np.testing.assert_allclose(g.mean[:, -2:], [[0.2, 0.3]] * 3)
+    np.testing.assert_allclose(g.std[:, -2:], 0.1)
 
 
 def test_reflex_file_round_trips_and_refuses_what_does_not_fit(scene, kin, tmp_path):
@@ -97,18 +103,32 @@ def test_the_numpy_schedule_gives_the_controllers_targets(scene, kin, tmp_path):
                           delays=np.tile(np.float32([0.02, 0.1]), (s, 1)))
     reflex.save(tmp_path / "r.npz", scene, kin, table)
     sched = ReflexSchedule.load(tmp_path / "r.npz")
+    assert sched.trigger == "time"
     for i, name in enumerate(sched.stances):
         ctrl = np.asarray(scene.stance_ctrl[i])
         st = reflex.reflex_state(kin, scene.stance_qpos[i], ctrl, table.poses[i], table.delays[i])
-        np.testing.assert_allclose(sched.targets(name, ctrl, 0.0), ctrl)
-        np.testing.assert_allclose(sched.targets(name, ctrl, 0.05), np.asarray(st.targets[0]), atol=1e-6)
-        np.testing.assert_allclose(sched.targets(name, ctrl, 0.5), np.asarray(st.targets[1]), atol=1e-6)
+        assert [sched.keyframe(name, t) for t in (-0.1, 0.0, 0.05, 0.5)] == [-1, -1, 0, 1]
+        np.testing.assert_allclose(sched.targets(name, ctrl, -1), ctrl)
+        np.testing.assert_allclose(sched.targets(name, ctrl, 0), np.asarray(st.targets[0]), atol=1e-6)
+        np.testing.assert_allclose(sched.targets(name, ctrl, 1), np.asarray(st.targets[1]), atol=1e-6)
     with pytest.raises(InputError, match="stance must be one of"):
-        sched.targets("lying", ctrl, 0.1)
+        sched.targets("lying", ctrl, 0)
     with pytest.raises(InputError, match="start_targets must have shape"):
-        sched.targets("one_foot", ctrl[:3], 0.1)
+        sched.targets("one_foot", ctrl[:3], 0)
+    with pytest.raises(InputError, match="reached must be in"):
+        sched.targets("one_foot", ctrl, 2)
     with pytest.raises(InputError, match="seconds_since_fall"):
-        sched.targets("one_foot", ctrl, float("nan"))
+        sched.keyframe("one_foot", float("nan"))
+    # A pitch-triggered reflex: keyframe k once the torso has pitched past the thresholds' running sum, latched.
+    reflex.save(tmp_path / "p.npz", scene, kin, dataclasses.replace(table, delays=table.delays * 0 + np.float32([0.3, 0.4]),
+                                                                    trigger="pitch"))
+    sched = ReflexSchedule.load(tmp_path / "p.npz")
+    assert sched.trigger == "pitch" and reflex.load(tmp_path / "p.npz", scene)[0].trigger == "pitch"
+    assert [sched.keyframe("one_foot", 0.2, p) for p in (0.1, 0.3, 0.69, 0.71)] == [-1, 0, 0, 1]
+    assert sched.keyframe("one_foot", -0.01, 1.0) == -1  # not before the fall is detected
+    assert sched.keyframe("one_foot", 0.3, 0.1, reached=1) == 1  # a torso that swings back keeps its keyframe
+    with pytest.raises(InputError, match="torso_pitch"):
+        sched.keyframe("one_foot", 0.2)
 
 
 # --- the controller in MJX ----------------------------------------------------------------------------------------------
@@ -123,11 +143,19 @@ def test_the_reflex_waits_for_the_fall_and_zero_offsets_are_unplanned(scene, kin
     kw = {"duration_s": 0.9}
     base, _ = falls.unplanned_falls(scene, sims, **kw)
     zero, _ = reflex.reflex_falls(scene, kin, _table(scene, kin, 0.0), sims, start.stance, **kw)
-    big, _ = reflex.reflex_falls(scene, kin, _table(scene, kin, 0.5), sims, start.stance, **kw)
+    big, _ = reflex.reflex_falls(scene, kin, _table(scene, kin, 0.5, (0.0, 0.0)), sims, start.stance, **kw)
     np.testing.assert_allclose(np.asarray(zero.max_window_impulse), np.asarray(base.max_window_impulse), rtol=2e-5)
     assert float(base.max_window_impulse[0]) < 0.1  # two feet, 1 N: no fall
     np.testing.assert_allclose(float(big.max_window_impulse[0]), float(base.max_window_impulse[0]), rtol=1e-6)
     assert abs(float(big.max_window_impulse[1]) - float(base.max_window_impulse[1])) > 0.05
+    # Pitch-triggered: thresholds of 0 rad start both keyframes at the onset, as the time reflex above does; a
+    # threshold the torso never reaches leaves the fall Unplanned's.
+    pitch = reflex.Reflex(poses=np.full((2, 2, kin.lo.shape[0]), 0.5, np.float32),
+                          delays=np.float32([[0.0, 0.0], [9.0, 0.0]]), trigger="pitch")
+    both = jax.tree.map(lambda x: x[np.array([1, 1])], sims)
+    p, _ = reflex.reflex_falls(scene, kin, pitch, both, np.array([0, 1]), **kw)
+    np.testing.assert_allclose(float(p.max_window_impulse[0]), float(big.max_window_impulse[1]), rtol=1e-5)
+    np.testing.assert_allclose(float(p.max_window_impulse[1]), float(base.max_window_impulse[1]), rtol=2e-5)
 
 
 def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, capsys):

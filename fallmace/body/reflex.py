@@ -3,8 +3,14 @@
 The reflex is a joint-space controller (``rollout.Controller``) with no model
 of the fall: it holds the stance until the projected state is falling
 (``controllers.is_falling``, the detector the MACE policy uses), then sets the
-actuators' targets to keyframe 0 after ``delays[0]`` s, to keyframe 1
-``delays[1]`` s later, and so on, holding the last one. A keyframe is an
+actuators' targets to keyframe 0, then keyframe 1, and so on, holding the last
+one. Its ``trigger`` says when each keyframe starts: ``"time"``, ``delays[0]``
+s after the onset, keyframe 1 ``delays[1]`` s later, and so on (open loop);
+``"pitch"``, once the torso's pitch (the IMU's, ``rollout.FallSim.pitch``: 0
+upright, forward positive) has reached ``delays[0]`` rad, keyframe 1 at
+``delays[0] + delays[1]`` rad, and so on (the reflex reads how far the body
+has turned, so a fast fall and a slow one meet the floor in the same pose).
+A keyframe once started stays started. A keyframe is an
 offset (rad) of each of the robot's sagittal joint groups (``robot.toml``'s
 feasibility groups: hip pitch, knee and ankle pitch per leg, shoulder and
 elbow shared by the arms, mirrored as ``ik.Kinematics`` mirrors them) from the
@@ -33,6 +39,9 @@ from fallmace.infra.storage import atomic_write
 REFLEX_FILE = "reflex.npz"
 """The schedule's file in a train_reflex.py run directory."""
 
+TRIGGERS = ("time", "pitch")
+"""What starts each keyframe: the time since the onset (s) or the torso's pitch (rad); see the module's docstring."""
+
 
 @struct.dataclass
 class Reflex:
@@ -41,7 +50,10 @@ class Reflex:
     poses: jax.Array
     """(S, K, G) keyframe offsets of the joint groups from the start pose's targets (rad), per stance."""
     delays: jax.Array
-    """(S, K) s: keyframe 0 starts ``delays[0]`` after the onset, keyframe k ``delays[k]`` after keyframe k - 1."""
+    """(S, K) s (``trigger`` "time"): keyframe 0 starts ``delays[0]`` after the onset, keyframe k ``delays[k]`` after
+    keyframe k - 1; rad ("pitch"): keyframe k starts at the torso pitch ``delays[0] + ... + delays[k]``."""
+    trigger: str = struct.field(pytree_node=False, default="time")
+    """``TRIGGERS``: what starts each keyframe."""
 
 
 @struct.dataclass
@@ -51,9 +63,11 @@ class ReflexState:
     targets: jax.Array
     """(K, nu) the keyframes' actuator targets."""
     starts: jax.Array
-    """(K,) each keyframe's start after the onset (s)."""
+    """(K,) each keyframe's start: after the onset (s), or the torso pitch (rad), as the trigger says."""
     onset: jax.Array
     """Time the fall was detected (s; inf until then)."""
+    reached: jax.Array
+    """The last keyframe started (-1: none yet)."""
 
 
 @struct.dataclass
@@ -62,6 +76,8 @@ class ReflexInputs:
 
     gravity: float = struct.field(pytree_node=False, default=9.8)
     """The abstract model's g (m/s^2) that ``is_falling`` judges the projected state by."""
+    trigger: str = struct.field(pytree_node=False, default="time")
+    """``TRIGGERS``: what starts each keyframe."""
 
 
 def reflex_state(kin: ik.Kinematics, qpos0, ctrl0, poses, delays) -> ReflexState:
@@ -73,17 +89,20 @@ def reflex_state(kin: ik.Kinematics, qpos0, ctrl0, poses, delays) -> ReflexState
     at = lambda z: ik.actuator_targets(kin, qpos0, z)  # noqa: E731
     targets = jax.vmap(lambda off: ctrl0 + (at(jnp.clip(z0 + off, lo, hi)) - at(z0)))(jnp.asarray(poses, z0.dtype))
     starts = jnp.cumsum(jnp.maximum(jnp.asarray(delays, z0.dtype), 0.0))
-    return ReflexState(targets=targets, starts=starts, onset=jnp.asarray(jnp.inf, z0.dtype))
+    return ReflexState(targets=targets, starts=starts, onset=jnp.asarray(jnp.inf, z0.dtype), reached=jnp.int32(-1))
 
 
 def reflex_control(scene: Scene, sim: FallSim, cs: ReflexState, inputs: ReflexInputs):
     """Hold the start pose until the fall is detected, then the keyframe that has started last."""
     falling = is_falling(project(scene, sim.data, sim.contact), inputs.gravity)
     onset = jnp.where(jnp.isinf(cs.onset) & falling, sim.data.time, cs.onset)
-    begun = sim.data.time >= onset + cs.starts  # (K,)
-    k = jnp.sum(begun) - 1
+    if inputs.trigger == "pitch":
+        begun = (sim.data.time >= onset) & (sim.pitch >= cs.starts)  # (K,)
+    else:
+        begun = sim.data.time >= onset + cs.starts
+    k = jnp.maximum(cs.reached, jnp.sum(begun) - 1).astype(jnp.int32)
     targets = jnp.where(k >= 0, cs.targets[jnp.maximum(k, 0)], sim.ctrl0)
-    return targets, cs.replace(onset=onset)
+    return targets, cs.replace(onset=onset, reached=k)
 
 
 def reflex_falls(scene: Scene, kin: ik.Kinematics, reflex: Reflex, sims, stance, gravity: float = 9.8, **kw):
@@ -91,7 +110,8 @@ def reflex_falls(scene: Scene, kin: ik.Kinematics, reflex: Reflex, sims, stance,
     stance = jnp.asarray(stance, jnp.int32)
     poses, delays = jnp.asarray(reflex.poses)[stance], jnp.asarray(reflex.delays)[stance]
     cs = jax.vmap(lambda q, c, p, d: reflex_state(kin, q, c, p, d))(sims.qpos0, sims.ctrl0, poses, delays)
-    return falls.continue_falls(scene, reflex_control, sims, cs, inputs=ReflexInputs(gravity=gravity), **kw)
+    inputs = ReflexInputs(gravity=gravity, trigger=reflex.trigger)
+    return falls.continue_falls(scene, reflex_control, sims, cs, inputs=inputs, **kw)
 
 
 def group_names(scene: Scene) -> list[str]:
@@ -103,7 +123,7 @@ def save(path, scene: Scene, kin: ik.Kinematics, reflex: Reflex, extra: dict | N
     """Write ``reflex.npz`` atomically: the schedule, its actuator target offsets at each stance's keyframe (the
     numpy deployment's), and a meta naming the robot, its stances and the joint groups."""
     meta = {"format": REFLEX_FORMAT, "robot": scene.spec.name, "stances": [s.name for s in scene.spec.stances],
-            "groups": group_names(scene), **(extra or {})}
+            "groups": group_names(scene), "trigger": reflex.trigger, **(extra or {})}
     poses, delays = np.asarray(reflex.poses, np.float32), np.asarray(reflex.delays, np.float32)
     at_stance = jax.vmap(lambda q, c, p, d: reflex_state(kin, q, c, p, d).targets)
     targets = np.asarray(at_stance(jnp.asarray(scene.stance_qpos, jnp.float32), jnp.asarray(scene.stance_ctrl, jnp.float32),
@@ -122,4 +142,4 @@ def load(path, scene: Scene | None = None) -> tuple[Reflex, dict]:
         if (meta["robot"], meta["stances"], meta["groups"]) != mine:
             raise ValueError(f"{path} was written for robot {meta['robot']!r} (stances {meta['stances']}, groups "
                              f"{meta['groups']}), not {mine[0]!r} (stances {mine[1]}, groups {mine[2]})")
-    return Reflex(poses=sched.poses, delays=sched.delays), meta
+    return Reflex(poses=sched.poses, delays=sched.delays, trigger=sched.trigger), meta

@@ -33,6 +33,9 @@ class ReflexConfig:
     """Robot: a folder name under fallmace/robots/ or a path to a robot folder."""
     keyframes: int = 2
     """Keyframes of each stance's schedule."""
+    trigger: str = "time"
+    """What starts each keyframe (``reflex.TRIGGERS``): "time", delays (s) from the detected onset (open loop), or
+    "pitch", the torso's pitch (rad) reaching thresholds (the reflex reads how far the fall has gone)."""
     iterations: int = 20
     """Cross-entropy iterations."""
     population: int = 64
@@ -54,7 +57,13 @@ class ReflexConfig:
     init_delay_std: float = 0.05
     """Initial standard deviation of the delays (s)."""
     init_delays: tuple[float, ...] = (0.0, 0.1)
-    """Initial mean delays (s), one per keyframe (the last value repeats if there are more keyframes)."""
+    """Initial mean delays (s), one per keyframe (the last value repeats if there are more keyframes); trigger
+    "time"."""
+    init_pitch: tuple[float, ...] = (0.2, 0.3)
+    """Initial mean pitch increments (rad), one per keyframe (the last value repeats); trigger "pitch": keyframe k
+    starts at their running sum (0.2 and 0.5 rad: from upright to lying face down is 1.57)."""
+    init_pitch_std: float = 0.15
+    """Initial standard deviation of the pitch increments (rad); trigger "pitch"."""
     init_from: str = ""
     """A reflex (a train_reflex.py run directory or its reflex.npz) whose schedule is the initial mean, instead of
     no offsets and ``init_delays``: a search that goes on from an earlier one with fresh deviations."""
@@ -93,10 +102,15 @@ class ReflexConfig:
             raise ValueError(f"{n}.falls must equal eval_falls ({self.eval_falls}) with fixed_falls; got {self.falls}")
         _check(n, "init_pose_std", self.init_pose_std, 0.0, 3.0, lo_open=True)
         _check(n, "init_delay_std", self.init_delay_std, 0.0, 1.0, lo_open=True)
+        _check(n, "init_pitch_std", self.init_pitch_std, 0.0, 1.5, lo_open=True)
+        if self.trigger not in reflex.TRIGGERS:
+            raise ValueError(f"{n}.trigger must be one of {reflex.TRIGGERS}; got {self.trigger!r}")
         for d in self.init_delays:
             _check(n, "init_delays", d, 0.0, 1.0)
-        if not self.init_delays:
-            raise ValueError(f"{n}.init_delays must name at least one delay")
+        for d in self.init_pitch:
+            _check(n, "init_pitch", d, 0.0, 3.2)
+        if not self.init_delays or not self.init_pitch:
+            raise ValueError(f"{n}.init_delays and init_pitch must name at least one value each")
         _check(n, "min_std", self.min_std, 0.0, 1.0)
         _check(n, "smoothing", self.smoothing, 0.0, 1.0, hi_open=True)
         _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
@@ -109,7 +123,7 @@ class Gaussian:
     """The search distribution of every stance (numpy)."""
 
     mean: np.ndarray
-    """(S, D) the parameters' means: K x G offsets (rad), then K delays (s)."""
+    """(S, D) the parameters' means: K x G offsets (rad), then K delays (s, or rad with the pitch trigger)."""
     std: np.ndarray
     """(S, D) their standard deviations."""
 
@@ -118,26 +132,31 @@ def initial(cfg: ReflexConfig, n_stances: int, n_groups: int, scene: Scene | Non
     """The first Gaussian: no offsets and the configured delays (or ``cfg.init_from``'s schedule, read for
     ``scene``); the configured deviations."""
     k = cfg.keyframes
-    delays = [cfg.init_delays[min(i, len(cfg.init_delays) - 1)] for i in range(k)]
+    first = cfg.init_pitch if cfg.trigger == "pitch" else cfg.init_delays
+    delays = [first[min(i, len(first) - 1)] for i in range(k)]
     mean = np.tile(np.concatenate([np.zeros(k * n_groups), delays]), (n_stances, 1))
     if cfg.init_from and scene is not None:
         import pathlib
 
         path = pathlib.Path(cfg.init_from)
         start, _ = reflex.load(path / reflex.REFLEX_FILE if path.is_dir() else path, scene)
+        if start.trigger != cfg.trigger:
+            raise ValueError(f"ReflexConfig.init_from: {cfg.init_from} is a {start.trigger!r}-triggered reflex, not "
+                             f"{cfg.trigger!r}")
         if np.shape(start.poses) != (n_stances, k, n_groups):
             raise ValueError(f"ReflexConfig.init_from: {cfg.init_from} holds {np.shape(start.poses)} keyframe offsets, "
                              f"not {(n_stances, k, n_groups)}")
         mean = np.concatenate([np.asarray(start.poses).reshape(n_stances, -1), np.asarray(start.delays)], 1)
-    std = np.concatenate([np.full(k * n_groups, cfg.init_pose_std), np.full(k, cfg.init_delay_std)])
+    delay_std = cfg.init_pitch_std if cfg.trigger == "pitch" else cfg.init_delay_std
+    std = np.concatenate([np.full(k * n_groups, cfg.init_pose_std), np.full(k, delay_std)])
     return Gaussian(mean=mean, std=np.tile(std, (n_stances, 1)))
 
 
-def unpack(x, keyframes: int, n_groups: int) -> reflex.Reflex:
+def unpack(x, keyframes: int, n_groups: int, trigger: str = "time") -> reflex.Reflex:
     """(..., D) parameters -> the reflex they stand for, (..., K, G) poses and (..., K) delays (clipped at 0)."""
     x = jnp.asarray(x)
     poses = x[..., : keyframes * n_groups].reshape(*x.shape[:-1], keyframes, n_groups)
-    return reflex.Reflex(poses=poses, delays=jnp.maximum(x[..., keyframes * n_groups:], 0.0))
+    return reflex.Reflex(poses=poses, delays=jnp.maximum(x[..., keyframes * n_groups:], 0.0), trigger=trigger)
 
 
 def stance_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig) -> falls.Starts:
@@ -159,7 +178,8 @@ def run_candidates(scene: Scene, kin: ik.Kinematics, sims, params, n_falls: int,
     s, p, _ = params.shape
     idx = (np.arange(s)[:, None, None] * n_falls + np.arange(n_falls)[None, None, :]) + np.zeros((1, p, 1), int)
     tiled = jax.tree.map(lambda x: x[idx.reshape(-1)], sims)
-    sched = unpack(np.repeat(params, n_falls, axis=1).reshape(s * p * n_falls, -1), cfg.keyframes, kin.lo.shape[0])
+    sched = unpack(np.repeat(params, n_falls, axis=1).reshape(s * p * n_falls, -1), cfg.keyframes, kin.lo.shape[0],
+                   cfg.trigger)
     cs = jax.vmap(lambda q, c, po, de: reflex.reflex_state(kin, q, c, po, de))(tiled.qpos0, tiled.ctrl0, sched.poses,
                                                                                 sched.delays)
     return _rollout(scene, tiled, cs, cfg)
@@ -174,7 +194,7 @@ def _rollout(scene: Scene, sims, cs, cfg: ReflexConfig) -> falls.FallSummary:
         idx = np.minimum(np.arange(lo, lo + size), b - 1)  # the last chunk padded with its last fall
         pick = lambda tree: jax.tree.map(lambda x: x[idx], tree)  # noqa: E731
         summary, _ = falls.continue_falls(scene, reflex.reflex_control, pick(sims), pick(cs), duration_s=cfg.duration_s,
-                                          inputs=reflex.ReflexInputs())
+                                          inputs=reflex.ReflexInputs(trigger=cfg.trigger))
         pieces.append(jax.tree.map(lambda x: np.asarray(x)[: min(size, b - lo)], summary))
     return jax.tree.map(lambda *x: np.concatenate(x), *pieces)
 

@@ -1,12 +1,17 @@
 """The learned fall reflex with numpy alone (no JAX): for deployment on a robot.
 
     reflex = ReflexSchedule.load("runs/<reflex run>/reflex.npz")
-    targets = reflex.targets("one_foot", start_targets, seconds_since_fall)   # (nu,) joint position targets (rad)
+    reached = -1                                  # at each control tick once the fall is detected:
+    reached = reflex.keyframe("one_foot", seconds_since_fall, torso_pitch, reached)
+    targets = reflex.targets("one_foot", start_targets, reached)   # (nu,) joint position targets (rad)
 
 The robot holds its stance until it detects a fall (the projected abstract
 state is falling: ``fallmace.body.controllers.is_falling``, docs/reflex.md),
-then sends ``targets`` with the time since that moment; before the first
-keyframe starts they are ``start_targets`` unchanged. ``start_targets`` are
+then, every tick, finds the keyframe reached from the time since that moment
+(``trigger`` "time") or from the torso's pitch (rad, 0 upright, forward
+positive: the IMU's; ``trigger`` "pitch"), and sends its targets; before the
+first keyframe starts they are ``start_targets`` unchanged. A keyframe once
+reached stays reached (pass the last ``reached`` back). ``start_targets`` are
 the actuator targets that held the pose when the fall began. A keyframe moves
 the robot's sagittal joint groups (``groups`` in the file) by its offsets, as
 actuator target offsets measured at the stance's keyframe (``offsets``); the
@@ -47,8 +52,12 @@ class ReflexSchedule:
             raise ValueError(f"{where}: arrays {shapes} do not fit {s} stances x K keyframes x {g} groups")
         self.meta, self.poses, self.delays, self.offsets = meta, poses, delays, offsets
         self.stances: list[str] = list(meta["stances"])
+        self.trigger: str = meta.get("trigger", "time")
+        """What starts each keyframe: "time" (since the fall's onset) or "pitch" (the torso's)."""
+        if self.trigger not in ("time", "pitch"):
+            raise ValueError(f"{where}: trigger must be 'time' or 'pitch'; got {self.trigger!r}")
         self.starts = np.cumsum(np.maximum(delays, 0.0), axis=1)
-        """(S, K) each keyframe's start after the fall's onset (s)."""
+        """(S, K) each keyframe's start: after the fall's onset (s), or the torso pitch (rad)."""
 
     @classmethod
     def load(cls, path) -> ReflexSchedule:
@@ -62,18 +71,39 @@ class ReflexSchedule:
     def action_size(self) -> int:
         return self.offsets.shape[2]
 
-    def targets(self, stance: str, start_targets, seconds_since_fall: float) -> np.ndarray:
-        """(nu,) the actuator targets ``seconds_since_fall`` s after the fall was detected (negative: not yet)."""
+    def _stance(self, stance: str) -> int:
         if stance not in self.stances:
             raise InputError(f"stance must be one of {self.stances}; got {stance!r}")
+        return self.stances.index(stance)
+
+    def keyframe(self, stance: str, seconds_since_fall: float, torso_pitch: float | None = None, reached: int = -1) -> int:
+        """The last keyframe started (-1: none yet) ``seconds_since_fall`` s after the fall was detected (negative:
+        not yet), at the torso pitch ``torso_pitch`` (rad; needed by a "pitch" reflex), ``reached`` the one returned at
+        the tick before."""
+        s = self._stance(stance)
+        t = real_array(seconds_since_fall, "seconds_since_fall")
+        if t.shape != () or not np.isfinite(t):
+            raise InputError(f"seconds_since_fall must be one finite number (s); got {t!r}")
+        if self.trigger == "pitch":
+            if torso_pitch is None:
+                raise InputError("torso_pitch (rad) is needed: this reflex's keyframes start at torso pitches")
+            pitch = real_array(torso_pitch, "torso_pitch")
+            if pitch.shape != () or not np.isfinite(pitch):
+                raise InputError(f"torso_pitch must be one finite number (rad); got {pitch!r}")
+            begun = (float(t) >= 0.0) & (float(pitch) >= self.starts[s])
+        else:
+            begun = float(t) >= self.starts[s]
+        return max(int(reached), int(np.sum(begun)) - 1)
+
+    def targets(self, stance: str, start_targets, reached: int) -> np.ndarray:
+        """(nu,) the actuator targets once keyframe ``reached`` has started (``keyframe``; -1: the start targets)."""
+        s = self._stance(stance)
         start = real_array(start_targets, "start_targets")
         if start.shape != (self.action_size,):
             raise InputError(f"start_targets must have shape ({self.action_size},); got {start.shape}")
         if not np.all(np.isfinite(start)):
             raise_first_bad(~np.isfinite(start), start, "start_targets", "finite")
-        t = real_array(seconds_since_fall, "seconds_since_fall")
-        if t.shape != () or not np.isfinite(t):
-            raise InputError(f"seconds_since_fall must be one finite number (s); got {t!r}")
-        s = self.stances.index(stance)
-        k = int(np.sum(float(t) >= self.starts[s])) - 1
+        k = int(reached)
+        if not -1 <= k < self.offsets.shape[1]:
+            raise InputError(f"reached must be in [-1, {self.offsets.shape[1] - 1}]; got {reached!r}")
         return start.astype(np.float64) + (self.offsets[s, k] if k >= 0 else 0.0)
