@@ -129,6 +129,13 @@ def test_the_numpy_schedule_gives_the_controllers_targets(scene, kin, tmp_path):
     assert sched.keyframe("one_foot", 0.3, 0.1, reached=1) == 1  # a torso that swings back keeps its keyframe
     with pytest.raises(InputError, match="torso_pitch"):
         sched.keyframe("one_foot", 0.2)
+    # A push-triggered one: keyframe k at the times' running sum after the push began, never before the onset.
+    reflex.save(tmp_path / "q.npz", scene, kin, dataclasses.replace(table, trigger="push"))
+    sched = ReflexSchedule.load(tmp_path / "q.npz")
+    assert [sched.keyframe("one_foot", 0.0, seconds_since_push=t) for t in (0.01, 0.05, 0.13)] == [-1, 0, 1]
+    assert sched.keyframe("one_foot", -0.01, seconds_since_push=0.5) == -1
+    with pytest.raises(InputError, match="seconds_since_push"):
+        sched.keyframe("one_foot", 0.2)
 
 
 # --- the controller in MJX ----------------------------------------------------------------------------------------------
@@ -156,6 +163,10 @@ def test_the_reflex_waits_for_the_fall_and_zero_offsets_are_unplanned(scene, kin
     p, _ = reflex.reflex_falls(scene, kin, pitch, both, np.array([0, 1]), **kw)
     np.testing.assert_allclose(float(p.max_window_impulse[0]), float(big.max_window_impulse[1]), rtol=1e-5)
     np.testing.assert_allclose(float(p.max_window_impulse[1]), float(base.max_window_impulse[1]), rtol=2e-5)
+    # Push-triggered: times already past at the onset start the keyframes at the onset, as the time reflex above.
+    push = reflex.Reflex(poses=pitch.poses[:1], delays=np.float32([[0.0, 0.0]]), trigger="push")
+    q, _ = reflex.reflex_falls(scene, kin, push, jax.tree.map(lambda x: x[1:], sims), np.array([0]), **kw)
+    np.testing.assert_allclose(float(q.max_window_impulse[0]), float(big.max_window_impulse[1]), rtol=1e-5)
 
 
 def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, capsys):

@@ -9,8 +9,10 @@ s after the onset, keyframe 1 ``delays[1]`` s later, and so on (open loop);
 ``"pitch"``, once the torso's pitch (the IMU's, ``rollout.FallSim.pitch``: 0
 upright, forward positive) has reached ``delays[0]`` rad, keyframe 1 at
 ``delays[0] + delays[1]`` rad, and so on (the reflex reads how far the body
-has turned, so a fast fall and a slow one meet the floor in the same pose).
-A keyframe once started stays started. A keyframe is an
+has turned, so a fast fall and a slow one meet the floor in the same pose);
+``"push"``, at ``delays[0]`` s, ``delays[0] + delays[1]`` s, ... after the push
+began (the disturbance the IMU senses first; time 0 of a fall), but never
+before the fall is detected. A keyframe once started stays started. A keyframe is an
 offset (rad) of each of the robot's sagittal joint groups (``robot.toml``'s
 feasibility groups: hip pitch, knee and ankle pitch per leg, shoulder and
 elbow shared by the arms, mirrored as ``ik.Kinematics`` mirrors them) from the
@@ -39,8 +41,9 @@ from fallmace.infra.storage import atomic_write
 REFLEX_FILE = "reflex.npz"
 """The schedule's file in a train_reflex.py run directory."""
 
-TRIGGERS = ("time", "pitch")
-"""What starts each keyframe: the time since the onset (s) or the torso's pitch (rad); see the module's docstring."""
+TRIGGERS = ("time", "pitch", "push")
+"""What starts each keyframe: the time since the onset (s), the torso's pitch (rad), or the time since the push
+began (s; not before the onset); see the module's docstring."""
 
 
 @struct.dataclass
@@ -51,7 +54,8 @@ class Reflex:
     """(S, K, G) keyframe offsets of the joint groups from the start pose's targets (rad), per stance."""
     delays: jax.Array
     """(S, K) s (``trigger`` "time"): keyframe 0 starts ``delays[0]`` after the onset, keyframe k ``delays[k]`` after
-    keyframe k - 1; rad ("pitch"): keyframe k starts at the torso pitch ``delays[0] + ... + delays[k]``."""
+    keyframe k - 1; rad ("pitch"): keyframe k starts at the torso pitch ``delays[0] + ... + delays[k]``; s ("push"):
+    keyframe k starts ``delays[0] + ... + delays[k]`` after the push began, once the fall is detected."""
     trigger: str = struct.field(pytree_node=False, default="time")
     """``TRIGGERS``: what starts each keyframe."""
 
@@ -63,7 +67,8 @@ class ReflexState:
     targets: jax.Array
     """(K, nu) the keyframes' actuator targets."""
     starts: jax.Array
-    """(K,) each keyframe's start: after the onset (s), or the torso pitch (rad), as the trigger says."""
+    """(K,) each keyframe's start: after the onset (s), the torso pitch (rad), or after the push began (s), as the
+    trigger says."""
     onset: jax.Array
     """Time the fall was detected (s; inf until then)."""
     reached: jax.Array
@@ -98,6 +103,8 @@ def reflex_control(scene: Scene, sim: FallSim, cs: ReflexState, inputs: ReflexIn
     onset = jnp.where(jnp.isinf(cs.onset) & falling, sim.data.time, cs.onset)
     if inputs.trigger == "pitch":
         begun = (sim.data.time >= onset) & (sim.pitch >= cs.starts)  # (K,)
+    elif inputs.trigger == "push":
+        begun = (sim.data.time >= onset) & (sim.data.time >= cs.starts)  # a fall's time 0 is the push's start
     else:
         begun = sim.data.time >= onset + cs.starts
     k = jnp.maximum(cs.reached, jnp.sum(begun) - 1).astype(jnp.int32)

@@ -34,8 +34,9 @@ class ReflexConfig:
     keyframes: int = 2
     """Keyframes of each stance's schedule."""
     trigger: str = "time"
-    """What starts each keyframe (``reflex.TRIGGERS``): "time", delays (s) from the detected onset (open loop), or
-    "pitch", the torso's pitch (rad) reaching thresholds (the reflex reads how far the fall has gone)."""
+    """What starts each keyframe (``reflex.TRIGGERS``): "time", delays (s) from the detected onset (open loop);
+    "pitch", the torso's pitch (rad) reaching thresholds (the reflex reads how far the fall has gone); or "push",
+    times (s) from the push's start, not before the onset (``init_delays`` then count from the push)."""
     iterations: int = 20
     """Cross-entropy iterations."""
     population: int = 64

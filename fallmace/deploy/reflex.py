@@ -8,8 +8,9 @@
 The robot holds its stance until it detects a fall (the projected abstract
 state is falling: ``fallmace.body.controllers.is_falling``, docs/reflex.md),
 then, every tick, finds the keyframe reached from the time since that moment
-(``trigger`` "time") or from the torso's pitch (rad, 0 upright, forward
-positive: the IMU's; ``trigger`` "pitch"), and sends its targets; before the
+(``trigger`` "time"), from the torso's pitch (rad, 0 upright, forward
+positive: the IMU's; ``trigger`` "pitch") or from the time since the push
+was first sensed (``trigger`` "push"), and sends its targets; before the
 first keyframe starts they are ``start_targets`` unchanged. A keyframe once
 reached stays reached (pass the last ``reached`` back). ``start_targets`` are
 the actuator targets that held the pose when the fall began. A keyframe moves
@@ -29,6 +30,9 @@ from fallmace.infra.export_format import read_export
 from fallmace.infra.state_domain import InputError, InputTypeError, raise_first_bad, real_array
 
 __all__ = ["REFLEX_FORMAT", "InputError", "InputTypeError", "ReflexSchedule"]
+
+TRIGGERS = ("time", "pitch", "push")
+"""What starts a keyframe (``fallmace.body.reflex.TRIGGERS``)."""
 
 REFLEX_FORMAT = "fallmace-reflex-1"
 """``meta["format"]`` of a ``reflex.npz``; a file with another tag is refused."""
@@ -53,9 +57,10 @@ class ReflexSchedule:
         self.meta, self.poses, self.delays, self.offsets = meta, poses, delays, offsets
         self.stances: list[str] = list(meta["stances"])
         self.trigger: str = meta.get("trigger", "time")
-        """What starts each keyframe: "time" (since the fall's onset) or "pitch" (the torso's)."""
-        if self.trigger not in ("time", "pitch"):
-            raise ValueError(f"{where}: trigger must be 'time' or 'pitch'; got {self.trigger!r}")
+        """What starts each keyframe: "time" (since the fall's onset), "pitch" (the torso's) or "push" (the time since
+        the push was first sensed, not before the fall is detected)."""
+        if self.trigger not in TRIGGERS:
+            raise ValueError(f"{where}: trigger must be one of {TRIGGERS}; got {self.trigger!r}")
         self.starts = np.cumsum(np.maximum(delays, 0.0), axis=1)
         """(S, K) each keyframe's start: after the fall's onset (s), or the torso pitch (rad)."""
 
@@ -76,10 +81,11 @@ class ReflexSchedule:
             raise InputError(f"stance must be one of {self.stances}; got {stance!r}")
         return self.stances.index(stance)
 
-    def keyframe(self, stance: str, seconds_since_fall: float, torso_pitch: float | None = None, reached: int = -1) -> int:
+    def keyframe(self, stance: str, seconds_since_fall: float, torso_pitch: float | None = None, reached: int = -1,
+                 seconds_since_push: float | None = None) -> int:
         """The last keyframe started (-1: none yet) ``seconds_since_fall`` s after the fall was detected (negative:
-        not yet), at the torso pitch ``torso_pitch`` (rad; needed by a "pitch" reflex), ``reached`` the one returned at
-        the tick before."""
+        not yet), at the torso pitch ``torso_pitch`` (rad; needed by a "pitch" reflex), ``seconds_since_push`` s after
+        the push was first sensed (needed by a "push" reflex), ``reached`` the one returned at the tick before."""
         s = self._stance(stance)
         t = real_array(seconds_since_fall, "seconds_since_fall")
         if t.shape != () or not np.isfinite(t):
@@ -91,6 +97,13 @@ class ReflexSchedule:
             if pitch.shape != () or not np.isfinite(pitch):
                 raise InputError(f"torso_pitch must be one finite number (rad); got {pitch!r}")
             begun = (float(t) >= 0.0) & (float(pitch) >= self.starts[s])
+        elif self.trigger == "push":
+            if seconds_since_push is None:
+                raise InputError("seconds_since_push (s) is needed: this reflex's keyframes start after the push")
+            tp = real_array(seconds_since_push, "seconds_since_push")
+            if tp.shape != () or not np.isfinite(tp):
+                raise InputError(f"seconds_since_push must be one finite number (s); got {tp!r}")
+            begun = (float(t) >= 0.0) & (float(tp) >= self.starts[s])
         else:
             begun = float(t) >= self.starts[s]
         return max(int(reached), int(np.sum(begun)) - 1)
