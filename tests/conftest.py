@@ -2,7 +2,6 @@
 the pieces the unit tests test one by one; and ``tiny_run``, a train.py run (wired by ``fallmace.experiment``).
 Tests and workers that need the wired pieces build them with ``fallmace.experiment.build_experiment`` or ``load_run``."""
 
-import os
 import pathlib
 
 import pytest
@@ -10,13 +9,6 @@ import pytest
 from fallmace.infra.runtime import prepare_mjx_process
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-FAST_COMPILE = "--xla_backend_optimization_level=0"
-"""The suite's XLA flag (set here, before JAX starts, and inherited by the tests' subprocesses): LLVM's optimisation
-passes are most of the time XLA takes to compile an MJX program on the CPU, and the suite compiles many programs that
-it then runs briefly; without them a cold compile takes about half as long (README, "Tests"). The tests check
-behaviour, not speed; the project's commands keep XLA's default level."""
-if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 prepare_mjx_process(ROOT / ".cache" / "jax")  # $JAX_COMPILATION_CACHE_DIR first; XLA's CPU pool at one thread (docs/rl.md)
 
 
