@@ -41,9 +41,6 @@ from fallmace.infra.storage import atomic_write
 REFLEX_FILE = "reflex.npz"
 """The schedule's file in a train_reflex.py run directory."""
 
-TRIGGERS = ("time", "pitch", "push")
-"""What starts each keyframe: the time since the onset (s), the torso's pitch (rad), or the time since the push
-began (s; not before the onset); see the module's docstring."""
 
 
 @struct.dataclass
@@ -57,7 +54,7 @@ class Reflex:
     keyframe k - 1; rad ("pitch"): keyframe k starts at the torso pitch ``delays[0] + ... + delays[k]``; s ("push"):
     keyframe k starts ``delays[0] + ... + delays[k]`` after the push began, once the fall is detected."""
     trigger: str = struct.field(pytree_node=False, default="time")
-    """``TRIGGERS``: what starts each keyframe."""
+    """``fallmace.deploy.reflex.TRIGGERS``: what starts each keyframe."""
 
 
 @struct.dataclass
@@ -82,7 +79,7 @@ class ReflexInputs:
     gravity: float = struct.field(pytree_node=False, default=9.8)
     """The abstract model's g (m/s^2) that ``is_falling`` judges the projected state by."""
     trigger: str = struct.field(pytree_node=False, default="time")
-    """``TRIGGERS``: what starts each keyframe."""
+    """``fallmace.deploy.reflex.TRIGGERS``: what starts each keyframe."""
 
 
 def reflex_state(kin: ik.Kinematics, qpos0, ctrl0, poses, delays) -> ReflexState:
@@ -101,12 +98,11 @@ def reflex_control(scene: Scene, sim: FallSim, cs: ReflexState, inputs: ReflexIn
     """Hold the start pose until the fall is detected, then the keyframe that has started last."""
     falling = is_falling(project(scene, sim.data, sim.contact), inputs.gravity)
     onset = jnp.where(jnp.isinf(cs.onset) & falling, sim.data.time, cs.onset)
-    if inputs.trigger == "pitch":
-        begun = (sim.data.time >= onset) & (sim.pitch >= cs.starts)  # (K,)
-    elif inputs.trigger == "push":
-        begun = (sim.data.time >= onset) & (sim.data.time >= cs.starts)  # a fall's time 0 is the push's start
-    else:
-        begun = sim.data.time >= onset + cs.starts
+    if inputs.trigger == "time":
+        begun = sim.data.time >= onset + cs.starts  # (K,)
+    else:  # the keyframes' own clock (a fall's time 0 is the push's start), read once the fall is detected
+        clock = sim.pitch if inputs.trigger == "pitch" else sim.data.time
+        begun = (sim.data.time >= onset) & (clock >= cs.starts)
     k = jnp.maximum(cs.reached, jnp.sum(begun) - 1).astype(jnp.int32)
     targets = jnp.where(k >= 0, cs.targets[jnp.maximum(k, 0)], sim.ctrl0)
     return targets, cs.replace(onset=onset, reached=k)

@@ -23,6 +23,7 @@ import numpy as np
 from fallmace.body import falls, ik, reflex
 from fallmace.body.scene import Scene
 from fallmace.config import RandomFallsConfig, _check
+from fallmace.deploy.reflex import TRIGGERS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,7 +35,7 @@ class ReflexConfig:
     keyframes: int = 2
     """Keyframes of each stance's schedule."""
     trigger: str = "time"
-    """What starts each keyframe (``reflex.TRIGGERS``): "time", delays (s) from the detected onset (open loop);
+    """What starts each keyframe (``deploy.reflex.TRIGGERS``): "time", delays (s) from the detected onset (open loop);
     "pitch", the torso's pitch (rad) reaching thresholds (the reflex reads how far the fall has gone); or "push",
     times (s) from the push's start, not before the onset (``init_delays`` then count from the push)."""
     iterations: int = 20
@@ -104,8 +105,8 @@ class ReflexConfig:
         _check(n, "init_pose_std", self.init_pose_std, 0.0, 3.0, lo_open=True)
         _check(n, "init_delay_std", self.init_delay_std, 0.0, 1.0, lo_open=True)
         _check(n, "init_pitch_std", self.init_pitch_std, 0.0, 1.5, lo_open=True)
-        if self.trigger not in reflex.TRIGGERS:
-            raise ValueError(f"{n}.trigger must be one of {reflex.TRIGGERS}; got {self.trigger!r}")
+        if self.trigger not in TRIGGERS:
+            raise ValueError(f"{n}.trigger must be one of {TRIGGERS}; got {self.trigger!r}")
         for d in self.init_delays:
             _check(n, "init_delays", d, 0.0, 1.0)
         for d in self.init_pitch:

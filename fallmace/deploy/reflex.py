@@ -32,10 +32,19 @@ from fallmace.infra.state_domain import InputError, InputTypeError, raise_first_
 __all__ = ["REFLEX_FORMAT", "InputError", "InputTypeError", "ReflexSchedule"]
 
 TRIGGERS = ("time", "pitch", "push")
-"""What starts a keyframe (``fallmace.body.reflex.TRIGGERS``)."""
+"""What starts each keyframe: the time since the onset (s), the torso's pitch (rad), or the time since the push
+began (s; not before the onset); see the module's docstring and ``fallmace.body.reflex``."""
 
 REFLEX_FORMAT = "fallmace-reflex-1"
 """``meta["format"]`` of a ``reflex.npz``; a file with another tag is refused."""
+
+
+def _finite_scalar(value, name: str, unit: str) -> float:
+    """``value`` as one finite float, or ``InputError`` naming ``name``."""
+    x = real_array(value, name)
+    if x.shape != () or not np.isfinite(x):
+        raise InputError(f"{name} must be one finite number ({unit}); got {x!r}")
+    return float(x)
 
 
 class ReflexSchedule:
@@ -62,7 +71,7 @@ class ReflexSchedule:
         if self.trigger not in TRIGGERS:
             raise ValueError(f"{where}: trigger must be one of {TRIGGERS}; got {self.trigger!r}")
         self.starts = np.cumsum(np.maximum(delays, 0.0), axis=1)
-        """(S, K) each keyframe's start: after the fall's onset (s), or the torso pitch (rad)."""
+        """(S, K) each keyframe's start: after the fall's onset (s), the torso pitch (rad), or after the push (s)."""
 
     @classmethod
     def load(cls, path) -> ReflexSchedule:
@@ -87,25 +96,17 @@ class ReflexSchedule:
         not yet), at the torso pitch ``torso_pitch`` (rad; needed by a "pitch" reflex), ``seconds_since_push`` s after
         the push was first sensed (needed by a "push" reflex), ``reached`` the one returned at the tick before."""
         s = self._stance(stance)
-        t = real_array(seconds_since_fall, "seconds_since_fall")
-        if t.shape != () or not np.isfinite(t):
-            raise InputError(f"seconds_since_fall must be one finite number (s); got {t!r}")
-        if self.trigger == "pitch":
-            if torso_pitch is None:
-                raise InputError("torso_pitch (rad) is needed: this reflex's keyframes start at torso pitches")
-            pitch = real_array(torso_pitch, "torso_pitch")
-            if pitch.shape != () or not np.isfinite(pitch):
-                raise InputError(f"torso_pitch must be one finite number (rad); got {pitch!r}")
-            begun = (float(t) >= 0.0) & (float(pitch) >= self.starts[s])
-        elif self.trigger == "push":
-            if seconds_since_push is None:
-                raise InputError("seconds_since_push (s) is needed: this reflex's keyframes start after the push")
-            tp = real_array(seconds_since_push, "seconds_since_push")
-            if tp.shape != () or not np.isfinite(tp):
-                raise InputError(f"seconds_since_push must be one finite number (s); got {tp!r}")
-            begun = (float(t) >= 0.0) & (float(tp) >= self.starts[s])
-        else:
-            begun = float(t) >= self.starts[s]
+        t = _finite_scalar(seconds_since_fall, "seconds_since_fall", "s")
+        if self.trigger == "time":
+            clock = t
+        else:  # the keyframes' own clock, read only once the fall is detected (t >= 0)
+            name, value, unit, why = (("torso_pitch", torso_pitch, "rad", "start at torso pitches")
+                                      if self.trigger == "pitch" else
+                                      ("seconds_since_push", seconds_since_push, "s", "start after the push"))
+            if value is None:
+                raise InputError(f"{name} ({unit}) is needed: this reflex's keyframes {why}")
+            clock = _finite_scalar(value, name, unit)
+        begun = (t >= 0.0) & (clock >= self.starts[s])  # "time": starts >= 0, so t >= starts alone decides
         return max(int(reached), int(np.sum(begun)) - 1)
 
     def targets(self, stance: str, start_targets, reached: int) -> np.ndarray:

@@ -101,14 +101,20 @@ def sweep_summary(rows: list[dict]) -> dict:
     stances = list(dict.fromkeys(r["stance"] for r in rows))
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
     for st in stances + ["all"]:
-        sub = [r for r in rows if st == "all" or r["stance"] == st]
-        mean = {c: float(np.mean([r["max_impulse"] for r in sub if r["controller"] == c])) for c in controllers}
-        head = {c: float(np.mean([r["head_peak_g"] for r in sub if r["controller"] == c])) for c in controllers}
-        tumbles = {c: int(sum(bool(r.get("tumbled", False)) for r in sub if r["controller"] == c)) for c in controllers}
-        out[st] = {"mean_max_impulse": mean, "mean_head_peak_g": head, "tumbles": tumbles,
-                   "n_falls": sum(r["controller"] == controllers[0] for r in sub)}
+        out[st] = controller_figures([r for r in rows if st == "all" or r["stance"] == st], controllers)
+        mean = out[st]["mean_max_impulse"]
         out[st] |= {f"{c}_reduction_vs_unplanned": 1 - mean[c] / mean["unplanned"] for c in controllers if c != "unplanned"}
     return out
+
+
+def controller_figures(sub: list[dict], controllers: list[str]) -> dict:
+    """Of the rows ``sub``: each controller's mean max impulse and head peak, its tumbles (rows without a
+    ``tumbled`` field count as not tumbled), and the falls per controller."""
+    per = {c: [r for r in sub if r["controller"] == c] for c in controllers}
+    return {"mean_max_impulse": {c: float(np.mean([r["max_impulse"] for r in v])) for c, v in per.items()},
+            "mean_head_peak_g": {c: float(np.mean([r["head_peak_g"] for r in v])) for c, v in per.items()},
+            "tumbles": {c: int(sum(bool(r.get("tumbled", False)) for r in v)) for c, v in per.items()},
+            "n_falls": len(per[controllers[0]])}
 
 
 def direction_summary(rows: list[dict], sectors: int = 8) -> list[dict]:
@@ -125,9 +131,5 @@ def direction_summary(rows: list[dict], sectors: int = 8) -> list[dict]:
         sub = [r for r in rows if -width / 2 <= ((r["push_angle_deg"] - centre + 180.0) % 360.0) - 180.0 < width / 2]
         if not sub:
             continue
-        per = {c: [r for r in sub if r["controller"] == c] for c in controllers}
-        out.append({"direction_deg": float(centre), "n_falls": len(per[controllers[0]]),
-                    "mean_max_impulse": {c: float(np.mean([r["max_impulse"] for r in v])) for c, v in per.items()},
-                    "mean_head_peak_g": {c: float(np.mean([r["head_peak_g"] for r in v])) for c, v in per.items()},
-                    "tumbles": {c: int(sum(bool(r["tumbled"]) for r in v)) for c, v in per.items()}})
+        out.append({"direction_deg": float(centre)} | controller_figures(sub, controllers))
     return out
