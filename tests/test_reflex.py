@@ -14,7 +14,7 @@ from fallmace.body import reflex_search as rs
 def _table(scene, kin, value: float, delays=(0.0, 0.1), trigger: str = "time") -> reflex.Reflex:
     s, g = len(scene.spec.stances), kin.lo.shape[0]
     return reflex.Reflex(poses=np.full((s, 2, g), value, np.float32), delays=np.tile(np.float32(delays), (s, 1)),
-                         trigger=trigger)
+                         triggers=(trigger,))
 
 
 # --- pure pieces: the schedule's targets, the CEM's sampling and refit --------------------------------------------------
@@ -68,6 +68,15 @@ def test_the_config_refuses_bad_values_by_name():
     g = rs.initial(rs.ReflexConfig(trigger="pitch", init_pitch=(0.2, 0.3), init_pitch_std=0.1), 3, 8)
     np.testing.assert_allclose(g.mean[:, -2:], [[0.2, 0.3]] * 3)
     np.testing.assert_allclose(g.std[:, -2:], 0.1)
+    # One trigger per stance: each stance's initial delays and deviations are its trigger's.
+    g = rs.initial(rs.ReflexConfig(trigger="pitch,time,push", init_pitch=(0.2, 0.3), init_pitch_std=0.1,
+                                   init_delays=(0.15, 0.1), init_delay_std=0.05), 3, 8)
+    np.testing.assert_allclose(g.mean[:, -2:], [[0.2, 0.3], [0.15, 0.1], [0.15, 0.1]])
+    np.testing.assert_allclose(g.std[:, -2:], [[0.1, 0.1], [0.05, 0.05], [0.05, 0.05]])
+    with pytest.raises(ValueError, match="one per stance"):
+        rs.initial(rs.ReflexConfig(trigger="pitch,time"), 3, 8)
+    with pytest.raises(ValueError, match="trigger must be one of"):
+        rs.ReflexConfig(trigger="pitch,,push")
 
 
 def test_reflex_file_round_trips_and_refuses_what_does_not_fit(scene, kin, tmp_path):
@@ -96,6 +105,7 @@ def test_the_numpy_schedule_gives_the_controllers_targets(scene, kin, tmp_path):
     """Export parity: at the stance's keyframe, the deployment's targets at each time equal the JAX controller
     state's keyframe targets; before the first keyframe the start targets; bad inputs are refused by name."""
     from fallmace.deploy.reflex import InputError, ReflexSchedule
+    from fallmace.infra.export_format import read_export
 
     rng = np.random.default_rng(1)
     s, g = len(scene.spec.stances), kin.lo.shape[0]
@@ -103,7 +113,7 @@ def test_the_numpy_schedule_gives_the_controllers_targets(scene, kin, tmp_path):
                           delays=np.tile(np.float32([0.02, 0.1]), (s, 1)))
     reflex.save(tmp_path / "r.npz", scene, kin, table)
     sched = ReflexSchedule.load(tmp_path / "r.npz")
-    assert sched.trigger == "time"
+    assert sched.triggers == ["time"] * s
     for i, name in enumerate(sched.stances):
         ctrl = np.asarray(scene.stance_ctrl[i])
         st = reflex.reflex_state(kin, scene.stance_qpos[i], ctrl, table.poses[i], table.delays[i])
@@ -121,21 +131,34 @@ def test_the_numpy_schedule_gives_the_controllers_targets(scene, kin, tmp_path):
         sched.keyframe("one_foot", float("nan"))
     # A pitch-triggered reflex: keyframe k once the torso has pitched past the thresholds' running sum, latched.
     reflex.save(tmp_path / "p.npz", scene, kin, dataclasses.replace(table, delays=table.delays * 0 + np.float32([0.3, 0.4]),
-                                                                    trigger="pitch"))
+                                                                    triggers=("pitch",)))
     sched = ReflexSchedule.load(tmp_path / "p.npz")
-    assert sched.trigger == "pitch" and reflex.load(tmp_path / "p.npz", scene)[0].trigger == "pitch"
+    assert sched.meta["trigger"] == "pitch" and sched.triggers == ["pitch"] * s
+    assert reflex.load(tmp_path / "p.npz", scene)[0].triggers == ("pitch",) * s
     assert [sched.keyframe("one_foot", 0.2, p) for p in (0.1, 0.3, 0.69, 0.71)] == [-1, 0, 0, 1]
     assert sched.keyframe("one_foot", -0.01, 1.0) == -1  # not before the fall is detected
     assert sched.keyframe("one_foot", 0.3, 0.1, reached=1) == 1  # a torso that swings back keeps its keyframe
     with pytest.raises(InputError, match="torso_pitch"):
         sched.keyframe("one_foot", 0.2)
     # A push-triggered one: keyframe k at the times' running sum after the push began, never before the onset.
-    reflex.save(tmp_path / "q.npz", scene, kin, dataclasses.replace(table, trigger="push"))
+    reflex.save(tmp_path / "q.npz", scene, kin, dataclasses.replace(table, triggers=("push",)))
     sched = ReflexSchedule.load(tmp_path / "q.npz")
     assert [sched.keyframe("one_foot", 0.0, seconds_since_push=t) for t in (0.01, 0.05, 0.13)] == [-1, 0, 1]
     assert sched.keyframe("one_foot", -0.01, seconds_since_push=0.5) == -1
     with pytest.raises(InputError, match="seconds_since_push"):
         sched.keyframe("one_foot", 0.2)
+    # One trigger per stance: the file lists them in stance order, each stance's keyframes follow its own clock.
+    mixed = dataclasses.replace(table, triggers=("pitch", "push", "time"))
+    reflex.save(tmp_path / "m.npz", scene, kin, mixed)
+    sched = ReflexSchedule.load(tmp_path / "m.npz")
+    assert sched.meta["trigger"] == ["pitch", "push", "time"] == sched.triggers
+    assert reflex.load(tmp_path / "m.npz", scene)[0].triggers == mixed.triggers
+    assert sched.keyframe("two_feet", 0.2, torso_pitch=0.01) == -1 and sched.keyframe("two_feet", 0.2, 0.05) == 0
+    assert sched.keyframe("unbalanced", 0.0, seconds_since_push=0.13) == 1
+    assert sched.keyframe("one_foot", 0.05) == 0
+    for bad in (["pitch", "push"], "time,sound,push", 3):
+        with pytest.raises(ValueError, match="trigger must be"):
+            ReflexSchedule(read_export(tmp_path / "m.npz")[0], sched.meta | {"trigger": bad})
 
 
 # --- the controller in MJX ----------------------------------------------------------------------------------------------
@@ -144,29 +167,30 @@ def test_the_numpy_schedule_gives_the_controllers_targets(scene, kin, tmp_path):
 def test_the_reflex_waits_for_the_fall_and_zero_offsets_are_unplanned(scene, kin):
     """A reflex with no offsets is Unplanned (to float32 rounding: 4e-6 N s on the 6 N fall); a large one changes
     nothing where the push does not topple the robot (two feet, 1 N: the detector never fires) and changes the fall
-    where it does (one foot, 6 N)."""
+    where it does (one foot, 6 N). The triggers, all in one batch (each fall indexes its own row of the table, so
+    the rows may be any schedules): a pitch reflex whose thresholds are 0 rad, and a push reflex whose times have
+    passed at the onset, both start their keyframes at the onset as the time reflex with 0 s delays does; a pitch
+    threshold the torso never reaches leaves the fall Unplanned's."""
     start = falls.starts(scene, np.array([0, 2]), np.array([1.0, 6.0], np.float32))
     sims, _ = falls.push_starts(scene, start, 0.1)
     kw = {"duration_s": 0.9}
     base, _ = falls.unplanned_falls(scene, sims, **kw)
-    zero, _ = reflex.reflex_falls(scene, kin, _table(scene, kin, 0.0), sims, start.stance, **kw)
-    big, _ = reflex.reflex_falls(scene, kin, _table(scene, kin, 0.5, (0.0, 0.0)), sims, start.stance, **kw)
-    np.testing.assert_allclose(np.asarray(zero.max_window_impulse), np.asarray(base.max_window_impulse), rtol=2e-5)
-    assert float(base.max_window_impulse[0]) < 0.1  # two feet, 1 N: no fall
-    np.testing.assert_allclose(float(big.max_window_impulse[0]), float(base.max_window_impulse[0]), rtol=1e-6)
-    assert abs(float(big.max_window_impulse[1]) - float(base.max_window_impulse[1])) > 0.05
-    # Pitch-triggered: thresholds of 0 rad start both keyframes at the onset, as the time reflex above does; a
-    # threshold the torso never reaches leaves the fall Unplanned's.
-    pitch = reflex.Reflex(poses=np.full((2, 2, kin.lo.shape[0]), 0.5, np.float32),
-                          delays=np.float32([[0.0, 0.0], [9.0, 0.0]]), trigger="pitch")
-    both = jax.tree.map(lambda x: x[np.array([1, 1])], sims)
-    p, _ = reflex.reflex_falls(scene, kin, pitch, both, np.array([0, 1]), **kw)
-    np.testing.assert_allclose(float(p.max_window_impulse[0]), float(big.max_window_impulse[1]), rtol=1e-5)
-    np.testing.assert_allclose(float(p.max_window_impulse[1]), float(base.max_window_impulse[1]), rtol=2e-5)
-    # Push-triggered: times already past at the onset start the keyframes at the onset, as the time reflex above.
-    push = reflex.Reflex(poses=pitch.poses[:1], delays=np.float32([[0.0, 0.0]]), trigger="push")
-    q, _ = reflex.reflex_falls(scene, kin, push, jax.tree.map(lambda x: x[1:], sims), np.array([0]), **kw)
-    np.testing.assert_allclose(float(q.max_window_impulse[0]), float(big.max_window_impulse[1]), rtol=1e-5)
+    g = kin.lo.shape[0]
+    rows = [(0.0, (0.0, 0.1), "time"), (0.5, (0.0, 0.0), "time"), (0.5, (0.0, 0.0), "pitch"),
+            (0.5, (9.0, 0.0), "pitch"), (0.5, (0.0, 0.0), "push")]
+    table = reflex.Reflex(poses=np.stack([np.full((2, g), v, np.float32) for v, _, _ in rows]),
+                          delays=np.float32([d for _, d, _ in rows]), triggers=tuple(t for _, _, t in rows))
+    fall = np.array([0, 1, 0, 1, 1, 1, 1])  # which pushed fall: two feet 1 N (0) or one foot 6 N (1)
+    row = np.array([0, 0, 1, 1, 2, 3, 4])  # which row of the table
+    r, _ = reflex.reflex_falls(scene, kin, table, jax.tree.map(lambda x: x[fall], sims), row, **kw)
+    got, unplanned = np.asarray(r.max_window_impulse), np.asarray(base.max_window_impulse)
+    np.testing.assert_allclose(got[:2], unplanned, rtol=2e-5)  # zero offsets
+    assert unplanned[0] < 0.1  # two feet, 1 N: no fall
+    np.testing.assert_allclose(got[2], unplanned[0], rtol=1e-6)  # a large reflex that never fires
+    assert abs(got[3] - unplanned[1]) > 0.05  # ... and one that does
+    np.testing.assert_allclose(got[4], got[3], rtol=1e-5)  # pitch thresholds of 0 rad
+    np.testing.assert_allclose(got[5], unplanned[1], rtol=2e-5)  # a pitch never reached
+    np.testing.assert_allclose(got[6], got[3], rtol=1e-5)  # push times already past
 
 
 def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, capsys):
@@ -205,3 +229,48 @@ def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, caps
     assert np.asarray(table.poses).shape == (3, 2, 8)
     with pytest.raises(SystemExit, match="--reflex"):
         fall_reflex(fake, types.SimpleNamespace(reflex=str(tmp_path / "none")))
+
+
+def test_merge_takes_each_stance_from_the_run_best_on_the_shared_validation_falls(scene, kin, tmp_path):
+    """merge_reflex.py on two hand-made runs: per stance the schedule (and trigger) of the run with the lower cost
+    by the merge's own weights (hand-computed), the assembled file loads as one reflex; runs validated on other
+    falls, an existing output, a missing file and too few runs are refused by name."""
+    from fallmace.apps import merge_reflex as mr
+    from fallmace.infra.cli import write_config
+
+    base = {"max_impulse": [0.8, 0.8, 1.2], "head_peak_g": [8.0, 9.0, 20.0], "tumbles": [0, 0, 0]}
+    runs = {  # (trigger, offset, the kept schedule's validation figures per stance)
+        "a": ("time", 0.1, {"max_impulse": [0.50, 0.70, 0.60], "head_peak_g": [8.0, 8.0, 8.0], "tumbles": [0, 0, 1]}),
+        "b": ("pitch", 0.2, {"max_impulse": [0.45, 0.60, 0.65], "head_peak_g": [14.0, 8.0, 8.0], "tumbles": [0, 0, 0]}),
+    }
+    for name, (trigger, value, fig) in runs.items():
+        d = tmp_path / name
+        d.mkdir()
+        write_config(rs.ReflexConfig(trigger=trigger, eval_falls=4), d / "config.json")
+        (d / "summary.json").write_text(json.dumps({"validation_unplanned": base, "validation_reflex": fig}))
+        reflex.save(d / reflex.REFLEX_FILE, scene, kin, _table(scene, kin, value, trigger=trigger))
+    # Costs (impulse + 1.0 x tumbles / 4 + 0.01 x head): a 0.58 0.78 0.93, b 0.59 0.68 0.73 -> a, b, b.
+    out = tmp_path / "m"
+    summary = mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(out)))
+    assert summary["triggers"] == ["time", "pitch", "pitch"]
+    assert summary["sources"] == [str(tmp_path / "a"), str(tmp_path / "b"), str(tmp_path / "b")]
+    np.testing.assert_allclose(summary["selection_cost"][str(tmp_path / "a")], [0.58, 0.78, 0.93], atol=1e-9)
+    np.testing.assert_allclose(summary["reduction_vs_unplanned"], [1 - 0.5 / 0.8, 1 - 0.6 / 0.8, 1 - 0.65 / 1.2])
+    merged, meta = reflex.load(out / reflex.REFLEX_FILE, scene)
+    assert merged.triggers == ("time", "pitch", "pitch") and meta["sources"] == summary["sources"]
+    np.testing.assert_allclose(np.asarray(merged.poses)[:, 0, 0], [0.1, 0.2, 0.2])
+    assert (out / "config.json").is_file() and (out / "summary.json").is_file()
+    # Without the head's weight, b's lower impulse wins the two-feet stance too.
+    again = mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(tmp_path / "m0"),
+                                          head_weight=0.0))
+    assert again["triggers"] == ["pitch", "pitch", "pitch"]
+    with pytest.raises(ValueError, match="already holds a reflex"):
+        mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(out)))
+    write_config(rs.ReflexConfig(trigger="pitch", eval_falls=4, seed=7), tmp_path / "b" / "config.json")
+    with pytest.raises(ValueError, match=r"not validated on the same falls: their \['seed'\] differ"):
+        mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(tmp_path / "x")))
+    (tmp_path / "b" / "summary.json").unlink()
+    with pytest.raises(ValueError, match="has no summary.json"):
+        mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(tmp_path / "x")))
+    with pytest.raises(ValueError, match="runs must name at least two"):
+        mr.MergeReflexConfig(runs=(str(tmp_path / "a"),), out=str(tmp_path / "x"))

@@ -116,7 +116,7 @@ def run_reflex(cfg: ReflexConfig, run_dir: pathlib.Path, resume: bool = False, l
                 f"(Unplanned {' '.join(f'{v:.3f}' for v in baseline['max_impulse'])}), {metrics['wall_s']:.0f} s")
 
     state = reflex_search.search(scene, kin, cfg, state, on_iteration, val)
-    best = reflex_search.unpack(state.best, cfg.keyframes, n_gr, cfg.trigger)
+    best = reflex_search.unpack(state.best, cfg.keyframes, n_gr, cfg.stance_triggers(n_st))
     reflex.save(run_dir / REFLEX_FILE, scene, kin, best,
                 {"keyframes": cfg.keyframes, "validation_cost": state.best_cost.tolist()})
     kept = reflex_search.stance_figures(

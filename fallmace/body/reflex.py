@@ -4,7 +4,7 @@ The reflex is a joint-space controller (``rollout.Controller``) with no model
 of the fall: it holds the stance until the projected state is falling
 (``controllers.is_falling``, the detector the MACE policy uses), then sets the
 actuators' targets to keyframe 0, then keyframe 1, and so on, holding the last
-one. Its ``trigger`` says when each keyframe starts: ``"time"``, ``delays[0]``
+one. Its ``triggers`` (one per stance) say when each keyframe starts: ``"time"``, ``delays[0]``
 s after the onset, keyframe 1 ``delays[1]`` s later, and so on (open loop);
 ``"pitch"``, once the torso's pitch (the IMU's, ``rollout.FallSim.pitch``: 0
 upright, forward positive) has reached ``delays[0]`` rad, keyframe 1 at
@@ -34,7 +34,7 @@ from fallmace.body.controllers import is_falling
 from fallmace.body.projection import project
 from fallmace.body.rollout import FallSim
 from fallmace.body.scene import Scene
-from fallmace.deploy.reflex import REFLEX_FORMAT, ReflexSchedule
+from fallmace.deploy.reflex import REFLEX_FORMAT, TRIGGERS, ReflexSchedule, stance_triggers
 from fallmace.infra.export_format import export_writer
 from fallmace.infra.storage import atomic_write
 
@@ -53,8 +53,17 @@ class Reflex:
     """(S, K) s (``trigger`` "time"): keyframe 0 starts ``delays[0]`` after the onset, keyframe k ``delays[k]`` after
     keyframe k - 1; rad ("pitch"): keyframe k starts at the torso pitch ``delays[0] + ... + delays[k]``; s ("push"):
     keyframe k starts ``delays[0] + ... + delays[k]`` after the push began, once the fall is detected."""
-    trigger: str = struct.field(pytree_node=False, default="time")
-    """``fallmace.deploy.reflex.TRIGGERS``: what starts each keyframe."""
+    triggers: tuple[str, ...] = struct.field(pytree_node=False, default=("time",))
+    """(S,) per stance, what starts its keyframes (``fallmace.deploy.reflex.TRIGGERS``); one name: every stance's."""
+
+    def trigger_codes(self, n_stances: int) -> np.ndarray:
+        """(S,) int32 each stance's trigger as its index in ``TRIGGERS`` (the controller's ``ReflexState.trigger``)."""
+        return trigger_codes(self.triggers, n_stances)
+
+
+def trigger_codes(triggers, n_stances: int) -> np.ndarray:
+    """(S,) int32 the index in ``TRIGGERS`` of each stance's trigger (``triggers``: one name, or one per stance)."""
+    return np.asarray([TRIGGERS.index(n) for n in stance_triggers(list(triggers), n_stances)], np.int32)
 
 
 @struct.dataclass
@@ -70,6 +79,8 @@ class ReflexState:
     """Time the fall was detected (s; inf until then)."""
     reached: jax.Array
     """The last keyframe started (-1: none yet)."""
+    trigger: jax.Array
+    """What starts the keyframes: the index of the fall's stance's trigger in ``TRIGGERS`` (int32)."""
 
 
 @struct.dataclass
@@ -78,31 +89,30 @@ class ReflexInputs:
 
     gravity: float = struct.field(pytree_node=False, default=9.8)
     """The abstract model's g (m/s^2) that ``is_falling`` judges the projected state by."""
-    trigger: str = struct.field(pytree_node=False, default="time")
-    """``fallmace.deploy.reflex.TRIGGERS``: what starts each keyframe."""
 
 
-def reflex_state(kin: ik.Kinematics, qpos0, ctrl0, poses, delays) -> ReflexState:
-    """The state of one fall started from ``qpos0`` (nq,) held by ``ctrl0`` (nu,), with its schedule ``poses`` (K, G)
-    and ``delays`` (K,): each keyframe's targets are ``ctrl0`` moved by the groups' offsets, the groups' values kept
-    within the joints' limits."""
+def reflex_state(kin: ik.Kinematics, qpos0, ctrl0, poses, delays, trigger=0) -> ReflexState:
+    """The state of one fall started from ``qpos0`` (nq,) held by ``ctrl0`` (nu,), with its schedule ``poses`` (K, G),
+    ``delays`` (K,) and ``trigger`` (its index in ``TRIGGERS``): each keyframe's targets are ``ctrl0`` moved by the
+    groups' offsets, the groups' values kept within the joints' limits."""
     z0 = ik.group_values(kin, qpos0)
     lo, hi = jnp.asarray(kin.lo, z0.dtype), jnp.asarray(kin.hi, z0.dtype)
     at = lambda z: ik.actuator_targets(kin, qpos0, z)  # noqa: E731
     targets = jax.vmap(lambda off: ctrl0 + (at(jnp.clip(z0 + off, lo, hi)) - at(z0)))(jnp.asarray(poses, z0.dtype))
     starts = jnp.cumsum(jnp.maximum(jnp.asarray(delays, z0.dtype), 0.0))
-    return ReflexState(targets=targets, starts=starts, onset=jnp.asarray(jnp.inf, z0.dtype), reached=jnp.int32(-1))
+    return ReflexState(targets=targets, starts=starts, onset=jnp.asarray(jnp.inf, z0.dtype), reached=jnp.int32(-1),
+                       trigger=jnp.asarray(trigger, jnp.int32))
 
 
 def reflex_control(scene: Scene, sim: FallSim, cs: ReflexState, inputs: ReflexInputs):
     """Hold the start pose until the fall is detected, then the keyframe that has started last."""
     falling = is_falling(project(scene, sim.data, sim.contact), inputs.gravity)
     onset = jnp.where(jnp.isinf(cs.onset) & falling, sim.data.time, cs.onset)
-    if inputs.trigger == "time":
-        begun = sim.data.time >= onset + cs.starts  # (K,)
-    else:  # the keyframes' own clock (a fall's time 0 is the push's start), read once the fall is detected
-        clock = sim.pitch if inputs.trigger == "pitch" else sim.data.time
-        begun = (sim.data.time >= onset) & (clock >= cs.starts)
+    t = sim.data.time
+    # "time": from the onset; "pitch" and "push": the keyframes' own clock (a fall's time 0 is the push's start),
+    # read once the fall is detected
+    clock = jnp.where(cs.trigger == TRIGGERS.index("pitch"), sim.pitch, t)
+    begun = jnp.where(cs.trigger == TRIGGERS.index("time"), t >= onset + cs.starts, (t >= onset) & (clock >= cs.starts))
     k = jnp.maximum(cs.reached, jnp.sum(begun) - 1).astype(jnp.int32)
     targets = jnp.where(k >= 0, cs.targets[jnp.maximum(k, 0)], sim.ctrl0)
     return targets, cs.replace(onset=onset, reached=k)
@@ -112,8 +122,9 @@ def reflex_falls(scene: Scene, kin: ik.Kinematics, reflex: Reflex, sims, stance,
     """The reflex from the pushed falls ``sims`` (their stances ``stance`` (B,)) on: (summaries, traces)."""
     stance = jnp.asarray(stance, jnp.int32)
     poses, delays = jnp.asarray(reflex.poses)[stance], jnp.asarray(reflex.delays)[stance]
-    cs = jax.vmap(lambda q, c, p, d: reflex_state(kin, q, c, p, d))(sims.qpos0, sims.ctrl0, poses, delays)
-    inputs = ReflexInputs(gravity=gravity, trigger=reflex.trigger)
+    codes = jnp.asarray(reflex.trigger_codes(np.shape(reflex.poses)[0]))[stance]
+    cs = jax.vmap(lambda q, c, p, d, g: reflex_state(kin, q, c, p, d, g))(sims.qpos0, sims.ctrl0, poses, delays, codes)
+    inputs = ReflexInputs(gravity=gravity)
     return falls.continue_falls(scene, reflex_control, sims, cs, inputs=inputs, **kw)
 
 
@@ -122,11 +133,18 @@ def group_names(scene: Scene) -> list[str]:
     return ["+".join(g) for g in scene.spec.sampler.joint_groups]
 
 
+def file_trigger(triggers) -> str | list[str]:
+    """The file's ``trigger``: one name when every stance has the same (as files before per-stance triggers), else
+    the list."""
+    triggers = list(triggers)
+    return triggers[0] if len(set(triggers)) == 1 else triggers
+
+
 def save(path, scene: Scene, kin: ik.Kinematics, reflex: Reflex, extra: dict | None = None) -> None:
     """Write ``reflex.npz`` atomically: the schedule, its actuator target offsets at each stance's keyframe (the
     numpy deployment's), and a meta naming the robot, its stances and the joint groups."""
     meta = {"format": REFLEX_FORMAT, "robot": scene.spec.name, "stances": [s.name for s in scene.spec.stances],
-            "groups": group_names(scene), "trigger": reflex.trigger, **(extra or {})}
+            "groups": group_names(scene), "trigger": file_trigger(reflex.triggers), **(extra or {})}
     poses, delays = np.asarray(reflex.poses, np.float32), np.asarray(reflex.delays, np.float32)
     at_stance = jax.vmap(lambda q, c, p, d: reflex_state(kin, q, c, p, d).targets)
     targets = np.asarray(at_stance(jnp.asarray(scene.stance_qpos, jnp.float32), jnp.asarray(scene.stance_ctrl, jnp.float32),
@@ -145,4 +163,4 @@ def load(path, scene: Scene | None = None) -> tuple[Reflex, dict]:
         if (meta["robot"], meta["stances"], meta["groups"]) != mine:
             raise ValueError(f"{path} was written for robot {meta['robot']!r} (stances {meta['stances']}, groups "
                              f"{meta['groups']}), not {mine[0]!r} (stances {mine[1]}, groups {mine[2]})")
-    return Reflex(poses=sched.poses, delays=sched.delays, trigger=sched.trigger), meta
+    return Reflex(poses=sched.poses, delays=sched.delays, triggers=tuple(sched.triggers)), meta

@@ -23,7 +23,7 @@ import numpy as np
 from fallmace.body import falls, ik, reflex
 from fallmace.body.scene import Scene
 from fallmace.config import RandomFallsConfig, _check
-from fallmace.deploy.reflex import TRIGGERS
+from fallmace.deploy.reflex import TRIGGERS, stance_triggers
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,7 +37,8 @@ class ReflexConfig:
     trigger: str = "time"
     """What starts each keyframe (``deploy.reflex.TRIGGERS``): "time", delays (s) from the detected onset (open loop);
     "pitch", the torso's pitch (rad) reaching thresholds (the reflex reads how far the fall has gone); or "push",
-    times (s) from the push's start, not before the onset (``init_delays`` then count from the push)."""
+    times (s) from the push's start, not before the onset (``init_delays`` then count from the push). One name for
+    every stance, or one per stance in the robot's stance order, comma-separated (e.g. "pitch,push,push")."""
     iterations: int = 20
     """Cross-entropy iterations."""
     population: int = 64
@@ -105,8 +106,10 @@ class ReflexConfig:
         _check(n, "init_pose_std", self.init_pose_std, 0.0, 3.0, lo_open=True)
         _check(n, "init_delay_std", self.init_delay_std, 0.0, 1.0, lo_open=True)
         _check(n, "init_pitch_std", self.init_pitch_std, 0.0, 1.5, lo_open=True)
-        if self.trigger not in TRIGGERS:
-            raise ValueError(f"{n}.trigger must be one of {TRIGGERS}; got {self.trigger!r}")
+        names = self.trigger.split(",") if isinstance(self.trigger, str) else ()
+        if not names or any(t.strip() not in TRIGGERS for t in names):
+            raise ValueError(f"{n}.trigger must be one of {TRIGGERS}, or one per stance, comma-separated; got "
+                             f"{self.trigger!r}")
         for d in self.init_delays:
             _check(n, "init_delays", d, 0.0, 1.0)
         for d in self.init_pitch:
@@ -118,6 +121,11 @@ class ReflexConfig:
         _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
         _check(n, "head_weight", self.head_weight, 0.0, 10.0)
         _check(n, "duration_s", self.duration_s, self.random.push_s_max + 0.05, 10.0)
+
+
+    def stance_triggers(self, n_stances: int) -> tuple[str, ...]:
+        """(S,) each stance's trigger; refused if ``trigger`` names neither one nor ``n_stances``."""
+        return tuple(stance_triggers(self.trigger, n_stances, f"{type(self).__name__}.trigger"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,32 +141,33 @@ class Gaussian:
 def initial(cfg: ReflexConfig, n_stances: int, n_groups: int, scene: Scene | None = None) -> Gaussian:
     """The first Gaussian: no offsets and the configured delays (or ``cfg.init_from``'s schedule, read for
     ``scene``); the configured deviations."""
-    k = cfg.keyframes
-    first = cfg.init_pitch if cfg.trigger == "pitch" else cfg.init_delays
-    delays = [first[min(i, len(first) - 1)] for i in range(k)]
-    mean = np.tile(np.concatenate([np.zeros(k * n_groups), delays]), (n_stances, 1))
+    k, triggers = cfg.keyframes, cfg.stance_triggers(n_stances)
+    repeat = lambda v: [v[min(i, len(v) - 1)] for i in range(k)]  # noqa: E731
+    mean = np.stack([np.concatenate([np.zeros(k * n_groups), repeat(cfg.init_pitch if t == "pitch" else cfg.init_delays)])
+                     for t in triggers])
     if cfg.init_from and scene is not None:
         import pathlib
 
         path = pathlib.Path(cfg.init_from)
         start, _ = reflex.load(path / reflex.REFLEX_FILE if path.is_dir() else path, scene)
-        if start.trigger != cfg.trigger:
-            raise ValueError(f"ReflexConfig.init_from: {cfg.init_from} is a {start.trigger!r}-triggered reflex, not "
-                             f"{cfg.trigger!r}")
+        if start.trigger_codes(n_stances).tolist() != [TRIGGERS.index(t) for t in triggers]:
+            raise ValueError(f"ReflexConfig.init_from: {cfg.init_from}'s stances are triggered by "
+                             f"{list(start.triggers)}, not {list(triggers)}")
         if np.shape(start.poses) != (n_stances, k, n_groups):
             raise ValueError(f"ReflexConfig.init_from: {cfg.init_from} holds {np.shape(start.poses)} keyframe offsets, "
                              f"not {(n_stances, k, n_groups)}")
         mean = np.concatenate([np.asarray(start.poses).reshape(n_stances, -1), np.asarray(start.delays)], 1)
-    delay_std = cfg.init_pitch_std if cfg.trigger == "pitch" else cfg.init_delay_std
-    std = np.concatenate([np.full(k * n_groups, cfg.init_pose_std), np.full(k, delay_std)])
-    return Gaussian(mean=mean, std=np.tile(std, (n_stances, 1)))
+    std = np.stack([np.concatenate([np.full(k * n_groups, cfg.init_pose_std),
+                                    np.full(k, cfg.init_pitch_std if t == "pitch" else cfg.init_delay_std)])
+                    for t in triggers])
+    return Gaussian(mean=mean, std=std)
 
 
-def unpack(x, keyframes: int, n_groups: int, trigger: str = "time") -> reflex.Reflex:
+def unpack(x, keyframes: int, n_groups: int, triggers: tuple[str, ...] = ("time",)) -> reflex.Reflex:
     """(..., D) parameters -> the reflex they stand for, (..., K, G) poses and (..., K) delays (clipped at 0)."""
     x = jnp.asarray(x)
     poses = x[..., : keyframes * n_groups].reshape(*x.shape[:-1], keyframes, n_groups)
-    return reflex.Reflex(poses=poses, delays=jnp.maximum(x[..., keyframes * n_groups:], 0.0), trigger=trigger)
+    return reflex.Reflex(poses=poses, delays=jnp.maximum(x[..., keyframes * n_groups:], 0.0), triggers=tuple(triggers))
 
 
 def stance_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig) -> falls.Starts:
@@ -180,10 +189,10 @@ def run_candidates(scene: Scene, kin: ik.Kinematics, sims, params, n_falls: int,
     s, p, _ = params.shape
     idx = (np.arange(s)[:, None, None] * n_falls + np.arange(n_falls)[None, None, :]) + np.zeros((1, p, 1), int)
     tiled = jax.tree.map(lambda x: x[idx.reshape(-1)], sims)
-    sched = unpack(np.repeat(params, n_falls, axis=1).reshape(s * p * n_falls, -1), cfg.keyframes, kin.lo.shape[0],
-                   cfg.trigger)
-    cs = jax.vmap(lambda q, c, po, de: reflex.reflex_state(kin, q, c, po, de))(tiled.qpos0, tiled.ctrl0, sched.poses,
-                                                                                sched.delays)
+    sched = unpack(np.repeat(params, n_falls, axis=1).reshape(s * p * n_falls, -1), cfg.keyframes, kin.lo.shape[0])
+    codes = np.repeat(reflex.trigger_codes(cfg.stance_triggers(s), s), p * n_falls)
+    cs = jax.vmap(lambda q, c, po, de, g: reflex.reflex_state(kin, q, c, po, de, g))(tiled.qpos0, tiled.ctrl0,
+                                                                                      sched.poses, sched.delays, codes)
     return _rollout(scene, tiled, cs, cfg)
 
 
@@ -196,7 +205,7 @@ def _rollout(scene: Scene, sims, cs, cfg: ReflexConfig) -> falls.FallSummary:
         idx = np.minimum(np.arange(lo, lo + size), b - 1)  # the last chunk padded with its last fall
         pick = lambda tree: jax.tree.map(lambda x: x[idx], tree)  # noqa: E731
         summary, _ = falls.continue_falls(scene, reflex.reflex_control, pick(sims), pick(cs), duration_s=cfg.duration_s,
-                                          inputs=reflex.ReflexInputs(trigger=cfg.trigger))
+                                          inputs=reflex.ReflexInputs())
         pieces.append(jax.tree.map(lambda x: np.asarray(x)[: min(size, b - lo)], summary))
     return jax.tree.map(lambda *x: np.concatenate(x), *pieces)
 

@@ -8,7 +8,8 @@
 The robot holds its stance until it detects a fall (the projected abstract
 state is falling: ``fallmace.body.controllers.is_falling``, docs/reflex.md),
 then, every tick, finds the keyframe reached from the time since that moment
-(``trigger`` "time"), from the torso's pitch (rad, 0 upright, forward
+(the stance's ``trigger`` "time"; a file names one trigger for every stance or
+one per stance), from the torso's pitch (rad, 0 upright, forward
 positive: the IMU's; ``trigger`` "pitch") or from the time since the push
 was first sensed (``trigger`` "push"), and sends its targets; before the
 first keyframe starts they are ``start_targets`` unchanged. A keyframe once
@@ -29,7 +30,7 @@ import numpy as np
 from fallmace.infra.export_format import read_export
 from fallmace.infra.state_domain import InputError, InputTypeError, raise_first_bad, real_array
 
-__all__ = ["REFLEX_FORMAT", "InputError", "InputTypeError", "ReflexSchedule"]
+__all__ = ["REFLEX_FORMAT", "InputError", "InputTypeError", "ReflexSchedule", "stance_triggers"]
 
 TRIGGERS = ("time", "pitch", "push")
 """What starts each keyframe: the time since the onset (s), the torso's pitch (rad), or the time since the push
@@ -37,6 +38,19 @@ began (s; not before the onset); see the module's docstring and ``fallmace.body.
 
 REFLEX_FORMAT = "fallmace-reflex-1"
 """``meta["format"]`` of a ``reflex.npz``; a file with another tag is refused."""
+
+
+def stance_triggers(trigger, n_stances: int, where: str = "trigger") -> list[str]:
+    """Each of ``n_stances`` stances' trigger from a file's or a config's ``trigger``: one name for every stance, or a
+    list of one per stance (a config may write it "pitch,push,push"); refused with a message naming ``where``."""
+    if not isinstance(trigger, (str, list, tuple)):
+        raise ValueError(f"{where}: trigger must be a name or a list of names; got {trigger!r}")
+    names = trigger.split(",") if isinstance(trigger, str) else [str(n) for n in trigger]
+    names = [n.strip() for n in names] * (n_stances if len(names) == 1 else 1)
+    if len(names) != n_stances or any(n not in TRIGGERS for n in names):
+        raise ValueError(f"{where}: trigger must be one of {TRIGGERS}, or one per stance ({n_stances}, in stance "
+                         f"order, comma-separated); got {trigger!r}")
+    return names
 
 
 def _finite_scalar(value, name: str, unit: str) -> float:
@@ -65,11 +79,9 @@ class ReflexSchedule:
             raise ValueError(f"{where}: arrays {shapes} do not fit {s} stances x K keyframes x {g} groups")
         self.meta, self.poses, self.delays, self.offsets = meta, poses, delays, offsets
         self.stances: list[str] = list(meta["stances"])
-        self.trigger: str = meta.get("trigger", "time")
-        """What starts each keyframe: "time" (since the fall's onset), "pitch" (the torso's) or "push" (the time since
-        the push was first sensed, not before the fall is detected)."""
-        if self.trigger not in TRIGGERS:
-            raise ValueError(f"{where}: trigger must be one of {TRIGGERS}; got {self.trigger!r}")
+        self.triggers: list[str] = stance_triggers(meta.get("trigger", "time"), len(self.stances), where)
+        """Per stance, what starts its keyframes: "time" (since the fall's onset), "pitch" (the torso's) or "push"
+        (the time since the push was first sensed, not before the fall is detected)."""
         self.starts = np.cumsum(np.maximum(delays, 0.0), axis=1)
         """(S, K) each keyframe's start: after the fall's onset (s), the torso pitch (rad), or after the push (s)."""
 
@@ -97,11 +109,12 @@ class ReflexSchedule:
         the push was first sensed (needed by a "push" reflex), ``reached`` the one returned at the tick before."""
         s = self._stance(stance)
         t = _finite_scalar(seconds_since_fall, "seconds_since_fall", "s")
-        if self.trigger == "time":
+        trigger = self.triggers[s]
+        if trigger == "time":
             clock = t
         else:  # the keyframes' own clock, read only once the fall is detected (t >= 0)
             name, value, unit, why = (("torso_pitch", torso_pitch, "rad", "start at torso pitches")
-                                      if self.trigger == "pitch" else
+                                      if trigger == "pitch" else
                                       ("seconds_since_push", seconds_since_push, "s", "start after the push"))
             if value is None:
                 raise InputError(f"{name} ({unit}) is needed: this reflex's keyframes {why}")

@@ -1,0 +1,165 @@
+"""Assemble one reflex from several train_reflex.py runs: per stance, the schedule of the run that did best on the
+validation falls they share (docs/reflex.md).
+
+Each stance's falls run only that stance's schedule, so a reflex may take each
+stance from a different search, and with it a different trigger. The runs must
+have searched the same robot with the same keyframe count and validated on the
+same falls (same seed, validation count, randomisation and fall length); their
+validation figures are then comparable, and the choice is made on them alone,
+by one cost for all runs (``tumble_penalty`` and ``head_weight`` below, not each
+run's own). Writes a run directory that ``eval.py --full-body --reflex`` reads:
+config.json (these settings), reflex.npz and summary.json (which run gave each
+stance, and the validation figures of the assembled reflex against Unplanned).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+import numpy as np
+
+from fallmace.config import _check
+
+SAME_FALLS = ("robot", "keyframes", "seed", "eval_falls", "random", "duration_s")
+"""The fields of the runs' configs that must agree for their validation falls (and schedules) to be comparable."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MergeReflexConfig:
+    """merge_reflex.py: one reflex from several train_reflex.py runs, each stance's schedule from the run that did best
+    on the validation falls they share."""
+
+    runs: tuple[str, ...] = ()
+    """The train_reflex.py run directories to choose from (at least two)."""
+    out: str = ""
+    """The run directory to write (must not hold a reflex yet)."""
+    tumble_penalty: float = 1.0
+    """Cost (N s) of a validation fall that goes over the head, in the one cost that compares the runs."""
+    head_weight: float = 0.01
+    """Cost (N s per G) of the head's mean peak acceleration, in the same cost."""
+
+    def __post_init__(self):
+        n = type(self).__name__
+        if len(self.runs) < 2:
+            raise ValueError(f"{n}.runs must name at least two run directories; got {list(self.runs)}")
+        if not self.out:
+            raise ValueError(f"{n}.out must name the run directory to write")
+        _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
+        _check(n, "head_weight", self.head_weight, 0.0, 10.0)
+
+
+def _read_run(run: pathlib.Path) -> tuple[dict, dict]:
+    """(config, summary) of a finished train_reflex.py run; refused with the file that is missing or unreadable."""
+    from fallmace.body.reflex import REFLEX_FILE
+    from fallmace.experiment import CONFIG_FILE
+
+    out = []
+    for name in (CONFIG_FILE, "summary.json", REFLEX_FILE):
+        if not (run / name).is_file():
+            raise ValueError(f"{run} is not a finished train_reflex.py run: it has no {name}")
+    for name in (CONFIG_FILE, "summary.json"):
+        try:
+            out.append(json.loads((run / name).read_text()))
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{run / name} is unreadable ({e})") from None
+    return out[0], out[1]
+
+
+def selection_costs(summary: dict, n_falls: int, tumble_penalty: float, head_weight: float) -> np.ndarray:
+    """(S,) each stance's validation cost of a run's kept schedule: mean max impulse + tumble penalty x the share of
+    falls that tumbled + head weight x mean head peak (N s), from its summary.json."""
+    v = summary["validation_reflex"]
+    return (np.asarray(v["max_impulse"]) + tumble_penalty * np.asarray(v["tumbles"]) / n_falls
+            + head_weight * np.asarray(v["head_peak_g"]))
+
+
+def merge(cfg: MergeReflexConfig) -> dict:
+    """Choose each stance's schedule, write ``cfg.out``; returns its summary."""
+    from fallmace.body import reflex
+    from fallmace.infra.cli import write_config
+    from fallmace.infra.storage import atomic_write
+
+    runs = [pathlib.Path(r) for r in cfg.runs]
+    read = [_read_run(r) for r in runs]
+    first = read[0][0]
+    for run, (c, _) in zip(runs[1:], read[1:]):
+        differ = [k for k in SAME_FALLS if c.get(k) != first.get(k)]
+        if differ:
+            raise ValueError(f"{run} and {runs[0]} were not validated on the same falls: their {differ} differ")
+    base = [np.asarray(s["validation_unplanned"]["max_impulse"]) for _, s in read]
+    for run, b in zip(runs[1:], base[1:]):
+        if b.shape != base[0].shape or not np.allclose(b, base[0], rtol=1e-3):
+            raise ValueError(f"{run}'s validation falls give Unplanned {b.tolist()}, {runs[0]}'s "
+                             f"{base[0].tolist()}: not the same falls")
+    tables = [reflex.load(r / reflex.REFLEX_FILE) for r in runs]
+    metas = [m for _, m in tables]
+    for run, m in zip(runs[1:], metas[1:]):
+        mine = (m["robot"], m["stances"], m["groups"])
+        if mine != (metas[0]["robot"], metas[0]["stances"], metas[0]["groups"]):
+            raise ValueError(f"{run}'s reflex is for {mine}, {runs[0]}'s for "
+                             f"{(metas[0]['robot'], metas[0]['stances'], metas[0]['groups'])}")
+    n_st = len(metas[0]["stances"])
+    costs = np.stack([selection_costs(s, int(first["eval_falls"]), cfg.tumble_penalty, cfg.head_weight)
+                      for _, s in read])  # (R, S)
+    pick = costs.argmin(0)
+    schedules = [t for t, _ in tables]
+    triggers = [reflex.stance_triggers(list(schedules[r].triggers), n_st)[s] for s, r in enumerate(pick)]
+    poses = np.stack([np.asarray(schedules[r].poses)[s] for s, r in enumerate(pick)])
+    delays = np.stack([np.asarray(schedules[r].delays)[s] for s, r in enumerate(pick)])
+    merged = reflex.Reflex(poses=poses, delays=delays, triggers=tuple(triggers))
+    out = pathlib.Path(cfg.out)
+    if (out / reflex.REFLEX_FILE).exists():
+        raise ValueError(f"{out} already holds a reflex; name another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    write_config(cfg, out / "config.json")
+    scene, kin = _scene_and_kinematics(first["robot"])
+    sources = [str(runs[r]) for r in pick]
+    reflex.save(out / reflex.REFLEX_FILE, scene, kin, merged,
+                {"keyframes": int(first["keyframes"]), "validation_cost": costs[pick, range(n_st)].tolist(),
+                 "sources": sources})
+    figures = {k: [read[r][1]["validation_reflex"][k][s] for s, r in enumerate(pick)]
+               for k in ("max_impulse", "head_peak_g", "tumbles")}
+    unplanned = read[0][1]["validation_unplanned"]
+    summary = {"stances": metas[0]["stances"], "sources": sources, "triggers": triggers,
+               "selection_cost": {str(r): c.tolist() for r, c in zip(runs, costs)},
+               "validation_unplanned": unplanned, "validation_reflex": figures,
+               "reduction_vs_unplanned": [1 - r / u for r, u in zip(figures["max_impulse"], unplanned["max_impulse"])]}
+    text = json.dumps(summary, indent=2) + "\n"
+    atomic_write(out / "summary.json", lambda f: f.write(text.encode()))
+    return summary
+
+
+def _scene_and_kinematics(robot: str):
+    from fallmace.apps.train_reflex import _scene_and_kinematics as one_per_process
+
+    return one_per_process(robot)
+
+
+def main(cfg: MergeReflexConfig) -> dict:
+    try:
+        summary = merge(cfg)
+    except ValueError as e:
+        raise SystemExit(f"merge_reflex.py: {e}") from None
+    for name, src, trig, red in zip(summary["stances"], summary["sources"], summary["triggers"],
+                                    summary["reduction_vs_unplanned"]):
+        print(f"{name}: {src} ({trig} trigger), validation mean max impulse {-red:+.0%} against Unplanned")
+    print(f"reflex: {pathlib.Path(cfg.out)}  (evaluate: python eval.py MACE_RUN --full-body --reflex {cfg.out})")
+    return summary
+
+
+def parse_cli(args=None) -> MergeReflexConfig:
+    """``MergeReflexConfig`` from the command line; a bad value exits with one line that names the field."""
+    from fallmace.infra.cli import parse_plain
+
+    return parse_plain(MergeReflexConfig, args, __doc__.split("\n\n")[0], "merge_reflex.py")
+
+
+def cli() -> None:
+    """The ``fallmace-merge-reflex`` console script (same as ``python merge_reflex.py``)."""
+    main(parse_cli())
+
+
+if __name__ == "__main__":
+    cli()
