@@ -147,12 +147,12 @@ def targets(summary: dict) -> list[dict]:
     for c in planned:
         for name, a in sets:
             m, h = a["mean_max_impulse"], a["mean_head_peak_g"]
-            cut = 100 * (1 - m[c] / m["unplanned"])
+            change = 100 * (m[c] / m["unplanned"] - 1)
             out.append({"target": f"{name}: mean max impulse at least 50% below Unplanned and below DP", "controller": c,
-                        "value": f"{m[c]:.3f} against {m['unplanned']:.3f} / {m['dp']:.3f} ({cut:+.0f}%)",
+                        "value": f"{m[c]:.3f} against {m['unplanned']:.3f} / {m['dp']:.3f} ({change:+.0f}%)",
                         "met": bool(m[c] <= 0.5 * m["unplanned"] and m[c] < m["dp"])})
             out.append({"target": f"{name}: mean head peak at least 40% below Unplanned", "controller": c,
-                        "value": f"{h[c]:.1f} G against {h['unplanned']:.1f} G ({100 * (1 - h[c] / h['unplanned']):+.0f}%)",
+                        "value": f"{h[c]:.1f} G against {h['unplanned']:.1f} G ({100 * (h[c] / h['unplanned'] - 1):+.0f}%)",
                         "met": bool(h[c] <= 0.6 * h["unplanned"])})
             t = a["tumbles"]
             out.append({"target": f"{name}: no tumbles where Unplanned does not tumble", "controller": c,
@@ -161,7 +161,7 @@ def targets(summary: dict) -> list[dict]:
         for r in summary["table1"]:
             cases[(r["stance"], r["push_N"])][r["controller"]] = r["max_impulse"]
         for (st, f), v in cases.items():
-            out.append({"target": f"{st} {f:.0f} N: policy below DP below Unplanned", "controller": c,
+            out.append({"target": f"{st} {f:.0f} N: controller below DP below Unplanned", "controller": c,
                         "value": f"{v[c]:.3f} / {v['dp']:.3f} / {v['unplanned']:.3f}",
                         "met": bool(v[c] < v["dp"] < v["unplanned"])})
     return out
@@ -172,11 +172,11 @@ NAMES = {"unplanned": "Unplanned", "dp": "DP", "policy": "policy (abstract)", ev
 
 
 def _set_table(per_stance: dict, controllers: list[str]) -> list[str]:
-    lines = ["| stance | falls | mean max impulse (N s) (its reduction against Unplanned) | mean head peak (G) | tumbles |",
+    lines = ["| stance | falls | mean max impulse (N s) (its change against Unplanned) | mean head peak (G) | tumbles |",
              "|---|---|---|---|---|"]
     for st, v in per_stance.items():
         m, h, t = v["mean_max_impulse"], v["mean_head_peak_g"], v.get("tumbles", {})
-        red = " / ".join(f"{100 * (1 - m[c] / m['unplanned']):+.0f}%" for c in controllers if c != "unplanned")
+        red = " / ".join(f"{100 * (m[c] / m['unplanned'] - 1):+.0f}%" for c in controllers if c != "unplanned")
         impulses = " / ".join(f"{m[c]:.3f}" for c in controllers)
         heads = " / ".join(f"{h[c]:.1f}" for c in controllers)
         tumbles = " / ".join(str(t.get(c, 0)) for c in controllers)
@@ -223,8 +223,8 @@ def markdown(summary: dict) -> str:
     order = " / ".join(NAMES.get(c, c) for c in controllers)
     lines += ["", "![impulse profiles](impulse_profiles.png)", "",
               f"## Sweep ({summary['n_falls']} falls per controller, pushes {summary['pushes_N']} N)", "",
-              f"Means per stance, controllers in the order {order}; the percentages are the reductions against "
-              "Unplanned; a tumble is a fall whose torso pitched past 180° (over the head).", ""]
+              f"Means per stance, controllers in the order {order}; the percentages are the changes against "
+              "Unplanned (negative: lower); a tumble is a fall whose torso pitched past 180° (over the head).", ""]
     lines += _set_table(summary["sweep"], controllers)
     if "random" in summary:
         r = summary["random"]
