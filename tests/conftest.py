@@ -12,17 +12,25 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 prepare_mjx_process(ROOT / ".cache" / "jax")  # $JAX_COMPILATION_CACHE_DIR first; XLA's CPU pool at one thread (docs/rl.md)
 
 
+def _in_worker(config) -> bool:
+    """Whether this process is one of pytest-xdist's workers (the suite then runs in several processes)."""
+    return hasattr(config, "workerinput")
+
+
 def pytest_collection_finish(session):
-    """Start the scale tests' subprocesses now, if they are selected: they compile while the other tests run."""
+    """Start the scale tests' subprocesses now, if they are selected: they compile while the other tests run. Under
+    pytest-xdist every worker collects every test, so the jobs start with their tests instead (``scale_job``), in the
+    one worker that runs each."""
     import tempfile
 
     import scale_jobs
 
     names = {item.name for item in session.items}
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="fallmace-scale-"))
-    jobs = {scale_jobs.SHARDED: scale_jobs.start_sharded(tmp / scale_jobs.SHARDED)} if scale_jobs.SHARDED in names else {}
+    early = scale_jobs.SHARDED in names and not _in_worker(session.config)
+    jobs = {scale_jobs.SHARDED: scale_jobs.start_sharded(tmp / scale_jobs.SHARDED)} if early else {}
     session.config.scale_jobs = (tmp, jobs)
-    session.config.scale_selected = names
+    session.config.scale_selected = names if not _in_worker(session.config) else set()
 
 
 def pytest_unconfigure(config):
@@ -58,6 +66,15 @@ def pytest_configure(config):
     config.mapping_counts = []
 
 
+def pytest_sessionfinish(session):
+    if _in_worker(session.config):  # reported to the controlling process (pytest_testnodedown)
+        session.config.workeroutput["mapping_counts"] = session.config.mapping_counts
+
+
+def pytest_testnodedown(node, error):
+    node.config.mapping_counts.extend(tuple(c) for c in getattr(node, "workeroutput", {}).get("mapping_counts", []))
+
+
 def pytest_terminal_summary(terminalreporter, config):
     if config.mapping_counts:
         count, module = max(config.mapping_counts)
@@ -67,8 +84,19 @@ def pytest_terminal_summary(terminalreporter, config):
 
 @pytest.fixture
 def scale_job(request):
-    """The background job of the requesting test (``scale_jobs.STARTERS``)."""
-    return request.config.scale_jobs[1][request.node.name]
+    """The background job of the requesting test, started early (``pytest_collection_finish``, ``tiny_run``) or, in a
+    pytest-xdist worker, now."""
+    import scale_jobs
+
+    tmp, jobs = request.config.scale_jobs
+    name = request.node.name
+    if name not in jobs:
+        if name == scale_jobs.SHARDED:
+            jobs[name] = scale_jobs.start_sharded(tmp / name)
+        else:
+            request.getfixturevalue("tiny_run")  # the quick preset's tables, cached
+            jobs[name] = scale_jobs.start_distributed(tmp / name, request.getfixturevalue("table_cache"))
+    return jobs[name]
 
 
 @pytest.fixture(scope="session")
