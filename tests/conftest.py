@@ -71,6 +71,7 @@ def pytest_sessionfinish(session):
         session.config.workeroutput["mapping_counts"] = session.config.mapping_counts
 
 
+@pytest.hookimpl(optionalhook=True)
 def pytest_testnodedown(node, error):
     node.config.mapping_counts.extend(tuple(c) for c in getattr(node, "workeroutput", {}).get("mapping_counts", []))
 

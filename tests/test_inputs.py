@@ -28,6 +28,8 @@ BAD = {
 """Values outside each field's domain (c1: BioloidGP's 9 parts), the issue's cases among them."""
 
 WRONG_TYPES = ["toes", True, None, object(), [0.1, "a"], 1j]
+WRONG_TYPE_IDS = ["str", "bool", "None", "object", "list", "complex"]
+"""Stable test ids (an object's repr differs between processes, which pytest-xdist's workers must not see)."""
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +71,7 @@ def test_each_bad_value_is_refused_naming_the_field_and_range(policy, field, val
         policy(**GOOD | {field: value})
 
 
-@pytest.mark.parametrize("value", WRONG_TYPES, ids=repr)
+@pytest.mark.parametrize("value", WRONG_TYPES, ids=WRONG_TYPE_IDS)
 @pytest.mark.parametrize("field", ["c1", "theta1", "r1"])
 def test_wrong_types_are_refused_as_type_errors(policy, field, value):
     with pytest.raises(InputTypeError, match=rf"^Policy: {field} must be ") as e:
