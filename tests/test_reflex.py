@@ -56,6 +56,24 @@ def test_sample_and_refit_follow_the_elites():
     assert r.poses.shape == (2, 4) and np.all(np.asarray(r.delays) == 0)
 
 
+def test_the_cost_adds_the_tumble_the_head_peak_and_the_head_parts_contact():
+    """Per fall: max impulse + 1 N s per tumble + 0.01 N s per G + head_contact_weight x the head part's largest
+    window, by hand; the stance figures count the falls whose head part touched."""
+    inf = np.inf
+    summary = falls.FallSummary(max_window_impulse=np.float32([0.5, 0.8]),
+                                part_window_impulse=np.float32([[0.5, 0.0, 0.1], [0.6, 0.3, 0.8]]),
+                                first_touch=np.float32([[0.3, inf, 0.9], [0.3, 0.5, 0.6]]), touching0=None,
+                                peak_accel_g=np.float32([10.0, 20.0]), max_torso_pitch=np.float32([1.5, 3.5]))
+    cfg = rs.ReflexConfig(head_contact_weight=2.0)
+    np.testing.assert_allclose(rs.cost(summary, cfg, 1), [0.5 + 0.1, 0.8 + 1.0 + 0.2 + 0.6], rtol=1e-6)
+    np.testing.assert_allclose(rs.cost(summary, rs.ReflexConfig(), 1), [0.6, 2.0], rtol=1e-6)
+    fig = rs.stance_figures(summary, cfg, 2, 1)
+    assert fig["head_touched"] == [0, 1] and fig["tumbles"] == [0, 1]
+    np.testing.assert_allclose(fig["head_contact"], [0.0, 0.3], atol=1e-7)
+    with pytest.raises(ValueError, match="head_contact_weight"):
+        rs.ReflexConfig(head_contact_weight=-1.0)
+
+
 def test_the_config_refuses_bad_values_by_name():
     with pytest.raises(ValueError, match="elites"):
         rs.ReflexConfig(population=4, elites=4)
@@ -264,6 +282,9 @@ def test_merge_takes_each_stance_from_the_run_best_on_the_shared_validation_fall
     again = mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(tmp_path / "m0"),
                                           head_weight=0.0))
     assert again["triggers"] == ["pitch", "pitch", "pitch"]
+    with pytest.raises(ValueError, match="no head_contact figures"):  # the hand-made summaries have none
+        mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(tmp_path / "h"),
+                                      head_contact_weight=1.0))
     with pytest.raises(ValueError, match="already holds a reflex"):
         mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(out)))
     write_config(rs.ReflexConfig(trigger="pitch", eval_falls=4, seed=7), tmp_path / "b" / "config.json")

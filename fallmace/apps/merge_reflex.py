@@ -39,6 +39,9 @@ class MergeReflexConfig:
     """Cost (N s) of a validation fall that goes over the head, in the one cost that compares the runs."""
     head_weight: float = 0.01
     """Cost (N s per G) of the head's mean peak acceleration, in the same cost."""
+    head_contact_weight: float = 0.0
+    """Cost (N s per N s) of the head part's mean largest 20 ms impulse (train_reflex.py's ``head_contact``), in the
+    same cost; runs whose summary lacks the figure are then refused."""
 
     def __post_init__(self):
         n = type(self).__name__
@@ -48,6 +51,7 @@ class MergeReflexConfig:
             raise ValueError(f"{n}.out must name the run directory to write")
         _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
         _check(n, "head_weight", self.head_weight, 0.0, 10.0)
+        _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
 
 
 def _read_run(run: pathlib.Path) -> tuple[dict, dict]:
@@ -67,12 +71,17 @@ def _read_run(run: pathlib.Path) -> tuple[dict, dict]:
     return out[0], out[1]
 
 
-def selection_costs(summary: dict, n_falls: int, tumble_penalty: float, head_weight: float) -> np.ndarray:
+def selection_costs(summary: dict, n_falls: int, cfg: MergeReflexConfig, where: str = "the run") -> np.ndarray:
     """(S,) each stance's validation cost of a run's kept schedule: mean max impulse + tumble penalty x the share of
-    falls that tumbled + head weight x mean head peak (N s), from its summary.json."""
+    falls that tumbled + head weight x mean head peak + head contact weight x the head part's mean largest window
+    (N s), from its summary.json."""
     v = summary["validation_reflex"]
-    return (np.asarray(v["max_impulse"]) + tumble_penalty * np.asarray(v["tumbles"]) / n_falls
-            + head_weight * np.asarray(v["head_peak_g"]))
+    if cfg.head_contact_weight > 0 and "head_contact" not in v:
+        raise ValueError(f"{where}'s summary.json has no head_contact figures (a search older than them); pass "
+                         "--head-contact-weight 0 or leave the run out")
+    contact = np.asarray(v.get("head_contact", np.zeros(len(v["max_impulse"]))))
+    return (np.asarray(v["max_impulse"]) + cfg.tumble_penalty * np.asarray(v["tumbles"]) / n_falls
+            + cfg.head_weight * np.asarray(v["head_peak_g"]) + cfg.head_contact_weight * contact)
 
 
 def merge(cfg: MergeReflexConfig) -> dict:
@@ -101,8 +110,7 @@ def merge(cfg: MergeReflexConfig) -> dict:
             raise ValueError(f"{run}'s reflex is for {mine}, {runs[0]}'s for "
                              f"{(metas[0]['robot'], metas[0]['stances'], metas[0]['groups'])}")
     n_st = len(metas[0]["stances"])
-    costs = np.stack([selection_costs(s, int(first["eval_falls"]), cfg.tumble_penalty, cfg.head_weight)
-                      for _, s in read])  # (R, S)
+    costs = np.stack([selection_costs(s, int(first["eval_falls"]), cfg, str(r)) for r, (_, s) in zip(runs, read)])
     pick = costs.argmin(0)
     schedules = [t for t, _ in tables]
     triggers = [reflex.stance_triggers(list(schedules[r].triggers), n_st)[s] for s, r in enumerate(pick)]
@@ -119,8 +127,8 @@ def merge(cfg: MergeReflexConfig) -> dict:
     reflex.save(out / reflex.REFLEX_FILE, scene, kin, merged,
                 {"keyframes": int(first["keyframes"]), "validation_cost": costs[pick, range(n_st)].tolist(),
                  "sources": sources})
-    figures = {k: [read[r][1]["validation_reflex"][k][s] for s, r in enumerate(pick)]
-               for k in ("max_impulse", "head_peak_g", "tumbles")}
+    figures = {k: [read[r][1]["validation_reflex"].get(k, [None] * n_st)[s] for s, r in enumerate(pick)]
+               for k in ("max_impulse", "head_peak_g", "tumbles", "head_contact", "head_touched")}
     unplanned = read[0][1]["validation_unplanned"]
     summary = {"stances": metas[0]["stances"], "sources": sources, "triggers": triggers,
                "selection_cost": {str(r): c.tolist() for r, c in zip(runs, costs)},

@@ -45,6 +45,8 @@ def _identity(cfg: ReflexConfig) -> dict:
     d = dataclasses.asdict(cfg)
     for k in ("iterations", "progress", "out_dir", "run_name"):
         d.pop(k)
+    if d["head_contact_weight"] == 0.0:  # as the runs before the field had it: their checkpoints still resume
+        d.pop("head_contact_weight")
     return json.loads(json.dumps(d, default=str))
 
 
@@ -120,8 +122,8 @@ def run_reflex(cfg: ReflexConfig, run_dir: pathlib.Path, resume: bool = False, l
     reflex.save(run_dir / REFLEX_FILE, scene, kin, best,
                 {"keyframes": cfg.keyframes, "validation_cost": state.best_cost.tolist()})
     kept = reflex_search.stance_figures(
-        reflex_search.run_candidates(scene, kin, val, state.best[:, None],
-                                     cfg.eval_falls, cfg), cfg, n_st)
+        reflex_search.run_candidates(scene, kin, val, state.best[:, None], cfg.eval_falls, cfg), cfg, n_st,
+        reflex_search.head_part(scene))
     rows = [json.loads(line) for line in (run_dir / METRICS).read_text().splitlines() if line.strip()]
     reflex_curve(run_dir / "reflex_curve.png", rows, names, baseline["max_impulse"])
     summary = {"stances": names, "iterations": state.iteration, "device": str(jax.devices()[0].platform),

@@ -78,6 +78,10 @@ class ReflexConfig:
     """Cost (N s) of a fall that goes over the head (``rollout.tumbled``)."""
     head_weight: float = 0.01
     """Cost (N s per G) of the head's peak acceleration."""
+    head_contact_weight: float = 0.0
+    """Cost (N s per N s) of the head part's floor contact: its largest 20 ms impulse (robot.toml's "head" part, the
+    head and chest on the BioloidGP), added to the whole body's max impulse that already counts it once. A fall
+    that ends on the head or the torso is a failed fall, however soft."""
     duration_s: float = 1.5
     """Length of each fall from the push's start (s), as eval.py --full-body's."""
     random: RandomFallsConfig = RandomFallsConfig()
@@ -120,6 +124,7 @@ class ReflexConfig:
         _check(n, "smoothing", self.smoothing, 0.0, 1.0, hi_open=True)
         _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
         _check(n, "head_weight", self.head_weight, 0.0, 10.0)
+        _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
         _check(n, "duration_s", self.duration_s, self.random.push_s_max + 0.05, 10.0)
 
 
@@ -177,10 +182,17 @@ def stance_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig) -> falls.St
     return jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
 
 
-def cost(summary: falls.FallSummary, cfg: ReflexConfig) -> np.ndarray:
-    """(B,) per fall: max impulse + tumble penalty + head weight x head peak (N s)."""
+def head_part(scene: Scene) -> int:
+    """The index of robot.toml's "head" part in a summary's ``part_window_impulse``."""
+    return scene.spec.part_index("head")
+
+
+def cost(summary: falls.FallSummary, cfg: ReflexConfig, head: int) -> np.ndarray:
+    """(B,) per fall: max impulse + tumble penalty + head weight x head peak + head contact weight x the head part's
+    largest window (part ``head`` of ``part_window_impulse``) (N s)."""
     return (np.asarray(summary.max_window_impulse) + cfg.tumble_penalty * summary.tumbled
-            + cfg.head_weight * np.asarray(summary.peak_accel_g))
+            + cfg.head_weight * np.asarray(summary.peak_accel_g)
+            + cfg.head_contact_weight * np.asarray(summary.part_window_impulse)[:, head])
 
 
 def run_candidates(scene: Scene, kin: ik.Kinematics, sims, params, n_falls: int, cfg: ReflexConfig):
@@ -244,13 +256,17 @@ def start_state(cfg: ReflexConfig, n_stances: int, n_groups: int, scene: Scene |
     return SearchState(iteration=0, gaussian=g, best=g.mean.copy(), best_cost=np.full(n_stances, np.inf))
 
 
-def stance_figures(summary: falls.FallSummary, cfg: ReflexConfig, n_stances: int) -> dict:
-    """Per stance (lists of S): mean cost, mean max impulse (N s), mean head peak (G), tumbles, of (S x n,) falls."""
+def stance_figures(summary: falls.FallSummary, cfg: ReflexConfig, n_stances: int, head: int) -> dict:
+    """Per stance (lists of S): mean cost, mean max impulse (N s), mean head peak (G), tumbles, mean largest window
+    of the head part (N s) and the falls whose head part touched, of (S x n,) falls."""
     shape = (n_stances, -1)
-    return {"cost": cost(summary, cfg).reshape(shape).mean(1).tolist(),
+    head_window = np.asarray(summary.part_window_impulse)[:, head].reshape(shape)
+    return {"cost": cost(summary, cfg, head).reshape(shape).mean(1).tolist(),
             "max_impulse": np.asarray(summary.max_window_impulse).reshape(shape).mean(1).tolist(),
             "head_peak_g": np.asarray(summary.peak_accel_g).reshape(shape).mean(1).tolist(),
-            "tumbles": summary.tumbled.reshape(shape).sum(1).astype(int).tolist()}
+            "tumbles": summary.tumbled.reshape(shape).sum(1).astype(int).tolist(),
+            "head_contact": head_window.mean(1).tolist(),
+            "head_touched": (np.isfinite(np.asarray(summary.first_touch)[:, head]).reshape(shape)).sum(1).tolist()}
 
 
 def validation_falls(scene: Scene, cfg: ReflexConfig):
@@ -275,13 +291,14 @@ def search(scene: Scene, kin: ik.Kinematics, cfg: ReflexConfig, state: SearchSta
             falls.push_starts(scene, stance_starts(scene, k_falls, cfg.falls, cfg.random), cfg.random.push_s_max)[0]
         params = sample(state.gaussian, k_sample, cfg.population)
         summary = run_candidates(scene, kin, sims, params, cfg.falls, cfg)
-        costs = cost(summary, cfg).reshape(n_st, cfg.population, cfg.falls).mean(-1)
+        costs = cost(summary, cfg, head_part(scene)).reshape(n_st, cfg.population, cfg.falls).mean(-1)
         g = refit(state.gaussian, params, costs, cfg, floor)
         metrics = {"iteration": it + 1, "train_cost_mean": costs[:, 0].tolist(), "train_cost_best": costs.min(1).tolist(),
                    "std_pose": g.std[:, : cfg.keyframes * n_gr].mean(1).tolist()}
         best, best_cost = state.best, state.best_cost
         if (it + 1) % cfg.eval_every == 0 or it + 1 == cfg.iterations:
-            fig = stance_figures(run_candidates(scene, kin, val, g.mean[:, None], cfg.eval_falls, cfg), cfg, n_st)
+            fig = stance_figures(run_candidates(scene, kin, val, g.mean[:, None], cfg.eval_falls, cfg), cfg, n_st,
+                                 head_part(scene))
             better = np.asarray(fig["cost"]) < best_cost
             best = np.where(better[:, None], g.mean, best)
             best_cost = np.where(better, fig["cost"], best_cost)
@@ -296,4 +313,4 @@ def unplanned_validation(scene: Scene, cfg: ReflexConfig, val=None) -> dict:
     """The validation falls' figures under Unplanned (the baseline), per stance."""
     val = validation_falls(scene, cfg) if val is None else val
     summary, _ = falls.unplanned_falls(scene, val, duration_s=cfg.duration_s)
-    return stance_figures(summary, cfg, len(scene.spec.stances))
+    return stance_figures(summary, cfg, len(scene.spec.stances), head_part(scene))
