@@ -97,6 +97,24 @@ def test_the_config_refuses_bad_values_by_name():
         rs.ReflexConfig(trigger="pitch,,push")
 
 
+def test_a_search_goes_on_from_a_reflex_of_fewer_keyframes(scene, kin, tmp_path):
+    """``init_from`` a 2-keyframe reflex with 3 keyframes: its schedule, its last keyframe repeated and started at the
+    configured delay after it; more keyframes than the search has, or another trigger, are refused."""
+    g = kin.lo.shape[0]
+    table = reflex.Reflex(poses=np.float32(np.random.default_rng(0).normal(0, 0.3, (3, 2, g))),
+                          delays=np.tile(np.float32([0.05, 0.12]), (3, 1)), triggers=("time", "push", "push"))
+    reflex.save(tmp_path / "r.npz", scene, kin, table)
+    cfg = rs.ReflexConfig(keyframes=3, trigger="time,push,push", init_from=str(tmp_path / "r.npz"), init_delays=(0.0, 0.2))
+    mean = rs.initial(cfg, 3, g, scene).mean
+    np.testing.assert_allclose(mean[:, : 2 * g].reshape(3, 2, g), table.poses)
+    np.testing.assert_allclose(mean[:, 2 * g: 3 * g], table.poses[:, 1])
+    np.testing.assert_allclose(mean[:, 3 * g:], [[0.05, 0.12, 0.2]] * 3, rtol=1e-6)
+    with pytest.raises(ValueError, match="or fewer keyframes"):
+        rs.initial(dataclasses.replace(cfg, keyframes=1), 3, g, scene)
+    with pytest.raises(ValueError, match="triggered by"):
+        rs.initial(dataclasses.replace(cfg, trigger="time"), 3, g, scene)
+
+
 def test_reflex_file_round_trips_and_refuses_what_does_not_fit(scene, kin, tmp_path):
     table = _table(scene, kin, 0.25)
     reflex.save(tmp_path / "r.npz", scene, kin, table, {"keyframes": 2})

@@ -69,7 +69,8 @@ class ReflexConfig:
     """Initial standard deviation of the pitch increments (rad); trigger "pitch"."""
     init_from: str = ""
     """A reflex (a train_reflex.py run directory or its reflex.npz) whose schedule is the initial mean, instead of
-    no offsets and ``init_delays``: a search that goes on from an earlier one with fresh deviations."""
+    no offsets and ``init_delays``: a search that goes on from an earlier one with fresh deviations. It may have
+    fewer keyframes: its last one is then repeated, the added ones starting at the configured delays after it."""
     min_std: float = 0.02
     """Floor of every standard deviation (as a fraction of its initial value)."""
     smoothing: float = 0.3
@@ -158,10 +159,16 @@ def initial(cfg: ReflexConfig, n_stances: int, n_groups: int, scene: Scene | Non
         if start.trigger_codes(n_stances).tolist() != [TRIGGERS.index(t) for t in triggers]:
             raise ValueError(f"ReflexConfig.init_from: {cfg.init_from}'s stances are triggered by "
                              f"{list(start.triggers)}, not {list(triggers)}")
-        if np.shape(start.poses) != (n_stances, k, n_groups):
-            raise ValueError(f"ReflexConfig.init_from: {cfg.init_from} holds {np.shape(start.poses)} keyframe offsets, "
-                             f"not {(n_stances, k, n_groups)}")
-        mean = np.concatenate([np.asarray(start.poses).reshape(n_stances, -1), np.asarray(start.delays)], 1)
+        shape = np.shape(start.poses)
+        if shape[0] != n_stances or shape[2] != n_groups or not 1 <= shape[1] <= k:
+            raise ValueError(f"ReflexConfig.init_from: {cfg.init_from} holds {shape} keyframe offsets, not "
+                             f"{(n_stances, k, n_groups)} (or fewer keyframes)")
+        # A reflex of fewer keyframes goes on as this one: its last keyframe repeated, the added ones starting at the
+        # configured delays after it, so the schedule starts as the earlier reflex and the search may move the rest.
+        extra = k - shape[1]
+        poses = np.concatenate([np.asarray(start.poses)] + [np.asarray(start.poses)[:, -1:]] * extra, 1)
+        delays = np.concatenate([np.asarray(start.delays), mean[:, k * n_groups + shape[1]:]], 1)
+        mean = np.concatenate([poses.reshape(n_stances, -1), delays], 1)
     std = np.stack([np.concatenate([np.full(k * n_groups, cfg.init_pose_std),
                                     np.full(k, cfg.init_pitch_std if t == "pitch" else cfg.init_delay_std)])
                     for t in triggers])
