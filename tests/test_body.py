@@ -167,7 +167,7 @@ def test_full_body_tables_from_synthetic_falls():
     table = [r | {"paper_max_impulse": 0.5, "theta1_0": 0.1, "dtheta1_0": 2.0, "r1_0": 0.18} for r in rows[:3]]
     md = outputs.markdown({"table1": table, "sweep": summary, "n_falls": 6, "pushes_N": [3.0],
                            "push_mapping": [{"stance": "a", "push_N": 3.0, "theta1": 0.1, "dtheta1": 2.0, "r1": 0.18}]})
-    assert "| a | 3 | policy | hands 0.50 | 0.400 | 0.50 | 3.0 |" in md and "+60%" in md
+    assert "| a | 3 | policy | hands 0.50 | 0.400 | 0.50 | 3.0 |" in md and "-60%" in md
 
 
 def test_direction_table_bins_pushes_by_sector(tmp_path):
