@@ -296,6 +296,16 @@ def test_merge_takes_each_stance_from_the_run_best_on_the_shared_validation_fall
     assert merged.triggers == ("time", "pitch", "pitch") and meta["sources"] == summary["sources"]
     np.testing.assert_allclose(np.asarray(merged.poses)[:, 0, 0], [0.1, 0.2, 0.2])
     assert (out / "config.json").is_file() and (out / "summary.json").is_file()
+    # A run of 3 keyframes merges with one of 2: the shorter schedule repeats its last keyframe, 0 s after it.
+    longer = reflex.Reflex(poses=np.full((3, 3, kin.lo.shape[0]), 0.3, np.float32), delays=np.full((3, 3), 0.05, np.float32),
+                           triggers=("pitch",))
+    reflex.save(tmp_path / "b" / reflex.REFLEX_FILE, scene, kin, longer)
+    three = mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(tmp_path / "m3")))
+    assert three["triggers"] == ["time", "pitch", "pitch"]
+    padded, _ = reflex.load(tmp_path / "m3" / reflex.REFLEX_FILE, scene)
+    np.testing.assert_allclose(np.asarray(padded.poses)[0], np.full((3, kin.lo.shape[0]), 0.1), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(padded.delays), [[0.0, 0.1, 0.0], [0.05] * 3, [0.05] * 3], rtol=1e-6)
+    reflex.save(tmp_path / "b" / reflex.REFLEX_FILE, scene, kin, _table(scene, kin, 0.2, trigger="pitch"))
     # Without the head's weight, b's lower impulse wins the two-feet stance too.
     again = mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(tmp_path / "m0"),
                                           head_weight=0.0))

@@ -2,11 +2,12 @@
 validation falls they share (docs/reflex.md).
 
 Each stance's falls run only that stance's schedule, so a reflex may take each
-stance from a different search, and with it a different trigger. The runs must
-have searched the same robot with the same keyframe count and validated on the
-same falls (same seed, validation count, randomisation and fall length); their
-validation figures are then comparable, and the choice is made on them alone,
-by one cost for all runs (``tumble_penalty`` and ``head_weight`` below, not each
+stance from a different search, and with it a different trigger (a schedule of
+fewer keyframes than the others repeats its last one). The runs must have
+searched the same robot and validated on the same falls (same seed, validation
+count, randomisation and fall length); their validation figures are then
+comparable, and the choice is made on them alone, by one cost for all runs
+(``tumble_penalty``, ``head_weight`` and ``head_contact_weight`` below, not each
 run's own). Writes a run directory that ``eval.py --full-body --reflex`` reads:
 config.json (these settings), reflex.npz and summary.json (which run gave each
 stance, and the validation figures of the assembled reflex against Unplanned).
@@ -22,8 +23,8 @@ import numpy as np
 
 from fallmace.config import _check
 
-SAME_FALLS = ("robot", "keyframes", "seed", "eval_falls", "random", "duration_s")
-"""The fields of the runs' configs that must agree for their validation falls (and schedules) to be comparable."""
+SAME_FALLS = ("robot", "seed", "eval_falls", "random", "duration_s")
+"""The fields of the runs' configs that must agree for their validation falls to be the same falls."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +85,15 @@ def selection_costs(summary: dict, n_falls: int, cfg: MergeReflexConfig, where: 
             + cfg.head_weight * np.asarray(v["head_peak_g"]) + cfg.head_contact_weight * contact)
 
 
+def pad_keyframes(schedule, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(poses (S, k, G), delays (S, k)) of ``schedule`` with its last keyframe repeated up to ``k`` keyframes, each
+    repeat 0 after the one before: the same targets at the same moments, whatever the trigger."""
+    poses, delays = np.asarray(schedule.poses), np.asarray(schedule.delays)
+    extra = k - poses.shape[1]
+    return (np.concatenate([poses] + [poses[:, -1:]] * extra, 1),
+            np.concatenate([delays, np.zeros((delays.shape[0], extra), delays.dtype)], 1))
+
+
 def merge(cfg: MergeReflexConfig) -> dict:
     """Choose each stance's schedule, write ``cfg.out``; returns its summary."""
     from fallmace.body import reflex
@@ -114,8 +124,9 @@ def merge(cfg: MergeReflexConfig) -> dict:
     pick = costs.argmin(0)
     schedules = [t for t, _ in tables]
     triggers = [reflex.stance_triggers(list(schedules[r].triggers), n_st)[s] for s, r in enumerate(pick)]
-    poses = np.stack([np.asarray(schedules[r].poses)[s] for s, r in enumerate(pick)])
-    delays = np.stack([np.asarray(schedules[r].delays)[s] for s, r in enumerate(pick)])
+    k = max(np.shape(t.poses)[1] for t in schedules)
+    poses = np.stack([pad_keyframes(schedules[r], k)[0][s] for s, r in enumerate(pick)])
+    delays = np.stack([pad_keyframes(schedules[r], k)[1][s] for s, r in enumerate(pick)])
     merged = reflex.Reflex(poses=poses, delays=delays, triggers=tuple(triggers))
     out = pathlib.Path(cfg.out)
     if (out / reflex.REFLEX_FILE).exists():
@@ -125,7 +136,7 @@ def merge(cfg: MergeReflexConfig) -> dict:
     scene, kin = _scene_and_kinematics(first["robot"])
     sources = [str(runs[r]) for r in pick]
     reflex.save(out / reflex.REFLEX_FILE, scene, kin, merged,
-                {"keyframes": int(first["keyframes"]), "validation_cost": costs[pick, range(n_st)].tolist(),
+                {"keyframes": k, "validation_cost": costs[pick, range(n_st)].tolist(),
                  "sources": sources})
     figures = {k: [read[r][1]["validation_reflex"].get(k, [None] * n_st)[s] for s, r in enumerate(pick)]
                for k in ("max_impulse", "head_peak_g", "tumbles", "head_contact", "head_touched")}
