@@ -265,6 +265,18 @@ def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, caps
     assert np.asarray(table.poses).shape == (3, 2, 8)
     with pytest.raises(SystemExit, match="--reflex"):
         fall_reflex(fake, types.SimpleNamespace(reflex=str(tmp_path / "none")))
+    # merge_reflex.py --remeasure measures the kept schedules again on the shared validation falls: six copies of the
+    # run (one batch of the search's own size, so its compiled rollout serves) give the search's own figures back.
+    import shutil
+
+    from fallmace.apps import merge_reflex as mr
+
+    copies = [str(run)] + [str(shutil.copytree(run, tmp_path / f"copy{i}")) for i in range(5)]
+    merged = mr.merge(mr.MergeReflexConfig(runs=tuple(copies), out=str(tmp_path / "merged"), remeasure=True))
+    assert merged["sources"] == [str(run)] * 3
+    for key in ("max_impulse", "head_peak_g"):
+        np.testing.assert_allclose(merged["validation_reflex"][key], summary["validation_reflex"][key], rtol=1e-5)
+    assert merged["validation_reflex"]["tumbles"] == summary["validation_reflex"]["tumbles"]
 
 
 def test_merge_takes_each_stance_from_the_run_best_on_the_shared_validation_falls(scene, kin, tmp_path):

@@ -42,7 +42,11 @@ class MergeReflexConfig:
     """Cost (N s per G) of the head's mean peak acceleration, in the same cost."""
     head_contact_weight: float = 0.0
     """Cost (N s per N s) of the head part's mean largest 20 ms impulse (train_reflex.py's ``head_contact``), in the
-    same cost; runs whose summary lacks the figure are then refused."""
+    same cost; runs whose summary lacks the figure are then refused (unless ``remeasure``)."""
+    remeasure: bool = False
+    """Measure every run's kept schedule on the shared validation falls now (one batched MJX rollout) instead of
+    reading the figures from the runs' summaries: the same falls, the same code, every figure (runs older than the
+    head-contact figures included)."""
 
     def __post_init__(self):
         n = type(self).__name__
@@ -120,11 +124,14 @@ def merge(cfg: MergeReflexConfig) -> dict:
             raise ValueError(f"{run}'s reflex is for {mine}, {runs[0]}'s for "
                              f"{(metas[0]['robot'], metas[0]['stances'], metas[0]['groups'])}")
     n_st = len(metas[0]["stances"])
+    schedules = [t for t, _ in tables]
+    k = max(np.shape(t.poses)[1] for t in schedules)
+    if cfg.remeasure:
+        for (_, summary), figures in zip(read, remeasure(first, schedules, k)):
+            summary["validation_reflex"] = figures
     costs = np.stack([selection_costs(s, int(first["eval_falls"]), cfg, str(r)) for r, (_, s) in zip(runs, read)])
     pick = costs.argmin(0)
-    schedules = [t for t, _ in tables]
     triggers = [reflex.stance_triggers(list(schedules[r].triggers), n_st)[s] for s, r in enumerate(pick)]
-    k = max(np.shape(t.poses)[1] for t in schedules)
     poses = np.stack([pad_keyframes(schedules[r], k)[0][s] for s, r in enumerate(pick)])
     delays = np.stack([pad_keyframes(schedules[r], k)[1][s] for s, r in enumerate(pick)])
     merged = reflex.Reflex(poses=poses, delays=delays, triggers=tuple(triggers))
@@ -150,6 +157,32 @@ def merge(cfg: MergeReflexConfig) -> dict:
     return summary
 
 
+def remeasure(config: dict, schedules: list, k: int) -> list[dict]:
+    """Per run, the validation figures (``reflex_search.stance_figures``) of its schedule on the validation falls of
+    the train_reflex.py ``config`` (a config.json), all runs in one batched rollout."""
+    from fallmace.body import reflex, reflex_search
+    from fallmace.config import RandomFallsConfig
+    from fallmace.infra.cli import from_dict
+
+    rcfg = reflex_search.ReflexConfig(robot=config["robot"], seed=config["seed"], eval_falls=config["eval_falls"],
+                                      duration_s=config["duration_s"],
+                                      random=from_dict(RandomFallsConfig, config["random"], "config.random"))
+    scene, kin = _scene_and_kinematics(rcfg.robot)
+    n_st, n, n_runs = len(scene.spec.stances), rcfg.eval_falls, len(schedules)
+    val = reflex_search.validation_falls(scene, rcfg)  # (S x n,) in stance order
+    padded = [pad_keyframes(t, k) for t in schedules]
+    table = reflex.Reflex(poses=np.concatenate([p for p, _ in padded]), delays=np.concatenate([d for _, d in padded]),
+                          triggers=tuple(t for s in schedules for t in reflex.stance_triggers(list(s.triggers), n_st)))
+    fall = np.tile(np.arange(n_st * n), n_runs)  # run-major, then stance, then fall
+    row = np.repeat(np.arange(n_runs * n_st), n)  # run r, stance s: row r * S + s
+    import jax
+
+    summary, _ = reflex.reflex_falls(scene, kin, table, jax.tree.map(lambda x: x[fall], val), row,
+                                     duration_s=rcfg.duration_s)
+    fig = reflex_search.stance_figures(summary, rcfg, n_runs * n_st, reflex_search.head_part(scene))
+    return [{key: v[r * n_st:(r + 1) * n_st] for key, v in fig.items()} for r in range(n_runs)]
+
+
 def _scene_and_kinematics(robot: str):
     from fallmace.apps.train_reflex import _scene_and_kinematics as one_per_process
 
@@ -157,6 +190,9 @@ def _scene_and_kinematics(robot: str):
 
 
 def main(cfg: MergeReflexConfig) -> dict:
+    from fallmace.infra.runtime import prepare_mjx_process
+
+    prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
     try:
         summary = merge(cfg)
     except ValueError as e:
