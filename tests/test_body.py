@@ -157,10 +157,12 @@ def test_full_body_tables_from_synthetic_falls():
                           peak_accel_g=np.array([5.0]), max_torso_pitch=np.array([1.9]))
     assert not s.tumbled[0]
     assert evaluate.sequence_text(names, s, 0) == "hands 0.60 > head 0.80"  # the last bucket (no part) is left out
-    rows = [{"stance": st, "controller": c, "max_impulse": j, "head_peak_g": g, "push_N": 3.0, "contacts": "hands 0.50"}
+    rows = [{"stance": st, "controller": c, "max_impulse": j, "head_peak_g": g, "push_N": 3.0, "contacts": "hands 0.50",
+             "head_contact": c == "unplanned" or st == "b"}
             for st, c, j, g in (("a", "unplanned", 1.0, 6.0), ("a", "dp", 0.5, 4.0), ("a", "policy", 0.4, 3.0),
                                 ("b", "unplanned", 2.0, 8.0), ("b", "dp", 1.0, 5.0), ("b", "policy", 1.6, 4.0))]
     summary = evaluate.sweep_summary(rows)
+    assert summary["all"]["head_contacts"] == {"unplanned": 2, "dp": 1, "policy": 1}
     assert summary["a"]["policy_reduction_vs_unplanned"] == pytest.approx(0.6)
     assert summary["all"]["mean_max_impulse"]["policy"] == pytest.approx(1.0)
     assert summary["all"]["policy_reduction_vs_unplanned"] == pytest.approx(1 - 1.0 / 1.5)
@@ -168,6 +170,7 @@ def test_full_body_tables_from_synthetic_falls():
     md = outputs.markdown({"table1": table, "sweep": summary, "n_falls": 6, "pushes_N": [3.0],
                            "push_mapping": [{"stance": "a", "push_N": 3.0, "theta1": 0.1, "dtheta1": 2.0, "r1": 0.18}]})
     assert "| a | 3 | policy | hands 0.50 | 0.400 | 0.50 | 3.0 |" in md and "-60%" in md
+    assert "| 6.0 / 4.0 / 3.0 | 0 / 0 / 0 | 1 / 0 / 0 |" in md  # stance a: the falls on the head part
 
 
 def test_direction_table_bins_pushes_by_sector(tmp_path):

@@ -80,6 +80,7 @@ def scenario_rows(spec, stance, push, results, s0) -> list[dict]:
     """One row per scenario and controller: stance, push, the measured initial state, contacts, figures."""
     names = spec.part_names
     stances = spec.stances
+    head = names.index("head") if "head" in names else None
     rows = []
     for i in range(len(stance)):
         base = {"stance": stances[int(stance[i])].name, "push_N": float(push[i]), "theta1_0": float(s0.theta1[i]),
@@ -90,7 +91,8 @@ def scenario_rows(spec, stance, push, results, s0) -> list[dict]:
                                 "max_impulse": float(s.max_window_impulse[i]),
                                 "head_peak_g": float(s.peak_accel_g[i]),
                                 "max_torso_pitch_deg": float(np.degrees(s.max_torso_pitch[i])),
-                                "tumbled": bool(s.tumbled[i])})
+                                "tumbled": bool(s.tumbled[i]),
+                                "head_contact": head is not None and bool(np.isfinite(s.first_touch[i][head]))})
     return rows
 
 
@@ -108,12 +110,14 @@ def sweep_summary(rows: list[dict]) -> dict:
 
 
 def controller_figures(sub: list[dict], controllers: list[str]) -> dict:
-    """Of the rows ``sub``: each controller's mean max impulse and head peak, its tumbles (rows without a
-    ``tumbled`` field count as not tumbled), and the falls per controller."""
+    """Of the rows ``sub``: each controller's mean max impulse and head peak, its tumbles and its falls that touched
+    the floor with the head part (robot.toml's "head": the head and chest on the BioloidGP; rows without a
+    ``tumbled`` or ``head_contact`` field count as neither), and the falls per controller."""
     per = {c: [r for r in sub if r["controller"] == c] for c in controllers}
     return {"mean_max_impulse": {c: float(np.mean([r["max_impulse"] for r in v])) for c, v in per.items()},
             "mean_head_peak_g": {c: float(np.mean([r["head_peak_g"] for r in v])) for c, v in per.items()},
             "tumbles": {c: int(sum(bool(r.get("tumbled", False)) for r in v)) for c, v in per.items()},
+            "head_contacts": {c: int(sum(bool(r.get("head_contact", False)) for r in v)) for c, v in per.items()},
             "n_falls": len(per[controllers[0]])}
 
 

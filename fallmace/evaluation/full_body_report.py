@@ -172,15 +172,16 @@ NAMES = {"unplanned": "Unplanned", "dp": "DP", "policy": "policy (abstract)", ev
 
 
 def _set_table(per_stance: dict, controllers: list[str]) -> list[str]:
-    lines = ["| stance | falls | mean max impulse (N s) (its change against Unplanned) | mean head peak (G) | tumbles |",
-             "|---|---|---|---|---|"]
+    lines = ["| stance | falls | mean max impulse (N s) (its change against Unplanned) | mean head peak (G) | tumbles | "
+             "head or chest on the floor |", "|---|---|---|---|---|---|"]
     for st, v in per_stance.items():
         m, h, t = v["mean_max_impulse"], v["mean_head_peak_g"], v.get("tumbles", {})
         red = " / ".join(f"{100 * (m[c] / m['unplanned'] - 1):+.0f}%" for c in controllers if c != "unplanned")
         impulses = " / ".join(f"{m[c]:.3f}" for c in controllers)
         heads = " / ".join(f"{h[c]:.1f}" for c in controllers)
         tumbles = " / ".join(str(t.get(c, 0)) for c in controllers)
-        lines.append(f"| {st} | {v.get('n_falls', '')} | {impulses} ({red}) | {heads} | {tumbles} |")
+        touched = " / ".join(str(v.get("head_contacts", {}).get(c, 0)) for c in controllers)
+        lines.append(f"| {st} | {v.get('n_falls', '')} | {impulses} ({red}) | {heads} | {tumbles} | {touched} |")
     return lines
 
 
@@ -224,7 +225,9 @@ def markdown(summary: dict) -> str:
     lines += ["", "![impulse profiles](impulse_profiles.png)", "",
               f"## Sweep ({summary['n_falls']} falls per controller, pushes {summary['pushes_N']} N)", "",
               f"Means per stance, controllers in the order {order}; the percentages are the changes against "
-              "Unplanned (negative: lower); a tumble is a fall whose torso pitched past 180° (over the head).", ""]
+              "Unplanned (negative: lower); a tumble is a fall whose torso pitched past 180° (over the head); the last "
+              "column counts the falls whose head part (robot.toml's 'head': the head and chest on the BioloidGP) "
+              "touched the floor.", ""]
     lines += _set_table(summary["sweep"], controllers)
     if "random" in summary:
         r = summary["random"]
