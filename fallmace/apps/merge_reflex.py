@@ -104,7 +104,9 @@ def merge(cfg: MergeReflexConfig) -> dict:
     from fallmace.infra.cli import write_config
     from fallmace.infra.storage import atomic_write
 
-    runs = [pathlib.Path(r) for r in cfg.runs]
+    runs, out = [pathlib.Path(r) for r in cfg.runs], pathlib.Path(cfg.out)
+    if (out / reflex.REFLEX_FILE).exists():
+        raise ValueError(f"{out} already holds a reflex; name another --out")
     read = [_read_run(r) for r in runs]
     first = read[0][0]
     for run, (c, _) in zip(runs[1:], read[1:]):
@@ -135,9 +137,6 @@ def merge(cfg: MergeReflexConfig) -> dict:
     poses = np.stack([pad_keyframes(schedules[r], k)[0][s] for s, r in enumerate(pick)])
     delays = np.stack([pad_keyframes(schedules[r], k)[1][s] for s, r in enumerate(pick)])
     merged = reflex.Reflex(poses=poses, delays=delays, triggers=tuple(triggers))
-    out = pathlib.Path(cfg.out)
-    if (out / reflex.REFLEX_FILE).exists():
-        raise ValueError(f"{out} already holds a reflex; name another --out")
     out.mkdir(parents=True, exist_ok=True)
     write_config(cfg, out / "config.json")
     scene, kin = _scene_and_kinematics(first["robot"])
@@ -145,8 +144,8 @@ def merge(cfg: MergeReflexConfig) -> dict:
     reflex.save(out / reflex.REFLEX_FILE, scene, kin, merged,
                 {"keyframes": k, "validation_cost": costs[pick, range(n_st)].tolist(),
                  "sources": sources})
-    figures = {k: [read[r][1]["validation_reflex"].get(k, [None] * n_st)[s] for s, r in enumerate(pick)]
-               for k in ("max_impulse", "head_peak_g", "tumbles", "head_contact", "head_touched")}
+    figures = {key: [read[r][1]["validation_reflex"].get(key, [None] * n_st)[s] for s, r in enumerate(pick)]
+               for key in ("max_impulse", "head_peak_g", "tumbles", "head_contact", "head_touched")}
     unplanned = read[0][1]["validation_unplanned"]
     summary = {"stances": metas[0]["stances"], "sources": sources, "triggers": triggers,
                "selection_cost": {str(r): c.tolist() for r, c in zip(runs, costs)},
