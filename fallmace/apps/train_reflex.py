@@ -106,11 +106,19 @@ def run_reflex(cfg: ReflexConfig, run_dir: pathlib.Path, resume: bool = False, l
     baseline = reflex_search.unplanned_validation(scene, cfg, val)
     names = [s.name for s in scene.spec.stances]
 
+    def keep(st):
+        """Write the schedule kept so far: a run stopped part-way leaves a usable reflex.npz."""
+        best = reflex_search.unpack(st.best, cfg.keyframes, n_gr, cfg.stance_triggers(n_st))
+        reflex.save(run_dir / REFLEX_FILE, scene, kin, best,
+                    {"keyframes": cfg.keyframes, "validation_cost": st.best_cost.tolist(), "iteration": int(st.iteration)})
+
     def on_iteration(st, metrics):
         metrics = metrics | {"wall_s": round(time.time() - t0, 2)}
         with open(run_dir / METRICS, "a") as f:
             f.write(json.dumps(metrics) + "\n")
         save_checkpoint(run_dir, cfg, st)
+        if "val_max_impulse" in metrics:
+            keep(st)
         if cfg.progress:
             shown = metrics.get("val_max_impulse")
             text = " ".join(f"{n} {v:.3f}" for n, v in zip(names, shown)) if shown else "-"
@@ -118,9 +126,7 @@ def run_reflex(cfg: ReflexConfig, run_dir: pathlib.Path, resume: bool = False, l
                 f"(Unplanned {' '.join(f'{v:.3f}' for v in baseline['max_impulse'])}), {metrics['wall_s']:.0f} s")
 
     state = reflex_search.search(scene, kin, cfg, state, on_iteration, val)
-    best = reflex_search.unpack(state.best, cfg.keyframes, n_gr, cfg.stance_triggers(n_st))
-    reflex.save(run_dir / REFLEX_FILE, scene, kin, best,
-                {"keyframes": cfg.keyframes, "validation_cost": state.best_cost.tolist()})
+    keep(state)
     kept = reflex_search.stance_figures(
         reflex_search.run_candidates(scene, kin, val, state.best[:, None], cfg.eval_falls, cfg), cfg, n_st,
         reflex_search.head_part(scene))
