@@ -421,8 +421,8 @@ class EvalConfig:
     """A joint-space policy's run directory (train_ppo.py's output, its joint_policy.npz) that the full-body evaluation
     runs as a further controller."""
     reflex: str = ""
-    """A fall reflex's run directory (train_reflex.py's output, its reflex.npz) that the full-body evaluation runs as a
-    further controller."""
+    """A fall reflex that the full-body evaluation runs as a further controller: a train_reflex.py or merge_reflex.py
+    run directory, its reflex.npz, or "robot": the reflex the robot folder ships (robots/<name>/reflex.npz)."""
     random_falls: int = 0
     """Also this many randomised full-body falls (random_falls.csv; 1000 in docs/finetune.md, on a GPU)."""
     random_seed: int = paper.TEST_SEED

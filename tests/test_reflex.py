@@ -137,6 +137,22 @@ def test_reflex_file_round_trips_and_refuses_what_does_not_fit(scene, kin, tmp_p
         reflex.load(tmp_path / "s.npz")
 
 
+def test_the_shipped_reflex_fits_its_robot_and_eval_finds_it(scene, tmp_path):
+    from fallmace.deploy.reflex import ReflexSchedule
+    from fallmace.evaluation.report import reflex_path
+
+    path = reflex_path("robot", scene.spec.folder)
+    assert path == scene.spec.folder / reflex.REFLEX_FILE
+    table, meta = reflex.load(path, scene)  # refused if written for another robot, stance list or joint groups
+    assert np.isfinite(table.poses).all() and (np.asarray(table.delays) >= 0).all()
+    assert len(table.triggers) == len(scene.spec.stances) and set(table.triggers) <= {"time", "pitch", "push"}
+    sched = ReflexSchedule.load(path)  # the numpy deployment reads the same file
+    np.testing.assert_array_equal(sched.poses, table.poses)
+    assert reflex_path(str(tmp_path), scene.spec.folder) == tmp_path / reflex.REFLEX_FILE
+    with pytest.raises(SystemExit, match="ships no reflex.npz"):
+        reflex_path("robot", tmp_path)
+
+
 def test_the_numpy_schedule_gives_the_controllers_targets(scene, kin, tmp_path):
     """Export parity: at the stance's keyframe, the deployment's targets at each time equal the JAX controller
     state's keyframe targets; before the first keyframe the start targets; bad inputs are refused by name."""

@@ -97,14 +97,31 @@ def joint_policy(run, config):
         raise SystemExit(f"eval.py --joint-policy {config.joint_policy}: {e}") from None
 
 
+SHIPPED_REFLEX = "robot"
+"""``--reflex``'s name for the reflex that the robot folder ships (``robots/<name>/reflex.npz``)."""
+
+
+def reflex_path(name: str, robot_folder: pathlib.Path) -> pathlib.Path:
+    """The reflex.npz that ``--reflex NAME`` means: "robot" the one ``robot_folder`` ships, a directory its
+    reflex.npz, else the file itself. Raises SystemExit if the robot folder ships none."""
+    from fallmace.body.reflex import REFLEX_FILE
+
+    if name == SHIPPED_REFLEX:
+        path = pathlib.Path(robot_folder) / REFLEX_FILE
+        if not path.is_file():
+            raise SystemExit(f"eval.py --reflex robot: robot folder {robot_folder} ships no {REFLEX_FILE}")
+        return path
+    path = pathlib.Path(name)
+    return path / REFLEX_FILE if path.is_dir() else path
+
+
 def fall_reflex(run, config):
-    """The fall reflex that ``config.reflex`` names (a train_reflex.py run directory or its reflex.npz; None if none)."""
+    """The fall reflex that ``config.reflex`` names (``reflex_path``; None if none)."""
     if not config.reflex:
         return None
-    from fallmace.body.reflex import REFLEX_FILE, load
+    from fallmace.body.reflex import load
 
-    path = pathlib.Path(config.reflex)
-    path = path / REFLEX_FILE if path.is_dir() else path
+    path = reflex_path(config.reflex, run.experiment.spec.folder)
     try:
         return load(path, run.experiment.body.scene)[0]
     except (OSError, ValueError, KeyError) as e:
