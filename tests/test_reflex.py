@@ -281,6 +281,8 @@ def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, caps
     assert np.asarray(table.poses).shape == (3, 2, 8)
     with pytest.raises(SystemExit, match="--reflex"):
         fall_reflex(fake, types.SimpleNamespace(reflex=str(tmp_path / "none")))
+    fake.experiment.spec = scene.spec  # "robot": the robot folder's shipped reflex
+    assert np.asarray(fall_reflex(fake, types.SimpleNamespace(reflex="robot")).poses).shape == (3, 2, 8)
     # merge_reflex.py --remeasure measures the kept schedules again on the shared validation falls: six copies of the
     # run (one batch of the search's own size, so its compiled rollout serves) give the search's own figures back.
     import shutil

@@ -101,9 +101,10 @@ SHIPPED_REFLEX = "robot"
 """``--reflex``'s name for the reflex that the robot folder ships (``robots/<name>/reflex.npz``)."""
 
 
-def reflex_path(name: str, robot_folder: pathlib.Path) -> pathlib.Path:
+def reflex_path(name: str, robot_folder: pathlib.Path | None) -> pathlib.Path:
     """The reflex.npz that ``--reflex NAME`` means: "robot" the one ``robot_folder`` ships, a directory its
-    reflex.npz, else the file itself. Raises SystemExit if the robot folder ships none."""
+    reflex.npz, else the file itself (``robot_folder`` is read for "robot" alone). Raises SystemExit if the robot
+    folder ships none."""
     from fallmace.body.reflex import REFLEX_FILE
 
     if name == SHIPPED_REFLEX:
@@ -121,7 +122,8 @@ def fall_reflex(run, config):
         return None
     from fallmace.body.reflex import load
 
-    path = reflex_path(config.reflex, run.experiment.spec.folder)
+    shipped = config.reflex == SHIPPED_REFLEX
+    path = reflex_path(config.reflex, run.experiment.spec.folder if shipped else None)
     try:
         return load(path, run.experiment.body.scene)[0]
     except (OSError, ValueError, KeyError) as e:
