@@ -24,6 +24,8 @@ numpy deployment (``fallmace.deploy.reflex``) alike.
 
 from __future__ import annotations
 
+import pathlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -153,9 +155,17 @@ def save(path, scene: Scene, kin: ik.Kinematics, reflex: Reflex, extra: dict | N
     atomic_write(path, export_writer({"poses": poses, "delays": delays, "offsets": offsets}, meta))
 
 
+def file_of(path) -> pathlib.Path:
+    """The reflex.npz that ``path`` names: a run directory's (train_reflex.py, merge_reflex.py), else the file."""
+    path = pathlib.Path(path)
+    return path / REFLEX_FILE if path.is_dir() else path
+
+
 def load(path, scene: Scene | None = None) -> tuple[Reflex, dict]:
-    """(reflex, meta) of a ``reflex.npz``; refused with a clear message if unreadable, of another format, of
-    inconsistent shapes, or (with ``scene``) written for another robot, stance list or joint groups."""
+    """(reflex, meta) of a ``reflex.npz`` or a run directory's (``file_of``); refused with a clear message if
+    unreadable, of another format, of inconsistent shapes, or (with ``scene``) written for another robot, stance
+    list or joint groups."""
+    path = file_of(path)
     sched = ReflexSchedule.load(path)
     meta = sched.meta
     if scene is not None:

@@ -152,10 +152,7 @@ def initial(cfg: ReflexConfig, n_stances: int, n_groups: int, scene: Scene | Non
     mean = np.stack([np.concatenate([np.zeros(k * n_groups), repeat(cfg.init_pitch if t == "pitch" else cfg.init_delays)])
                      for t in triggers])
     if cfg.init_from and scene is not None:
-        import pathlib
-
-        path = pathlib.Path(cfg.init_from)
-        start, _ = reflex.load(path / reflex.REFLEX_FILE if path.is_dir() else path, scene)
+        start, _ = reflex.load(cfg.init_from, scene)
         if start.trigger_codes(n_stances).tolist() != [TRIGGERS.index(t) for t in triggers]:
             raise ValueError(f"ReflexConfig.init_from: {cfg.init_from}'s stances are triggered by "
                              f"{list(start.triggers)}, not {list(triggers)}")

@@ -105,15 +105,14 @@ def reflex_path(name: str, robot_folder: pathlib.Path | None) -> pathlib.Path:
     """The reflex.npz that ``--reflex NAME`` means: "robot" the one ``robot_folder`` ships, a directory its
     reflex.npz, else the file itself (``robot_folder`` is read for "robot" alone). Raises SystemExit if the robot
     folder ships none."""
-    from fallmace.body.reflex import REFLEX_FILE
+    from fallmace.body.reflex import REFLEX_FILE, file_of
 
     if name == SHIPPED_REFLEX:
         path = pathlib.Path(robot_folder) / REFLEX_FILE
         if not path.is_file():
             raise SystemExit(f"eval.py --reflex robot: robot folder {robot_folder} ships no {REFLEX_FILE}")
         return path
-    path = pathlib.Path(name)
-    return path / REFLEX_FILE if path.is_dir() else path
+    return file_of(name)
 
 
 def fall_reflex(run, config):
