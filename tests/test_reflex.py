@@ -67,6 +67,9 @@ def test_the_cost_adds_the_tumble_the_head_peak_and_the_head_parts_contact():
     cfg = rs.ReflexConfig(head_contact_weight=2.0)
     np.testing.assert_allclose(rs.cost(summary, cfg, 1), [0.5 + 0.1, 0.8 + 1.0 + 0.2 + 0.6], rtol=1e-6)
     np.testing.assert_allclose(rs.cost(summary, rs.ReflexConfig(), 1), [0.6, 2.0], rtol=1e-6)
+    # 2 N s per rad past 1.0 rad: 0.5 rad and 2.5 rad over.
+    over = rs.ReflexConfig(pitch_limit=1.0, pitch_weight=2.0)
+    np.testing.assert_allclose(rs.cost(summary, over, 1), [0.6 + 1.0, 2.0 + 5.0], rtol=1e-6)
     fig = rs.stance_figures(summary, cfg, 2, 1)
     assert fig["head_touched"] == [0, 1] and fig["tumbles"] == [0, 1]
     np.testing.assert_allclose(fig["head_contact"], [0.0, 0.3], atol=1e-7)

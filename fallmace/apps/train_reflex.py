@@ -45,8 +45,9 @@ def _identity(cfg: ReflexConfig) -> dict:
     d = dataclasses.asdict(cfg)
     for k in ("iterations", "progress", "out_dir", "run_name"):
         d.pop(k)
-    if d["head_contact_weight"] == 0.0:  # as the runs before the field had it: their checkpoints still resume
-        d.pop("head_contact_weight")
+    for field, default in (("head_contact_weight", 0.0), ("pitch_weight", 0.0), ("pitch_limit", 3.1416)):
+        if d[field] == default:  # as the runs before the field had it: their checkpoints still resume
+            d.pop(field)
     return json.loads(json.dumps(d, default=str))
 
 

@@ -83,6 +83,12 @@ class ReflexConfig:
     """Cost (N s per N s) of the head part's floor contact: its largest 20 ms impulse (robot.toml's "head" part, the
     head and chest on the BioloidGP), added to the whole body's max impulse that already counts it once. A fall
     that ends on the head or the torso is a failed fall, however soft."""
+    pitch_limit: float = 3.1416
+    """Torso pitch (rad, from upright, forward positive) past which ``pitch_weight`` charges (pi: upside down)."""
+    pitch_weight: float = 0.0
+    """Cost (N s per rad) of the torso's largest pitch past ``pitch_limit``: a fall that lands with the hips high and
+    the torso past 150 degrees (2.62 rad) is one small push from going over the head, which ``tumble_penalty``
+    charges only once it has happened."""
     duration_s: float = 1.5
     """Length of each fall from the push's start (s), as eval.py --full-body's."""
     random: RandomFallsConfig = RandomFallsConfig()
@@ -126,6 +132,8 @@ class ReflexConfig:
         _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
         _check(n, "head_weight", self.head_weight, 0.0, 10.0)
         _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
+        _check(n, "pitch_limit", self.pitch_limit, 0.0, 6.3)
+        _check(n, "pitch_weight", self.pitch_weight, 0.0, 100.0)
         _check(n, "duration_s", self.duration_s, self.random.push_s_max + 0.05, 10.0)
 
 
@@ -193,10 +201,13 @@ def head_part(scene: Scene) -> int:
 
 def cost(summary: falls.FallSummary, cfg: ReflexConfig, head: int) -> np.ndarray:
     """(B,) per fall: max impulse + tumble penalty + head weight x head peak + head contact weight x the head part's
-    largest window (part ``head`` of ``part_window_impulse``) (N s)."""
+    largest window (part ``head`` of ``part_window_impulse``) + pitch weight x the torso's largest pitch past
+    ``pitch_limit`` (N s)."""
+    over_pitch = np.maximum(np.asarray(summary.max_torso_pitch) - cfg.pitch_limit, 0.0)
     return (np.asarray(summary.max_window_impulse) + cfg.tumble_penalty * summary.tumbled
             + cfg.head_weight * np.asarray(summary.peak_accel_g)
-            + cfg.head_contact_weight * np.asarray(summary.part_window_impulse)[:, head])
+            + cfg.head_contact_weight * np.asarray(summary.part_window_impulse)[:, head]
+            + cfg.pitch_weight * over_pitch)
 
 
 def run_candidates(scene: Scene, kin: ik.Kinematics, sims, params, n_falls: int, cfg: ReflexConfig):

@@ -94,11 +94,11 @@ def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=pri
     rows: list[dict] = []
     if resume:
         start_step, restore = load_checkpoint(run_dir, _template(env, cfg), ident)
-        summary_path = run_dir / "summary.json"
-        train_s = json.loads(summary_path.read_text()).get("train_s", 0.0) if summary_path.is_file() else 0.0
         if (run_dir / METRICS).is_file():
             rows = [json.loads(line) for line in (run_dir / METRICS).read_text().splitlines() if line.strip()]
             rows = [r for r in rows if r["step"] <= start_step]
+        # The training time so far: the last kept evaluation's (a run that was stopped wrote no summary.json).
+        train_s = rows[-1]["wall_s"] if rows else 0.0
     t0 = time.perf_counter()
     state = {"step": start_step}
 
