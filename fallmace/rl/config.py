@@ -85,6 +85,10 @@ class PPOConfig:
     """Hidden layer sizes of the policy MLP."""
     value_hidden: tuple[int, ...] = (256, 256, 256)
     """Hidden layer sizes of the value MLP."""
+    policy_init_scale: float = 0.01
+    """Factor on the policy's output layer at initialisation (jax trainer; CleanRL's and PureJaxRL's 0.01): the
+    initial deterministic policy then holds the start pose, Unplanned, and its exploration std is softplus(0),
+    0.69 in pre-tanh units, on every joint. 1: the layer as initialised (lecun-uniform), a policy that flails."""
     num_evals: int = 20
     """Evaluations (and checkpoints) over the run, on num_eval_envs fresh falls."""
     num_eval_envs: int = 256
@@ -117,6 +121,7 @@ class PPOConfig:
         _check(n, "max_grad_norm", self.max_grad_norm, 0.0, 1e6, lo_open=True)
         _check(n, "discounting", self.discounting, 0.0, 1.0, lo_open=True)
         _check(n, "reward_scaling", self.reward_scaling, 0.0, 1e6, lo_open=True)
+        _check(n, "policy_init_scale", self.policy_init_scale, 0.0, 10.0, lo_open=True)
         for field in ("policy_hidden", "value_hidden"):
             sizes = getattr(self, field)
             if not sizes or any(not isinstance(s, int) or not 1 <= s <= 4096 for s in sizes):
