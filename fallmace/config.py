@@ -435,6 +435,9 @@ class EvalConfig:
     last_parts: tuple[str, ...] = ()
     """Body parts after whose landing the planning controllers prepare no further contact (e.g. hands: no roll
     over the head is planned after the hands), whatever the abstract model plans beyond them."""
+    fall_duration_s: float = 1.5
+    """Length of every full-body fall from the push's start (s). Longer (e.g. 4) checks that a fall which comes to
+    rest in an unusual pose, such as near upside down, stays there: tumbles and impulses are measured to its end."""
     render: bool = True
     """Render filmstrips of the 2017 cases (needs MUJOCO_GL=egl or osmesa; skipped with a message otherwise)."""
     timing_repeats: int = 50
@@ -453,6 +456,8 @@ class EvalConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or not lo <= value <= 10_000_000:
                 raise ValueError(f"EvalConfig.{name} must be an integer in [{lo}, 10000000]; got {value!r}")
+        if not 0.3 <= self.fall_duration_s <= 20.0:
+            raise ValueError(f"EvalConfig.fall_duration_s must be in [0.3, 20] s; got {self.fall_duration_s!r}")
         if any(not 0 <= f <= 100 for f in self.pushes):
             raise ValueError(f"EvalConfig.pushes must be forces in [0, 100] N; got {self.pushes!r}")
         if not self.sweep_dtheta1 or any(not 0 < w < 50 for w in self.sweep_dtheta1):

@@ -1,11 +1,12 @@
 """N0, the push estimate, config validation, and the main job end to end."""
 
+import pathlib
 
 import jax
 import numpy as np
 import pytest
 
-from fallmace.config import ModelConfig, StartConfig, TableConfig
+from fallmace.config import EvalConfig, ModelConfig, StartConfig, TableConfig
 from fallmace.model.initial import make_start_distribution, one_stance, push_to_dtheta1, sample_initial_states
 
 
@@ -54,7 +55,8 @@ def test_push_estimate_scale(spec):
     [(ModelConfig, dict(dt=-0.01), "ModelConfig.dt"), (ModelConfig, dict(integrator="leapfrog"), "ModelConfig.integrator"),
      (ModelConfig, dict(delta_min=2.0), "ModelConfig.delta_min"), (TableConfig, dict(r_bins=0), "TableConfig.r_bins"),
      (TableConfig, dict(theta2_max=4.0), "TableConfig.theta2_max"),
-     (StartConfig, dict(r1_std=float("nan")), "StartConfig.r1_std")],
+     (StartConfig, dict(r1_std=float("nan")), "StartConfig.r1_std"),
+     (EvalConfig, dict(run_dir=pathlib.Path("runs/x"), fall_duration_s=0.1), "EvalConfig.fall_duration_s")],
 )
 def test_bad_config_names_field_and_range(cls, kwargs, field):
     """A config is validated when it is built: a bad value is refused there, with the field and its range."""

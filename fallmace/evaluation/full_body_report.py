@@ -46,20 +46,22 @@ def render_filmstrips(out: pathlib.Path, scene) -> list[str]:
 def full_body(run, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bool = True, log=print,
               finetuned: dict | None = None, random_falls: int = 0, random_seed: int = paper.TEST_SEED,
               random: RandomFallsConfig = RandomFallsConfig(), settle: str = "stance",
-              last_parts: tuple[str, ...] = (), joint=None, reflex=None) -> dict:
+              last_parts: tuple[str, ...] = (), joint=None, reflex=None, duration_s: float = falls.DURATION_S) -> dict:
     """Run the full-body evaluation of ``run`` into ``out``; returns its summary (also ``full_body.json``).
 
     ``finetuned``: the parameters of a fine-tuned policy, evaluated beside the abstract-only one. ``random_falls``:
     also that many randomised falls (``falls.random_starts`` with ``random``, drawn with ``random_seed``).
     ``settle``: the planning controllers' idle pose (``controllers.SETTLE``); ``last_parts``: the parts after whose
     landing they plan nothing more. ``joint``: a joint-space policy's controller inputs (``rl.controller``), evaluated
-    as a further controller; ``reflex``: a fall reflex (``body.reflex.Reflex``), likewise."""
+    as a further controller; ``reflex``: a fall reflex (``body.reflex.Reflex``), likewise. ``duration_s``: every
+    fall's length from the push's start (s)."""
     out.mkdir(parents=True, exist_ok=True)
     spec = run.experiment.spec
     body = run.experiment.body
     stance_names = [st.name for st in spec.stances]
     pushes, cases = sweep_pushes(spec, pushes), robot_cases(spec)
-    ctrl = {"settle": settle, "last_parts": tuple(spec.part_index(p) for p in last_parts), "joint": joint, "reflex": reflex}
+    ctrl = {"settle": settle, "last_parts": tuple(spec.part_index(p) for p in last_parts), "joint": joint, "reflex": reflex,
+            "duration_s": duration_s}
     # The sweep: every stance x push, one batch per controller.
     stance = np.repeat(np.arange(len(spec.stances)), len(pushes))
     push = np.tile(np.asarray(pushes, np.float32), len(spec.stances))
@@ -67,7 +69,7 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bo
     rows = evaluate.scenario_rows(spec, stance, push, results, s0)
     write_csv(out / "full_body_sweep.csv", rows)
     summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(stance),
-               "controllers": list(results), "settle": settle, "last_parts": list(last_parts)}
+               "controllers": list(results), "settle": settle, "last_parts": list(last_parts), "duration_s": duration_s}
     moves = transfer.transfer_rows(spec.part_names, stance_names, stance, push, results)
     if moves:
         write_csv(out / "transfer.csv", moves)
@@ -113,7 +115,8 @@ RANDOM_STARTS = "random_falls.npz"
 
 
 def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig, finetuned=None, log=print,
-               settle: str = "stance", last_parts: tuple[int, ...] = (), joint=None, reflex=None) -> dict:
+               settle: str = "stance", last_parts: tuple[int, ...] = (), joint=None, reflex=None,
+               duration_s: float = falls.DURATION_S) -> dict:
     """``n`` randomised falls in one batch per controller: ``random_falls.csv``, ``random_falls.npz`` and their
     summary (as the sweep's, with the wall time)."""
     spec, scene = run.experiment.spec, run.experiment.body.scene
@@ -121,7 +124,8 @@ def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig
     np.savez_compressed(out / RANDOM_STARTS, seed=np.asarray(seed), **dataclasses.asdict(start))
     t0 = time.perf_counter()
     results, _, s0 = evaluate.run_scenarios(run, start.stance, start.push, start=start, hold_s=cfg.push_s_max,
-                                            finetuned=finetuned, settle=settle, last_parts=last_parts, joint=joint, reflex=reflex)
+                                            finetuned=finetuned, settle=settle, last_parts=last_parts, joint=joint, reflex=reflex,
+                                            duration_s=duration_s)
     wall = time.perf_counter() - t0
     rows = evaluate.scenario_rows(spec, start.stance, start.push, results, s0)
     for r, i in zip(rows, np.repeat(np.arange(n), len(results))):
@@ -206,7 +210,9 @@ def direction_table(directions: list[dict], controllers: list[str]) -> list[str]
 
 def markdown(summary: dict) -> str:
     controllers = summary.get("controllers", list(evaluate.CONTROLLERS))
-    lines = ["# Full-body falls (MJX)", "", "## The 2017 cases (Table I)", "",
+    length = summary.get("duration_s", falls.DURATION_S)
+    lines = ["# Full-body falls (MJX)", "", f"Each fall runs {length:g} s from the push's start.", "",
+             "## The 2017 cases (Table I)", "",
              "| initial pose | push (N) | controller | contact sequence (impulse N s) | max impulse (N s) | paper "
              "| head peak (G) | torso pitch max (°) |",
              "|---|---|---|---|---|---|---|---|"]

@@ -58,7 +58,7 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
         body = full_body(run, out / "full_body", config.pushes, config.render, log, finetuned=finetuned,
                          random_falls=config.random_falls, random_seed=config.random_seed, random=config.random,
                          settle=config.settle, last_parts=config.last_parts, joint=joint,
-                         reflex=reflex)
+                         reflex=reflex, duration_s=config.fall_duration_s)
     strat = strategies(run, body["push_mapping"] if body else None)
     write_csv(out / "strategies.csv", strat)
     if config.stance_cases:
