@@ -258,7 +258,8 @@ def test_jaxppo_export_matches_its_deterministic_policy_and_checkpoints_round_tr
 
 def test_a_tiny_ppo_run_lowers_the_max_impulse_of_its_falls(env, tiny_trainer):
     """Ten PPO updates (3,200 control steps) on 16 fixed falls lower their mean max impulse under the deterministic
-    policy by at least 5% from the freshly initialised policy's (measured: 0.811 -> 0.72-0.74 N s)."""
+    policy by at least 5% from the freshly initialised policy's (measured 0.811 -> 0.72-0.74 N s with the output
+    layer as initialised; it now starts near Unplanned, ``policy_init_scale``)."""
     from fallmace.rl import jaxppo
 
     tr = tiny_trainer
