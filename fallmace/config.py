@@ -456,8 +456,7 @@ class EvalConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or not lo <= value <= 10_000_000:
                 raise ValueError(f"EvalConfig.{name} must be an integer in [{lo}, 10000000]; got {value!r}")
-        if not 0.3 <= self.fall_duration_s <= 20.0:
-            raise ValueError(f"EvalConfig.fall_duration_s must be in [0.3, 20] s; got {self.fall_duration_s!r}")
+        _check("EvalConfig", "fall_duration_s", self.fall_duration_s, 0.3, 20.0)
         if any(not 0 <= f <= 100 for f in self.pushes):
             raise ValueError(f"EvalConfig.pushes must be forces in [0, 100] N; got {self.pushes!r}")
         if not self.sweep_dtheta1 or any(not 0 < w < 50 for w in self.sweep_dtheta1):

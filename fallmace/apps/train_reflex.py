@@ -40,13 +40,18 @@ REFLEX_PRESETS: dict[str, tuple[str, ReflexConfig]] = {
 """train_reflex.py's ``--preset`` choices: (description, config)."""
 
 
+LATER_FIELDS = ("head_contact_weight", "pitch_limit", "pitch_weight")
+"""Fields added after the first runs: left out of a checkpoint's identity at their defaults."""
+
+
 def _identity(cfg: ReflexConfig) -> dict:
     """What a checkpoint must match to be resumed: everything but the iteration count and the printing."""
     d = dataclasses.asdict(cfg)
     for k in ("iterations", "progress", "out_dir", "run_name"):
         d.pop(k)
-    for field, default in (("head_contact_weight", 0.0), ("pitch_weight", 0.0), ("pitch_limit", 3.1416)):
-        if d[field] == default:  # as the runs before the field had it: their checkpoints still resume
+    defaults = {f.name: f.default for f in dataclasses.fields(ReflexConfig)}
+    for field in LATER_FIELDS:
+        if d[field] == defaults[field]:  # as the runs before the field had it: their checkpoints still resume
             d.pop(field)
     return json.loads(json.dumps(d, default=str))
 

@@ -147,8 +147,8 @@ def init_state(env, cfg: PPOConfig, key) -> TrainState:
     dummy = jnp.zeros((env.observation_size,), jnp.float32)
     policy, value = policy_net.init(k_pol, dummy), value_net.init(k_val, dummy)
     last = f"hidden_{len(cfg.policy_hidden)}"  # the output layer: near zero, the initial policy holds the start pose
-    policy = jax.tree_util.tree_map_with_path(
-        lambda path, x: x * cfg.policy_init_scale if last in jax.tree_util.keystr(path) else x, policy)
+    scaled = jax.tree.map(lambda x: x * cfg.policy_init_scale, policy["params"][last])
+    policy = {**policy, "params": {**policy["params"], last: scaled}}
     return TrainState(policy=policy, value=value, normalizer=normalizer_init(env.observation_size),
                       opt_state=optimizer(cfg).init((policy, value)), step=jnp.int32(0), key=k_run)
 
