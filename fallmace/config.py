@@ -418,8 +418,9 @@ class EvalConfig:
     """A fine-tuned run directory (finetune.py's output) whose policy the full-body evaluation runs beside the
     abstract-only one (default: RUN_DIR/finetune where it holds a policy.npz; 'none': skip)."""
     joint_policy: str = ""
-    """A joint-space policy's run directory (train_ppo.py's output, its joint_policy.npz) that the full-body evaluation
-    runs as a further controller."""
+    """A joint-space policy that the full-body evaluation runs as a further controller: a run directory of
+    train_ppo.py (its joint_policy.npz), such a file, or 'robot' / 'robot:any' for the PPO policies that the robot
+    folder ships (trained on forward pushes / on pushes from every direction)."""
     reflex: str = ""
     """A fall reflex that the full-body evaluation runs as a further controller: a train_reflex.py or merge_reflex.py
     run directory, its reflex.npz, or "robot": the reflex the robot folder ships (robots/<name>/reflex.npz)."""

@@ -193,6 +193,17 @@ def test_direction_table_bins_pushes_by_sector(tmp_path):
     assert (tmp_path / "d.png").stat().st_size > 1000
 
 
+def test_sideways_falls_pick_the_strongest_push_of_each_side():
+    """The traced sideways falls: per side, the strongest push within 22.5° of 90° (from the right) or 270° (from
+    the left, also written -90°); a set without a push near a side gives none for it."""
+    from fallmace.evaluation import full_body_report as outputs
+
+    angle = np.radians([0.0, 80.0, 100.0, 120.0, -95.0, 250.0, 180.0])
+    push = np.asarray([8.0, 3.0, 5.0, 7.9, 2.0, 6.0, 7.0])
+    assert outputs.sideways_falls(angle, push) == [(2, "sideways 5N from_right"), (5, "sideways 6N from_left")]
+    assert outputs.sideways_falls(np.radians([0.0, 45.0]), np.asarray([1.0, 2.0])) == []
+
+
 def test_fall_detection_is_the_energy_test():
     """The policy engages only when the pendulum passes the vertical: dtheta1^2 > 2 g (1 - cos theta1) / r1."""
     from fallmace.body.controllers import is_falling

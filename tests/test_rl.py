@@ -333,3 +333,23 @@ def test_train_ppo_refuses_a_run_directory_another_writer_holds(tmp_path):
         assert sorted(p.name for p in (tmp_path / "busy").iterdir()) == [held.path.name]
     finally:
         held.release()
+
+
+def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, tmp_path):
+    """``--joint-policy robot`` / ``robot:any``: the robot folder's PPO exports load for its scene (refused if for
+    another robot or actuator set) and act within [-1, 1] at 50 Hz; a folder without them is refused by name."""
+    import types
+
+    from fallmace.deploy.joint_policy import JointPolicy
+    from fallmace.evaluation.report import SHIPPED_JOINT, joint_policy
+
+    fake = types.SimpleNamespace(experiment=types.SimpleNamespace(body=types.SimpleNamespace(scene=scene), spec=scene.spec))
+    for name, file in SHIPPED_JOINT.items():
+        inputs = joint_policy(fake, types.SimpleNamespace(joint_policy=name))
+        assert inputs.substeps == 20 and inputs.action_size == scene.mj_model.nu
+        policy = JointPolicy.load(scene.spec.folder / file)
+        a = policy.action(np.zeros(policy.observation_size))
+        assert a.shape == (scene.mj_model.nu,) and np.all(np.abs(a) <= 1.0)
+    fake.experiment.spec = types.SimpleNamespace(folder=tmp_path)
+    with pytest.raises(SystemExit, match="ships no joint_policy.npz"):
+        joint_policy(fake, types.SimpleNamespace(joint_policy="robot"))

@@ -21,6 +21,9 @@ from fallmace.model.initial import robot_cases, sweep_pushes
 
 TRACES = "traces_2017.npz"
 """The 2017 cases' traces (per controller: qpos (3, T, nq), time (3, T)), for filmstrips and replays."""
+TRACES_SIDEWAYS = "traces_sideways.npz"
+"""Traces of the randomised set's hardest sideways falls (``sideways_falls``; written where pushes have directions),
+in ``TRACES``'s format."""
 
 
 def write_traces(path: pathlib.Path, labels: list[str], traces: dict, robot: str) -> None:
@@ -33,14 +36,54 @@ def render_filmstrips(out: pathlib.Path, scene) -> list[str]:
     camera settings (``RobotSpec.camera_distance``, ``camera_height``); returns their file names."""
     spec = scene.spec
     names = []
-    with np.load(out / TRACES) as z:
-        for c in z["controllers"]:
-            for i, label in enumerate(z["cases"]):
-                name = f"filmstrip_{str(label).replace(' ', '_')}_{c}.png"
-                pictures.filmstrip(out / name, scene.mj_model, z[f"{c}_qpos"][i], z[f"{c}_time"][i], scene.forward,
-                                   distance=spec.camera_distance, height=spec.camera_height)
-                names.append(name)
+    for traces in (TRACES, TRACES_SIDEWAYS):
+        if not (out / traces).is_file():
+            continue
+        with np.load(out / traces) as z:
+            for c in z["controllers"]:
+                for i, label in enumerate(z["cases"]):
+                    name = f"filmstrip_{str(label).replace(' ', '_')}_{c}.png"
+                    pictures.filmstrip(out / name, scene.mj_model, z[f"{c}_qpos"][i], z[f"{c}_time"][i], scene.forward,
+                                       distance=spec.camera_distance, height=spec.camera_height)
+                    names.append(name)
     return names
+
+
+SIDES = ((90.0, "from_right"), (270.0, "from_left"))
+"""Sideways push directions (degrees from forward, turning left: 90 pushes the robot from its right) and labels."""
+
+
+def sideways_falls(push_angle: np.ndarray, push: np.ndarray, half_width_deg: float = 22.5) -> list[tuple[int, str]]:
+    """(index, label) of the strongest push within ``half_width_deg`` of each of ``SIDES``' directions (none for
+    a side without one); ``push_angle`` (B,) rad, ``push`` (B,) N. Label: 'sideways 6N from_right'."""
+    angle = np.degrees(np.asarray(push_angle)) % 360.0
+    picks = []
+    for centre, side in SIDES:
+        inside = np.flatnonzero(np.abs((angle - centre + 180.0) % 360.0 - 180.0) <= half_width_deg)
+        if inside.size:
+            i = int(inside[np.argmax(np.asarray(push)[inside])])
+            picks.append((i, f"sideways {float(push[i]):.0f}N {side}"))
+    return picks
+
+
+def trace_sideways(run, out: pathlib.Path, start: falls.Starts, hold_s: float, **ctrl) -> list[dict]:
+    """Rerun ``sideways_falls`` of the randomised ``start`` with traces into ``out/TRACES_SIDEWAYS`` (``ctrl``: as
+    ``evaluate.run_scenarios``); returns one row per fall and controller (``evaluate.scenario_rows``, with its index
+    in the set and its label)."""
+    picks = sideways_falls(start.push_angle, start.push)
+    if not picks:
+        return []
+    idx = np.asarray([i for i, _ in picks])
+    sub = jax.tree.map(lambda x: np.asarray(x)[idx], start)
+    results, traces, s0 = evaluate.run_scenarios(run, sub.stance, sub.push, start=sub, hold_s=hold_s, trace=True, **ctrl)
+    labels = [label for _, label in picks]
+    write_traces(out / TRACES_SIDEWAYS, labels, {c: {k: np.asarray(v) for k, v in t.items()} for c, t in traces.items()},
+                 str(run.experiment.config.robot))
+    rows = evaluate.scenario_rows(run.experiment.spec, sub.stance, sub.push, results, s0)
+    for r, j in zip(rows, np.repeat(np.arange(len(picks)), len(results))):
+        r["index"], r["label"] = int(idx[j]), labels[j]
+        r["push_angle_deg"] = float(np.degrees(sub.push_angle[j]))
+    return rows
 
 
 def full_body(run, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bool = True, log=print,
@@ -138,6 +181,8 @@ def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig
     if cfg.push_angle_max > 0:
         summary["directions"] = evaluate.direction_summary(rows)
         plots.direction_plot(out / "directions.png", summary["directions"], {c: NAMES.get(c, c) for c in results})
+        summary["sideways"] = trace_sideways(run, out, start, cfg.push_s_max, finetuned=finetuned, settle=settle,
+                                             last_parts=last_parts, joint=joint, reflex=reflex, duration_s=duration_s)
     return summary
 
 
@@ -243,6 +288,13 @@ def markdown(summary: dict) -> str:
         if r.get("directions"):
             lines += ["", "### By push direction", ""] + direction_table(r["directions"], controllers)
             lines += ["", "![max impulse by push direction](directions.png)"]
+        if r.get("sideways"):
+            lines += ["", "### The hardest sideways falls (traced; filmstrips below)", "",
+                      "| fall | set index | push direction (°) | controller | contact sequence (impulse N s) | "
+                      "max impulse (N s) | head peak (G) |", "|---|---|---|---|---|---|---|"]
+            lines += [f"| {w['label']} | {w['index']} | {w['push_angle_deg']:.0f} | "
+                      f"{NAMES.get(w['controller'], w['controller'])} | {w['contacts']} | {w['max_impulse']:.3f} | "
+                      f"{w['head_peak_g']:.1f} |" for w in r["sideways"]]
     if summary.get("targets"):
         lines += ["", "## Targets", "", "| target | controller | measured | met |", "|---|---|---|---|"]
         lines += [f"| {t['target']} | {t['controller']} | {t['value']} | {'yes' if t['met'] else 'no'} |"

@@ -82,6 +82,11 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
     return summary
 
 
+SHIPPED_JOINT = {"robot": "joint_policy.npz", "robot:any": "joint_policy_any.npz"}
+"""``--joint-policy``'s names for the PPO policies that the robot folder ships: trained on forward pushes, and on
+pushes from every direction (docs/rl.md)."""
+
+
 def joint_policy(run, config):
     """The controller inputs of the joint-space policy that ``config.joint_policy`` names (None if none)."""
     if not config.joint_policy:
@@ -89,8 +94,14 @@ def joint_policy(run, config):
     from fallmace.rl.controller import load_inputs
     from fallmace.rl.training import EXPORT
 
-    path = pathlib.Path(config.joint_policy)
-    path = path / EXPORT if path.is_dir() else path
+    if config.joint_policy in SHIPPED_JOINT:
+        path = pathlib.Path(run.experiment.spec.folder) / SHIPPED_JOINT[config.joint_policy]
+        if not path.is_file():
+            raise SystemExit(f"eval.py --joint-policy {config.joint_policy}: robot folder {run.experiment.spec.folder} "
+                             f"ships no {path.name}")
+    else:
+        path = pathlib.Path(config.joint_policy)
+        path = path / EXPORT if path.is_dir() else path
     try:
         return load_inputs(path, run.experiment.body.scene)
     except (OSError, ValueError, KeyError) as e:

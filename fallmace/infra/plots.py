@@ -41,11 +41,12 @@ def _axes():
     return plt.subplots(figsize=(6, 3.6), dpi=120)
 
 
-def _finish(path: pathlib.Path, fig, ax, xlabel: str, ylabel: str, title: str, legend: dict) -> None:
-    """Labels, legend, grid, title; save and close."""
+def _finish(path: pathlib.Path, fig, ax, xlabel: str, ylabel: str, title: str, legend: dict | None) -> None:
+    """Labels, legend (``ax.legend``'s keywords; None: drawn already), grid, title; save and close."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    ax.legend(**legend)
+    if legend is not None:
+        ax.legend(**legend)
     ax.grid(alpha=0.3)
     if title:
         ax.set_title(title)
@@ -124,13 +125,30 @@ def finetune_curve(path: pathlib.Path, iterations, values, start: float, title: 
 
 
 def ppo_curve(path: pathlib.Path, rows: list[dict], title: str = "") -> None:
-    """PPO's evaluation falls over training: mean max impulse (N s) against environment steps."""
+    """PPO's evaluation falls over training: mean max impulse (N s, left axis) and mean head peak (G, right axis)
+    against environment steps, Unplanned's on the same falls as dashed lines."""
     fig, ax = _axes()
     steps = [r["step"] for r in rows]
-    ax.plot(steps, [r.get("episode_max_impulse", float("nan")) for r in rows], marker="o", ms=3, label="PPO policy")
+    ax.plot(steps, [r.get("episode_max_impulse", float("nan")) for r in rows], marker="o", ms=3, color="C0",
+            label="PPO policy, max impulse")
     base = rows[0].get("unplanned_episode_max_impulse")
     if base is not None:
-        ax.axhline(base, color="0.5", ls="--", lw=1, label="Unplanned (the same falls, start pose held)")
+        ax.axhline(base, color="C0", ls="--", lw=1, label="Unplanned, max impulse (the same falls, start pose held)")
+    heads = [r.get("episode_head_peak_g") for r in rows]
+    if any(h is not None for h in heads):
+        twin = ax.twinx()
+        twin.plot(steps, [float("nan") if h is None else h for h in heads], marker="s", ms=3, color="C3",
+                  label="PPO policy, head peak")
+        head0 = rows[0].get("unplanned_episode_head_peak_g")
+        if head0 is not None:
+            twin.axhline(head0, color="C3", ls="--", lw=1, label="Unplanned, head peak")
+        twin.set_ylabel("mean head peak (G)", color="C3")
+        twin.set_ylim(bottom=0)
+        # The legend on the twin axes, which are drawn above the first.
+        twin.legend(handles=ax.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0], fontsize=7,
+                    loc="upper right", framealpha=0.95)
+        _finish(path, fig, ax, "environment steps", "mean max impulse (N s)", title, None)
+        return
     _finish(path, fig, ax, "environment steps", "mean max impulse (N s)", title, {"fontsize": 8})
 
 

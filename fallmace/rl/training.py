@@ -107,6 +107,7 @@ def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=pri
         row |= {k: float(v) for k, v in metrics.items()}
         rows.append(row)
         atomic_write(run_dir / METRICS, lambda f: f.write("".join(json.dumps(r) + "\n" for r in rows).encode()))
+        _curve(run_dir, rows)  # at every evaluation: a run stopped by a time limit keeps its curve
         if cfg.progress:
             log(f"step {row['step']:>10}  mean max impulse {row.get('episode_max_impulse', float('nan')):.3f} N s  "
                 f"head {row.get('episode_head_peak_g', float('nan')):.1f} G  "
@@ -147,7 +148,6 @@ def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=pri
                "control_hz": cfg.env.control_hz, "episode_steps": env.episode_steps,
                "observation_size": env.observation_size, "action_size": env.action_size}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    _curve(run_dir, rows)
     return summary
 
 
