@@ -353,3 +353,35 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
     fake.experiment.spec = types.SimpleNamespace(folder=tmp_path)
     with pytest.raises(SystemExit, match="ships no joint_policy.npz"):
         joint_policy(fake, types.SimpleNamespace(joint_policy="robot"))
+
+
+def test_the_head_contact_cost_telescopes_to_the_head_parts_largest_window(scene):
+    """With ``head_contact_weight`` w, a fall's return is minus (its max 20 ms impulse + w x the head part's largest
+    window): 8 N pushes held to the end (zero actions: Unplanned) of 1.5 s falls at 25 Hz, where the head lands.
+    A run that leaves w at 0 keeps the checkpoint identity it had before the field existed."""
+    from fallmace.config import RandomFallsConfig
+    from fallmace.rl.config import PPOConfig
+    from fallmace.rl.env import FallEnv
+    from fallmace.rl.training import identity
+
+    cfg = EnvConfig(control_hz=25.0, duration_s=1.5, head_contact_weight=2.0,
+                    random=RandomFallsConfig(push_min=8.0, push_max=8.0))
+    env = FallEnv(scene, cfg)
+    head = scene.spec.part_index("head")
+
+    def step(state, _):
+        nxt = env.step(state, jnp.zeros(env.action_size))
+        return nxt, nxt.reward * (1.0 - state.done)  # nothing counts once the fall has settled
+
+    def fall(key):
+        state, rewards = jax.lax.scan(step, env.reset(key), None, length=env.episode_steps)
+        meter = state.pipeline_state.meter
+        return rewards.sum(), meter.max_window, meter.max_part_window[head]
+
+    returns, window, head_window = map(np.asarray, jax.jit(jax.vmap(fall))(jax.random.split(jax.random.PRNGKey(3), 6)))
+    assert head_window.max() > 0.2  # some of these falls land the head (Unplanned's one-foot falls do)
+    np.testing.assert_allclose(-returns, window + 2.0 * head_window, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="EnvConfig.head_contact_weight must be in"):
+        EnvConfig(head_contact_weight=-1.0)
+    assert "head_contact_weight" not in identity(PPOConfig())["env"]
+    assert identity(PPOConfig(env=cfg))["env"]["head_contact_weight"] == 2.0

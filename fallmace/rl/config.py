@@ -28,6 +28,9 @@ class EnvConfig:
     """Weight (N s per G) of the rise of the head's peak acceleration in the reward (0: the max impulse alone)."""
     tumble_penalty: float = 0.0
     """Penalty (N s) charged once when the torso passes upside down (a fall over the head)."""
+    head_contact_weight: float = 0.0
+    """Cost (N s per N s) of the head part's floor contact (robot.toml's "head": the head and chest on the
+    BioloidGP): the rises of its largest 20 ms impulse window, as train_reflex.py's --head-contact-weight."""
     settle_speed: float = 0.05
     """The episode ends once every joint moves slower than this after the push (rad/s, m/s): the fall is over."""
     random: RandomFallsConfig = RandomFallsConfig()
@@ -40,6 +43,7 @@ class EnvConfig:
         _check(n, "action_scale", self.action_scale, 0.0, 3.2, lo_open=True)
         _check(n, "head_weight", self.head_weight, 0.0, 10.0)
         _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
+        _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
         _check(n, "settle_speed", self.settle_speed, 0.0, 10.0)
 
 

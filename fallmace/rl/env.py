@@ -148,7 +148,7 @@ class FallEnv:
         start = jax.tree.map(lambda x: x[0], falls.random_starts(self.scene, rng, 1, self.config.random))
         sim = falls.pushed_sim(self.scene, start, self.config.random.push_s_max)
         zero = jnp.float32(0.0)
-        info = {"max_window": zero, "peak_g": zero, "tumbled": jnp.bool_(False)}
+        info = {"max_window": zero, "peak_g": zero, "tumbled": jnp.bool_(False), "head_window": zero}
         metrics = {"max_impulse": zero, "head_peak_g": zero, "tumbled": zero}
         return State(pipeline_state=sim, obs=observe(self.scene, self.feet, sim), reward=zero, done=zero,
                      metrics=metrics, info=info)
@@ -161,14 +161,16 @@ class FallEnv:
         finite = jnp.all(jnp.isfinite(sim.data.qpos))
         window, peak = sim.meter.max_window, sim.peak_accel_g
         tumbled = rollout.tumbled(sim.max_pitch)
+        head_window = sim.meter.max_part_window[self.scene.spec.part_index("head")]
         info = state.info
         reward = -(window - info["max_window"]) - cfg.head_weight * (peak - info["peak_g"])
         reward = reward - cfg.tumble_penalty * (tumbled & ~info["tumbled"])
+        reward = reward - cfg.head_contact_weight * (head_window - info["head_window"])
         reward = jnp.where(finite, reward, 0.0).astype(jnp.float32)
         done = (~finite) | settled(sim, cfg.settle_speed) | (sim.data.time >= cfg.duration_s - 0.5 * self.scene.dt)
         # Per-step increments: Brax's episode metrics sum them to the fall's max impulse, head peak and tumble flag.
         metrics = {**state.metrics, "max_impulse": window - info["max_window"], "head_peak_g": peak - info["peak_g"],
                    "tumbled": (tumbled & ~info["tumbled"]).astype(jnp.float32)}
-        info = {**info, "max_window": window, "peak_g": peak, "tumbled": tumbled}
+        info = {**info, "max_window": window, "peak_g": peak, "tumbled": tumbled, "head_window": head_window}
         return state.replace(pipeline_state=sim, obs=observe(self.scene, self.feet, sim), reward=reward,
                              done=done.astype(jnp.float32), metrics=metrics, info=info)

@@ -24,7 +24,7 @@ from fallmace.infra.export_format import export_writer
 from fallmace.infra.storage import atomic_write
 from fallmace.model.robot import load_robot
 from fallmace.rl import jaxppo, ppo
-from fallmace.rl.config import PPOConfig
+from fallmace.rl.config import EnvConfig, PPOConfig
 from fallmace.rl.env import FallEnv
 
 CHECKPOINT = "checkpoint.msgpack"
@@ -75,7 +75,15 @@ def identity(cfg: PPOConfig) -> dict:
     d = cfg.to_json()
     for k in ("out_dir", "run_name", "cache_dir", "progress"):
         d.pop(k)
+    for k, default in LATER_ENV_FIELDS.items():  # fields added later: left out at their defaults (older runs resume)
+        if d["env"].get(k) == default:
+            d["env"].pop(k)
     return d
+
+
+LATER_ENV_FIELDS = {"head_contact_weight": EnvConfig().head_contact_weight}
+"""EnvConfig fields added after runs were made, with their defaults (the identity of a run that leaves them there
+is the identity it had before)."""
 
 
 def _template(env: FallEnv, cfg: PPOConfig):
