@@ -345,14 +345,17 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
 
     fake = types.SimpleNamespace(experiment=types.SimpleNamespace(body=types.SimpleNamespace(scene=scene), spec=scene.spec))
     for name, file in SHIPPED_JOINT.items():
-        inputs = joint_policy(fake, types.SimpleNamespace(joint_policy=name))
+        inputs = joint_policy(fake, types.SimpleNamespace(joint_policy=name, joint_guards=True, joint_onset_deg=5.0,
+                                                           joint_landing_tau_s=0.15))
+        assert inputs.hold_after_s == 1.5 and inputs.onset_tilt == pytest.approx(np.radians(5.0))
         assert inputs.substeps == 20 and inputs.action_size == scene.mj_model.nu
         policy = JointPolicy.load(scene.spec.folder / file)
         a = policy.action(np.zeros(policy.observation_size))
         assert a.shape == (scene.mj_model.nu,) and np.all(np.abs(a) <= 1.0)
     fake.experiment.spec = types.SimpleNamespace(folder=tmp_path)
     with pytest.raises(SystemExit, match="ships no joint_policy.npz"):
-        joint_policy(fake, types.SimpleNamespace(joint_policy="robot"))
+        joint_policy(fake, types.SimpleNamespace(joint_policy="robot", joint_guards=True, joint_onset_deg=5.0,
+                                                           joint_landing_tau_s=0.15))
 
 
 def test_the_head_contact_cost_telescopes_to_the_head_parts_largest_window(scene):
@@ -385,3 +388,88 @@ def test_the_head_contact_cost_telescopes_to_the_head_parts_largest_window(scene
         EnvConfig(head_contact_weight=-1.0)
     assert "head_contact_weight" not in identity(PPOConfig())["env"]
     assert identity(PPOConfig(env=cfg))["env"]["head_contact_weight"] == 2.0
+
+
+def test_the_guards_hold_the_stance_through_a_small_push_filter_once_landed_and_freeze_past_the_horizon(scene):
+    """The shipped forward policy under its guards (``rl.controller``), two-feet falls pushed 1 N and 5 N, run in
+    three spans of 0.2 s with the hold at 0.29 s (queries at 0.1 + k 0.02 s): the 1 N push, which the robot stands
+    through (its torso tilts under 5 degrees), leaves the start targets untouched, where the unguarded policy moves
+    them; the 5 N fall's policy acts, its targets do not change after 0.29 s, and once it has landed on its hands
+    the sent targets approach them as the landing filter says: by exp(-0.2 / 0.15) over the last span."""
+    from fallmace.body import rollout
+    from fallmace.rl import controller
+
+    sims, _ = falls.push_starts(scene, falls.starts(scene, np.zeros(2, np.int32), np.asarray([1.0, 5.0])), 0.1)
+    path = scene.spec.folder / "joint_policy.npz"
+    guarded = controller.load_inputs(path, scene, guards=True).replace(hold_after_s=0.29)
+    assert controller.load_inputs(path, scene, guards=True).hold_after_s == 1.5  # the export's training horizon
+    assert guarded.landing_tau == 0.15 and guarded.landing_parts == tuple(scene.spec.part_index(p) for p in
+                                                                         ("knees", "elbows", "hands", "head"))
+    bare = controller.load_inputs(path, scene)
+    assert bare.onset_tilt == 0.0 and bare.hold_after_s == float("inf") and bare.landing_tau == 0.0
+    run = jax.jit(jax.vmap(lambda s, c, i: rollout.simulate(scene, controller.joint_policy_control, s, c, 200,
+                                                            inputs=i)[:2], in_axes=(0, 0, None)))
+    s1, c1 = run(sims, controller.initial_states(sims), guarded)
+    s2, c2 = run(s1, c1, guarded)
+    _, c3 = run(s2, c2, guarded)
+    _, c_bare = run(sims, controller.initial_states(sims), bare)
+    ctrl0 = np.asarray(sims.ctrl0)
+    assert not bool(c3.active[0]) and np.array_equal(np.asarray(c3.sent[0]), ctrl0[0])  # 1 N: stance held
+    assert np.abs(np.asarray(c_bare.sent[0]) - ctrl0[0]).max() > 0.05  # unguarded, the policy moves at 1 N
+    assert bool(c1.active[1]) and np.abs(np.asarray(c1.targets[1]) - ctrl0[1]).max() > 0.05  # 5 N: it acts
+    np.testing.assert_array_equal(np.asarray(c3.targets[1]), np.asarray(c1.targets[1]))  # frozen from 0.29 s
+    assert bool(c2.landed[1]) and int(s2.contact[1]) in guarded.landing_parts
+    gap2, gap3 = (np.abs(np.asarray(c.sent[1] - c.targets[1])).max() for c in (c2, c3))
+    assert gap2 > 1e-3
+    np.testing.assert_allclose(gap3 / gap2, np.exp(-0.2 / 0.15), rtol=2e-3)
+
+
+def test_the_numpy_guarded_policy_holds_the_stance_then_queries_at_its_rate_then_freezes():
+    """``GuardedJointPolicy`` without its landing filter: start targets while the IMU's gravity is within 5 degrees
+    of the stance's, the policy's targets once tilted past it (kept until control_dt has passed), the last ones
+    from the horizon on; with it, once the observation's contact is a landing part, the sent targets approach the
+    policy's by 1 - exp(-dt / tau) per call; a bad start_gravity, onset or time constant is refused by name."""
+    import pathlib
+
+    from fallmace.deploy.joint_policy import GuardedJointPolicy, InputError, JointPolicy
+
+    policy = JointPolicy.load(pathlib.Path(__file__).parents[1] / "fallmace/robots/bioloidgp/joint_policy.npz")
+    n, rng = policy.action_size, np.random.default_rng(0)
+    start = rng.uniform(-0.3, 0.3, n)
+    guarded = GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], landing_tau=0.0)
+    assert guarded.hold_after_s == policy.horizon_s == 1.5
+
+    def obs(tilt_deg):
+        o = rng.normal(0.0, 0.3, policy.observation_size)
+        a = np.radians(tilt_deg)
+        o[2 * n: 2 * n + 3] = [np.sin(a), 0.0, -np.cos(a)]
+        return o
+
+    np.testing.assert_array_equal(guarded.targets(obs(3.0), 0.10), start)  # standing: the stance held
+    tilted = obs(8.0)
+    first = guarded.targets(tilted, 0.12)
+    np.testing.assert_allclose(first, policy.targets(tilted, start))
+    np.testing.assert_array_equal(guarded.targets(obs(2.0), 0.13), first)  # within control_dt: held; still active
+    second = guarded.targets(obs(2.0), 0.12 + policy.control_dt)
+    assert not np.array_equal(second, first)  # queried again though upright now: the onset is passed once
+    np.testing.assert_array_equal(guarded.targets(obs(40.0), 1.6), second)  # past the horizon: frozen
+    with pytest.raises(InputError, match="start_gravity"):
+        GuardedJointPolicy(policy, start, [0.0, 0.0, 0.0])
+    with pytest.raises(InputError, match="onset_tilt"):
+        GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], onset_tilt=-0.1)
+    with pytest.raises(InputError, match="landing_tau"):
+        GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], landing_tau=-1.0)
+
+    filtered = GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0])  # the landing filter, tau 0.15 s
+    assert filtered.landing_tau == 0.15
+    hands = policy.contact_slice.start + policy.landing_parts[2]
+    o1 = obs(20.0)
+    o1[policy.contact_slice] = 0.0
+    first = filtered.targets(o1, 0.2)  # not landed: the policy's targets as they are
+    np.testing.assert_allclose(first, policy.targets(o1, start))
+    o2 = obs(30.0)
+    o2[policy.contact_slice] = 0.0
+    o2[hands] = 1.0
+    sent = filtered.targets(o2, 0.2 + policy.control_dt)  # landed on the hands: filtered toward the new targets
+    a = 1.0 - np.exp(-policy.control_dt / 0.15)
+    np.testing.assert_allclose(sent, first + a * (policy.targets(o2, start) - first))

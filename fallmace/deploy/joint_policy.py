@@ -8,6 +8,20 @@ layout), ``start_targets`` the actuator targets that held the robot's pose when
 the fall began (rad). The policy is queried every ``policy.control_dt`` s and its
 targets held in between.
 
+On a robot, run it with its guards (docs/rl.md, "Guards"), the controller that
+``eval.py --full-body --joint-policy`` measures:
+
+    guarded = GuardedJointPolicy(policy, start_targets, start_gravity)   # when the stance is taken
+    targets = guarded.targets(obs, t)    # every tick of the robot's loop; t: s since the push was sensed
+
+It holds ``start_targets`` until the torso has tilted ``ONSET_TILT`` from its
+stance (``start_gravity``: the IMU's gravity direction in the torso's frame,
+the observation's entries 2 nu to 2 nu + 3, read while standing), then queries
+the policy every ``control_dt``; once the observation's current contact is a
+landing part (``landing_parts``: not a foot) it low-passes the targets with the
+time constant ``LANDING_TAU``, and from the policy's training horizon
+(``horizon_s``) on it holds the policy's last targets.
+
 Both must be finite real arrays: ``obs`` with ``policy.observation_size`` entries on its last axis, ``start_targets``
 with ``policy.action_size`` (or broadcasting to them). A bad input raises one ``InputError`` (a ``ValueError``;
 ``InputTypeError``, also a ``TypeError``, for a wrong type) naming the input, its expected shape and the first bad
@@ -24,10 +38,19 @@ import numpy as np
 from fallmace.infra.export_format import read_export
 from fallmace.infra.state_domain import InputError, InputTypeError, raise_first_bad, real_array
 
-__all__ = ["InputError", "InputTypeError", "JointPolicy"]
+__all__ = ["LANDING_TAU", "ONSET_TILT", "GuardedJointPolicy", "InputError", "InputTypeError", "JointPolicy"]
 
 JOINT_POLICY_FORMAT = "fallmace-joint-policy-1"
 """``meta["format"]`` of a ``joint_policy.npz``; a file with another tag is refused."""
+
+ONSET_TILT = float(np.radians(5.0))
+"""The onset guard's default (rad): the policy acts once the torso has tilted this far from its stance. On the
+BioloidGP's sweep the robot stands through a 1 N push with the torso tilting under 2 degrees and falls from every
+larger push, tilting past 5 degrees within 0.3 s (docs/rl.md, "Guards")."""
+
+LANDING_TAU = 0.15
+"""The landing filter's default time constant (s): chosen on the sweep and on 48 randomised falls (seed 7), and
+checked on other falls (docs/rl.md, "Guards")."""
 
 
 def swish(x: np.ndarray) -> np.ndarray:
@@ -50,6 +73,15 @@ class JointPolicy:
         self.control_dt: float = 1.0 / meta["control_hz"]
         self.obs_clip: float = np.inf if meta.get("obs_clip") is None else float(meta["obs_clip"])
         self.ctrl_lo, self.ctrl_hi = np.asarray(meta["ctrl_range"], np.float64).T
+        self.horizon_s: float | None = meta.get("horizon_s")
+        """The training episodes' end (s since the push began; None: not recorded in the export)."""
+        self.landing_parts: list[int] | None = meta.get("landing_parts")
+        """The body parts whose contact means landed: indices into the observation's contact one-hot (None: not
+        recorded in the export)."""
+        n_parts = self.observation_size - (2 * self.action_size + 9 + len(meta["feet"]) + 1 + 4)
+        self.contact_slice = slice(2 * self.action_size + 9 + len(meta["feet"]) + 1,
+                                   2 * self.action_size + 9 + len(meta["feet"]) + 1 + n_parts)
+        """Where the observation's contact one-hot lies (docs/rl.md)."""
         if self.mean.shape != (meta["observation_size"],) or self.layers[-1][0].shape[1] != 2 * self.action_size:
             raise ValueError("joint-policy export: array shapes disagree with its meta")
 
@@ -86,3 +118,57 @@ class JointPolicy:
         if not finite.all():
             raise_first_bad(~finite, x, name, "finite", "JointPolicy: ")
         return x
+
+
+class GuardedJointPolicy:
+    """One fall's policy with its guards (module docstring; ``fallmace.rl.controller`` in JAX): the start pose until
+    the torso has tilted ``onset_tilt`` (rad) from ``start_gravity`` (3,), then the policy's targets, refreshed every
+    ``control_dt``, low-passed with the time constant ``landing_tau`` (s; 0 none) once landed and frozen from
+    ``hold_after_s`` (s; default the policy's ``horizon_s``, never without one) on."""
+
+    def __init__(self, policy: JointPolicy, start_targets, start_gravity, onset_tilt: float = ONSET_TILT,
+                 hold_after_s: float | None = None, landing_tau: float = LANDING_TAU):
+        self.policy = policy
+        self.start = policy._checked(start_targets, "start_targets", policy.action_size, "one per actuator, rad")
+        g = real_array(start_gravity, "start_gravity", "GuardedJointPolicy: ", lambda: "a real array (3,)")
+        if g.shape != (3,) or not np.all(np.isfinite(g)) or np.linalg.norm(g) < 1e-6:
+            raise InputError(f"GuardedJointPolicy: start_gravity must be 3 finite numbers, not all 0 (the IMU's "
+                             f"gravity direction in the torso's frame); got {g!r}")
+        if not 0.0 <= onset_tilt < np.pi:
+            raise InputError(f"GuardedJointPolicy: onset_tilt must be in [0, pi) rad; got {onset_tilt!r}")
+        if not 0.0 <= landing_tau <= 10.0:
+            raise InputError(f"GuardedJointPolicy: landing_tau must be in [0, 10] s; got {landing_tau!r}")
+        if landing_tau > 0 and policy.landing_parts is None:
+            raise InputError("GuardedJointPolicy: this export names no landing_parts; pass landing_tau=0")
+        self.landing_tau = float(landing_tau)
+        self.g0 = np.asarray(g, np.float64) / np.linalg.norm(g)
+        self.onset_tilt = float(onset_tilt)
+        horizon = policy.horizon_s if hold_after_s is None else hold_after_s
+        self.hold_after_s = float("inf") if horizon is None else float(horizon)
+        self.current = np.broadcast_to(self.start, (policy.action_size,)).copy()
+        self.sent = self.current.copy()
+        self.active = self.landed = False
+        self.next_query_s = -np.inf
+        self.last_t: float | None = None
+
+    def tilt(self, obs) -> float:
+        """The angle (rad) between the torso's up axis now (the observation's gravity entries) and at the stance."""
+        n = self.policy.action_size
+        g = np.asarray(obs, np.float64)[2 * n: 2 * n + 3]
+        return float(np.arccos(np.clip(g @ self.g0 / max(np.linalg.norm(g), 1e-12), -1.0, 1.0)))
+
+    def targets(self, obs, t: float) -> np.ndarray:
+        """(nu,) the targets to send at time ``t`` (s since the push was sensed), from the observation ``obs``."""
+        obs = self.policy._checked(obs, "obs", self.policy.observation_size, "fallmace.rl.env.observe's layout")
+        self.active = self.active or self.tilt(obs) >= self.onset_tilt
+        if self.active and t < self.hold_after_s and t >= self.next_query_s:
+            self.current = self.policy.targets(obs, self.start)
+            self.next_query_s = t + self.policy.control_dt - 1e-9
+        if self.landing_tau > 0 and not self.landed:
+            self.landed = int(np.argmax(obs[self.policy.contact_slice])) in self.policy.landing_parts
+        if self.landed and self.landing_tau > 0 and self.last_t is not None:
+            self.sent = self.sent + (1.0 - np.exp(-max(t - self.last_t, 0.0) / self.landing_tau)) * (self.current - self.sent)
+        else:
+            self.sent = self.current.copy()
+        self.last_t = float(t)
+        return self.sent.copy()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 
 import jax
@@ -103,7 +104,8 @@ def joint_policy(run, config):
         path = pathlib.Path(config.joint_policy)
         path = path / EXPORT if path.is_dir() else path
     try:
-        return load_inputs(path, run.experiment.body.scene)
+        return load_inputs(path, run.experiment.body.scene, guards=config.joint_guards,
+                           onset_tilt=math.radians(config.joint_onset_deg), landing_tau=config.joint_landing_tau_s)
     except (OSError, ValueError, KeyError) as e:
         raise SystemExit(f"eval.py --joint-policy {config.joint_policy}: {e}") from None
 

@@ -5,6 +5,16 @@ physics steps, holding them in between, exactly as the environment it was
 trained in; the weights are traced inputs, so each policy of the same shape
 reuses the compiled rollout. Its JAX forward pass is the numpy deployment's
 (``fallmace.deploy.joint_policy``), checked by the export parity test.
+
+Three guards, off by default (the policy as trained), wrap it as a robot runs
+it (docs/rl.md, "Guards"; ``deploy.joint_policy.GuardedJointPolicy`` with
+numpy): ``onset_tilt`` holds the start pose until the torso has tilted that far
+from its start (a push the robot stands through moves nothing);
+``landing_tau`` low-passes the targets (a first-order filter of that time
+constant) once the current contact is a landing part, not a foot (the impacts
+are over; the policy's fast corrections on the floor shake the head);
+``hold_after_s`` freezes the policy's targets from that time on (its training
+horizon: past it, its observations leave what it was trained on).
 """
 
 from __future__ import annotations
@@ -16,7 +26,7 @@ from flax import struct
 
 from fallmace.body import falls, rollout
 from fallmace.body.scene import Scene
-from fallmace.deploy.joint_policy import JointPolicy
+from fallmace.deploy.joint_policy import LANDING_TAU, ONSET_TILT, JointPolicy
 from fallmace.infra.export_format import read_export
 from fallmace.rl.env import observe, targets
 
@@ -28,12 +38,21 @@ class JointPolicyInputs:
     arrays: dict
     """``obs_mean``, ``obs_std``, ``w{i}``, ``b{i}`` (``ppo.export_arrays``)."""
     feet: tuple[int, ...] = struct.field(pytree_node=False)
+    landing_parts: tuple[int, ...] = struct.field(pytree_node=False)
+    """Body parts whose contact counts as landed (``training.landing_parts``)."""
     substeps: int = struct.field(pytree_node=False)
     action_scale: float = struct.field(pytree_node=False)
     n_layers: int = struct.field(pytree_node=False)
     action_size: int = struct.field(pytree_node=False)
     obs_clip: float = struct.field(pytree_node=False, default=float("inf"))
     """Bound of the normalised observation (inf: unclipped)."""
+    onset_tilt: float = 0.0
+    """Guard: the start pose is held until the torso's up axis has turned this far from its start (rad; 0: the
+    policy acts from the first step)."""
+    hold_after_s: float = float("inf")
+    """Guard: from this time on (s since the push began) the policy's last targets are held (inf: never)."""
+    landing_tau: float = 0.0
+    """Guard: the time constant (s) of the low-pass filter on the targets once landed (0: none)."""
 
 
 @struct.dataclass
@@ -42,6 +61,14 @@ class JointState:
     """(nu,) the targets being held."""
     k: jax.Array
     """Physics steps so far under this controller."""
+    next_k: jax.Array
+    """The step of the next query: every ``substeps`` steps from the first step past the onset guard."""
+    active: jax.Array
+    """The onset guard has passed (the policy has been queried)."""
+    sent: jax.Array
+    """(nu,) the targets sent to the servos: ``targets``, low-passed once landed."""
+    landed: jax.Array
+    """A landing part has been the current contact."""
 
 
 def action(inputs: JointPolicyInputs, obs) -> jax.Array:
@@ -55,14 +82,33 @@ def action(inputs: JointPolicyInputs, obs) -> jax.Array:
     return jnp.tanh(h[: inputs.action_size])
 
 
+def tilt_from_start(scene: Scene, sim: rollout.FallSim) -> jax.Array:
+    """The angle (rad) between the torso's up axis now and in the start pose ``sim.qpos0``, in any direction."""
+    m = scene.mj_model
+    adr = int(m.jnt_qposadr[m.body_jntadr[scene.torso_body]])
+    w, x, y, z = (sim.qpos0[adr + 3 + i] for i in range(4))
+    up0 = jnp.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])  # the quaternion's z axis
+    up = sim.data.xmat[scene.torso_body][:, 2]
+    return jnp.arccos(jnp.clip(up @ up0 / jnp.linalg.norm(up0), -1.0, 1.0))
+
+
 def joint_policy_control(scene: Scene, sim: rollout.FallSim, cs: JointState, inputs: JointPolicyInputs):
+    active = cs.active | (tilt_from_start(scene, sim) >= inputs.onset_tilt)
+    query = active & (cs.k >= cs.next_k) & (sim.data.time < inputs.hold_after_s)
     new = targets(scene, sim, action(inputs, observe(scene, np.asarray(inputs.feet), sim)), inputs.action_scale)
-    t = jnp.where(cs.k % inputs.substeps == 0, new, cs.targets)
-    return t, cs.replace(targets=t, k=cs.k + 1)
+    t = jnp.where(query, new, cs.targets)
+    next_k = jnp.where(query, cs.k + inputs.substeps, jnp.where(active, cs.next_k, cs.k + 1))
+    landed = cs.landed | jnp.any(sim.contact == jnp.asarray(inputs.landing_parts, jnp.int32))
+    alpha = 1.0 - jnp.exp(-scene.dt / jnp.maximum(inputs.landing_tau, 1e-9))
+    sent = jnp.where(landed & (inputs.landing_tau > 0), cs.sent + alpha * (t - cs.sent), t)
+    return sent, cs.replace(targets=t, k=cs.k + 1, next_k=next_k, active=active, sent=sent, landed=landed)
 
 
-def load_inputs(path, scene: Scene) -> JointPolicyInputs:
-    """The controller inputs of a ``joint_policy.npz``; refused if exported for another robot or actuator set."""
+def load_inputs(path, scene: Scene, guards: bool = False, onset_tilt: float = ONSET_TILT,
+                landing_tau: float = LANDING_TAU) -> JointPolicyInputs:
+    """The controller inputs of a ``joint_policy.npz``; refused if exported for another robot or actuator set.
+    With ``guards``: the onset guard at ``onset_tilt`` (rad), the landing filter of ``landing_tau`` (s) and the hold
+    from the policy's training horizon on (its export's ``horizon_s``; never for an export without one)."""
     try:
         arrays, meta = read_export(path)
     except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
@@ -75,12 +121,21 @@ def load_inputs(path, scene: Scene) -> JointPolicyInputs:
                          f"not {scene.spec.name!r} with {actuators}")
     feet = tuple(scene.spec.part_names.index(p) for p in meta["feet"])
     return JointPolicyInputs(arrays={k: jnp.asarray(v) for k, v in arrays.items()}, feet=feet,
+                             landing_parts=tuple(policy.landing_parts or ()),
                              substeps=max(1, int(round(policy.control_dt / scene.dt))), action_scale=policy.action_scale,
                              n_layers=meta["n_layers"], action_size=meta["action_size"],
-                             obs_clip=policy.obs_clip)
+                             obs_clip=policy.obs_clip, onset_tilt=float(onset_tilt) if guards else 0.0,
+                             hold_after_s=policy.horizon_s if guards and policy.horizon_s else float("inf"),
+                             landing_tau=float(landing_tau) if guards else 0.0)
+
+
+def initial_states(sims) -> JointState:
+    """(B,) the controller's states at the start of the pushed falls ``sims``: the start pose's targets held."""
+    b = sims.ctrl0.shape[0]
+    return JointState(targets=sims.ctrl0, k=jnp.zeros(b, jnp.int32), next_k=jnp.zeros(b, jnp.int32),
+                      active=jnp.zeros(b, bool), sent=sims.ctrl0, landed=jnp.zeros(b, bool))
 
 
 def joint_policy_falls(scene: Scene, sims, inputs: JointPolicyInputs, **kw):
     """The joint-space policy from the pushed falls ``sims`` on (``falls.continue_falls``): (summaries, traces)."""
-    cs = JointState(targets=sims.ctrl0, k=jnp.zeros(sims.ctrl0.shape[0], jnp.int32))
-    return falls.continue_falls(scene, joint_policy_control, sims, cs, inputs=inputs, **kw)
+    return falls.continue_falls(scene, joint_policy_control, sims, initial_states(sims), inputs=inputs, **kw)

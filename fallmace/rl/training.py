@@ -44,9 +44,18 @@ def export(path: pathlib.Path, env: FallEnv, params, obs_clip: float | None = ja
     meta = {"format": JOINT_POLICY_FORMAT, "robot": env.scene.spec.name, "observation_size": env.observation_size,
             "action_size": env.action_size, "n_layers": sum(k.startswith("w") for k in arrays), "obs_clip": obs_clip,
             "action_scale": env.config.action_scale, "control_hz": env.config.control_hz,
+            "horizon_s": env.config.duration_s, "landing_parts": landing_parts(env.scene, env.feet),
             "feet": [env.scene.spec.part_names[i] for i in env.feet],
             "actuators": [m.actuator(i).name for i in range(m.nu)], "ctrl_range": m.actuator_ctrlrange.tolist()}
     atomic_write(path, export_writer(arrays, meta))
+
+
+def landing_parts(scene, feet) -> list[int]:
+    """The body parts (indices, the observation's contact one-hot) whose contact means the robot has landed: all but
+    the feet ``feet`` (``env.feet_parts``) and the parts that are pivots only (the BioloidGP's knees, elbows, hands
+    and head; not its toes)."""
+    feet = {int(i) for i in feet}
+    return [i for i, p in enumerate(scene.spec.parts) if i not in feet and not p.pivot_only]
 
 
 def save_checkpoint(run_dir: pathlib.Path, step: int, params, identity: dict) -> None:
