@@ -337,25 +337,29 @@ def test_train_ppo_refuses_a_run_directory_another_writer_holds(tmp_path):
 
 def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, tmp_path):
     """``--joint-policy robot`` / ``robot:any``: the robot folder's PPO exports load for its scene (refused if for
-    another robot or actuator set) and act within [-1, 1] at 50 Hz; a folder without them is refused by name."""
+    another robot or actuator set), act within [-1, 1] at 50 Hz and run with their guards (onset, landing filter,
+    hold from the export's horizon) as eval.py's defaults say; a folder without them is refused by name."""
     import types
 
+    from fallmace.config import EvalConfig
     from fallmace.deploy.joint_policy import JointPolicy
+    from fallmace.evaluation.full_body_report import guard_settings, guard_text
     from fallmace.evaluation.report import SHIPPED_JOINT, joint_policy
 
     fake = types.SimpleNamespace(experiment=types.SimpleNamespace(body=types.SimpleNamespace(scene=scene), spec=scene.spec))
+    defaults = {f.name: f.default for f in dataclasses.fields(EvalConfig) if f.name.startswith("joint_")}
     for name, file in SHIPPED_JOINT.items():
-        inputs = joint_policy(fake, types.SimpleNamespace(joint_policy=name, joint_guards=True, joint_onset_deg=5.0,
-                                                           joint_landing_tau_s=0.15))
+        inputs = joint_policy(fake, types.SimpleNamespace(**defaults, joint_policy=name))
         assert inputs.hold_after_s == 1.5 and inputs.onset_tilt == pytest.approx(np.radians(5.0))
+        assert guard_text(guard_settings(inputs)).endswith("tilted 5° from its stance, its targets are low-passed "
+                                                           "(0.15 s) once landed, and held from 1.5 s.")
         assert inputs.substeps == 20 and inputs.action_size == scene.mj_model.nu
         policy = JointPolicy.load(scene.spec.folder / file)
         a = policy.action(np.zeros(policy.observation_size))
         assert a.shape == (scene.mj_model.nu,) and np.all(np.abs(a) <= 1.0)
     fake.experiment.spec = types.SimpleNamespace(folder=tmp_path)
     with pytest.raises(SystemExit, match="ships no joint_policy.npz"):
-        joint_policy(fake, types.SimpleNamespace(joint_policy="robot", joint_guards=True, joint_onset_deg=5.0,
-                                                           joint_landing_tau_s=0.15))
+        joint_policy(fake, types.SimpleNamespace(**defaults, joint_policy="robot"))
 
 
 def test_the_head_contact_cost_telescopes_to_the_head_parts_largest_window(scene):

@@ -113,6 +113,8 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bo
     write_csv(out / "full_body_sweep.csv", rows)
     summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(stance),
                "controllers": list(results), "settle": settle, "last_parts": list(last_parts), "duration_s": duration_s}
+    if joint is not None:
+        summary["joint_guards"] = guard_settings(joint)
     moves = transfer.transfer_rows(spec.part_names, stance_names, stance, push, results)
     if moves:
         write_csv(out / "transfer.csv", moves)
@@ -253,10 +255,31 @@ def direction_table(directions: list[dict], controllers: list[str]) -> list[str]
     return lines
 
 
+def guard_settings(joint) -> dict:
+    """The joint-space policy's guards (``rl.controller.JointPolicyInputs``) as plain numbers: onset (deg), landing
+    filter (s), hold (s; None: never)."""
+    hold = float(joint.hold_after_s)
+    return {"onset_deg": float(np.degrees(float(joint.onset_tilt))), "landing_tau_s": float(joint.landing_tau),
+            "hold_after_s": hold if np.isfinite(hold) else None}
+
+
+def guard_text(g: dict | None) -> str:
+    """One sentence on how the joint-space policy ran ('' where none ran)."""
+    if g is None:
+        return ""
+    if g["onset_deg"] == 0 and g["landing_tau_s"] == 0 and g["hold_after_s"] is None:
+        return "PPO (joint space) ran as trained, without its guards (--no-joint-guards)."
+    hold = "never" if g["hold_after_s"] is None else f"from {g['hold_after_s']:g} s"
+    return (f"PPO (joint space) ran with its guards (docs/rl.md): it acts once the torso has tilted {g['onset_deg']:g}° "
+            f"from its stance, its targets are low-passed ({g['landing_tau_s']:g} s) once landed, and held {hold}.")
+
+
 def markdown(summary: dict) -> str:
     controllers = summary.get("controllers", list(evaluate.CONTROLLERS))
     length = summary.get("duration_s", falls.DURATION_S)
-    lines = ["# Full-body falls (MJX)", "", f"Each fall runs {length:g} s from the push's start.", "",
+    guards = guard_text(summary.get("joint_guards"))
+    lines = ["# Full-body falls (MJX)", "", f"Each fall runs {length:g} s from the push's start."
+             + (f" {guards}" if guards else ""), "",
              "## The 2017 cases (Table I)", "",
              "| initial pose | push (N) | controller | contact sequence (impulse N s) | max impulse (N s) | paper "
              "| head peak (G) | torso pitch max (°) |",
