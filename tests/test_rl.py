@@ -347,7 +347,8 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
     from fallmace.evaluation.report import SHIPPED_JOINT, joint_policy
 
     fake = types.SimpleNamespace(experiment=types.SimpleNamespace(body=types.SimpleNamespace(scene=scene), spec=scene.spec))
-    defaults = {f.name: f.default for f in dataclasses.fields(EvalConfig) if f.name.startswith("joint_")}
+    defaults = {f.name: f.default for f in dataclasses.fields(EvalConfig)
+                if f.name.startswith("joint_") and f.name != "joint_policy"}  # the guards' defaults
     for name, file in SHIPPED_JOINT.items():
         inputs = joint_policy(fake, types.SimpleNamespace(**defaults, joint_policy=name))
         assert inputs.hold_after_s == 1.5 and inputs.onset_tilt == pytest.approx(np.radians(5.0))
