@@ -17,6 +17,7 @@ from fallmace.evaluation import full_body as evaluate
 from fallmace.evaluation import transfer
 from fallmace.evaluation.cases import write_csv
 from fallmace.infra import plots
+from fallmace.infra.runtime import release_compiled_code
 from fallmace.model.initial import robot_cases, sweep_pushes
 
 TRACES = "traces_2017.npz"
@@ -120,8 +121,10 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bo
         write_csv(out / "transfer.csv", moves)
     plots.transfer_plot(out / "transfer.png", moves)
     summary["transfer"] = transfer.transfer_summary(moves)
+    release_compiled_code()  # each stage compiles its own rollouts (other batch sizes): free the last stage's
     if random_falls:
         summary["random"] = random_set(run, out, random_falls, random_seed, random, finetuned, log, **ctrl)
+        release_compiled_code()
     # The 2017 cases with traces: Table I, impulse profiles, filmstrips.
     cs = np.asarray([spec.stance_index(s) for s, _ in cases])
     cp = np.asarray([f for _, f in cases], np.float32)
@@ -183,6 +186,7 @@ def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig
     if cfg.push_angle_max > 0:
         summary["directions"] = evaluate.direction_summary(rows)
         plots.direction_plot(out / "directions.png", summary["directions"], {c: NAMES.get(c, c) for c in results})
+        release_compiled_code()
         summary["sideways"] = trace_sideways(run, out, start, cfg.push_s_max, finetuned=finetuned, settle=settle,
                                              last_parts=last_parts, joint=joint, reflex=reflex, duration_s=duration_s)
     return summary

@@ -72,6 +72,20 @@ def prepare_mjx_process(path: str | os.PathLike | None = None) -> pathlib.Path:
     return target
 
 
+def release_compiled_code() -> None:
+    """Drop this process's compiled JAX programs (read back from the persistent cache if needed again). On the CPU
+    each compiled kernel holds memory mappings of its own until its executable is freed (one MJX program about
+    2,000); a long evaluation that compiles many controllers' rollouts would otherwise pass Linux's default limit
+    of 65,530 (``vm.max_map_count``), where XLA's next mapping fails and the process dies (docs/rl.md, "The test
+    process's crashes"). Call it between stages that share no compiled program."""
+    import gc
+
+    import jax
+
+    jax.clear_caches()
+    gc.collect()
+
+
 def machine_memory() -> tuple[int, int]:
     """(host, device) memory of this process (bytes): the host's physical memory, or its cgroup limit where lower, and
     the first local JAX device's memory limit (the host's where the device reports none, as on the CPU)."""
