@@ -78,10 +78,11 @@ class JointPolicy:
         self.landing_parts: list[int] | None = meta.get("landing_parts")
         """The body parts whose contact means landed: indices into the observation's contact one-hot (None: not
         recorded in the export)."""
-        n_parts = self.observation_size - (2 * self.action_size + 9 + len(meta["feet"]) + 1 + 4)
-        self.contact_slice = slice(2 * self.action_size + 9 + len(meta["feet"]) + 1,
-                                   2 * self.action_size + 9 + len(meta["feet"]) + 1 + n_parts)
-        """Where the observation's contact one-hot lies (docs/rl.md)."""
+        self.contact_slice: slice | None = None
+        """Where the observation's contact one-hot lies (docs/rl.md; None for an export without landing_parts)."""
+        if self.landing_parts is not None:
+            start = 2 * self.action_size + 9 + len(meta["feet"]) + 1  # after angles, velocities, IMU, feet, time
+            self.contact_slice = slice(start, self.observation_size - 4)  # the abstract state's 4 entries follow
         if self.mean.shape != (meta["observation_size"],) or self.layers[-1][0].shape[1] != 2 * self.action_size:
             raise ValueError("joint-policy export: array shapes disagree with its meta")
 
