@@ -6,7 +6,7 @@ import pathlib
 
 import pytest
 
-from fallmace.infra.runtime import prepare_mjx_process
+from fallmace.infra.runtime import prepare_mjx_process, release_compiled_code
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 prepare_mjx_process(ROOT / ".cache" / "jax")  # $JAX_COMPILATION_CACHE_DIR first; XLA's CPU pool at one thread (docs/rl.md)
@@ -44,22 +44,17 @@ def pytest_unconfigure(config):
 
 
 @pytest.fixture(scope="module", autouse=True)
-def release_compiled_code(request):
+def release_compiled_code_after_each_module(request):
     """Drop JAX's compiled programs after each test module. On the CPU every compiled kernel is a few memory
     mappings of its own (one MJX program: about 670 kernels, 2,000 mappings), freed only with its executable; the
     suite in one process would pass Linux's default limit of 65,530 mappings (``vm.max_map_count``), past which
     XLA's next mapping fails and the process dies (docs/rl.md, "The test process's crashes"). What a later module
     needs again is read back from the persistent cache. The largest count seen is in the summary."""
     yield
-    import gc
-
-    import jax
-
     maps = pathlib.Path("/proc/self/maps")
     if maps.exists():
         request.config.mapping_counts.append((len(maps.read_text().splitlines()), request.module.__name__))
-    jax.clear_caches()
-    gc.collect()
+    release_compiled_code()
 
 
 def pytest_configure(config):

@@ -78,10 +78,12 @@ class JointPolicy:
         self.landing_parts: list[int] | None = meta.get("landing_parts")
         """The body parts whose contact means landed: indices into the observation's contact one-hot (None: not
         recorded in the export)."""
+        self.gravity_slice = slice(2 * self.action_size, 2 * self.action_size + 3)
+        """Where the observation's gravity direction in the torso's frame lies (after joint angles and velocities)."""
         self.contact_slice: slice | None = None
         """Where the observation's contact one-hot lies (docs/rl.md; None for an export without landing_parts)."""
         if self.landing_parts is not None:
-            start = 2 * self.action_size + 9 + len(meta["feet"]) + 1  # after angles, velocities, IMU, feet, time
+            start = self.gravity_slice.stop + 6 + len(meta["feet"]) + 1  # after gyro, accelerometer, feet, time
             self.contact_slice = slice(start, self.observation_size - 4)  # the abstract state's 4 entries follow
         if self.mean.shape != (meta["observation_size"],) or self.layers[-1][0].shape[1] != 2 * self.action_size:
             raise ValueError("joint-policy export: array shapes disagree with its meta")
@@ -154,8 +156,7 @@ class GuardedJointPolicy:
 
     def tilt(self, obs) -> float:
         """The angle (rad) between the torso's up axis now (the observation's gravity entries) and at the stance."""
-        n = self.policy.action_size
-        g = np.asarray(obs, np.float64)[2 * n: 2 * n + 3]
+        g = np.asarray(obs, np.float64)[self.policy.gravity_slice]
         return float(np.arccos(np.clip(g @ self.g0 / max(np.linalg.norm(g), 1e-12), -1.0, 1.0)))
 
     def targets(self, obs, t: float) -> np.ndarray:
@@ -167,7 +168,7 @@ class GuardedJointPolicy:
             self.next_query_s = t + self.policy.control_dt - 1e-9
         if self.landing_tau > 0 and not self.landed:
             self.landed = int(np.argmax(obs[self.policy.contact_slice])) in self.policy.landing_parts
-        if self.landed and self.landing_tau > 0 and self.last_t is not None:
+        if self.landed and self.last_t is not None:  # landed is only ever set with the filter on
             self.sent = self.sent + (1.0 - np.exp(-max(t - self.last_t, 0.0) / self.landing_tau)) * (self.current - self.sent)
         else:
             self.sent = self.current.copy()
