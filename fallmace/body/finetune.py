@@ -34,7 +34,7 @@ from fallmace.infra.plots import finetune_curve
 from fallmace.infra.storage import atomic_write
 from fallmace.learning import learner, mace
 from fallmace.learning.checkpoint import export_policy, load_checkpoint, save_checkpoint
-from fallmace.learning.training import truncate_metrics
+from fallmace.learning.training import DeferredInterrupt, truncate_metrics
 from fallmace.model.abstract import FallModel, reward
 from fallmace.model.fall import Transitions
 
@@ -167,7 +167,8 @@ def validation_falls(scene: Scene, config: FinetuneConfig, mesh):
 
 def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> dict:
     """Fine-tune ``run``'s policy (an ``experiment.TrainedRun``) as ``config`` says, into ``out``: metrics,
-    checkpoints (resumable), the best policy on the validation falls as ``policy.npz``, a curve and a summary."""
+    checkpoints (resumable), the best policy on the validation falls as ``policy.npz`` (rewritten whenever it
+    changes), a curve and a summary."""
     exp, body = run.experiment, run.experiment.body
     scene, kin, net, model = body.scene, body.kin, exp.net, exp.model
     mesh = sharding.make_mesh()
@@ -211,6 +212,7 @@ def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> d
 
         bar = tqdm(total=config.iterations, initial=int(ts.iteration), desc="finetune", unit="it", dynamic_ncols=True)
     t_start, first_s = time.perf_counter(), None
+    interrupt = DeferredInterrupt()  # a first Ctrl-C (or `timeout -s INT`) ends the iteration, then checkpoints
     try:
         while int(ts.iteration) < config.iterations:
             it = int(ts.iteration)
@@ -224,6 +226,8 @@ def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> d
                 if (tumbles, score) < (best["tumbles"], best["score"]):  # fewer tumbles first, then the impulse
                     best = {"score": score, "tumbles": tumbles, "iteration": it + 1,
                             "params": jax.tree.map(np.asarray, ts.params)}
+                    # Written at once: a run stopped by a time limit (or killed) still leaves its kept policy.
+                    export_policy(out / "policy.npz", best["params"], exp.spec, model, net)
             with metrics_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
             if bar is not None:
@@ -231,11 +235,17 @@ def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> d
                 bar.set_postfix(falls=f"{row['rollout_max_impulse']:.3f}", best=f"{best['score']:.3f}")
             if (it + 1) % config.checkpoint_every == 0:
                 checkpoint()
+            if interrupt.requested:
+                raise KeyboardInterrupt
     except KeyboardInterrupt:
-        checkpoint()
-        log(f"\ninterrupted: checkpoint at iteration {int(ts.iteration)} in {ckpt}; continue with --resume")
+        try:  # the state after the last whole iteration, unless a second Ctrl-C came while an iteration consumed it
+            checkpoint()
+            log(f"\ninterrupted: checkpoint at iteration {int(ts.iteration)} in {ckpt}; continue with --resume")
+        except RuntimeError:
+            log(f"\ninterrupted mid-iteration: --resume continues from the last checkpoint in {ckpt}")
         raise
     finally:
+        interrupt.restore()
         if bar is not None:
             bar.close()
     checkpoint()
