@@ -423,15 +423,17 @@ class EvalConfig:
     folder ships (trained on forward pushes / on pushes from every direction)."""
     joint_guards: bool = True
     """Run the joint-space policy with its guards, as a robot runs it (docs/rl.md, "Guards"): the stance held until
-    the torso has tilted joint_onset_deg from it, the targets low-passed once landed (joint_landing_tau_s), and the
-    policy's last targets from its training horizon on; --no-joint-guards: the policy as trained, acting from the
-    push's end to the fall's."""
+    the torso has tilted joint_onset_deg from it, the targets low-passed (joint_filter_tau_s) from joint_filter_from
+    on, and the policy's last targets from its training horizon on; --no-joint-guards: the policy as trained, acting
+    from the push's end to the fall's."""
     joint_onset_deg: float = 5.0
     """The onset guard: the torso's tilt from its stance (deg, in any direction) at which the joint-space policy
     starts to act."""
-    joint_landing_tau_s: float = 0.15
-    """The landing filter: time constant (s) of the low-pass filter on the joint-space policy's targets once a
-    part other than a foot is the current contact (0: none)."""
+    joint_filter_tau_s: float = 0.15
+    """The target filter: time constant (s) of the low-pass filter on the joint-space policy's targets (0: none)."""
+    joint_filter_from: str = "landing"
+    """When the target filter starts: landing (once a part other than a foot is the current contact) or onset
+    (with the policy's first query: lower head peaks, more impulse and chest landings; docs/rl.md)."""
     reflex: str = ""
     """A fall reflex that the full-body evaluation runs as a further controller: a train_reflex.py or merge_reflex.py
     run directory, its reflex.npz, or "robot": the reflex the robot folder ships (robots/<name>/reflex.npz)."""
@@ -470,7 +472,9 @@ class EvalConfig:
                 raise ValueError(f"EvalConfig.{name} must be an integer in [{lo}, 10000000]; got {value!r}")
         _check("EvalConfig", "fall_duration_s", self.fall_duration_s, 0.3, 20.0)
         _check("EvalConfig", "joint_onset_deg", self.joint_onset_deg, 0.0, 45.0)
-        _check("EvalConfig", "joint_landing_tau_s", self.joint_landing_tau_s, 0.0, 10.0)
+        _check("EvalConfig", "joint_filter_tau_s", self.joint_filter_tau_s, 0.0, 10.0)
+        if self.joint_filter_from not in ("onset", "landing"):
+            raise ValueError(f"EvalConfig.joint_filter_from must be 'onset' or 'landing'; got {self.joint_filter_from!r}")
         if any(not 0 <= f <= 100 for f in self.pushes):
             raise ValueError(f"EvalConfig.pushes must be forces in [0, 100] N; got {self.pushes!r}")
         if not self.sweep_dtheta1 or any(not 0 < w < 50 for w in self.sweep_dtheta1):

@@ -337,7 +337,7 @@ def test_train_ppo_refuses_a_run_directory_another_writer_holds(tmp_path):
 
 def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, tmp_path):
     """``--joint-policy robot`` / ``robot:any``: the robot folder's PPO exports load for its scene (refused if for
-    another robot or actuator set), act within [-1, 1] at 50 Hz and run with their guards (onset, landing filter,
+    another robot or actuator set), act within [-1, 1] at 50 Hz and run with their guards (onset, target filter,
     hold from the export's horizon) as eval.py's defaults say; a folder without them is refused by name."""
     import types
 
@@ -395,45 +395,58 @@ def test_the_head_contact_cost_telescopes_to_the_head_parts_largest_window(scene
     assert identity(PPOConfig(env=cfg))["env"]["head_contact_weight"] == 2.0
 
 
-def test_the_guards_hold_the_stance_through_a_small_push_filter_once_landed_and_freeze_past_the_horizon(scene):
+def test_the_guards_hold_the_stance_through_a_small_push_filter_the_targets_and_freeze_past_the_horizon(scene):
     """The shipped forward policy under its guards (``rl.controller``), two-feet falls pushed 1 N and 5 N, run in
-    three spans of 0.2 s with the hold at 0.29 s (queries at 0.1 + k 0.02 s): the 1 N push, which the robot stands
+    three spans of 0.2 s with the hold at 0.45 s (queries at 0.1 + k 0.02 s): the 1 N push, which the robot stands
     through (its torso tilts under 5 degrees), leaves the start targets untouched, where the unguarded policy moves
-    them; the 5 N fall's policy acts, its targets do not change after 0.29 s, and once it has landed on its hands
-    the sent targets approach them as the landing filter says: by exp(-0.2 / 0.15) over the last span."""
+    them; the 5 N fall's policy acts, its targets do not change after 0.45 s, and once it has landed on its hands
+    the sent targets approach them as the filter says: by exp(-0.2 / 0.15) over the last span. Until a landing part
+    is the current contact the policy's targets are sent as they are; with the filter from the onset, they are
+    filtered from the first query on (the same compiled rollout)."""
     from fallmace.body import rollout
     from fallmace.rl import controller
 
     sims, _ = falls.push_starts(scene, falls.starts(scene, np.zeros(2, np.int32), np.asarray([1.0, 5.0])), 0.1)
     path = scene.spec.folder / "joint_policy.npz"
-    guarded = controller.load_inputs(path, scene, guards=True).replace(hold_after_s=0.29)
+    guarded = controller.load_inputs(path, scene, guards=True).replace(hold_after_s=0.45)
     assert controller.load_inputs(path, scene, guards=True).hold_after_s == 1.5  # the export's training horizon
-    assert guarded.landing_tau == 0.15 and guarded.landing_parts == tuple(scene.spec.part_index(p) for p in
-                                                                         ("knees", "elbows", "hands", "head"))
+    assert guarded.filter_tau == 0.15 and not guarded.filter_from_onset
+    assert guarded.landing_parts == tuple(scene.spec.part_index(p) for p in ("knees", "elbows", "hands", "head"))
+    from_onset = controller.load_inputs(path, scene, guards=True, filter_from="onset").replace(hold_after_s=0.45)
+    assert from_onset.filter_from_onset
+    with pytest.raises(ValueError, match="filter_from"):
+        controller.load_inputs(path, scene, guards=True, filter_from="impact")
     bare = controller.load_inputs(path, scene)
-    assert bare.onset_tilt == 0.0 and bare.hold_after_s == float("inf") and bare.landing_tau == 0.0
+    assert bare.onset_tilt == 0.0 and bare.hold_after_s == float("inf") and bare.filter_tau == 0.0
     run = jax.jit(jax.vmap(lambda s, c, i: rollout.simulate(scene, controller.joint_policy_control, s, c, 200,
                                                             inputs=i)[:2], in_axes=(0, 0, None)))
     s1, c1 = run(sims, controller.initial_states(sims), guarded)
     s2, c2 = run(s1, c1, guarded)
     _, c3 = run(s2, c2, guarded)
     _, c_bare = run(sims, controller.initial_states(sims), bare)
+    _, c_onset = run(sims, controller.initial_states(sims), from_onset)  # the same compiled rollout
     ctrl0 = np.asarray(sims.ctrl0)
     assert not bool(c3.active[0]) and np.array_equal(np.asarray(c3.sent[0]), ctrl0[0])  # 1 N: stance held
     assert np.abs(np.asarray(c_bare.sent[0]) - ctrl0[0]).max() > 0.05  # unguarded, the policy moves at 1 N
     assert bool(c1.active[1]) and np.abs(np.asarray(c1.targets[1]) - ctrl0[1]).max() > 0.05  # 5 N: it acts
-    np.testing.assert_array_equal(np.asarray(c3.targets[1]), np.asarray(c1.targets[1]))  # frozen from 0.29 s
-    assert bool(c2.landed[1]) and int(s2.contact[1]) in guarded.landing_parts
+    np.testing.assert_array_equal(np.asarray(c3.targets[1]), np.asarray(c2.targets[1]))  # frozen from 0.45 s
+    assert bool(c1.filtering[1]) == (int(s1.contact[1]) in guarded.landing_parts)  # filtered once landed
+    if not bool(c1.filtering[1]):
+        np.testing.assert_array_equal(np.asarray(c1.sent[1]), np.asarray(c1.targets[1]))
+    assert bool(c2.filtering[1]) and int(s2.contact[1]) in guarded.landing_parts
+    assert bool(c_onset.filtering[1]) and not bool(c_onset.filtering[0])  # from the first query; 1 N: no query
+    assert np.abs(np.asarray(c_onset.sent[1] - c_onset.targets[1])).max() > 1e-3
     gap2, gap3 = (np.abs(np.asarray(c.sent[1] - c.targets[1])).max() for c in (c2, c3))
     assert gap2 > 1e-3
     np.testing.assert_allclose(gap3 / gap2, np.exp(-0.2 / 0.15), rtol=2e-3)
 
 
 def test_the_numpy_guarded_policy_holds_the_stance_then_queries_at_its_rate_then_freezes():
-    """``GuardedJointPolicy`` without its landing filter: start targets while the IMU's gravity is within 5 degrees
-    of the stance's, the policy's targets once tilted past it (kept until control_dt has passed), the last ones
-    from the horizon on; with it, once the observation's contact is a landing part, the sent targets approach the
-    policy's by 1 - exp(-dt / tau) per call; a bad start_gravity, onset or time constant is refused by name."""
+    """``GuardedJointPolicy`` without its filter: start targets while the IMU's gravity is within 5 degrees of the
+    stance's, the policy's targets once tilted past it (kept until control_dt has passed), the last ones from the
+    horizon on; with it, the sent targets approach the policy's by 1 - exp(-dt / tau) per call, from the first
+    query on (the default) or once the observation's contact is a landing part; a bad start_gravity, onset, time
+    constant or start of the filter is refused by name."""
     import pathlib
 
     from fallmace.deploy.joint_policy import GuardedJointPolicy, InputError, JointPolicy
@@ -441,7 +454,7 @@ def test_the_numpy_guarded_policy_holds_the_stance_then_queries_at_its_rate_then
     policy = JointPolicy.load(pathlib.Path(__file__).parents[1] / "fallmace/robots/bioloidgp/joint_policy.npz")
     n, rng = policy.action_size, np.random.default_rng(0)
     start = rng.uniform(-0.3, 0.3, n)
-    guarded = GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], landing_tau=0.0)
+    guarded = GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], filter_tau=0.0)
     assert guarded.hold_after_s == policy.horizon_s == 1.5
 
     def obs(tilt_deg):
@@ -462,11 +475,20 @@ def test_the_numpy_guarded_policy_holds_the_stance_then_queries_at_its_rate_then
         GuardedJointPolicy(policy, start, [0.0, 0.0, 0.0])
     with pytest.raises(InputError, match="onset_tilt"):
         GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], onset_tilt=-0.1)
-    with pytest.raises(InputError, match="landing_tau"):
-        GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], landing_tau=-1.0)
+    with pytest.raises(InputError, match="filter_tau"):
+        GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], filter_tau=-1.0)
+    with pytest.raises(InputError, match="filter_from"):
+        GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], filter_from="impact")
 
-    filtered = GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0])  # the landing filter, tau 0.15 s
-    assert filtered.landing_tau == 0.15
+    onset = GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], filter_from="onset")  # from the first query
+    assert onset.filter_tau == 0.15
+    np.testing.assert_array_equal(onset.targets(obs(3.0), 0.10), start)
+    tilted = obs(8.0)
+    a = 1.0 - np.exp(-0.02 / 0.15)
+    np.testing.assert_allclose(onset.targets(tilted, 0.12), start + a * (policy.targets(tilted, start) - start))
+
+    filtered = GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0])  # the default: filtered once landed, 0.15 s
+    assert filtered.filter_tau == 0.15 and filtered.filter_from == "landing"
     hands = policy.contact_slice.start + policy.landing_parts[2]
     o1 = obs(20.0)
     o1[policy.contact_slice] = 0.0

@@ -18,9 +18,10 @@ It holds ``start_targets`` until the torso has tilted ``ONSET_TILT`` from its
 stance (``start_gravity``: the IMU's gravity direction in the torso's frame,
 the observation's entries 2 nu to 2 nu + 3, read while standing), then queries
 the policy every ``control_dt``; once the observation's current contact is a
-landing part (``landing_parts``: not a foot) it low-passes the targets with the
-time constant ``LANDING_TAU``, and from the policy's training horizon
-(``horizon_s``) on it holds the policy's last targets.
+landing part (``landing_parts``: not a foot; ``filter_from="onset"``: from the
+first query on) it low-passes the targets with the time constant
+``FILTER_TAU``, and from the policy's training horizon (``horizon_s``) on it
+holds the policy's last targets.
 
 Both must be finite real arrays: ``obs`` with ``policy.observation_size`` entries on its last axis, ``start_targets``
 with ``policy.action_size`` (or broadcasting to them). A bad input raises one ``InputError`` (a ``ValueError``;
@@ -38,7 +39,7 @@ import numpy as np
 from fallmace.infra.export_format import read_export
 from fallmace.infra.state_domain import InputError, InputTypeError, raise_first_bad, real_array
 
-__all__ = ["LANDING_TAU", "ONSET_TILT", "GuardedJointPolicy", "InputError", "InputTypeError", "JointPolicy"]
+__all__ = ["FILTER_FROM", "FILTER_TAU", "ONSET_TILT", "GuardedJointPolicy", "InputError", "InputTypeError", "JointPolicy"]
 
 JOINT_POLICY_FORMAT = "fallmace-joint-policy-1"
 """``meta["format"]`` of a ``joint_policy.npz``; a file with another tag is refused."""
@@ -48,9 +49,17 @@ ONSET_TILT = float(np.radians(5.0))
 BioloidGP's sweep the robot stands through a 1 N push with the torso tilting under 2 degrees and falls from every
 larger push, tilting past 5 degrees within 0.3 s (docs/rl.md, "Guards")."""
 
-LANDING_TAU = 0.15
-"""The landing filter's default time constant (s): chosen on the sweep and on 48 randomised falls (seed 7), and
-checked on other falls (docs/rl.md, "Guards")."""
+FILTER_TAU = 0.15
+"""The target filter's default time constant (s): chosen on the sweep and on 48 randomised falls (seed 7), and
+checked on other falls (docs/rl.md, "Guards" and "The head-cost policy")."""
+
+FILTER_FROM = "landing"
+"""When the target filter starts by default: ``"landing"``, once a landing part is the current contact (after the
+impacts that the policy times; the fewest head and chest landings), or ``"onset"``, with the policy's first query
+(a slower onset motion: about 40% lower head peaks for the head-cost policy, at more impulse and more chest
+landings; docs/rl.md, "The head-cost policy")."""
+
+FILTER_FROM_CHOICES = ("onset", "landing")
 
 
 def swish(x: np.ndarray) -> np.ndarray:
@@ -126,11 +135,11 @@ class JointPolicy:
 class GuardedJointPolicy:
     """One fall's policy with its guards (module docstring; ``fallmace.rl.controller`` in JAX): the start pose until
     the torso has tilted ``onset_tilt`` (rad) from ``start_gravity`` (3,), then the policy's targets, refreshed every
-    ``control_dt``, low-passed with the time constant ``landing_tau`` (s; 0 none) once landed and frozen from
-    ``hold_after_s`` (s; default the policy's ``horizon_s``, never without one) on."""
+    ``control_dt``, low-passed with the time constant ``filter_tau`` (s; 0 none) from ``filter_from`` (the onset, or
+    once landed) and frozen from ``hold_after_s`` (s; default the policy's ``horizon_s``, never without one) on."""
 
     def __init__(self, policy: JointPolicy, start_targets, start_gravity, onset_tilt: float = ONSET_TILT,
-                 hold_after_s: float | None = None, landing_tau: float = LANDING_TAU):
+                 hold_after_s: float | None = None, filter_tau: float = FILTER_TAU, filter_from: str = FILTER_FROM):
         self.policy = policy
         self.start = policy._checked(start_targets, "start_targets", policy.action_size, "one per actuator, rad")
         g = real_array(start_gravity, "start_gravity", "GuardedJointPolicy: ", lambda: "a real array (3,)")
@@ -139,18 +148,21 @@ class GuardedJointPolicy:
                              f"gravity direction in the torso's frame); got {g!r}")
         if not 0.0 <= onset_tilt < np.pi:
             raise InputError(f"GuardedJointPolicy: onset_tilt must be in [0, pi) rad; got {onset_tilt!r}")
-        if not 0.0 <= landing_tau <= 10.0:
-            raise InputError(f"GuardedJointPolicy: landing_tau must be in [0, 10] s; got {landing_tau!r}")
-        if landing_tau > 0 and policy.landing_parts is None:
-            raise InputError("GuardedJointPolicy: this export names no landing_parts; pass landing_tau=0")
-        self.landing_tau = float(landing_tau)
+        if not 0.0 <= filter_tau <= 10.0:
+            raise InputError(f"GuardedJointPolicy: filter_tau must be in [0, 10] s; got {filter_tau!r}")
+        if filter_from not in FILTER_FROM_CHOICES:
+            raise InputError(f"GuardedJointPolicy: filter_from must be one of {FILTER_FROM_CHOICES}; got {filter_from!r}")
+        if filter_tau > 0 and filter_from == "landing" and policy.landing_parts is None:
+            raise InputError("GuardedJointPolicy: this export names no landing_parts; pass filter_from='onset' or "
+                             "filter_tau=0")
+        self.filter_tau, self.filter_from = float(filter_tau), filter_from
         self.g0 = np.asarray(g, np.float64) / np.linalg.norm(g)
         self.onset_tilt = float(onset_tilt)
         horizon = policy.horizon_s if hold_after_s is None else hold_after_s
         self.hold_after_s = float("inf") if horizon is None else float(horizon)
         self.current = np.broadcast_to(self.start, (policy.action_size,)).copy()
         self.sent = self.current.copy()
-        self.active = self.landed = False
+        self.active = self.filtering = False
         self.next_query_s = -np.inf
         self.last_t: float | None = None
 
@@ -166,10 +178,12 @@ class GuardedJointPolicy:
         if self.active and t < self.hold_after_s and t >= self.next_query_s:
             self.current = self.policy.targets(obs, self.start)
             self.next_query_s = t + self.policy.control_dt - 1e-9
-        if self.landing_tau > 0 and not self.landed:
-            self.landed = int(np.argmax(obs[self.policy.contact_slice])) in self.policy.landing_parts
-        if self.landed and self.last_t is not None:  # landed is only ever set with the filter on
-            self.sent = self.sent + (1.0 - np.exp(-max(t - self.last_t, 0.0) / self.landing_tau)) * (self.current - self.sent)
+        if self.filter_tau > 0 and not self.filtering:
+            landed = (self.policy.landing_parts is not None
+                      and int(np.argmax(obs[self.policy.contact_slice])) in self.policy.landing_parts)
+            self.filtering = landed or (self.filter_from == "onset" and self.active)
+        if self.filtering and self.last_t is not None:  # filtering is only ever set with the filter on
+            self.sent = self.sent + (1.0 - np.exp(-max(t - self.last_t, 0.0) / self.filter_tau)) * (self.current - self.sent)
         else:
             self.sent = self.current.copy()
         self.last_t = float(t)

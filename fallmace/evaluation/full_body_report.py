@@ -260,10 +260,11 @@ def direction_table(directions: list[dict], controllers: list[str]) -> list[str]
 
 
 def guard_settings(joint) -> dict:
-    """The joint-space policy's guards (``rl.controller.JointPolicyInputs``) as plain numbers: onset (deg), landing
-    filter (s), hold (s; None: never)."""
+    """The joint-space policy's guards (``rl.controller.JointPolicyInputs``) as plain numbers: onset (deg), target
+    filter (s) and when it starts, hold (s; None: never)."""
     hold = float(joint.hold_after_s)
-    return {"onset_deg": float(np.degrees(float(joint.onset_tilt))), "landing_tau_s": float(joint.landing_tau),
+    return {"onset_deg": float(np.degrees(float(joint.onset_tilt))), "filter_tau_s": float(joint.filter_tau),
+            "filter_from": "onset" if bool(joint.filter_from_onset) else "landing",
             "hold_after_s": hold if np.isfinite(hold) else None}
 
 
@@ -271,11 +272,13 @@ def guard_text(g: dict | None) -> str:
     """One sentence on how the joint-space policy ran ('' where none ran)."""
     if g is None:
         return ""
-    if g["onset_deg"] == 0 and g["landing_tau_s"] == 0 and g["hold_after_s"] is None:
+    tau = g.get("filter_tau_s", g.get("landing_tau_s", 0.0))  # files written before the filter could start at onset
+    if g["onset_deg"] == 0 and tau == 0 and g["hold_after_s"] is None:
         return "PPO (joint space) ran as trained, without its guards (--no-joint-guards)."
     hold = "never" if g["hold_after_s"] is None else f"from {g['hold_after_s']:g} s"
+    when = "from its first query" if g.get("filter_from", "landing") == "onset" else "once landed"
     return (f"PPO (joint space) ran with its guards (docs/rl.md): it acts once the torso has tilted {g['onset_deg']:g}° "
-            f"from its stance, its targets are low-passed ({g['landing_tau_s']:g} s) once landed, and held {hold}.")
+            f"from its stance, its targets are low-passed ({tau:g} s) {when}, and held {hold}.")
 
 
 def markdown(summary: dict) -> str:

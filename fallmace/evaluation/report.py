@@ -105,7 +105,8 @@ def joint_policy(run, config):
         path = path / EXPORT if path.is_dir() else path
     try:
         return load_inputs(path, run.experiment.body.scene, guards=config.joint_guards,
-                           onset_tilt=math.radians(config.joint_onset_deg), landing_tau=config.joint_landing_tau_s)
+                           onset_tilt=math.radians(config.joint_onset_deg), filter_tau=config.joint_filter_tau_s,
+                           filter_from=config.joint_filter_from)
     except (OSError, ValueError, KeyError) as e:
         raise SystemExit(f"eval.py --joint-policy {config.joint_policy}: {e}") from None
 

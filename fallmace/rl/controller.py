@@ -10,9 +10,10 @@ Three guards, off by default (the policy as trained), wrap it as a robot runs
 it (docs/rl.md, "Guards"; ``deploy.joint_policy.GuardedJointPolicy`` with
 numpy): ``onset_tilt`` holds the start pose until the torso has tilted that far
 from its start (a push the robot stands through moves nothing);
-``landing_tau`` low-passes the targets (a first-order filter of that time
-constant) once the current contact is a landing part, not a foot (the impacts
-are over; the policy's fast corrections on the floor shake the head);
+``filter_tau`` low-passes the targets (a first-order filter of that time
+constant) once the current contact is a landing part, not a foot (the
+policy's fast corrections on the floor shake the head), or from its first
+query on (``filter_from_onset``: its onset motion shakes the head too);
 ``hold_after_s`` freezes the policy's targets from that time on (its training
 horizon: past it, its observations leave what it was trained on).
 """
@@ -26,7 +27,7 @@ from flax import struct
 
 from fallmace.body import falls, rollout
 from fallmace.body.scene import Scene
-from fallmace.deploy.joint_policy import LANDING_TAU, ONSET_TILT, JointPolicy
+from fallmace.deploy.joint_policy import FILTER_FROM, FILTER_FROM_CHOICES, FILTER_TAU, ONSET_TILT, JointPolicy
 from fallmace.infra.export_format import read_export
 from fallmace.rl.env import observe, targets
 
@@ -51,8 +52,10 @@ class JointPolicyInputs:
     policy acts from the first step)."""
     hold_after_s: float = float("inf")
     """Guard: from this time on (s since the push began) the policy's last targets are held (inf: never)."""
-    landing_tau: float = 0.0
-    """Guard: the time constant (s) of the low-pass filter on the targets once landed (0: none)."""
+    filter_tau: float = 0.0
+    """Guard: the time constant (s) of the low-pass filter on the targets (0: none)."""
+    filter_from_onset: bool = False
+    """Guard: the filter starts with the policy's first query (True) or once a landing part is the current contact."""
 
 
 @struct.dataclass
@@ -66,9 +69,9 @@ class JointState:
     active: jax.Array
     """The onset guard has passed (the policy has been queried)."""
     sent: jax.Array
-    """(nu,) the targets sent to the servos: ``targets``, low-passed once landed."""
-    landed: jax.Array
-    """A landing part has been the current contact."""
+    """(nu,) the targets sent to the servos: ``targets``, low-passed once filtering."""
+    filtering: jax.Array
+    """The filter has started (the onset, or a landing part has been the current contact)."""
 
 
 def action(inputs: JointPolicyInputs, obs) -> jax.Array:
@@ -98,17 +101,21 @@ def joint_policy_control(scene: Scene, sim: rollout.FallSim, cs: JointState, inp
     new = targets(scene, sim, action(inputs, observe(scene, np.asarray(inputs.feet), sim)), inputs.action_scale)
     t = jnp.where(query, new, cs.targets)
     next_k = jnp.where(query, cs.k + inputs.substeps, jnp.where(active, cs.next_k, cs.k + 1))
-    landed = cs.landed | jnp.any(sim.contact == jnp.asarray(inputs.landing_parts, jnp.int32))
-    alpha = 1.0 - jnp.exp(-scene.dt / jnp.maximum(inputs.landing_tau, 1e-9))
-    sent = jnp.where(landed & (inputs.landing_tau > 0), cs.sent + alpha * (t - cs.sent), t)
-    return sent, cs.replace(targets=t, k=cs.k + 1, next_k=next_k, active=active, sent=sent, landed=landed)
+    landed = jnp.any(sim.contact == jnp.asarray(inputs.landing_parts, jnp.int32))
+    filtering = cs.filtering | landed | (inputs.filter_from_onset & active)
+    alpha = 1.0 - jnp.exp(-scene.dt / jnp.maximum(inputs.filter_tau, 1e-9))
+    sent = jnp.where(filtering & (inputs.filter_tau > 0), cs.sent + alpha * (t - cs.sent), t)
+    return sent, cs.replace(targets=t, k=cs.k + 1, next_k=next_k, active=active, sent=sent, filtering=filtering)
 
 
 def load_inputs(path, scene: Scene, guards: bool = False, onset_tilt: float = ONSET_TILT,
-                landing_tau: float = LANDING_TAU) -> JointPolicyInputs:
+                filter_tau: float = FILTER_TAU, filter_from: str = FILTER_FROM) -> JointPolicyInputs:
     """The controller inputs of a ``joint_policy.npz``; refused if exported for another robot or actuator set.
-    With ``guards``: the onset guard at ``onset_tilt`` (rad), the landing filter of ``landing_tau`` (s) and the hold
-    from the policy's training horizon on (its export's ``horizon_s``; never for an export without one)."""
+    With ``guards``: the onset guard at ``onset_tilt`` (rad), the target filter of ``filter_tau`` (s) from
+    ``filter_from`` ("onset" or "landing") and the hold from the policy's training horizon on (its export's
+    ``horizon_s``; never for an export without one)."""
+    if filter_from not in FILTER_FROM_CHOICES:
+        raise ValueError(f"filter_from must be one of {FILTER_FROM_CHOICES}; got {filter_from!r}")
     try:
         arrays, meta = read_export(path)
     except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
@@ -126,14 +133,15 @@ def load_inputs(path, scene: Scene, guards: bool = False, onset_tilt: float = ON
                              n_layers=meta["n_layers"], action_size=meta["action_size"],
                              obs_clip=policy.obs_clip, onset_tilt=float(onset_tilt) if guards else 0.0,
                              hold_after_s=policy.horizon_s if guards and policy.horizon_s else float("inf"),
-                             landing_tau=float(landing_tau) if guards else 0.0)
+                             filter_tau=float(filter_tau) if guards else 0.0,
+                             filter_from_onset=bool(guards and filter_from == "onset"))
 
 
 def initial_states(sims) -> JointState:
     """(B,) the controller's states at the start of the pushed falls ``sims``: the start pose's targets held."""
     b = sims.ctrl0.shape[0]
     return JointState(targets=sims.ctrl0, k=jnp.zeros(b, jnp.int32), next_k=jnp.zeros(b, jnp.int32),
-                      active=jnp.zeros(b, bool), sent=sims.ctrl0, landed=jnp.zeros(b, bool))
+                      active=jnp.zeros(b, bool), sent=sims.ctrl0, filtering=jnp.zeros(b, bool))
 
 
 def joint_policy_falls(scene: Scene, sims, inputs: JointPolicyInputs, **kw):
