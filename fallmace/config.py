@@ -431,7 +431,7 @@ class EvalConfig:
     starts to act."""
     joint_filter_tau_s: float = 0.15
     """The target filter: time constant (s) of the low-pass filter on the joint-space policy's targets (0: none)."""
-    joint_filter_from: str = "landing"
+    joint_filter_from: Literal["landing", "onset"] = "landing"
     """When the target filter starts: landing (once a part other than a foot is the current contact) or onset
     (with the policy's first query: lower head peaks, more impulse and chest landings; docs/rl.md)."""
     reflex: str = ""
