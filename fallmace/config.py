@@ -11,7 +11,7 @@ import dataclasses
 import json
 import math
 import pathlib
-from typing import Literal
+from typing import Literal, get_args
 
 from tyro.conf import Positional
 
@@ -386,6 +386,10 @@ class RandomFallsConfig:
         return self
 
 
+JointFilterFrom = Literal["landing", "onset"]
+"""When the joint-space policy's target filter starts (``EvalConfig.joint_filter_from``)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """eval.py: what to evaluate of a finished run, and where to write it."""
@@ -431,7 +435,7 @@ class EvalConfig:
     starts to act."""
     joint_filter_tau_s: float = 0.15
     """The target filter: time constant (s) of the low-pass filter on the joint-space policy's targets (0: none)."""
-    joint_filter_from: Literal["landing", "onset"] = "landing"
+    joint_filter_from: JointFilterFrom = "landing"
     """When the target filter starts: landing (once a part other than a foot is the current contact) or onset
     (with the policy's first query: lower head peaks, more impulse and chest landings; docs/rl.md)."""
     reflex: str = ""
@@ -473,8 +477,9 @@ class EvalConfig:
         _check("EvalConfig", "fall_duration_s", self.fall_duration_s, 0.3, 20.0)
         _check("EvalConfig", "joint_onset_deg", self.joint_onset_deg, 0.0, 45.0)
         _check("EvalConfig", "joint_filter_tau_s", self.joint_filter_tau_s, 0.0, 10.0)
-        if self.joint_filter_from not in ("onset", "landing"):
-            raise ValueError(f"EvalConfig.joint_filter_from must be 'onset' or 'landing'; got {self.joint_filter_from!r}")
+        if self.joint_filter_from not in get_args(JointFilterFrom):
+            raise ValueError(f"EvalConfig.joint_filter_from must be one of {get_args(JointFilterFrom)}; "
+                             f"got {self.joint_filter_from!r}")
         if any(not 0 <= f <= 100 for f in self.pushes):
             raise ValueError(f"EvalConfig.pushes must be forces in [0, 100] N; got {self.pushes!r}")
         if not self.sweep_dtheta1 or any(not 0 < w < 50 for w in self.sweep_dtheta1):
