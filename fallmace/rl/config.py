@@ -31,6 +31,10 @@ class EnvConfig:
     head_contact_weight: float = 0.0
     """Cost (N s per N s) of the head part's floor contact (robot.toml's "head": the head and chest on the
     BioloidGP): the rises of its largest 20 ms impulse window, as train_reflex.py's --head-contact-weight."""
+    filter_tau: float = 0.0
+    """Time constant (s) of a first-order low-pass filter on the joint targets, from the first control step on (0:
+    none): the policy learns with the smoothed servo commands it then always runs with (its export records it;
+    docs/rl.md, "The smooth policy")."""
     settle_speed: float = 0.05
     """The episode ends once every joint moves slower than this after the push (rad/s, m/s): the fall is over."""
     random: RandomFallsConfig = RandomFallsConfig()
@@ -44,6 +48,7 @@ class EnvConfig:
         _check(n, "head_weight", self.head_weight, 0.0, 10.0)
         _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
         _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
+        _check(n, "filter_tau", self.filter_tau, 0.0, 10.0)
         _check(n, "settle_speed", self.settle_speed, 0.0, 10.0)
 
 
@@ -97,6 +102,10 @@ class PPOConfig:
     """Evaluations (and checkpoints) over the run, on num_eval_envs fresh falls."""
     num_eval_envs: int = 256
     """Falls of each evaluation."""
+    init_from: str = ""
+    """A PPO run directory (jax trainer, same network sizes) whose checkpoint's policy, value and observation
+    normaliser start this run, with a fresh optimiser at step 0: fine-tuning a trained policy in a changed
+    environment (e.g. a longer horizon or a target filter). Empty: fresh parameters."""
     out_dir: str = "runs"
     """Parent directory of the run directories."""
     run_name: str = ""
@@ -119,6 +128,8 @@ class PPOConfig:
         _check(n, "learning_rate", self.learning_rate, 0.0, 1.0, lo_open=True)
         if self.trainer not in ("jax", "brax"):
             raise ValueError(f"{n}.trainer must be 'jax' or 'brax'; got {self.trainer!r}")
+        if self.init_from and self.trainer != "jax":
+            raise ValueError(f"{n}.init_from needs trainer 'jax'; got trainer {self.trainer!r}")
         _check(n, "entropy_cost", self.entropy_cost, 0.0, 1.0)
         _check(n, "clipping_epsilon", self.clipping_epsilon, 0.0, 1.0, lo_open=True)
         _check(n, "gae_lambda", self.gae_lambda, 0.0, 1.0)

@@ -148,7 +148,8 @@ class FallEnv:
         start = jax.tree.map(lambda x: x[0], falls.random_starts(self.scene, rng, 1, self.config.random))
         sim = falls.pushed_sim(self.scene, start, self.config.random.push_s_max)
         zero = jnp.float32(0.0)
-        info = {"max_window": zero, "peak_g": zero, "tumbled": jnp.bool_(False), "head_window": zero}
+        info = {"max_window": zero, "peak_g": zero, "tumbled": jnp.bool_(False), "head_window": zero,
+                "sent": sim.ctrl0}
         metrics = {"max_impulse": zero, "head_peak_g": zero, "tumbled": zero}
         return State(pipeline_state=sim, obs=observe(self.scene, self.feet, sim), reward=zero, done=zero,
                      metrics=metrics, info=info)
@@ -157,7 +158,16 @@ class FallEnv:
         """One control period with the targets of ``action`` (nu,) in [-1, 1]."""
         cfg, sim = self.config, state.pipeline_state
         ctrl = targets(self.scene, sim, action, cfg.action_scale)
-        sim = jax.lax.fori_loop(0, self.substeps, lambda _, s: rollout.step(self.scene, s, ctrl, log_contacts=False), sim)
+        # The servos get the targets low-passed at every physics step (filter_tau > 0), as the deployed controller's
+        # filter from the onset (``rl.controller.joint_policy_control``), or the targets themselves.
+        alpha = 1.0 - float(np.exp(-self.scene.dt / cfg.filter_tau)) if cfg.filter_tau > 0 else None
+
+        def physics_step(_, carry):
+            s, sent = carry
+            sent = ctrl if alpha is None else sent + alpha * (ctrl - sent)
+            return rollout.step(self.scene, s, sent, log_contacts=False), sent
+
+        sim, sent = jax.lax.fori_loop(0, self.substeps, physics_step, (sim, state.info["sent"]))
         finite = jnp.all(jnp.isfinite(sim.data.qpos))
         window, peak = sim.meter.max_window, sim.peak_accel_g
         tumbled = rollout.tumbled(sim.max_pitch)
@@ -171,6 +181,7 @@ class FallEnv:
         # Per-step increments: Brax's episode metrics sum them to the fall's max impulse, head peak and tumble flag.
         metrics = {**state.metrics, "max_impulse": window - info["max_window"], "head_peak_g": peak - info["peak_g"],
                    "tumbled": (tumbled & ~info["tumbled"]).astype(jnp.float32)}
-        info = {**info, "max_window": window, "peak_g": peak, "tumbled": tumbled, "head_window": head_window}
+        info = {**info, "max_window": window, "peak_g": peak, "tumbled": tumbled, "head_window": head_window,
+                "sent": sent}
         return state.replace(pipeline_state=sim, obs=observe(self.scene, self.feet, sim), reward=reward,
                              done=done.astype(jnp.float32), metrics=metrics, info=info)

@@ -311,7 +311,7 @@ class Trainer:
 def train(env, cfg: PPOConfig, on_eval: Callable | None = None, restore: TrainState | None = None,
           trainer: Trainer | None = None) -> TrainState:
     """PPO from ``restore`` (or fresh parameters) for the steps of ``cfg.num_timesteps`` that are left, evaluating
-    ``cfg.num_evals`` times (and once before a fresh run, with the same falls under zero actions, Unplanned, as
+    ``cfg.num_evals`` times (and once before a run at step 0, with the same falls under zero actions, Unplanned, as
     ``unplanned_*``); ``on_eval(step, metrics, state)`` after each.
     ``trainer``: a ``Trainer(env, cfg)`` whose compiled functions to reuse (default: a new one)."""
     trainer = Trainer(env, cfg) if trainer is None else trainer
@@ -322,7 +322,7 @@ def train(env, cfg: PPOConfig, on_eval: Callable | None = None, restore: TrainSt
     total = trainer.updates_left(0)
     done_updates = total - trainer.updates_left(int(ts.step))
     bounds = np.unique(np.linspace(0, total, cfg.num_evals + 1).round().astype(int))
-    if restore is None and on_eval is not None:
+    if int(ts.step) == 0 and on_eval is not None:  # a fresh run, or one started from another run's parameters
         held = ts.replace(policy=jax.tree.map(jnp.zeros_like, ts.policy))  # action 0: the start pose held (Unplanned)
         baseline = {f"unplanned_{k}": v for k, v in trainer.evaluate(held, starts).items()}
         on_eval(0, trainer.evaluate(ts, starts) | baseline, ts)

@@ -44,7 +44,7 @@ def export(path: pathlib.Path, env: FallEnv, params, obs_clip: float | None = ja
     meta = {"format": JOINT_POLICY_FORMAT, "robot": env.scene.spec.name, "observation_size": env.observation_size,
             "action_size": env.action_size, "n_layers": sum(k.startswith("w") for k in arrays), "obs_clip": obs_clip,
             "action_scale": env.config.action_scale, "control_hz": env.config.control_hz,
-            "horizon_s": env.config.duration_s, "landing_parts": landing_parts(env.scene, env.feet),
+            "horizon_s": env.config.duration_s, "filter_tau_s": env.config.filter_tau, "landing_parts": landing_parts(env.scene, env.feet),
             "feet": [env.scene.spec.part_names[i] for i in env.feet],
             "actuators": [m.actuator(i).name for i in range(m.nu)], "ctrl_range": m.actuator_ctrlrange.tolist()}
     atomic_write(path, export_writer(arrays, meta))
@@ -82,15 +82,15 @@ def load_checkpoint(run_dir: pathlib.Path, template, identity: dict):
 def identity(cfg: PPOConfig) -> dict:
     """The fields a checkpoint must share to be resumed (not paths, names or progress)."""
     d = cfg.to_json()
-    for k in ("out_dir", "run_name", "cache_dir", "progress"):
-        d.pop(k)
+    for k in ("out_dir", "run_name", "cache_dir", "progress", "init_from"):
+        d.pop(k, None)
     for k, default in LATER_ENV_FIELDS.items():  # fields added later: left out at their defaults (older runs resume)
         if d["env"].get(k) == default:
             d["env"].pop(k)
     return d
 
 
-LATER_ENV_FIELDS = {"head_contact_weight": EnvConfig().head_contact_weight}
+LATER_ENV_FIELDS = {"head_contact_weight": EnvConfig().head_contact_weight, "filter_tau": EnvConfig().filter_tau}
 """EnvConfig fields added after runs were made, with their defaults (the identity of a run that leaves them there
 is the identity it had before)."""
 
@@ -100,6 +100,27 @@ def _template(env: FallEnv, cfg: PPOConfig):
     if cfg.trainer == "brax":
         return ppo.init_params(env, cfg, jax.random.PRNGKey(0))
     return jaxppo.init_state(env, cfg, jax.random.PRNGKey(0))
+
+
+def initial_state(env: FallEnv, cfg: PPOConfig) -> jaxppo.TrainState:
+    """The start of a run that ``cfg.init_from`` names: that run's checkpointed policy, value and normaliser, with
+    a fresh optimiser, step 0 and ``cfg.seed``'s key; refused if its checkpoint is unreadable or its networks differ."""
+    src = pathlib.Path(cfg.init_from)
+    fresh = jaxppo.init_state(env, cfg, jax.random.PRNGKey(cfg.seed))
+    try:
+        raw = (src / CHECKPOINT).read_bytes()
+        n = int.from_bytes(raw[:8], "little")
+        head = json.loads(raw[8: 8 + n])
+        saved = serialization.from_bytes({"params": fresh}, raw[8 + n:])["params"]
+    except Exception as e:  # noqa: BLE001 - any unreadable or mismatched file is refused alike
+        raise ValueError(f"init_from {src}: {CHECKPOINT} is missing, corrupt or of other network sizes "
+                         f"({type(e).__name__}: {e})") from e
+    if head["identity"].get("trainer", "jax") != "jax":
+        raise ValueError(f"init_from {src}: a checkpoint of the {head['identity']['trainer']} trainer; needs jax")
+    shapes = jax.tree.map(lambda x: getattr(x, "shape", ()), (saved.policy, saved.value, saved.normalizer))
+    if shapes != jax.tree.map(lambda x: getattr(x, "shape", ()), (fresh.policy, fresh.value, fresh.normalizer)):
+        raise ValueError(f"init_from {src}: its networks or observation size differ from this run's")
+    return fresh.replace(policy=saved.policy, value=saved.value, normalizer=saved.normalizer)
 
 
 def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=print, trainer=None) -> dict:
@@ -116,6 +137,8 @@ def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=pri
             rows = [r for r in rows if r["step"] <= start_step]
         # The training time so far: the last kept evaluation's (a run that was stopped wrote no summary.json).
         train_s = rows[-1]["wall_s"] if rows else 0.0
+    elif cfg.init_from:
+        restore = initial_state(env, cfg)
     t0 = time.perf_counter()
     state = {"step": start_step}
 
