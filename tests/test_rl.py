@@ -500,3 +500,71 @@ def test_the_numpy_guarded_policy_holds_the_stance_then_queries_at_its_rate_then
     sent = filtered.targets(o2, 0.2 + policy.control_dt)  # landed on the hands: filtered toward the new targets
     a = 1.0 - np.exp(-policy.control_dt / 0.15)
     np.testing.assert_allclose(sent, first + a * (policy.targets(o2, start) - first))
+
+
+def test_a_policy_trained_under_a_target_filter_runs_with_it_and_eval_replays_its_return(scene, tmp_path):
+    """``EnvConfig.filter_tau``: the servos get the policy's targets low-passed at every physics step from the first
+    control step on. Its export records the filter, and the eval controller runs it from the first query with or
+    without guards (whatever the guard filter's settings say): four falls of 0.6 s at 25 Hz under a strongly acting
+    random policy return minus the max impulse that the controller measures on the same starts, and the same
+    controller without the filter measures other falls."""
+    from fallmace.deploy.joint_policy import GuardedJointPolicy, JointPolicy
+    from fallmace.rl import controller, jaxppo
+    from fallmace.rl.env import FallEnv
+    from fallmace.rl.training import export
+
+    env = FallEnv(scene, dataclasses.replace(QUICK.env, filter_tau=0.1))
+    ts = jaxppo.init_state(env, dataclasses.replace(QUICK, policy_init_scale=1.0), jax.random.PRNGKey(2))
+    export(tmp_path / "p.npz", env, jaxppo.export_params(ts))
+    inputs = controller.load_inputs(tmp_path / "p.npz", scene)
+    assert inputs.filter_tau == 0.1 and inputs.filter_from_onset and inputs.onset_tilt == 0.0
+    guarded = controller.load_inputs(tmp_path / "p.npz", scene, guards=True, filter_tau=0.3, filter_from="landing")
+    assert guarded.filter_tau == 0.1 and guarded.filter_from_onset and guarded.hold_after_s == 0.6
+    numpy_guarded = GuardedJointPolicy(JointPolicy.load(tmp_path / "p.npz"), np.zeros(env.action_size),
+                                       [0.0, 0.0, -1.0], filter_from="landing")
+    assert numpy_guarded.filter_tau == 0.1 and numpy_guarded.filter_from == "onset"
+
+    def step(state, _):
+        nxt = env.step(state, controller.action(inputs, state.obs))
+        return nxt, nxt.reward * (1.0 - state.done)  # nothing counts once the fall has settled
+
+    starts = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(6), 4))
+    _, rewards = jax.jit(jax.vmap(lambda s: jax.lax.scan(step, s, None, length=env.episode_steps)))(starts)
+    end_s = float(starts.pipeline_state.data.time[0]) + env.episode_steps * env.substeps * scene.dt
+    filtered, _ = controller.joint_policy_falls(scene, starts.pipeline_state, inputs, duration_s=end_s)
+    unfiltered, _ = controller.joint_policy_falls(scene, starts.pipeline_state, inputs.replace(filter_tau=0.0),
+                                                  duration_s=end_s)
+    returns = np.asarray(rewards).sum(1)
+    assert np.all(returns < -0.1)
+    np.testing.assert_allclose(-returns, np.asarray(filtered.max_window_impulse), rtol=2e-3, atol=2e-3)
+    assert np.abs(np.asarray(unfiltered.max_window_impulse) - np.asarray(filtered.max_window_impulse)).max() > 0.01
+
+
+def test_init_from_starts_a_run_from_another_runs_networks_and_refuses_a_mismatch(env, tmp_path):
+    """``PPOConfig.init_from``: the policy, value and normaliser of the named run's checkpoint, a fresh optimiser at
+    step 0 (the run then evaluates before training, as a fresh one); refused for another network size, a missing
+    checkpoint or the brax trainer; not part of a checkpoint's identity (a resume ignores it)."""
+    from fallmace.rl import jaxppo
+    from fallmace.rl.config import PPOConfig
+    from fallmace.rl.training import identity, initial_state, save_checkpoint
+
+    src = jaxppo.init_state(env, TINY, jax.random.PRNGKey(5))
+    src = src.replace(normalizer=jaxppo.normalizer_update(src.normalizer, jnp.ones((8, env.observation_size))),
+                      step=jnp.int32(4096))
+    save_checkpoint(tmp_path, 4096, src, identity(TINY))
+    cfg = dataclasses.replace(TINY, init_from=str(tmp_path))
+    ts = initial_state(env, cfg)
+    for a, b in zip(jax.tree.leaves((src.policy, src.value, src.normalizer)),
+                    jax.tree.leaves((ts.policy, ts.value, ts.normalizer))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    fresh = jaxppo.init_state(env, TINY, jax.random.PRNGKey(TINY.seed))
+    assert int(ts.step) == 0 and np.array_equal(np.asarray(ts.key), np.asarray(fresh.key))
+    for a, b in zip(jax.tree.leaves(ts.opt_state), jax.tree.leaves(fresh.opt_state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="init_from"):
+        initial_state(env, dataclasses.replace(cfg, policy_hidden=(16, 16)))
+    with pytest.raises(ValueError, match="init_from"):
+        initial_state(env, dataclasses.replace(cfg, init_from=str(tmp_path / "missing")))
+    with pytest.raises(ValueError, match="init_from needs trainer 'jax'"):
+        PPOConfig(trainer="brax", init_from=str(tmp_path))
+    assert identity(cfg) == identity(TINY)

@@ -23,6 +23,12 @@ first query on) it low-passes the targets with the time constant
 ``FILTER_TAU``, and from the policy's training horizon (``horizon_s``) on it
 holds the policy's last targets.
 
+A policy trained under a target filter (``policy.filter_tau_s`` > 0) must run
+through ``GuardedJointPolicy``, whose filter is then always that one, from the
+first query on (part of the policy as trained, whatever ``filter_tau`` and
+``filter_from`` say); ``onset_tilt=0`` and ``hold_after_s=float("inf")`` give
+that policy without guards.
+
 Both must be finite real arrays: ``obs`` with ``policy.observation_size`` entries on its last axis, ``start_targets``
 with ``policy.action_size`` (or broadcasting to them). A bad input raises one ``InputError`` (a ``ValueError``;
 ``InputTypeError``, also a ``TypeError``, for a wrong type) naming the input, its expected shape and the first bad
@@ -82,6 +88,9 @@ class JointPolicy:
         self.control_dt: float = 1.0 / meta["control_hz"]
         self.obs_clip: float = np.inf if meta.get("obs_clip") is None else float(meta["obs_clip"])
         self.ctrl_lo, self.ctrl_hi = np.asarray(meta["ctrl_range"], np.float64).T
+        self.filter_tau_s: float = float(meta.get("filter_tau_s") or 0.0)
+        """The time constant (s) of the target filter the policy was trained under, from its first query (0: none;
+        exports written before it was recorded have none)."""
         self.horizon_s: float | None = meta.get("horizon_s")
         """The training episodes' end (s since the push began; None: not recorded in the export)."""
         self.landing_parts: list[int] | None = meta.get("landing_parts")
@@ -155,6 +164,8 @@ class GuardedJointPolicy:
         if filter_tau > 0 and filter_from == "landing" and policy.landing_parts is None:
             raise InputError("GuardedJointPolicy: this export names no landing_parts; pass filter_from='onset' or "
                              "filter_tau=0")
+        if policy.filter_tau_s > 0:  # trained under its filter: always that one, from the first query (module docstring)
+            filter_tau, filter_from = policy.filter_tau_s, "onset"
         self.filter_tau, self.filter_from = float(filter_tau), filter_from
         self.g0 = np.asarray(g, np.float64) / np.linalg.norm(g)
         self.onset_tilt = float(onset_tilt)

@@ -16,6 +16,11 @@ policy's fast corrections on the floor shake the head), or from its first
 query on (``filter_from_onset``: its onset motion shakes the head too);
 ``hold_after_s`` freezes the policy's targets from that time on (its training
 horizon: past it, its observations leave what it was trained on).
+
+A policy trained under a target filter (``EnvConfig.filter_tau``; its export's
+``filter_tau_s`` > 0) always runs with that filter from its first query, guards
+or not: the filter is part of the policy as trained, and the guard filter's
+settings do not apply to it.
 """
 
 from __future__ import annotations
@@ -113,7 +118,8 @@ def load_inputs(path, scene: Scene, guards: bool = False, onset_tilt: float = ON
     """The controller inputs of a ``joint_policy.npz``; refused if exported for another robot or actuator set.
     With ``guards``: the onset guard at ``onset_tilt`` (rad), the target filter of ``filter_tau`` (s) from
     ``filter_from`` ("onset" or "landing") and the hold from the policy's training horizon on (its export's
-    ``horizon_s``; never for an export without one)."""
+    ``horizon_s``; never for an export without one). An export trained under a filter (``filter_tau_s`` > 0) has
+    that filter from the onset, with or without ``guards``, whatever ``filter_tau`` and ``filter_from`` say."""
     if filter_from not in FILTER_FROM_CHOICES:
         raise ValueError(f"filter_from must be one of {FILTER_FROM_CHOICES}; got {filter_from!r}")
     try:
@@ -121,6 +127,8 @@ def load_inputs(path, scene: Scene, guards: bool = False, onset_tilt: float = ON
     except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
         raise ValueError(f"joint-policy export {path} is unreadable or corrupt ({type(e).__name__}: {e})") from e
     policy = JointPolicy(arrays, meta)  # validates the format and the shapes
+    if policy.filter_tau_s > 0:  # trained under its filter: always on, from the first query (module docstring)
+        filter_tau, filter_from = policy.filter_tau_s, "onset"
     m = scene.mj_model
     actuators = [m.actuator(i).name for i in range(m.nu)]
     if meta["robot"] != scene.spec.name or meta["actuators"] != actuators:
@@ -133,8 +141,8 @@ def load_inputs(path, scene: Scene, guards: bool = False, onset_tilt: float = ON
                              n_layers=meta["n_layers"], action_size=meta["action_size"],
                              obs_clip=policy.obs_clip, onset_tilt=float(onset_tilt) if guards else 0.0,
                              hold_after_s=policy.horizon_s if guards and policy.horizon_s else float("inf"),
-                             filter_tau=float(filter_tau) if guards else 0.0,
-                             filter_from_onset=bool(guards and filter_from == "onset"))
+                             filter_tau=float(filter_tau) if guards or policy.filter_tau_s > 0 else 0.0,
+                             filter_from_onset=bool((guards or policy.filter_tau_s > 0) and filter_from == "onset"))
 
 
 def initial_states(sims) -> JointState:
