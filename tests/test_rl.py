@@ -349,11 +349,17 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
     fake = types.SimpleNamespace(experiment=types.SimpleNamespace(body=types.SimpleNamespace(scene=scene), spec=scene.spec))
     defaults = {f.name: f.default for f in dataclasses.fields(EvalConfig)
                 if f.name.startswith("joint_") and f.name != "joint_policy"}  # the guards' defaults
+    # The forward policy was trained on 4 s falls under a 0.15 s target filter (docs/rl.md, "The smooth policy"),
+    # the any-direction one on 1.5 s falls without: the guard filter, once landed, is its.
+    expected = {"robot": (4.0, "from its first query, and held from 4 s."),
+                "robot:any": (1.5, "once landed, and held from 1.5 s.")}
+    assert set(expected) == set(SHIPPED_JOINT)
     for name, file in SHIPPED_JOINT.items():
         inputs = joint_policy(fake, types.SimpleNamespace(**defaults, joint_policy=name))
-        assert inputs.hold_after_s == 1.5 and inputs.onset_tilt == pytest.approx(np.radians(5.0))
+        hold, text = expected[name]
+        assert inputs.hold_after_s == hold and inputs.onset_tilt == pytest.approx(np.radians(5.0))
         assert guard_text(guard_settings(inputs)).endswith("tilted 5° from its stance, its targets are low-passed "
-                                                           "(0.15 s) once landed, and held from 1.5 s.")
+                                                           f"(0.15 s) {text}")
         assert inputs.substeps == 20 and inputs.action_size == scene.mj_model.nu
         policy = JointPolicy.load(scene.spec.folder / file)
         a = policy.action(np.zeros(policy.observation_size))
@@ -396,7 +402,7 @@ def test_the_head_contact_cost_telescopes_to_the_head_parts_largest_window(scene
 
 
 def test_the_guards_hold_the_stance_through_a_small_push_filter_the_targets_and_freeze_past_the_horizon(scene):
-    """The shipped forward policy under its guards (``rl.controller``), two-feet falls pushed 1 N and 5 N, run in
+    """The shipped any-direction policy under its guards (``rl.controller``), two-feet falls pushed 1 N and 5 N, run in
     three spans of 0.2 s with the hold at 0.45 s (queries at 0.1 + k 0.02 s): the 1 N push, which the robot stands
     through (its torso tilts under 5 degrees), leaves the start targets untouched, where the unguarded policy moves
     them; the 5 N fall's policy acts, its targets do not change after 0.45 s, and once it has landed on its hands
@@ -407,7 +413,7 @@ def test_the_guards_hold_the_stance_through_a_small_push_filter_the_targets_and_
     from fallmace.rl import controller
 
     sims, _ = falls.push_starts(scene, falls.starts(scene, np.zeros(2, np.int32), np.asarray([1.0, 5.0])), 0.1)
-    path = scene.spec.folder / "joint_policy.npz"
+    path = scene.spec.folder / "joint_policy_any.npz"  # trained without a target filter: the guard filter is its
     guarded = controller.load_inputs(path, scene, guards=True).replace(hold_after_s=0.45)
     assert controller.load_inputs(path, scene, guards=True).hold_after_s == 1.5  # the export's training horizon
     assert guarded.filter_tau == 0.15 and not guarded.filter_from_onset
@@ -451,7 +457,7 @@ def test_the_numpy_guarded_policy_holds_the_stance_then_queries_at_its_rate_then
 
     from fallmace.deploy.joint_policy import GuardedJointPolicy, InputError, JointPolicy
 
-    policy = JointPolicy.load(pathlib.Path(__file__).parents[1] / "fallmace/robots/bioloidgp/joint_policy.npz")
+    policy = JointPolicy.load(pathlib.Path(__file__).parents[1] / "fallmace/robots/bioloidgp/joint_policy_any.npz")
     n, rng = policy.action_size, np.random.default_rng(0)
     start = rng.uniform(-0.3, 0.3, n)
     guarded = GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], filter_tau=0.0)
