@@ -44,7 +44,8 @@ def export(path: pathlib.Path, env: FallEnv, params, obs_clip: float | None = ja
     meta = {"format": JOINT_POLICY_FORMAT, "robot": env.scene.spec.name, "observation_size": env.observation_size,
             "action_size": env.action_size, "n_layers": sum(k.startswith("w") for k in arrays), "obs_clip": obs_clip,
             "action_scale": env.config.action_scale, "control_hz": env.config.control_hz,
-            "horizon_s": env.config.duration_s, "filter_tau_s": env.config.filter_tau, "landing_parts": landing_parts(env.scene, env.feet),
+            "horizon_s": env.config.duration_s, "filter_tau_s": env.config.filter_tau,
+            "landing_parts": landing_parts(env.scene, env.feet),
             "feet": [env.scene.spec.part_names[i] for i in env.feet],
             "actuators": [m.actuator(i).name for i in range(m.nu)], "ctrl_range": m.actuator_ctrlrange.tolist()}
     atomic_write(path, export_writer(arrays, meta))
