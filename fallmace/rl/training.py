@@ -65,14 +65,18 @@ def save_checkpoint(run_dir: pathlib.Path, step: int, params, identity: dict) ->
     atomic_write(run_dir / CHECKPOINT, lambda f: f.write(len(head).to_bytes(8, "little") + head + blob))
 
 
+def _read_checkpoint(path: pathlib.Path, template) -> tuple[dict, object]:
+    """(head, params) of a checkpoint file: its JSON head (step, identity) and the params in ``template``'s tree."""
+    raw = path.read_bytes()
+    n = int.from_bytes(raw[:8], "little")
+    return json.loads(raw[8: 8 + n]), serialization.from_bytes({"params": template}, raw[8 + n:])["params"]
+
+
 def load_checkpoint(run_dir: pathlib.Path, template, identity: dict):
     """(step, params) of the run's checkpoint; a corrupt one, or one of another config, is refused."""
     path = run_dir / CHECKPOINT
     try:
-        raw = path.read_bytes()
-        n = int.from_bytes(raw[:8], "little")
-        head = json.loads(raw[8: 8 + n])
-        params = serialization.from_bytes({"params": template}, raw[8 + n:])["params"]
+        head, params = _read_checkpoint(path, template)
     except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
         raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(e).__name__}: {e})") from e
     if head["identity"] != identity:
@@ -109,10 +113,7 @@ def initial_state(env: FallEnv, cfg: PPOConfig) -> jaxppo.TrainState:
     src = pathlib.Path(cfg.init_from)
     fresh = jaxppo.init_state(env, cfg, jax.random.PRNGKey(cfg.seed))
     try:
-        raw = (src / CHECKPOINT).read_bytes()
-        n = int.from_bytes(raw[:8], "little")
-        head = json.loads(raw[8: 8 + n])
-        saved = serialization.from_bytes({"params": fresh}, raw[8 + n:])["params"]
+        head, saved = _read_checkpoint(src / CHECKPOINT, fresh)
     except Exception as e:  # noqa: BLE001 - any unreadable or mismatched file is refused alike
         raise ValueError(f"init_from {src}: {CHECKPOINT} is missing, corrupt or of other network sizes "
                          f"({type(e).__name__}: {e})") from e
