@@ -275,12 +275,14 @@ def test_a_tiny_ppo_run_lowers_the_max_impulse_of_its_falls(env, tiny_trainer):
     assert after["episode_max_impulse"] <= 0.95 * before["episode_max_impulse"], (before, after)
 
 
-def test_a_ppo_run_interrupted_after_its_first_checkpoint_resumes_to_the_same_policy(tmp_path, tiny_trainer):
+def test_a_ppo_run_interrupted_after_its_first_checkpoint_resumes_to_the_same_policy(tmp_path, tiny_trainer,
+                                                                                      monkeypatch):
     """``run_ppo`` at TINY (two updates, an evaluation after each; the module's compiled trainer): stopped by an
-    error after its first checkpoint, then resumed, it ends with the training state of an uninterrupted run, one
-    metrics row per evaluation and a loadable export."""
+    error after its first checkpoint, or by a Ctrl-C during its first update, then resumed, it ends with the training
+    state of an uninterrupted run, one metrics row per evaluation and a loadable export."""
     from fallmace.deploy.joint_policy import JointPolicy
     from fallmace.infra.cli import write_config
+    from fallmace.rl import training
     from fallmace.rl.training import CHECKPOINT, EXPORT, METRICS, run_ppo
 
     def stop_at_second(line, **_):
@@ -302,6 +304,26 @@ def test_a_ppo_run_interrupted_after_its_first_checkpoint_resumes_to_the_same_po
     a, b = ((d / CHECKPOINT).read_bytes() for d in (whole, cut))
     assert a == b  # the same parameters, optimiser state, normaliser and key
     JointPolicy.load(cut / EXPORT)
+
+    # A Ctrl-C (``timeout -s INT``) during the first update: that update ends, is evaluated and checkpointed, and the
+    # run stops; --resume then finishes it to the uninterrupted run's checkpoint.
+    class CtrlC:  # stands in for DeferredInterrupt: SIGINT has arrived
+        requested = True
+
+        def restore(self):
+            pass
+
+    ctrl_c = tmp_path / "ctrl_c"
+    write_config(TINY, ctrl_c / "config.json")
+    monkeypatch.setattr(training, "DeferredInterrupt", CtrlC)
+    lines = []
+    with pytest.raises(KeyboardInterrupt):
+        run_ppo(TINY, ctrl_c, log=lambda line, **_: lines.append(line), trainer=tiny_trainer)
+    assert [json.loads(line)["step"] for line in (ctrl_c / METRICS).read_text().splitlines()] == [0, 320]
+    assert lines[-1].startswith("interrupted: checkpoint at step 320")
+    monkeypatch.undo()
+    run_ppo(TINY, ctrl_c, resume=True, log=quiet, trainer=tiny_trainer)
+    assert (ctrl_c / CHECKPOINT).read_bytes() == a
 
 
 def test_batched_steps_in_chunks_what_vmap_steps_at_once():

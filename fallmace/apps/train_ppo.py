@@ -7,7 +7,8 @@ fall's max 20 ms impulse. Writes a run directory: config.json, metrics.jsonl,
 checkpoint.msgpack, joint_policy.npz (numpy deployment export), training_curve.png
 and summary.json; ``eval.py MACE_RUN --full-body --joint-policy RUN_DIR`` puts
 it beside Unplanned, DP and MACE + IK. ``--preset quick`` is a CPU smoke run;
-``--resume RUN_DIR`` continues a run from its checkpoint.
+``--resume RUN_DIR`` continues a run from its checkpoint; a first Ctrl-C (or
+``timeout -s INT``) ends the update in flight, evaluates, checkpoints and stops.
 """
 
 from __future__ import annotations
@@ -53,6 +54,8 @@ def main(config: PPOConfig, resume: str = "") -> pathlib.Path:
         summary = run_ppo(config, run_dir, resume=bool(resume))
     except ValueError as e:
         raise SystemExit(f"train_ppo.py: {e}") from None
+    except KeyboardInterrupt:  # after the checkpoint that run_ppo wrote and logged
+        raise SystemExit(130) from None
     finally:
         lock.release()
     print(f"{summary['env_steps']} environment steps in {summary['train_s']:.0f} s on {summary['device']}; "

@@ -274,9 +274,10 @@ class Trainer:
         return ts.replace(policy=params[0], value=params[1], opt_state=opt_state,
                           normalizer=normalizer_update(ts.normalizer, obs), step=ts.step + self.steps_per_update)
 
-    def run_updates(self, ts: TrainState, n_updates: int, pool=None):
+    def run_updates(self, ts: TrainState, n_updates: int, pool=None, stop: Callable[[], bool] | None = None):
         """``n_updates`` updates, every environment starting from ``pool`` (a batch of ``num_envs`` starts; default: a
-        fresh draw): (state, mean return of the falls that ended)."""
+        fresh draw): (state, mean return of the falls that ended). ``stop()``, asked after each update (which is then
+        waited for), ends them early where it says True."""
         key, k_pool = jax.random.split(ts.key)
         pool = self.reset(jax.random.split(k_pool, self.cfg.num_envs)) if pool is None else pool
         env_state, returns, ended = pool, 0.0, 0.0
@@ -285,6 +286,10 @@ class Trainer:
             env_state, traj = self.collect(ts, env_state, pool, k_col, 1.0)
             ts = self.learn(ts, traj, env_state.obs, k_learn)
             returns, ended = returns + traj[3].sum(), ended + traj[4].sum()  # on the device: no sync per update
+            if stop is not None:
+                jax.block_until_ready(ts.step)  # the update has run: a stop asked now ends the run here
+                if stop():
+                    break
         return ts.replace(key=key), float(returns) / max(float(ended), 1.0)
 
     # --- evaluation: the deterministic policy on fixed falls ---------------------------------------------------------
@@ -309,11 +314,19 @@ class Trainer:
 
 
 def train(env, cfg: PPOConfig, on_eval: Callable | None = None, restore: TrainState | None = None,
-          trainer: Trainer | None = None) -> TrainState:
+          trainer: Trainer | None = None, stop: Callable[[], bool] | None = None) -> TrainState:
     """PPO from ``restore`` (or fresh parameters) for the steps of ``cfg.num_timesteps`` that are left, evaluating
     ``cfg.num_evals`` times (and once before a run at step 0, with the same falls under zero actions, Unplanned, as
     ``unplanned_*``); ``on_eval(step, metrics, state)`` after each.
-    ``trainer``: a ``Trainer(env, cfg)`` whose compiled functions to reuse (default: a new one)."""
+    ``trainer``: a ``Trainer(env, cfg)`` whose compiled functions to reuse (default: a new one).
+    ``stop()``: asked after every update; once it has said True, the run evaluates (``on_eval``) and returns."""
+    stopped = False
+
+    def should_stop() -> bool:
+        nonlocal stopped
+        stopped = stopped or (stop is not None and bool(stop()))
+        return stopped
+
     trainer = Trainer(env, cfg) if trainer is None else trainer
     if trainer.env is not env or trainer.cfg != cfg:
         raise ValueError("train: the trainer was built for another environment or configuration")
@@ -330,10 +343,12 @@ def train(env, cfg: PPOConfig, on_eval: Callable | None = None, restore: TrainSt
         n = int(hi - max(lo, done_updates))
         if n <= 0:
             continue
-        ts, mean_return = trainer.run_updates(ts, n)
+        ts, mean_return = trainer.run_updates(ts, n, stop=should_stop if stop is not None else None)
         metrics = trainer.evaluate(ts, starts) | {"train_return": mean_return}
         if on_eval is not None:
             on_eval(int(ts.step), metrics, ts)
+        if stopped:
+            break
     return ts
 
 

@@ -22,6 +22,7 @@ from fallmace.body.scene import make_scene
 from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT
 from fallmace.infra.export_format import export_writer
 from fallmace.infra.storage import atomic_write
+from fallmace.learning.training import DeferredInterrupt
 from fallmace.model.robot import load_robot
 from fallmace.rl import jaxppo, ppo
 from fallmace.rl.config import EnvConfig, PPOConfig
@@ -177,9 +178,17 @@ def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=pri
             record(step, metrics)
             keep(step, ts, jaxppo.export_params(ts))
 
-        ts = jaxppo.train(env, cfg, on_eval, restore, trainer)
+        interrupt = DeferredInterrupt()  # a first Ctrl-C (or `timeout -s INT`) ends the update, evaluates, checkpoints
+        try:
+            ts = jaxppo.train(env, cfg, on_eval, restore, trainer, stop=lambda: interrupt.requested)
+        finally:
+            interrupt.restore()
         if int(ts.step) != state["step"]:
             keep(int(ts.step), ts, jaxppo.export_params(ts))
+        if interrupt.requested:
+            log(f"interrupted: checkpoint at step {int(ts.step)} in {run_dir / CHECKPOINT}; continue with --resume",
+                flush=True)
+            raise KeyboardInterrupt
     train_s += time.perf_counter() - t0
     last = rows[-1] if rows else {}
     summary = {"trainer": cfg.trainer, "env_steps": int(state["step"]), "train_s": round(train_s, 1),
