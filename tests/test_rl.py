@@ -386,6 +386,10 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
         policy = JointPolicy.load(scene.spec.folder / file)
         a = policy.action(np.zeros(policy.observation_size))
         assert a.shape == (scene.mj_model.nu,) and np.all(np.abs(a) <= 1.0)
+    bare = joint_policy(fake, types.SimpleNamespace(**defaults | {"joint_guards": False}, joint_policy="robot"))
+    assert guard_text(guard_settings(bare)) == ("PPO (joint space) ran as trained, without its guards "
+                                                "(--no-joint-guards), with the target filter it was trained under "
+                                                "(0.15 s) from its first query.")
     fake.experiment.spec = types.SimpleNamespace(folder=tmp_path)
     with pytest.raises(SystemExit, match="ships no joint_policy.npz"):
         joint_policy(fake, types.SimpleNamespace(**defaults, joint_policy="robot"))
