@@ -106,6 +106,11 @@ class JointPolicy:
         if self.mean.shape != (meta["observation_size"],) or self.layers[-1][0].shape[1] != 2 * self.action_size:
             raise ValueError("joint-policy export: array shapes disagree with its meta")
 
+    def filter_setting(self, filter_tau: float, filter_from: str) -> tuple[float, str]:
+        """(time constant s, start) of the target filter to run: the one the policy was trained under, from its first
+        query, where it has one (module docstring); else the guard's ``filter_tau`` and ``filter_from``."""
+        return (self.filter_tau_s, "onset") if self.filter_tau_s > 0 else (float(filter_tau), filter_from)
+
     @classmethod
     def load(cls, path: str | pathlib.Path) -> JointPolicy:
         try:
@@ -164,9 +169,7 @@ class GuardedJointPolicy:
         if filter_tau > 0 and filter_from == "landing" and policy.landing_parts is None:
             raise InputError("GuardedJointPolicy: this export names no landing_parts; pass filter_from='onset' or "
                              "filter_tau=0")
-        if policy.filter_tau_s > 0:  # trained under its filter: always that one, from the first query (module docstring)
-            filter_tau, filter_from = policy.filter_tau_s, "onset"
-        self.filter_tau, self.filter_from = float(filter_tau), filter_from
+        self.filter_tau, self.filter_from = policy.filter_setting(filter_tau, filter_from)
         self.g0 = np.asarray(g, np.float64) / np.linalg.norm(g)
         self.onset_tilt = float(onset_tilt)
         horizon = policy.horizon_s if hold_after_s is None else hold_after_s

@@ -273,13 +273,13 @@ def guard_text(g: dict | None) -> str:
     if g is None:
         return ""
     tau = g.get("filter_tau_s", g.get("landing_tau_s", 0.0))  # files written before the filter could start at onset
-    when = "from its first query" if g.get("filter_from", "landing") == "onset" else "once landed"
-    if g["onset_deg"] == 0 and g["hold_after_s"] is None:
+    onset = g.get("filter_from", "landing") == "onset"
+    if g["onset_deg"] == 0 and g["hold_after_s"] is None and (tau == 0 or onset):
+        bare = "PPO (joint space) ran as trained, without its guards (--no-joint-guards)"
         if tau == 0:
-            return "PPO (joint space) ran as trained, without its guards (--no-joint-guards)."
-        if when == "from its first query":  # a policy trained under its target filter (docs/rl.md)
-            return (f"PPO (joint space) ran as trained, without its guards (--no-joint-guards), with the target filter "
-                    f"it was trained under ({tau:g} s) from its first query.")
+            return bare + "."
+        return f"{bare}, with the target filter it was trained under ({tau:g} s) from its first query."  # docs/rl.md
+    when = "from its first query" if onset else "once landed"
     hold = "never" if g["hold_after_s"] is None else f"from {g['hold_after_s']:g} s"
     return (f"PPO (joint space) ran with its guards (docs/rl.md): it acts once the torso has tilted {g['onset_deg']:g}° "
             f"from its stance, its targets are low-passed ({tau:g} s) {when}, and held {hold}.")

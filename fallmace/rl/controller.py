@@ -127,8 +127,8 @@ def load_inputs(path, scene: Scene, guards: bool = False, onset_tilt: float = ON
     except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
         raise ValueError(f"joint-policy export {path} is unreadable or corrupt ({type(e).__name__}: {e})") from e
     policy = JointPolicy(arrays, meta)  # validates the format and the shapes
-    if policy.filter_tau_s > 0:  # trained under its filter: always on, from the first query (module docstring)
-        filter_tau, filter_from = policy.filter_tau_s, "onset"
+    filter_tau, filter_from = policy.filter_setting(filter_tau, filter_from)
+    filtered = guards or policy.filter_tau_s > 0  # a trained filter is part of the policy, guards or not
     m = scene.mj_model
     actuators = [m.actuator(i).name for i in range(m.nu)]
     if meta["robot"] != scene.spec.name or meta["actuators"] != actuators:
@@ -141,8 +141,8 @@ def load_inputs(path, scene: Scene, guards: bool = False, onset_tilt: float = ON
                              n_layers=meta["n_layers"], action_size=meta["action_size"],
                              obs_clip=policy.obs_clip, onset_tilt=float(onset_tilt) if guards else 0.0,
                              hold_after_s=policy.horizon_s if guards and policy.horizon_s else float("inf"),
-                             filter_tau=float(filter_tau) if guards or policy.filter_tau_s > 0 else 0.0,
-                             filter_from_onset=bool((guards or policy.filter_tau_s > 0) and filter_from == "onset"))
+                             filter_tau=filter_tau if filtered else 0.0,
+                             filter_from_onset=filtered and filter_from == "onset")
 
 
 def initial_states(sims) -> JointState:

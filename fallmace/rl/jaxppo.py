@@ -319,13 +319,8 @@ def train(env, cfg: PPOConfig, on_eval: Callable | None = None, restore: TrainSt
     ``cfg.num_evals`` times (and once before a run at step 0, with the same falls under zero actions, Unplanned, as
     ``unplanned_*``); ``on_eval(step, metrics, state)`` after each.
     ``trainer``: a ``Trainer(env, cfg)`` whose compiled functions to reuse (default: a new one).
-    ``stop()``: asked after every update; once it has said True, the run evaluates (``on_eval``) and returns."""
-    stopped = False
-
-    def should_stop() -> bool:
-        nonlocal stopped
-        stopped = stopped or (stop is not None and bool(stop()))
-        return stopped
+    ``stop()``: asked after every update; once it says True (and from then on, as ``DeferredInterrupt.requested``),
+    the run evaluates (``on_eval``) and returns."""
 
     trainer = Trainer(env, cfg) if trainer is None else trainer
     if trainer.env is not env or trainer.cfg != cfg:
@@ -343,11 +338,11 @@ def train(env, cfg: PPOConfig, on_eval: Callable | None = None, restore: TrainSt
         n = int(hi - max(lo, done_updates))
         if n <= 0:
             continue
-        ts, mean_return = trainer.run_updates(ts, n, stop=should_stop if stop is not None else None)
+        ts, mean_return = trainer.run_updates(ts, n, stop=stop)
         metrics = trainer.evaluate(ts, starts) | {"train_return": mean_return}
         if on_eval is not None:
             on_eval(int(ts.step), metrics, ts)
-        if stopped:
+        if stop is not None and stop():
             break
     return ts
 
