@@ -600,3 +600,59 @@ def test_init_from_starts_a_run_from_another_runs_networks_and_refuses_a_mismatc
     with pytest.raises(ValueError, match="init_from needs trainer 'jax'"):
         PPOConfig(trainer="brax", init_from=str(tmp_path))
     assert identity(cfg) == identity(TINY)
+
+
+def test_init_from_an_export_takes_its_policy_and_normaliser_and_refuses_another_action_scale(env, scene, tmp_path):
+    """``init_from`` a joint-policy export: its policy layers and normaliser (mean and std; the count
+    ``EXPORT_NORMALIZER_COUNT``), a fresh value and optimiser, step 0; the deterministic actions equal the export's.
+    An export of another action scale is refused by name."""
+    from fallmace.deploy.joint_policy import JointPolicy
+    from fallmace.rl import jaxppo
+    from fallmace.rl.env import FallEnv
+    from fallmace.rl.training import EXPORT_NORMALIZER_COUNT, export, initial_state
+
+    src = jaxppo.init_state(env, TINY, jax.random.PRNGKey(5))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (8, env.observation_size))
+    src = src.replace(normalizer=jaxppo.normalizer_update(src.normalizer, obs))
+    export(tmp_path / "p.npz", env, jaxppo.export_params(src))
+    cfg = dataclasses.replace(TINY, init_from=str(tmp_path / "p.npz"))
+    ts = initial_state(env, cfg)
+    fresh = jaxppo.init_state(env, TINY, jax.random.PRNGKey(TINY.seed))
+    for a, b in zip(jax.tree.leaves((src.policy, src.normalizer.mean, src.normalizer.std)),
+                    jax.tree.leaves((ts.policy, ts.normalizer.mean, ts.normalizer.std))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(jax.tree.leaves((fresh.value, fresh.opt_state, fresh.key)),
+                    jax.tree.leaves((ts.value, ts.opt_state, ts.key))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(ts.step) == 0 and float(ts.normalizer.count) == EXPORT_NORMALIZER_COUNT
+    np.testing.assert_allclose(ts.normalizer.summed_var / ts.normalizer.count, ts.normalizer.std**2, rtol=1e-6)
+    loc, _ = jaxppo.gaussian(jaxppo._networks(TINY, env.action_size)[0], ts.policy, jaxppo.normalize(ts.normalizer, obs))
+    np.testing.assert_allclose(np.tanh(np.asarray(loc)), JointPolicy.load(tmp_path / "p.npz").action(np.asarray(obs)),
+                               atol=1e-5)
+    other = FallEnv(scene, dataclasses.replace(QUICK.env, action_scale=0.5))
+    with pytest.raises(ValueError, match="init_from .*action_scale is 1.0, this run's 0.5"):
+        initial_state(other, cfg)
+
+
+def test_value_warmup_holds_the_policy_then_restarts_the_optimiser(env, tiny_trainer):
+    """``value_warmup_steps`` 320 (one TINY update): the first update changes the value alone and ends with a fresh
+    optimiser state; the next one trains the policy. (The module's trainer, its config changed in that field only:
+    the warm-up is decided outside the compiled update.)"""
+    import copy
+
+    from fallmace.rl import jaxppo
+
+    tr = copy.copy(tiny_trainer)
+    tr.cfg = dataclasses.replace(TINY, value_warmup_steps=tr.steps_per_update)
+    starts = tr.eval_starts()
+    ts0 = jaxppo.init_state(env, TINY, jax.random.PRNGKey(0))
+    ts1, _ = tr.run_updates(ts0, 1, pool=starts)
+    for a, b in zip(jax.tree.leaves(ts0.policy), jax.tree.leaves(ts1.policy)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(ts0.value), jax.tree.leaves(ts1.value)))
+    for a, b in zip(jax.tree.leaves(ts1.opt_state), jax.tree.leaves(tr.opt.init((ts1.policy, ts1.value)))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    ts2, _ = tr.run_updates(ts1, 1, pool=starts)
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(ts1.policy), jax.tree.leaves(ts2.policy)))
+    with pytest.raises(ValueError, match="value_warmup_steps needs trainer 'jax'"):
+        dataclasses.replace(TINY, trainer="brax", value_warmup_steps=320)

@@ -105,7 +105,13 @@ class PPOConfig:
     init_from: str = ""
     """A PPO run directory (jax trainer, same network sizes) whose checkpoint's policy, value and observation
     normaliser start this run, with a fresh optimiser at step 0: fine-tuning a trained policy in a changed
-    environment (e.g. a longer horizon or a target filter). Empty: fresh parameters."""
+    environment (e.g. a longer horizon or a target filter). Or a joint-policy export (.npz, e.g. the robot
+    folder's joint_policy.npz) of the same sizes, action scale and control rate: its policy and normaliser, with a
+    fresh value function (set value_warmup_steps). Empty: fresh parameters."""
+    value_warmup_steps: int = 0
+    """Environment steps at the start of a run in which only the value function learns (the policy is held), after
+    which the optimiser starts afresh: a fresh critic's first, poor advantages do not move a trained policy (use
+    with init_from an export). 0: none."""
     out_dir: str = "runs"
     """Parent directory of the run directories."""
     run_name: str = ""
@@ -118,7 +124,8 @@ class PPOConfig:
     def __post_init__(self):
         n = type(self).__name__
         for field, lo in (("seed", 0), ("num_timesteps", 1), ("num_envs", 1), ("unroll_length", 1), ("batch_size", 1),
-                          ("num_minibatches", 1), ("num_updates_per_batch", 1), ("num_evals", 1), ("num_eval_envs", 1)):
+                          ("num_minibatches", 1), ("num_updates_per_batch", 1), ("num_evals", 1), ("num_eval_envs", 1),
+                          ("value_warmup_steps", 0)):
             value = getattr(self, field)
             if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= 2**40:
                 raise ValueError(f"{n}.{field} must be an integer in [{lo}, {2**40}]; got {value!r}")
@@ -130,6 +137,8 @@ class PPOConfig:
             raise ValueError(f"{n}.trainer must be 'jax' or 'brax'; got {self.trainer!r}")
         if self.init_from and self.trainer != "jax":
             raise ValueError(f"{n}.init_from needs trainer 'jax'; got trainer {self.trainer!r}")
+        if self.value_warmup_steps and self.trainer != "jax":
+            raise ValueError(f"{n}.value_warmup_steps needs trainer 'jax'; got trainer {self.trainer!r}")
         _check(n, "entropy_cost", self.entropy_cost, 0.0, 1.0)
         _check(n, "clipping_epsilon", self.clipping_epsilon, 0.0, 1.0, lo_open=True)
         _check(n, "gae_lambda", self.gae_lambda, 0.0, 1.0)

@@ -248,8 +248,9 @@ class Trainer:
         value_loss = 0.5 * jnp.mean((v - target) ** 2)
         return -surrogate.mean() + 0.5 * value_loss - cfg.entropy_cost * entropy(scale).mean()
 
-    def _learn(self, ts: TrainState, traj, last_obs, key):
-        """One PPO update from a stochastic ``collect``'s trajectory and the observation after it."""
+    def _learn(self, ts: TrainState, traj, last_obs, key, policy_on):
+        """One PPO update from a stochastic ``collect``'s trajectory and the observation after it; ``policy_on`` 0
+        holds the policy (its gradients zeroed: the value alone learns), 1 trains both."""
         cfg = self.cfg
         obs, u, logp, rewards, dones, _ = traj
         obs_n = normalize(ts.normalizer, obs)
@@ -263,6 +264,7 @@ class Trainer:
             def minibatch(carry, idx):
                 params, opt_state = carry
                 grads = jax.grad(self._loss)(params, jax.tree.map(lambda x: x[idx], data))
+                grads = (jax.tree.map(lambda g: g * policy_on, grads[0]), grads[1])
                 updates, opt_state = self.opt.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), None
 
@@ -277,14 +279,20 @@ class Trainer:
     def run_updates(self, ts: TrainState, n_updates: int, pool=None, stop: Callable[[], bool] | None = None):
         """``n_updates`` updates, every environment starting from ``pool`` (a batch of ``num_envs`` starts; default: a
         fresh draw): (state, mean return of the falls that ended). ``stop()``, asked after each update (which is then
-        waited for), ends them early where it says True."""
+        waited for), ends them early where it says True. Updates that start before ``cfg.value_warmup_steps`` train
+        the value alone; the optimiser starts afresh after the last of them."""
         key, k_pool = jax.random.split(ts.key)
         pool = self.reset(jax.random.split(k_pool, self.cfg.num_envs)) if pool is None else pool
         env_state, returns, ended = pool, 0.0, 0.0
+        step = int(ts.step)
         for _ in range(n_updates):
             key, k_col, k_learn = jax.random.split(key, 3)
             env_state, traj = self.collect(ts, env_state, pool, k_col, 1.0)
-            ts = self.learn(ts, traj, env_state.obs, k_learn)
+            warmup = step < self.cfg.value_warmup_steps
+            ts = self.learn(ts, traj, env_state.obs, k_learn, 0.0 if warmup else 1.0)
+            step += self.steps_per_update
+            if warmup and step >= self.cfg.value_warmup_steps:  # the policy learns from here: fresh Adam moments
+                ts = ts.replace(opt_state=self.opt.init((ts.policy, ts.value)))
             returns, ended = returns + traj[3].sum(), ended + traj[4].sum()  # on the device: no sync per update
             if stop is not None:
                 jax.block_until_ready(ts.step)  # the update has run: a stop asked now ends the run here

@@ -16,10 +16,11 @@ import pathlib
 import time
 
 import jax
+import jax.numpy as jnp
 from flax import serialization
 
 from fallmace.body.scene import make_scene
-from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT
+from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT, JointPolicy
 from fallmace.infra.export_format import export_writer
 from fallmace.infra.storage import atomic_write
 from fallmace.learning.training import DeferredInterrupt
@@ -93,12 +94,20 @@ def identity(cfg: PPOConfig) -> dict:
     for k, default in LATER_ENV_FIELDS.items():  # fields added later: left out at their defaults (older runs resume)
         if d["env"].get(k) == default:
             d["env"].pop(k)
+    for k, default in LATER_FIELDS.items():
+        if d.get(k) == default:
+            d.pop(k)
     return d
 
 
 LATER_ENV_FIELDS = {"head_contact_weight": EnvConfig().head_contact_weight, "filter_tau": EnvConfig().filter_tau}
 """EnvConfig fields added after runs were made, with their defaults (the identity of a run that leaves them there
 is the identity it had before)."""
+LATER_FIELDS = {"value_warmup_steps": PPOConfig().value_warmup_steps}
+"""PPOConfig fields added after runs were made, with their defaults (as ``LATER_ENV_FIELDS``)."""
+EXPORT_NORMALIZER_COUNT = 1e7
+"""The observation count a normaliser read from an export (mean and std only) starts with: the weight of what the
+exported run saw, so that the fine-tuning's first observations move it little."""
 
 
 def _template(env: FallEnv, cfg: PPOConfig):
@@ -109,21 +118,50 @@ def _template(env: FallEnv, cfg: PPOConfig):
 
 
 def initial_state(env: FallEnv, cfg: PPOConfig) -> jaxppo.TrainState:
-    """The start of a run that ``cfg.init_from`` names: that run's checkpointed policy, value and normaliser, with
-    a fresh optimiser, step 0 and ``cfg.seed``'s key; refused if its checkpoint is unreadable or its networks differ."""
+    """The start of a run that ``cfg.init_from`` names, with a fresh optimiser, step 0 and ``cfg.seed``'s key: a run
+    directory's checkpointed policy, value and normaliser, or an export's policy and normaliser with a fresh value;
+    refused if the file is unreadable or its networks, action scale or control rate differ from this run's."""
     src = pathlib.Path(cfg.init_from)
     fresh = jaxppo.init_state(env, cfg, jax.random.PRNGKey(cfg.seed))
-    try:
-        head, saved = _read_checkpoint(src / CHECKPOINT, fresh)
-    except Exception as e:  # noqa: BLE001 - any unreadable or mismatched file is refused alike
-        raise ValueError(f"init_from {src}: {CHECKPOINT} is missing, corrupt or of other network sizes "
-                         f"({type(e).__name__}: {e})") from e
-    if head["identity"].get("trainer", "jax") != "jax":
-        raise ValueError(f"init_from {src}: a checkpoint of the {head['identity']['trainer']} trainer; needs jax")
+    if src.is_file():
+        saved = _state_of_export(env, fresh, src)
+    else:
+        try:
+            head, saved = _read_checkpoint(src / CHECKPOINT, fresh)
+        except Exception as e:  # noqa: BLE001 - any unreadable or mismatched file is refused alike
+            raise ValueError(f"init_from {src}: {CHECKPOINT} is missing, corrupt or of other network sizes "
+                             f"({type(e).__name__}: {e})") from e
+        if head["identity"].get("trainer", "jax") != "jax":
+            raise ValueError(f"init_from {src}: a checkpoint of the {head['identity']['trainer']} trainer; needs jax")
     shapes = jax.tree.map(lambda x: getattr(x, "shape", ()), (saved.policy, saved.value, saved.normalizer))
     if shapes != jax.tree.map(lambda x: getattr(x, "shape", ()), (fresh.policy, fresh.value, fresh.normalizer)):
         raise ValueError(f"init_from {src}: its networks or observation size differ from this run's")
     return fresh.replace(policy=saved.policy, value=saved.value, normalizer=saved.normalizer)
+
+
+def _state_of_export(env: FallEnv, fresh: jaxppo.TrainState, path: pathlib.Path) -> jaxppo.TrainState:
+    """``fresh`` with the policy layers and the normaliser of the joint-policy export ``path`` (its value stays
+    fresh; the normaliser counts ``EXPORT_NORMALIZER_COUNT`` observations)."""
+    try:
+        policy = JointPolicy.load(path)
+    except ValueError as e:
+        raise ValueError(f"init_from {path}: {e}") from e
+    wanted = {"action_scale": env.config.action_scale, "control_hz": env.config.control_hz,
+              "obs_clip": jaxppo.OBS_CLIP, "observation_size": env.observation_size, "action_size": env.action_size}
+    for k, v in wanted.items():
+        if policy.meta.get(k) != v:
+            raise ValueError(f"init_from {path}: the export's {k} is {policy.meta.get(k)!r}, this run's {v!r}")
+    names = sorted(fresh.policy["params"], key=lambda k: int(k.split("_")[1]))
+    if len(names) != len(policy.layers):
+        raise ValueError(f"init_from {path}: its networks or observation size differ from this run's "
+                         f"({len(policy.layers)} layers, this run {len(names)})")
+    layers = {name: {"kernel": jnp.asarray(w, jnp.float32), "bias": jnp.asarray(b, jnp.float32)}
+              for name, (w, b) in zip(names, policy.layers)}
+    std = jnp.asarray(policy.std, jnp.float32)
+    count = jnp.float32(EXPORT_NORMALIZER_COUNT)
+    normalizer = jaxppo.Normalizer(count=count, mean=jnp.asarray(policy.mean, jnp.float32),
+                                   summed_var=std**2 * count, std=std)
+    return fresh.replace(policy={**fresh.policy, "params": layers}, normalizer=normalizer)
 
 
 def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=print, trainer=None) -> dict:
