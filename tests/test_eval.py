@@ -53,6 +53,11 @@ def test_every_output_is_written_and_the_summary_matches_the_cases(evaluated):
     assert s["policy_torso_rate"] == pytest.approx(torso["policy"].mean())
     assert s["dp_torso_rate"] == pytest.approx(torso["dp"].mean())
     assert s["policy_torso_where_dp_avoids_it"] == int((torso["policy"] & ~torso["dp"]).sum())
+    assert s["fallback_torso_rate"] == pytest.approx((torso["policy"] & torso["dp"]).mean())
+    assert s["fallback_torso_rate"] <= s["dp_torso_rate"]
+    took = torso["policy"] & ~torso["dp"]
+    assert s["fallback_mean_max_impulse"] == pytest.approx(
+        np.where(took, col("dp_max_impulse"), col("policy_max_impulse")).mean(), abs=1e-6)
     assert s["speedup"] == pytest.approx(s["dp_query_s"] / s["policy_query_s"])
     assert s["dp_tables_s"] > 0 and s["policy_query_s"] > 0
     # The tail by stance: each stance's own held-out states, the policy's and DP's torso endings.
@@ -71,6 +76,32 @@ def test_every_output_is_written_and_the_summary_matches_the_cases(evaluated):
         strat = list(csv.DictReader(fh))
     assert [(r["stance"], r["method"]) for r in strat][:2] == [("two_feet", "policy"), ("two_feet", "dp")] and len(strat) == 6
     assert "| mean reward |" in (eval_dir / "report.md").read_text()
+
+
+def test_the_dp_fallback_runs_the_dps_plan_exactly_where_the_policy_alone_ends_on_the_torso(evaluated):
+    """``compare.fallback_falls`` with an untrained policy (many torso endings): the DP's plan runs where the policy's
+    ends on the torso and the DP's does not, the fallback ends on the torso only where both do, and its impulses are
+    the DP's there and the policy's elsewhere; ``summarize`` reports the same figures."""
+    import jax
+
+    from fallmace.evaluation import compare
+    from fallmace.model.initial import fixed_states
+
+    run_dir, _, cache = evaluated
+    exp = load_run(run_dir, str(cache)).experiment
+    params = exp.net.init(jax.random.PRNGKey(3))
+    states = fixed_states(exp.start, 11, 60)
+    both = compare.evaluate_both(exp, params, states)
+    falls, use = compare.fallback_falls(exp, params, states)
+    p, d = (np.asarray(both[m].fall.failed) for m in ("policy", "dp"))
+    assert (p & ~d).sum() >= 3  # the untrained policy ends falls on the torso that the DP stops
+    np.testing.assert_array_equal(use, p & ~d)
+    np.testing.assert_array_equal(np.asarray(falls.fall.failed), p & d)
+    np.testing.assert_allclose(falls.max_impulse, np.where(use, both["dp"].max_impulse, both["policy"].max_impulse),
+                               rtol=1e-5, atol=1e-6)
+    s = compare.summarize(exp.spec.part_names, both["policy"], both["dp"])
+    assert s["fallback_torso_rate"] == pytest.approx(np.mean(p & d)) and s["fallback_dp_share"] == pytest.approx(use.mean())
+    assert s["fallback_mean_max_impulse"] == pytest.approx(float(falls.max_impulse.mean()), rel=1e-5)
 
 
 def test_replaying_the_cases_reproduces_their_impulses(evaluated):

@@ -635,7 +635,8 @@ def test_init_from_an_export_takes_its_policy_and_normaliser_and_refuses_another
 
 
 def test_value_warmup_holds_the_policy_then_restarts_the_optimiser(env, tiny_trainer):
-    """``value_warmup_steps`` 320 (one TINY update): the first update changes the value alone and ends with a fresh
+    """``value_warmup_steps`` 320 (one TINY update): the first update changes the value alone (the policy and the
+    normaliser are held) and ends with a fresh
     optimiser state; the next one trains the policy. (The module's trainer, its config changed in that field only:
     the warm-up is decided outside the compiled update.)"""
     import copy
@@ -647,12 +648,13 @@ def test_value_warmup_holds_the_policy_then_restarts_the_optimiser(env, tiny_tra
     starts = tr.eval_starts()
     ts0 = jaxppo.init_state(env, TINY, jax.random.PRNGKey(0))
     ts1, _ = tr.run_updates(ts0, 1, pool=starts)
-    for a, b in zip(jax.tree.leaves(ts0.policy), jax.tree.leaves(ts1.policy)):
+    for a, b in zip(jax.tree.leaves((ts0.policy, ts0.normalizer)), jax.tree.leaves((ts1.policy, ts1.normalizer))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(ts0.value), jax.tree.leaves(ts1.value)))
     for a, b in zip(jax.tree.leaves(ts1.opt_state), jax.tree.leaves(tr.opt.init((ts1.policy, ts1.value)))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     ts2, _ = tr.run_updates(ts1, 1, pool=starts)
-    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(ts1.policy), jax.tree.leaves(ts2.policy)))
+    for before, after in ((ts1.policy, ts2.policy), (ts1.normalizer, ts2.normalizer)):
+        assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
     with pytest.raises(ValueError, match="value_warmup_steps needs trainer 'jax'"):
         dataclasses.replace(TINY, trainer="brax", value_warmup_steps=320)

@@ -20,7 +20,7 @@ import numpy as np
 from fallmace import paper
 from fallmace.learning import learner, mace
 from fallmace.model.abstract import FallState
-from fallmace.model.fall import PlannedFalls
+from fallmace.model.fall import PlannedFalls, record
 from fallmace.model.initial import fixed_states, one_stance
 from fallmace.planning import dp
 from fallmace.planning.planner import Planner
@@ -32,6 +32,24 @@ def evaluate_both(exp, params, states: FallState) -> dict[str, PlannedFalls]:
     """The policy's greedy falls and the DP's falls from the same (B,) states (``exp``: an ``experiment.Experiment``)."""
     return {"policy": learner.greedy_falls(exp.net, exp.model, params, states, exp.depth),
             "dp": exp.planner.falls(states, exp.depth)}
+
+
+def fallback_falls(exp, params, states: FallState) -> tuple[PlannedFalls, np.ndarray]:
+    """The greedy policy with the DP as its fallback, from a (B,) batch of states: each fall's policy plan is
+    simulated in the abstract model first; where it ends on the torso, the DP plans that fall, and its plan is run
+    where it does not end on the torso (docs/training.md, "The DP fallback"). The DP is queried only for those falls.
+    Returns (falls, (B,) bool: the DP's plan was run); a fallback fall ends on the torso only where both do."""
+    policy = learner.greedy_falls(exp.net, exp.model, params, states, exp.depth)
+    bad = np.flatnonzero(np.asarray(policy.fall.failed))
+    use = np.zeros(len(policy.min_reward), bool)
+    if len(bad) == 0:
+        return policy, use
+    dp_ = exp.planner.falls(jax.tree.map(lambda x: np.asarray(x)[bad], states), policy.parts.shape[0])
+    take = bad[~np.asarray(dp_.fall.failed)]
+    use[take] = True
+    parts, actions = policy.parts.copy(), policy.actions.copy()
+    parts[:, take], actions[:, take] = dp_.parts[:, ~np.asarray(dp_.fall.failed)], dp_.actions[:, ~np.asarray(dp_.fall.failed)]
+    return record(exp.model, states, parts, actions), use
 
 
 def sequences(part_names, falls: PlannedFalls) -> list[str]:
@@ -51,9 +69,12 @@ def sequences(part_names, falls: PlannedFalls) -> list[str]:
 def summarize(part_names, policy: PlannedFalls, dp_: PlannedFalls) -> dict:
     """The comparison's figures: means, win rate (strictly higher minimal reward), wins with another sequence, and
     the tail: the share of falls that end on the torso (lying flat: a failed or infeasible contact, or no stopper
-    left), and of those the ones where the other method stops the fall without a torso impact."""
+    left), and of those the ones where the other method stops the fall without a torso impact; and the figures of
+    the policy with the DP as its fallback (``fallback_falls``: the DP's fall where the policy's ends on the torso and
+    the DP's does not, the policy's elsewhere), with the share of falls the DP took over."""
     pr, dr = policy.min_reward, dp_.min_reward
     p_torso, d_torso = np.asarray(policy.fall.failed), np.asarray(dp_.fall.failed)
+    use = p_torso & ~d_torso  # where the fallback runs the DP's plan
     wins = pr > dr + 1e-6
     other = np.array([a != b for a, b in zip(sequences(part_names, policy), sequences(part_names, dp_))])
     return {"n_cases": int(len(pr)), "policy_mean_reward": float(pr.mean()), "dp_mean_reward": float(dr.mean()),
@@ -62,7 +83,10 @@ def summarize(part_names, policy: PlannedFalls, dp_: PlannedFalls) -> dict:
             "ties": float(np.mean(np.abs(pr - dr) <= 1e-6)),
             "policy_torso_rate": float(p_torso.mean()), "dp_torso_rate": float(d_torso.mean()),
             "policy_torso_where_dp_avoids_it": int((p_torso & ~d_torso).sum()),
-            "dp_torso_where_policy_avoids_it": int((d_torso & ~p_torso).sum())}
+            "dp_torso_where_policy_avoids_it": int((d_torso & ~p_torso).sum()),
+            "fallback_torso_rate": float((p_torso & d_torso).mean()), "fallback_dp_share": float(use.mean()),
+            "fallback_mean_reward": float(np.where(use, dr, pr).mean()),
+            "fallback_mean_max_impulse": float(np.where(use, dp_.max_impulse, policy.max_impulse).mean())}
 
 
 def training_summary(exp, result, n: int) -> dict:
@@ -98,7 +122,7 @@ def stance_tail(exp, params, n: int, seed: int) -> list[dict]:
         s = summarize(exp.spec.part_names, falls["policy"], falls["dp"])
         rows.append({"stance": stance.name, "n_cases": n, **{k: s[k] for k in (
             "policy_torso_rate", "dp_torso_rate", "policy_torso_where_dp_avoids_it", "dp_torso_where_policy_avoids_it",
-            "policy_mean_reward", "dp_mean_reward", "policy_mean_max_impulse", "dp_mean_max_impulse")}})
+            "fallback_torso_rate", "policy_mean_reward", "dp_mean_reward", "policy_mean_max_impulse", "dp_mean_max_impulse")}})
     return rows
 
 

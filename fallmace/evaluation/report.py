@@ -178,6 +178,9 @@ def markdown(summary: dict, strat: list[dict], sweep_rows: list[dict] | None) ->
              f"| falls ending on the torso | {100 * s['policy_torso_rate']:.1f}% | {100 * s['dp_torso_rate']:.1f}% | |",
              f"| ... of which the other method avoids | {s['policy_torso_where_dp_avoids_it']} | "
              f"{s['dp_torso_where_policy_avoids_it']} | |",
+             f"| falls ending on the torso, the policy with the DP as its fallback | {100 * s['fallback_torso_rate']:.1f}% "
+             f"(the DP plans {100 * s['fallback_dp_share']:.1f}% of the falls; max impulse "
+             f"{s['fallback_mean_max_impulse']:.4f} N s) | | |",
              f"| single-state query (ms) | {1e3 * s['policy_query_s']:.3f} | {1e3 * s['dp_query_s']:.3f} | "
              "0.8 / 1000-10000 (2015 DP) |",
              f"| speedup of the policy | {s['speedup']:.0f}x | | 50-400x |"]
@@ -191,9 +194,10 @@ def markdown(summary: dict, strat: list[dict], sweep_rows: list[dict] | None) ->
               f"{r['max_impulse']:.3f} |" for r in strat]
     if s.get("tail"):
         lines += ["", f"## The tail by stance ({s['tail'][0]['n_cases']} held-out states of each stance)", "",
-                  "| stance | ends on the torso: policy | DP | policy's that DP avoids | mean reward: policy | DP |",
-                  "|---|---|---|---|---|---|"]
+                  "| stance | ends on the torso: policy | DP | policy with the DP fallback | policy's that DP avoids "
+                  "| mean reward: policy | DP |", "|---|---|---|---|---|---|---|"]
         lines += [f"| {r['stance']} | {100 * r['policy_torso_rate']:.1f}% | {100 * r['dp_torso_rate']:.1f}% | "
+                  f"{100 * r['fallback_torso_rate']:.1f}% | "
                   f"{r['policy_torso_where_dp_avoids_it']} | {r['policy_mean_reward']:.4f} | {r['dp_mean_reward']:.4f} |"
                   for r in s["tail"]]
     if sweep_rows:
@@ -211,6 +215,7 @@ def terminal_table(summary: dict, strat: list[dict]) -> str:
     rows = [("", "policy", "DP"), ("mean reward", s["policy_mean_reward"], s["dp_mean_reward"]),
             ("mean max impulse (N s)", s["policy_mean_max_impulse"], s["dp_mean_max_impulse"]),
             ("ends on the torso (%)", 100 * s["policy_torso_rate"], 100 * s["dp_torso_rate"]),
+            ("... policy + DP fallback", 100 * s["fallback_torso_rate"], ""),
             ("query (ms)", 1e3 * s["policy_query_s"], 1e3 * s["dp_query_s"])]
     lines = [f"{a:26}{_fmt(b):>12}{_fmt(c):>12}" for a, b, c in rows]
     lines.append(f"policy wins {100 * s['policy_win_rate']:.1f}% of {s['n_cases']} ({s['different_sequence_wins']} with another "

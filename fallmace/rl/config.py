@@ -109,7 +109,8 @@ class PPOConfig:
     folder's joint_policy.npz) of the same sizes, action scale and control rate: its policy and normaliser, with a
     fresh value function (set value_warmup_steps). Empty: fresh parameters."""
     value_warmup_steps: int = 0
-    """Environment steps at the start of a run in which only the value function learns (the policy is held), after
+    """Environment steps at the start of a run in which only the value function learns (the policy and the
+    observation normaliser are held), after
     which the optimiser starts afresh: a fresh critic's first, poor advantages do not move a trained policy (use
     with init_from an export). 0: none."""
     out_dir: str = "runs"

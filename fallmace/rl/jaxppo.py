@@ -250,7 +250,8 @@ class Trainer:
 
     def _learn(self, ts: TrainState, traj, last_obs, key, policy_on):
         """One PPO update from a stochastic ``collect``'s trajectory and the observation after it; ``policy_on`` 0
-        holds the policy (its gradients zeroed: the value alone learns), 1 trains both."""
+        holds the policy (its gradients zeroed, its observation normaliser unchanged: the value alone learns), 1 trains
+        both and updates the normaliser."""
         cfg = self.cfg
         obs, u, logp, rewards, dones, _ = traj
         obs_n = normalize(ts.normalizer, obs)
@@ -273,8 +274,10 @@ class Trainer:
 
         (params, opt_state), _ = jax.lax.scan(epoch, ((ts.policy, ts.value), ts.opt_state),
                                               jax.random.split(key, cfg.num_updates_per_batch))
-        return ts.replace(policy=params[0], value=params[1], opt_state=opt_state,
-                          normalizer=normalizer_update(ts.normalizer, obs), step=ts.step + self.steps_per_update)
+        normalizer = jax.tree.map(lambda new, old: jnp.where(policy_on > 0, new, old),
+                                  normalizer_update(ts.normalizer, obs), ts.normalizer)  # held with the policy
+        return ts.replace(policy=params[0], value=params[1], opt_state=opt_state, normalizer=normalizer,
+                          step=ts.step + self.steps_per_update)
 
     def run_updates(self, ts: TrainState, n_updates: int, pool=None, stop: Callable[[], bool] | None = None):
         """``n_updates`` updates, every environment starting from ``pool`` (a batch of ``num_envs`` starts; default: a
