@@ -221,7 +221,8 @@ def terminal_table(summary: dict, strat: list[dict]) -> str:
     lines.append(f"policy wins {100 * s['policy_win_rate']:.1f}% of {s['n_cases']} ({s['different_sequence_wins']} with another "
                  f"sequence); policy query {s['speedup']:.0f}x faster on {s['device']}")
     lines += [f"  {r['stance']:10} ends on the torso: policy {100 * r['policy_torso_rate']:.1f}%, DP "
-              f"{100 * r['dp_torso_rate']:.1f}% of {r['n_cases']}" for r in s.get("tail", [])]
+              f"{100 * r['dp_torso_rate']:.1f}%, policy + DP fallback {100 * r['fallback_torso_rate']:.1f}% of {r['n_cases']}"
+              for r in s.get("tail", [])]
     lines.append("the 2017 cases:")
     lines += [f"  {r['stance']:10} {r['push_N']:3.0f} N  {r['method']:6} {r['contacts']}" for r in strat]
     return "\n".join(lines)
