@@ -126,15 +126,32 @@ def finetune_curve(path: pathlib.Path, iterations, values, start: float, title: 
 
 def ppo_curve(path: pathlib.Path, rows: list[dict], title: str = "") -> None:
     """PPO's evaluation falls over training: mean max impulse (N s, left axis) and mean head peak (G, right axis)
-    against environment steps, Unplanned's on the same falls as dashed lines."""
-    fig, ax = _axes()
+    against environment steps, Unplanned's on the same falls as dashed lines; below them, where the rows have it,
+    the share of the falls that tumbled over the head (%)."""
     steps = [r["step"] for r in rows]
+    tumbles = [r.get("episode_tumbled") for r in rows]
+    plt = _pyplot()
+    if any(t is not None for t in tumbles):
+        fig, (ax, low) = plt.subplots(2, 1, figsize=(6, 4.6), dpi=120, sharex=True, height_ratios=(3, 1.2))
+        low.plot(steps, [float("nan") if t is None else 100 * t for t in tumbles], marker="^", ms=3, color="C2",
+                 label="PPO policy")
+        base = rows[0].get("unplanned_episode_tumbled")
+        if base is not None:
+            low.axhline(100 * base, color="C2", ls="--", lw=1, label="Unplanned")
+        low.set_ylabel("tumbles (%)")
+        low.set_ylim(bottom=0)
+        low.grid(alpha=0.3)
+        low.legend(fontsize=7, loc="upper right")
+        low.set_xlabel("environment steps")
+    else:
+        fig, ax = _axes()
     ax.plot(steps, [r.get("episode_max_impulse", float("nan")) for r in rows], marker="o", ms=3, color="C0",
             label="PPO policy, max impulse")
     base = rows[0].get("unplanned_episode_max_impulse")
     if base is not None:
         ax.axhline(base, color="C0", ls="--", lw=1, label="Unplanned, max impulse (the same falls, start pose held)")
     heads = [r.get("episode_head_peak_g") for r in rows]
+    xlabel = "environment steps" if len(fig.axes) == 1 else ""
     if any(h is not None for h in heads):
         twin = ax.twinx()
         twin.plot(steps, [float("nan") if h is None else h for h in heads], marker="s", ms=3, color="C3",
@@ -147,9 +164,9 @@ def ppo_curve(path: pathlib.Path, rows: list[dict], title: str = "") -> None:
         # The legend on the twin axes, which are drawn above the first.
         twin.legend(handles=ax.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0], fontsize=7,
                     loc="upper right", framealpha=0.95)
-        _finish(path, fig, ax, "environment steps", "mean max impulse (N s)", title, None)
+        _finish(path, fig, ax, xlabel, "mean max impulse (N s)", title, None)
         return
-    _finish(path, fig, ax, "environment steps", "mean max impulse (N s)", title, {"fontsize": 8})
+    _finish(path, fig, ax, xlabel, "mean max impulse (N s)", title, {"fontsize": 8})
 
 
 def reflex_curve(path: pathlib.Path, rows: list[dict], stances, unplanned) -> None:
