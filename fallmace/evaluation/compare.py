@@ -45,10 +45,10 @@ def fallback_falls(exp, params, states: FallState) -> tuple[PlannedFalls, np.nda
     if len(bad) == 0:
         return policy, use
     dp_ = exp.planner.falls(jax.tree.map(lambda x: np.asarray(x)[bad], states), policy.parts.shape[0])
-    take = bad[~np.asarray(dp_.fall.failed)]
-    use[take] = True
+    safe = ~np.asarray(dp_.fall.failed)  # of the failing falls, those the DP's plan does not end on the torso
+    use[bad[safe]] = True
     parts, actions = policy.parts.copy(), policy.actions.copy()
-    parts[:, take], actions[:, take] = dp_.parts[:, ~np.asarray(dp_.fall.failed)], dp_.actions[:, ~np.asarray(dp_.fall.failed)]
+    parts[:, bad[safe]], actions[:, bad[safe]] = dp_.parts[:, safe], dp_.actions[:, safe]
     return record(exp.model, states, parts, actions), use
 
 

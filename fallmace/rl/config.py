@@ -110,9 +110,8 @@ class PPOConfig:
     fresh value function (set value_warmup_steps). Empty: fresh parameters."""
     value_warmup_steps: int = 0
     """Environment steps at the start of a run in which only the value function learns (the policy and the
-    observation normaliser are held), after
-    which the optimiser starts afresh: a fresh critic's first, poor advantages do not move a trained policy (use
-    with init_from an export). 0: none."""
+    observation normaliser are held), after which the optimiser starts afresh: a fresh critic's first, poor
+    advantages do not move a trained policy (use with init_from an export). 0: none."""
     out_dir: str = "runs"
     """Parent directory of the run directories."""
     run_name: str = ""
