@@ -143,15 +143,16 @@ def ppo_curve(path: pathlib.Path, rows: list[dict], title: str = "") -> None:
         low.grid(alpha=0.3)
         low.legend(fontsize=7, loc="upper right")
         low.set_xlabel("environment steps")
+        xlabel = ""  # on the lower panel
     else:
         fig, ax = _axes()
+        xlabel = "environment steps"
     ax.plot(steps, [r.get("episode_max_impulse", float("nan")) for r in rows], marker="o", ms=3, color="C0",
             label="PPO policy, max impulse")
     base = rows[0].get("unplanned_episode_max_impulse")
     if base is not None:
         ax.axhline(base, color="C0", ls="--", lw=1, label="Unplanned, max impulse (the same falls, start pose held)")
     heads = [r.get("episode_head_peak_g") for r in rows]
-    xlabel = "environment steps" if len(fig.axes) == 1 else ""
     if any(h is not None for h in heads):
         twin = ax.twinx()
         twin.plot(steps, [float("nan") if h is None else h for h in heads], marker="s", ms=3, color="C3",

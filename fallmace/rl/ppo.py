@@ -91,12 +91,17 @@ def train(env, cfg: PPOConfig, progress_fn=None, params_fn=None, restore_params=
                          network_factory=network_factory(cfg), restore_params=restore_params, **kw)
 
 
+def layer_names(layers) -> list[str]:
+    """The ``hidden_<i>`` layer names of an MLP's parameters, in layer order."""
+    return sorted((k for k in layers if k.startswith("hidden_")), key=lambda k: int(k.split("_")[1]))
+
+
 def export_arrays(params) -> dict[str, np.ndarray]:
     """The deterministic policy as numpy arrays: ``obs_mean``, ``obs_std`` and per layer ``w{i}``, ``b{i}``
     (the last layer's first ``action_size`` outputs are the Gaussian's mean, squashed by tanh)."""
     normalizer, policy = params[0], params[1]
     layers = policy["params"]
-    names = sorted((k for k in layers if k.startswith("hidden_")), key=lambda k: int(k.split("_")[1]))
+    names = layer_names(layers)
     out = {"obs_mean": np.asarray(normalizer.mean, np.float32), "obs_std": np.asarray(normalizer.std, np.float32)}
     for i, name in enumerate(names):
         out[f"w{i}"] = np.asarray(layers[name]["kernel"], np.float32)

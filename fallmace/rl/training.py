@@ -91,12 +91,10 @@ def identity(cfg: PPOConfig) -> dict:
     d = cfg.to_json()
     for k in ("out_dir", "run_name", "cache_dir", "progress", "init_from"):
         d.pop(k, None)
-    for k, default in LATER_ENV_FIELDS.items():  # fields added later: left out at their defaults (older runs resume)
-        if d["env"].get(k) == default:
-            d["env"].pop(k)
-    for k, default in LATER_FIELDS.items():
-        if d.get(k) == default:
-            d.pop(k)
+    for fields, where in ((LATER_ENV_FIELDS, d["env"]), (LATER_FIELDS, d)):  # added later: left out at their defaults
+        for k, default in fields.items():                                     # (older runs resume)
+            if where.get(k) == default:
+                where.pop(k)
     return d
 
 
@@ -151,7 +149,7 @@ def _state_of_export(env: FallEnv, fresh: jaxppo.TrainState, path: pathlib.Path)
     for k, v in wanted.items():
         if policy.meta.get(k) != v:
             raise ValueError(f"init_from {path}: the export's {k} is {policy.meta.get(k)!r}, this run's {v!r}")
-    names = sorted(fresh.policy["params"], key=lambda k: int(k.split("_")[1]))
+    names = ppo.layer_names(fresh.policy["params"])
     if len(names) != len(policy.layers):
         raise ValueError(f"init_from {path}: its networks or observation size differ from this run's "
                          f"({len(policy.layers)} layers, this run {len(names)})")
