@@ -395,16 +395,17 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
         joint_policy(fake, types.SimpleNamespace(**defaults, joint_policy="robot"))
 
 
-def test_the_head_contact_cost_telescopes_to_the_head_parts_largest_window(scene):
-    """With ``head_contact_weight`` w, a fall's return is minus (its max 20 ms impulse + w x the head part's largest
-    window): 8 N pushes held to the end (zero actions: Unplanned) of 1.5 s falls at 25 Hz, where the head lands.
-    A run that leaves w at 0 keeps the checkpoint identity it had before the field existed."""
+def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_pitch_past_the_limit(scene):
+    """With ``head_contact_weight`` w and ``pitch_weight`` v, a fall's return is minus (its max 20 ms impulse + w x
+    the head part's largest window + v x its torso's largest pitch past ``pitch_limit``): 8 N pushes held to the end
+    (zero actions: Unplanned) of 1.5 s falls at 25 Hz, where the head lands and the torso pitches past the limit.
+    A run that leaves w and v at 0 keeps the checkpoint identity it had before the fields existed."""
     from fallmace.config import RandomFallsConfig
     from fallmace.rl.config import PPOConfig
     from fallmace.rl.env import FallEnv
     from fallmace.rl.training import identity
 
-    cfg = EnvConfig(control_hz=25.0, duration_s=1.5, head_contact_weight=2.0,
+    cfg = EnvConfig(control_hz=25.0, duration_s=1.5, head_contact_weight=2.0, pitch_limit=2.0, pitch_weight=1.5,
                     random=RandomFallsConfig(push_min=8.0, push_max=8.0))
     env = FallEnv(scene, cfg)
     head = scene.spec.part_index("head")
@@ -414,17 +415,23 @@ def test_the_head_contact_cost_telescopes_to_the_head_parts_largest_window(scene
         return nxt, nxt.reward * (1.0 - state.done)  # nothing counts once the fall has settled
 
     def fall(key):
-        state, rewards = jax.lax.scan(step, env.reset(key), None, length=env.episode_steps)
-        meter = state.pipeline_state.meter
-        return rewards.sum(), meter.max_window, meter.max_part_window[head]
+        start = env.reset(key)
+        state, rewards = jax.lax.scan(step, start, None, length=env.episode_steps)
+        meter, sim = state.pipeline_state.meter, state.pipeline_state
+        return rewards.sum(), meter.max_window, meter.max_part_window[head], start.pipeline_state.max_pitch, sim.max_pitch
 
-    returns, window, head_window = map(np.asarray, jax.jit(jax.vmap(fall))(jax.random.split(jax.random.PRNGKey(3), 6)))
+    returns, window, head_window, pitch0, pitch = map(
+        np.asarray, jax.jit(jax.vmap(fall))(jax.random.split(jax.random.PRNGKey(3), 6)))
     assert head_window.max() > 0.2  # some of these falls land the head (Unplanned's one-foot falls do)
-    np.testing.assert_allclose(-returns, window + 2.0 * head_window, rtol=1e-4, atol=1e-5)
-    with pytest.raises(ValueError, match="EnvConfig.head_contact_weight must be in"):
-        EnvConfig(head_contact_weight=-1.0)
-    assert "head_contact_weight" not in identity(PPOConfig())["env"]
+    assert pitch.max() > 2.3 and (pitch < 2.0).any() and pitch0.max() < 2.0  # some pitch past the limit, some not
+    np.testing.assert_allclose(-returns, window + 2.0 * head_window + 1.5 * np.maximum(pitch - 2.0, 0.0),
+                               rtol=1e-4, atol=1e-5)
+    for field in ("head_contact_weight", "pitch_weight", "pitch_limit"):
+        with pytest.raises(ValueError, match=f"EnvConfig.{field} must be in"):
+            EnvConfig(**{field: -1.0})
+        assert field not in identity(PPOConfig())["env"]
     assert identity(PPOConfig(env=cfg))["env"]["head_contact_weight"] == 2.0
+    assert identity(PPOConfig(env=cfg))["env"]["pitch_weight"] == 1.5
 
 
 def test_the_guards_hold_the_stance_through_a_small_push_filter_the_targets_and_freeze_past_the_horizon(scene):

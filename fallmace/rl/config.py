@@ -31,6 +31,12 @@ class EnvConfig:
     head_contact_weight: float = 0.0
     """Cost (N s per N s) of the head part's floor contact (robot.toml's "head": the head and chest on the
     BioloidGP): the rises of its largest 20 ms impulse window, as train_reflex.py's --head-contact-weight."""
+    pitch_limit: float = 3.1416
+    """Torso pitch (rad, from upright, forward positive; ``rollout.FallSim.max_pitch``) past which ``pitch_weight``
+    charges (pi: upside down)."""
+    pitch_weight: float = 0.0
+    """Cost (N s per rad) of the rise of the torso's running maximum pitch past ``pitch_limit``: a dense lead-up to
+    ``tumble_penalty``, which charges only once the fall has gone over the head (train_reflex.py's --pitch-weight)."""
     filter_tau: float = 0.0
     """Time constant (s) of a first-order low-pass filter on the joint targets, from the first control step on (0:
     none): the policy learns with the smoothed servo commands it then always runs with (its export records it;
@@ -48,6 +54,8 @@ class EnvConfig:
         _check(n, "head_weight", self.head_weight, 0.0, 10.0)
         _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
         _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
+        _check(n, "pitch_limit", self.pitch_limit, 0.0, 10.0)
+        _check(n, "pitch_weight", self.pitch_weight, 0.0, 100.0)
         _check(n, "filter_tau", self.filter_tau, 0.0, 10.0)
         _check(n, "settle_speed", self.settle_speed, 0.0, 10.0)
 

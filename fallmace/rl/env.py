@@ -12,8 +12,10 @@ Reward: the decrease of the running maximum of the 20 ms whole-body impulse
 (``contacts.ImpulseMeter``, the meter of ``eval.py --full-body``) over the control
 period, so that an episode's return telescopes to minus the fall's max impulse
 (N s); optional terms subtract the rise of the head's peak acceleration (weighted,
-N s per G) and a penalty the first time the torso passes upside down (a fall over
-the head, ``rollout.tumbled``). docs/rl.md gives the observation's layout.
+N s per G), a penalty the first time the torso passes upside down (a fall over
+the head, ``rollout.tumbled``), the rise of the head part's largest impulse window
+(weighted) and the rise of the torso's running maximum pitch past a limit
+(weighted, N s per rad). docs/rl.md gives the observation's layout.
 """
 
 from __future__ import annotations
@@ -149,10 +151,14 @@ class FallEnv:
         sim = falls.pushed_sim(self.scene, start, self.config.random.push_s_max)
         zero = jnp.float32(0.0)
         info = {"max_window": zero, "peak_g": zero, "tumbled": jnp.bool_(False), "head_window": zero,
-                "sent": sim.ctrl0}
+                "pitch_excess": self._pitch_excess(sim), "sent": sim.ctrl0}
         metrics = {"max_impulse": zero, "head_peak_g": zero, "tumbled": zero}
         return State(pipeline_state=sim, obs=observe(self.scene, self.feet, sim), reward=zero, done=zero,
                      metrics=metrics, info=info)
+
+    def _pitch_excess(self, sim: rollout.FallSim) -> jax.Array:
+        """The torso's running maximum pitch past ``pitch_limit`` (rad, >= 0)."""
+        return jnp.maximum(sim.max_pitch - self.config.pitch_limit, 0.0).astype(jnp.float32)
 
     def step(self, state: State, action) -> State:
         """One control period with the targets of ``action`` (nu,) in [-1, 1]."""
@@ -176,12 +182,14 @@ class FallEnv:
         reward = -(window - info["max_window"]) - cfg.head_weight * (peak - info["peak_g"])
         reward = reward - cfg.tumble_penalty * (tumbled & ~info["tumbled"])
         reward = reward - cfg.head_contact_weight * (head_window - info["head_window"])
+        pitch_excess = self._pitch_excess(sim)
+        reward = reward - cfg.pitch_weight * (pitch_excess - info["pitch_excess"])
         reward = jnp.where(finite, reward, 0.0).astype(jnp.float32)
         done = (~finite) | settled(sim, cfg.settle_speed) | (sim.data.time >= cfg.duration_s - 0.5 * self.scene.dt)
         # Per-step increments: Brax's episode metrics sum them to the fall's max impulse, head peak and tumble flag.
         metrics = {**state.metrics, "max_impulse": window - info["max_window"], "head_peak_g": peak - info["peak_g"],
                    "tumbled": (tumbled & ~info["tumbled"]).astype(jnp.float32)}
         info = {**info, "max_window": window, "peak_g": peak, "tumbled": tumbled, "head_window": head_window,
-                "sent": sent}
+                "pitch_excess": pitch_excess, "sent": sent}
         return state.replace(pipeline_state=sim, obs=observe(self.scene, self.feet, sim), reward=reward,
                              done=done.astype(jnp.float32), metrics=metrics, info=info)

@@ -98,7 +98,7 @@ def identity(cfg: PPOConfig) -> dict:
     return d
 
 
-LATER_ENV_FIELDS = {"head_contact_weight": EnvConfig().head_contact_weight, "filter_tau": EnvConfig().filter_tau}
+LATER_ENV_FIELDS = {k: getattr(EnvConfig(), k) for k in ("head_contact_weight", "filter_tau", "pitch_limit", "pitch_weight")}
 """EnvConfig fields added after runs were made, with their defaults (the identity of a run that leaves them there
 is the identity it had before)."""
 LATER_FIELDS = {"value_warmup_steps": PPOConfig().value_warmup_steps}
