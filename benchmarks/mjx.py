@@ -7,7 +7,8 @@ impulse metric at every step), ``--steps`` steps in one jitted ``lax.scan``,
 vmapped over the batch; compile time is reported apart. The same with the
 policy's joint-level controller (projection, network, filter, one IK step per
 control step) at ``--policy-batch`` (default the largest) when ``--run`` is
-given. CPU MuJoCo: one environment stepped in a Python loop (``mj_step`` alone,
+given; with ``--filter-variants`` also without the action filter's fallback
+and without the filter (what they cost). CPU MuJoCo: one environment stepped in a Python loop (``mj_step`` alone,
 and with the same contact-force readout) through the same pushed falls (the
 largest batch's first ones: each pushed for 0.1 s, not timed, then ``--steps``
 steps, until ``--cpu-steps`` steps are timed). IK: ``ik.solve`` (60
@@ -96,7 +97,7 @@ def throughput_row(controller: str, batch: int, steps: int, fn, *args) -> dict:
     _, again = _timed(fn, *args)
     row = {"batch": batch, "controller": controller, "first_call_s": first, "compile_s": first - again, "run_s": again,
            "steps_per_s": batch * steps / again}
-    print(f"batch {batch:5d} {controller + ':':10} {row['steps_per_s']:12.0f} steps/s (compile {row['compile_s']:.1f} s)",
+    print(f"batch {batch:5d} {controller + ':':22} {row['steps_per_s']:12.0f} steps/s (compile {row['compile_s']:.1f} s)",
           flush=True)
     return row
 
@@ -171,6 +172,9 @@ def main() -> None:
     ap.add_argument("--cache-dir", default="", help="cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)")
     ap.add_argument("--random-falls", type=int, default=0, help="time the randomised set of this many falls")
     ap.add_argument("--cpu-falls", type=int, default=10, help="CPU MuJoCo falls timed for the randomised set's row")
+    ap.add_argument("--filter-variants", action="store_true",
+                    help="with --run: also time the policy controller without the action filter's fallback, and without "
+                         "the filter")
     ap.add_argument("--finetune-falls", type=int, default=0, help="with --run: time a fine-tuning iteration of this many falls")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
@@ -222,9 +226,17 @@ def main() -> None:
         sims, _ = falls.push_phase(scene, stance, push)
         cs = jax.vmap(lambda x: triangle_state(kin, x, jnp.zeros(1, jnp.int32), -jnp.ones(1, jnp.int32), jnp.zeros((1, 3))))(
             jnp.asarray(scene.stance_qpos)[stance])
-        inputs = PolicyInputs(net=exp.net, model=exp.model, params=run.params, kin=kin)
-        run_policy = lambda s, c: falls.max_window_impulses(scene, policy_control, s, c, args.steps, inputs)  # noqa: E731
-        report["rows"].append(throughput_row("policy", b, args.steps, run_policy, sims, cs))
+        af = exp.net.action_filter
+        variants = [("policy", exp.net)]
+        if args.filter_variants:  # what the action filter and its fallback cost the controller
+            variants += [("policy, no fallback", exp.net.replace(action_filter=dataclasses.replace(af, fallback=False))),
+                         ("policy, no filter",
+                          exp.net.replace(action_filter=dataclasses.replace(af, window=0.0, fallback=False)))]
+        for name, net in variants:
+            inputs = PolicyInputs(net=net, model=exp.model, params=run.params, kin=kin)
+            run_policy = lambda s, c, inputs=inputs: falls.max_window_impulses(  # noqa: E731
+                scene, policy_control, s, c, args.steps, inputs)
+            report["rows"].append(throughput_row(name, b, args.steps, run_policy, sims, cs))
     if args.random_falls:
         report["random_set"] = random_set_row(scene, args.random_falls, args.cpu_falls)
     if run and args.finetune_falls:
