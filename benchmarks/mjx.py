@@ -8,10 +8,11 @@ vmapped over the batch; compile time is reported apart. The same with the
 policy's joint-level controller (projection, network, filter, one IK step per
 control step) at ``--policy-batch`` (default the largest) when ``--run`` is
 given; with ``--filter-variants`` also without the action filter's fallback
-and without the filter (what they cost). CPU MuJoCo: one environment stepped in a Python loop (``mj_step`` alone,
-and with the same contact-force readout) through the same pushed falls (the
-largest batch's first ones: each pushed for 0.1 s, not timed, then ``--steps``
-steps, until ``--cpu-steps`` steps are timed). IK: ``ik.solve`` (60
+and without the filter (what they cost). CPU MuJoCo: one environment stepped
+in a Python loop (``mj_step`` alone, and with the same contact-force readout)
+through the same pushed falls (the largest batch's first ones: each pushed for
+0.1 s, not timed, then ``--steps`` steps, until ``--cpu-steps`` steps are
+timed). IK: ``ik.solve`` (60
 damped-least-squares iterations) for one target; policy query: projection +
 network + filter + the triangle + ``ik.solve``. The scene is the run's
 (``--run``) or the quick preset's experiment's (``fallmace.experiment``).

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 from fallmace.config import RandomFallsConfig, _check
 
@@ -31,9 +32,9 @@ class EnvConfig:
     head_contact_weight: float = 0.0
     """Cost (N s per N s) of the head part's floor contact (robot.toml's "head": the head and chest on the
     BioloidGP): the rises of its largest 20 ms impulse window, as train_reflex.py's --head-contact-weight."""
-    pitch_limit: float = 3.1416
+    pitch_limit: float = math.pi
     """Torso pitch (rad, from upright, forward positive; ``rollout.FallSim.max_pitch``) past which ``pitch_weight``
-    charges (pi: upside down)."""
+    charges (pi: upside down, ``rollout.TUMBLE_PITCH``)."""
     pitch_weight: float = 0.0
     """Cost (N s per rad) of the rise of the torso's running maximum pitch past ``pitch_limit``: a dense lead-up to
     ``tumble_penalty``, which charges only once the fall has gone over the head (train_reflex.py's --pitch-weight)."""
