@@ -1,4 +1,5 @@
-"""The full-body sweep under controller and stance variants: the figures behind the choices in docs/body.md.
+"""The full-body sweep under controller and stance variants: the figures behind the choices in docs/body.md
+(recorded in docs/log/body.md).
 
     python benchmarks/variants.py RUN_DIR [--controllers unplanned dp policy] [--settle stance hold arms legs]
                                           [--arms forward down] [--last-parts hands] [--brace on off]

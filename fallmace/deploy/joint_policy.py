@@ -57,13 +57,13 @@ larger push, tilting past 5 degrees within 0.3 s (docs/rl.md, "Guards")."""
 
 FILTER_TAU = 0.15
 """The target filter's default time constant (s): chosen on the sweep and on 48 randomised falls (seed 7), and
-checked on other falls (docs/rl.md, "Guards" and "The head-cost policy")."""
+checked on other falls (docs/rl.md, "Guards"; docs/log/rl.md, "Guards" and "The head-cost policy")."""
 
 FILTER_FROM = "landing"
 """When the target filter starts by default: ``"landing"``, once a landing part is the current contact (after the
 impacts that the policy times; the fewest head and chest landings), or ``"onset"``, with the policy's first query
 (a slower onset motion: about 40% lower head peaks for the head-cost policy, at more impulse and more chest
-landings; docs/rl.md, "The head-cost policy")."""
+landings; docs/log/rl.md, "The head-cost policy")."""
 
 FILTER_FROM_CHOICES = ("onset", "landing")
 

@@ -41,7 +41,7 @@ class EnvConfig:
     filter_tau: float = 0.0
     """Time constant (s) of a first-order low-pass filter on the joint targets, from the first control step on (0:
     none): the policy learns with the smoothed servo commands it then always runs with (its export records it;
-    docs/rl.md, "The smooth policy")."""
+    docs/rl.md, "The environment"; docs/log/rl.md, "The smooth policy")."""
     settle_speed: float = 0.05
     """The episode ends once every joint moves slower than this after the push (rad/s, m/s): the fall is over."""
     random: RandomFallsConfig = RandomFallsConfig()
