@@ -5,6 +5,7 @@ Tests and workers that need the wired pieces build them with ``fallmace.experime
 import pathlib
 
 import pytest
+from tiers import TEST_CACHE, mark_slow, shared_build, slow_fixture
 
 from fallmace.infra.runtime import prepare_mjx_process, release_compiled_code
 
@@ -15,6 +16,12 @@ prepare_mjx_process(ROOT / ".cache" / "jax")  # $JAX_COMPILATION_CACHE_DIR first
 def _in_worker(config) -> bool:
     """Whether this process is one of pytest-xdist's workers (the suite then runs in several processes)."""
     return hasattr(config, "workerinput")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """The tiers (``tiers.py``): mark the slow tests before ``-m`` selects among them."""
+    mark_slow(items)
 
 
 def pytest_collection_finish(session):
@@ -78,7 +85,7 @@ def pytest_terminal_summary(terminalreporter, config):
                                     f"vm.max_map_count, 65,530 by default)")
 
 
-@pytest.fixture
+@slow_fixture
 def scale_job(request):
     """The background job of the requesting test, started early (``pytest_collection_finish``, ``tiny_run``) or, in a
     pytest-xdist worker, now."""
@@ -103,8 +110,11 @@ def spec():
 
 
 @pytest.fixture(scope="session")
-def table_cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("tables")
+def table_cache():
+    """The tests' cache of derived tables, shared by every worker process and both tiers (``tiers.TEST_CACHE``): the
+    tables are keyed by the numbers they derive from, so a stale one is never read (``model.feasibility``)."""
+    TEST_CACHE.mkdir(parents=True, exist_ok=True)
+    return TEST_CACHE / "tables"
 
 
 @pytest.fixture(scope="session")
@@ -138,17 +148,25 @@ def kin(scene):
     return ik.make_kinematics(scene)
 
 
-@pytest.fixture(scope="session")
+@slow_fixture(scope="session")
 def tiny_run(tmp_path_factory, table_cache, request):
     """A 4-iteration train.py run on the quick preset: (run directory, its parent), shared by the training and eval
-    tests. Once it has cached the quick preset's tables, the two-process scale test's job starts on them."""
+    tests. Trained once per source tree and machine (``tiers.shared_build``: every worker process and both tiers take
+    it from the tests' cache, keyed by the package's source and the settings), each session gets its own copy. Once
+    it has cached the quick preset's tables, the two-process scale test's job starts on them."""
+    import shutil
+
     import scale_jobs
 
     import train
 
+    def build(out):
+        args = [*scale_jobs.TINY, "--out-dir", str(out), "--run-name", "full", "--cache-dir", str(table_cache)]
+        train.main(train.parse_cli(args))
+
+    cached = shared_build("tiny_run", [*scale_jobs.TINY, str(table_cache)], build)
     out = tmp_path_factory.mktemp("runs")
-    args = [*scale_jobs.TINY, "--out-dir", str(out), "--run-name", "full", "--cache-dir", str(table_cache)]
-    run_dir = train.main(train.parse_cli(args))
+    run_dir = pathlib.Path(shutil.copytree(cached / "full", out / "full"))
     if scale_jobs.DISTRIBUTED in getattr(request.config, "scale_selected", ()):
         tmp, jobs = request.config.scale_jobs
         jobs[scale_jobs.DISTRIBUTED] = scale_jobs.start_distributed(tmp / scale_jobs.DISTRIBUTED, table_cache)

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from tiers import slow_fixture
 
 from fallmace.body import contacts, falls, ik, reference
 from fallmace.body.projection import project
@@ -99,7 +100,7 @@ def test_impulse_metric_on_a_synthetic_force_trace():
     assert float(meter.max_part_window[0]) == pytest.approx(0.3, rel=1e-4)
 
 
-@pytest.fixture(scope="module")
+@slow_fixture(scope="module")
 def one_foot_push(scene, spec):
     stance = jnp.asarray([spec.stance_index("one_foot")])
     sims, s0 = falls.push_phase(scene, stance, jnp.asarray([6.0]))

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiers import slow_fixture
 
 from fallmace.config import DPConfig
 from fallmace.model import abstract as ab
@@ -23,7 +24,7 @@ def coarse_model(model):
     return model.replace(dt=DT, n_substeps=int(round(1.0 / DT)) + 1)
 
 
-@pytest.fixture(scope="module")
+@slow_fixture(scope="module")
 def full_planners(model, tables, tmp_path_factory):
     """Planners of the whole robot (every contact, 5 ms steps) on the COARSE grid, tables filled by each method."""
     cache = tmp_path_factory.mktemp("full-dp")
@@ -212,6 +213,7 @@ def test_finer_nested_grid_is_never_worse(spec, tables, coarse_model, tmp_path):
     assert (fine_v <= coarse_v + 1e-6).all()
 
 
+@pytest.mark.slow
 def test_one_foot_stepping_then_more_contacts(spec, tables, model, tmp_path):
     """2015: a small push is stopped by one step; 3 rad/s needs the swing foot and more (here: heel, then toe)."""
     config = DPConfig(n_rdot=11, n_theta2=11, n_theta1=16, n_dtheta1=15, n_r1=5, batch=128, table_method="exact")

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from tiers import slow_fixture
 
 import eval as eval_cli
 from fallmace import paper
@@ -16,7 +17,7 @@ OUTPUTS = ("summary.json", "cases.csv", "reward_histogram.png", "impulse_vs_dthe
            "sweep.csv", "sweep.png", "tail.csv")
 
 
-@pytest.fixture(scope="module")
+@slow_fixture(scope="module")
 def evaluated(tiny_run, table_cache):
     run_dir, _ = tiny_run
     eval_dir = eval_cli.main(eval_cli.parse_cli([str(run_dir), "--n-cases", "40", "--stance-cases", "40", "--sweep",

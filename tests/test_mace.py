@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from fallmace.config import LearnerConfig
+from fallmace.infra import sharding
 from fallmace.learning import learner, mace
 from fallmace.model.abstract import action_box
 from fallmace.model.initial import make_start_distribution, sample_initial_states
@@ -196,6 +197,7 @@ def test_the_fallback_never_keeps_a_torso_impact_that_another_expert_avoids(net,
     assert bad.sum() < bad0.sum()
 
 
+@pytest.mark.slow
 def test_the_rescue_finds_a_safe_action_where_no_expert_has_one(net, params, spec, model, tmp_path):
     """Where no successor's filtered action is safe, the rescue searches every successor's whole box: its choice is
     safe wherever some candidate of the grid is, and it is the candidate of the highest one-step value (brute force
@@ -241,3 +243,55 @@ def test_the_rescue_finds_a_safe_action_where_no_expert_has_one(net, params, spe
     np_part, np_action = Policy.load(path)(n.c1, n.theta1, n.dtheta1, n.r1, n.dr1, n.t)
     same = (np_part == np.asarray(part)) & np.all(np.abs(np_action - np.asarray(action.as_array())) < 1e-4, -1)
     assert same[rescuable].mean() >= 0.97, same[rescuable].mean()  # float32 against float64 near ties may differ
+
+
+def test_one_learning_update_fits_the_critic_and_moves_the_actor_toward_positive_td_actions(net, params, spec, model):
+    """Algorithm 1's learning half (``learner.update``, one jitted call, no rollouts) on 64 hand-made terminal tuples
+    (done, so the TD target is the reward itself): 300 critic steps cut the critic's squared error on them to under a
+    fifth of the untrained network's (measured: 0.448 -> 0.013), and 300 actor steps bring the chosen experts' actions
+    at least 15% closer to the taken ones on the tuples whose TD error is positive (measured: 24%, on 53 of the 64).
+    A real gradient step of the trainer, without the rollouts' compile."""
+    import dataclasses
+
+    s = random_states(spec, 64, seed=11)
+    succ = np.asarray(spec.successors)[np.asarray(s.c1), : spec.n_experts]
+    rng = np.random.default_rng(2)
+    c = jnp.asarray([rng.choice(np.flatnonzero(row)) if row.any() else 0 for row in succ], jnp.int32)
+    lo, hi = (np.asarray(x) for x in action_box(model, s.c1, c))
+    a = jnp.asarray(lo + rng.uniform(0.2, 0.8, lo.shape) * (hi - lo), jnp.float32)
+    r = jnp.asarray(rng.uniform(0.3, 1.0, 64), jnp.float32)
+    done = jnp.ones(64, bool)
+    tuples = {"action": np.asarray(a), "part": np.asarray(c), "reward": np.asarray(r), "done": np.asarray(done)}
+    for f in ("c1", "theta1", "dtheta1", "r1", "dr1", "t"):
+        tuples[f"s_{f}"] = tuples[f"next_{f}"] = np.asarray(getattr(s, f))
+    config = dataclasses.replace(LearnerConfig(), critic_updates=300, actor_updates=300, minibatch=32, buffer_size=64,
+                                 learning_rate=1e-3)
+    ts = learner.init_state(net, config, jax.random.key(3), tuples)
+    batch = (s, a, c, r, s, done)
+    err = lambda p: float(learner.critic_loss(p["critic"], net, model, config, ts.target_critic, batch))  # noqa: E731
+
+    def actor_gap(p):
+        raw = np.asarray(net.actors.apply({"params": p["actor"]}, net.features(s)))[np.arange(64), np.asarray(c)]
+        pred = lo + (np.tanh(raw) + 1) / 2 * (hi - lo)
+        return np.abs(pred - np.asarray(a)).sum(1)
+
+    positive = np.asarray(r) > np.asarray(jnp.max(mace.masked_values(model, net, ts.params["critic"], s), -1))
+    mesh = sharding.make_mesh()
+    new, metrics = jax.jit(lambda ts, k1, k2: learner.update(net, model, config, mesh, ts, _no_transitions(s), k1, k2))(
+        ts, jax.random.key(4), jax.random.key(5))
+    assert int(new.iteration) == 1 and int(new.critic_steps) == 300 and int(new.buffer.size) == 64
+    assert np.isfinite(float(metrics["critic_loss"])) and np.isfinite(float(metrics["actor_loss"]))
+    assert err(new.params) < 0.2 * err(ts.params), (err(ts.params), err(new.params))
+    assert positive.sum() >= 8  # the rule has tuples to learn from
+    before, after = actor_gap(ts.params)[positive], actor_gap(new.params)[positive]
+    assert after.mean() < 0.85 * before.mean(), (before.mean(), after.mean())
+
+
+def _no_transitions(s):
+    """A ``Transitions`` record of one contact for each state in ``s``, none of them valid (nothing joins the buffer)."""
+    from fallmace.model.fall import Transitions
+
+    one = jax.tree.map(lambda x: x[None], s)
+    n = s.c1.shape[0]
+    return Transitions(s=one, action=jnp.zeros((1, n, 3)), part=jnp.zeros((1, n), jnp.int32), reward=jnp.zeros((1, n)),
+                       next=one, done=jnp.zeros((1, n), bool), valid=jnp.zeros((1, n), bool))

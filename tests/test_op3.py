@@ -96,6 +96,7 @@ def test_mirrored_groups_give_mirrored_arms(op3, mj_model):
         np.testing.assert_allclose(d.site_xpos[left][[0, 2]], d.site_xpos[right][[0, 2]], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_mjx_matches_cpu_mujoco_on_a_pushed_fall(mj_model, op3):
     """Unbalanced, pushed on the back with the BioloidGP's 5 N times push_scale for 0.1 s, 0.2 s of MJX (float32)
     against CPU MuJoCo (float64), the stance held: the two agree on the pose until the first impact."""
@@ -131,6 +132,7 @@ def test_mjx_matches_cpu_mujoco_on_a_pushed_fall(mj_model, op3):
     np.testing.assert_allclose(np.asarray(dx.qpos), d.qpos, atol=5e-3)
 
 
+@pytest.mark.slow
 def test_a_quick_training_run_on_op3_finishes(tmp_path):
     import scale_jobs
 

@@ -9,6 +9,7 @@ import pytest
 
 from fallmace.body import falls, reflex
 from fallmace.body import reflex_search as rs
+from fallmace.body.rollout import BATCH_POSITION_RTOL as POSITION_RTOL
 
 
 def _table(scene, kin, value: float, delays=(0.0, 0.1), trigger: str = "time") -> reflex.Reflex:
@@ -219,6 +220,7 @@ def test_the_numpy_schedule_gives_the_controllers_targets(scene, kin, tmp_path):
 # --- the controller in MJX ----------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_the_reflex_waits_for_the_fall_and_zero_offsets_are_unplanned(scene, kin):
     """A reflex with no offsets is Unplanned (to float32 rounding: 4e-6 N s on the 6 N fall); a large one changes
     nothing where the push does not topple the robot (two feet, 1 N: the detector never fires) and changes the fall
@@ -248,6 +250,7 @@ def test_the_reflex_waits_for_the_fall_and_zero_offsets_are_unplanned(scene, kin
     np.testing.assert_allclose(got[6], got[3], rtol=1e-5)  # push times already past
 
 
+@pytest.mark.slow
 def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, capsys):
     """train_reflex.py on one fixed fall per stance, 6 candidates, 2 iterations then resumed to 3: every file, one
     metrics line per iteration across the resume, and the schedule kept lowers the falls' mean cost against
@@ -294,10 +297,33 @@ def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, caps
 
     copies = [str(run)] + [str(shutil.copytree(run, tmp_path / f"copy{i}")) for i in range(5)]
     merged = mr.merge(mr.MergeReflexConfig(runs=tuple(copies), out=str(tmp_path / "merged"), remeasure=True))
+    # Identical schedules at six rows of one batch: their costs agree within the position effect (docs/reflex.md,
+    # "Batch position"), far inside the merge's tolerance, which therefore keeps the earliest run for every stance.
+    costs = np.asarray([merged["selection_cost"][c] for c in copies])
+    np.testing.assert_allclose(costs, np.broadcast_to(costs[0], costs.shape), rtol=POSITION_RTOL)
     assert merged["sources"] == [str(run)] * 3
     for key in ("max_impulse", "head_peak_g"):
-        np.testing.assert_allclose(merged["validation_reflex"][key], summary["validation_reflex"][key], rtol=1e-5)
+        np.testing.assert_allclose(merged["validation_reflex"][key], summary["validation_reflex"][key],
+                                   rtol=POSITION_RTOL)
     assert merged["validation_reflex"]["tumbles"] == summary["validation_reflex"]["tumbles"]
+
+
+def test_the_merge_takes_the_earliest_run_within_its_tolerance():
+    """``merge_reflex.pick_runs``: per stance the earliest run whose cost is within the relative tolerance of the
+    lowest; a later run wins only by more than it; tolerance 0 is the plain minimum; the close calls are listed."""
+    from fallmace.apps import merge_reflex as mr
+
+    costs = np.array([[1.010, 0.50, 0.80],
+                      [0.990, 0.40, 0.80],
+                      [0.985, 0.45, 0.70]])
+    pick, close = mr.pick_runs(costs, 0.02)  # stance 0: 0.99 and 0.985 within 2% of 0.985, 1.01 not
+    assert pick.tolist() == [1, 1, 2] and close == [[2], [], []]
+    pick, close = mr.pick_runs(costs, 0.0)
+    assert pick.tolist() == [2, 1, 2] and close == [[], [], []]
+    pick, _ = mr.pick_runs(np.array([[0.5, 0.5], [0.5, 0.5]]), 0.0)  # an exact tie: the earliest
+    assert pick.tolist() == [0, 0]
+    with pytest.raises(ValueError, match=r"MergeReflexConfig.tolerance must be in \[0.0, 0.5\]"):
+        mr.MergeReflexConfig(runs=("a", "b"), out="c", tolerance=0.6)
 
 
 def test_merge_takes_each_stance_from_the_run_best_on_the_shared_validation_falls(scene, kin, tmp_path):

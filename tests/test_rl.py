@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiers import slow_fixture
 
 from fallmace.body import falls
 from fallmace.rl.config import PPO_PRESETS, EnvConfig
@@ -34,7 +35,7 @@ def env(scene):
     return FallEnv(scene, QUICK.env)
 
 
-@pytest.fixture(scope="module")
+@slow_fixture(scope="module")
 def tiny_trainer(env):
     """``jaxppo.Trainer`` at ``TINY``: its jitted reset, rollout and update, compiled once for the module's tests."""
     from fallmace.rl import jaxppo
@@ -58,6 +59,7 @@ def test_push_direction_turns_the_push_about_the_vertical(scene):
     assert np.count_nonzero(np.abs(w).sum(1)) == 1  # on the push body alone
 
 
+@pytest.mark.slow
 def test_random_push_angles_cover_the_range_and_leave_the_forward_draws_alone(scene):
     from fallmace.config import RandomFallsConfig
 
@@ -371,7 +373,7 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
     fake = types.SimpleNamespace(experiment=types.SimpleNamespace(body=types.SimpleNamespace(scene=scene), spec=scene.spec))
     defaults = {f.name: f.default for f in dataclasses.fields(EvalConfig)
                 if f.name.startswith("joint_") and f.name != "joint_policy"}  # the guards' defaults
-    # The forward policy was trained on 4 s falls under a 0.15 s target filter (docs/rl.md, "The smooth policy"),
+    # The forward policy was trained on 4 s falls under a 0.15 s target filter (docs/rl.md, "The shipped policies"),
     # the any-direction one on 1.5 s falls without: the guard filter, once landed, is its.
     expected = {"robot": (4.0, "from its first query, and held from 4 s."),
                 "robot:any": (1.5, "once landed, and held from 1.5 s.")}
@@ -395,6 +397,7 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
         joint_policy(fake, types.SimpleNamespace(**defaults, joint_policy="robot"))
 
 
+@pytest.mark.slow
 def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_pitch_past_the_limit(scene):
     """With ``head_contact_weight`` w and ``pitch_weight`` v, a fall's return is minus (its max 20 ms impulse + w x
     the head part's largest window + v x its torso's largest pitch past ``pitch_limit``): 8 N pushes held to the end
@@ -434,6 +437,7 @@ def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_p
     assert identity(PPOConfig(env=cfg))["env"]["pitch_weight"] == 1.5
 
 
+@pytest.mark.slow
 def test_the_guards_hold_the_stance_through_a_small_push_filter_the_targets_and_freeze_past_the_horizon(scene):
     """The shipped any-direction policy under its guards (``rl.controller``), two-feet falls pushed 1 N and 5 N, run in
     three spans of 0.2 s with the hold at 0.45 s (queries at 0.1 + k 0.02 s): the 1 N push, which the robot stands
@@ -541,6 +545,7 @@ def test_the_numpy_guarded_policy_holds_the_stance_then_queries_at_its_rate_then
     np.testing.assert_allclose(sent, first + a * (policy.targets(o2, start) - first))
 
 
+@pytest.mark.slow
 def test_a_policy_trained_under_a_target_filter_runs_with_it_and_eval_replays_its_return(scene, tmp_path):
     """``EnvConfig.filter_tau``: the servos get the policy's targets low-passed at every physics step from the first
     control step on. Its export records the filter, and the eval controller runs it from the first query with or
@@ -665,3 +670,50 @@ def test_value_warmup_holds_the_policy_then_restarts_the_optimiser(env, tiny_tra
         assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
     with pytest.raises(ValueError, match="value_warmup_steps needs trainer 'jax'"):
         dataclasses.replace(TINY, trainer="brax", value_warmup_steps=320)
+
+
+class _ReachEnv:
+    """A toy environment with ``FallEnv``'s interface and no physics engine: a point in the plane moves 0.2 x the
+    action per step; the reward is minus its distance to (0.5, -0.3); an episode is 8 steps. PPO's own gradient steps
+    are tested on it in the fast tier, where compiling MJX's step is too slow."""
+
+    observation_size, action_size, episode_steps = 2, 2, 8
+    goal = jnp.asarray([0.5, -0.3])
+
+    def reset(self, rng):
+        from fallmace.rl.env import State
+
+        x = jax.random.uniform(rng, (2,), minval=-1.0, maxval=1.0)
+        return State(pipeline_state=jnp.zeros((), jnp.int32), obs=x, reward=jnp.zeros(()), done=jnp.zeros(()),
+                     metrics={"distance": jnp.zeros(())})
+
+    def step(self, state, action):
+        x = state.obs + 0.2 * action
+        t = state.pipeline_state + 1
+        d = jnp.linalg.norm(x - self.goal)
+        return state.replace(pipeline_state=t, obs=x, reward=-d, done=(t >= self.episode_steps).astype(jnp.float32),
+                             metrics={"distance": d})
+
+
+def test_ppo_gradient_steps_teach_a_toy_reaching_task():
+    """``jaxppo.Trainer``'s rollouts, advantages and clipped-surrogate updates (the code that trains the fall policy)
+    on ``_ReachEnv``: 40 updates of 16 environments raise the deterministic policy's return on its fixed evaluation
+    starts by more than half the gap between the initial policy (which holds still) and a bound on the best it could
+    do (measured: -8.76 -> -2.57 against a bound of -1.81, 89% of the gap)."""
+    from fallmace.rl import jaxppo
+
+    cfg = dataclasses.replace(TINY, num_timesteps=40 * 320, learning_rate=3e-3, num_updates_per_batch=4,
+                              entropy_cost=0.0, reward_scaling=1.0, discounting=0.9)
+    env = _ReachEnv()
+    tr = jaxppo.Trainer(env, cfg)
+    starts = tr.eval_starts()
+    ts0 = jaxppo.init_state(env, cfg, jax.random.PRNGKey(0))
+    before = tr.evaluate(ts0, starts)["episode_reward"]
+    ts, mean_return = tr.run_updates(ts0, 40, pool=starts)
+    after = tr.evaluate(ts, starts)["episode_reward"]
+    # The best return: full speed toward the goal, then stay on it.
+    d0 = np.linalg.norm(np.asarray(starts.obs) - np.asarray(env.goal), axis=1)
+    steps = np.arange(1, env.episode_steps + 1)[:, None]
+    best = -np.maximum(d0[None] - 0.2 * np.sqrt(2) * steps, 0.0).sum(0).mean()  # |a_i| <= 1 per axis
+    assert int(ts.step) == 40 * tr.steps_per_update and np.isfinite(mean_return)
+    assert after - before > 0.5 * (best - before), (before, after, best)

@@ -125,6 +125,7 @@ def test_mismatched_or_corrupt_checkpoint_is_refused(full_run, tmp_path):
         load_checkpoint(bad, None, config.identity())
 
 
+@pytest.mark.slow
 def test_short_training_reaches_the_dp(tmp_path, table_cache):
     """80 iterations on the quick preset (seeded with 500 DP tuples): on 100 held-out states the policy beats the
     untrained one clearly and reaches 90% of the DP's mean reward with at most twice its mean max impulse."""

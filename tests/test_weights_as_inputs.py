@@ -3,12 +3,14 @@ checkpoint) reuses the compiled MJX rollout instead of recompiling it with its w
 
 import jax
 import numpy as np
+import pytest
 
 from fallmace.body import falls, ik
 from fallmace.body.scene import make_scene
 from fallmace.learning import mace
 
 
+@pytest.mark.slow
 def test_two_policies_compile_the_policy_rollout_once(spec, model):
     scene = make_scene(spec)
     kin = ik.make_kinematics(scene)

@@ -21,6 +21,7 @@ import pathlib
 
 import numpy as np
 
+from fallmace.body.rollout import BATCH_POSITION_RTOL
 from fallmace.config import _check
 
 SAME_FALLS = ("robot", "seed", "eval_falls", "random", "duration_s")
@@ -43,6 +44,11 @@ class MergeReflexConfig:
     head_contact_weight: float = 0.0
     """Cost (N s per N s) of the head part's mean largest 20 ms impulse (train_reflex.py's ``head_contact``), in the
     same cost; runs whose summary lacks the figure are then refused (unless ``remeasure``)."""
+    tolerance: float = BATCH_POSITION_RTOL
+    """Relative margin on the selection cost: each stance takes the earliest run (in ``runs``' order) whose cost is
+    within this fraction of the lowest, so a later run wins only by more than it. Identical schedules measured on the
+    same falls at different rows of one batch differ by rounding (docs/reflex.md, "Batch position"), far less than
+    this; 0 picks the plain minimum. The summary lists, per stance, the runs within the tolerance of the pick."""
     remeasure: bool = False
     """Measure every run's kept schedule on the shared validation falls now (one batched MJX rollout) instead of
     reading the figures from the runs' summaries: the same falls, the same code, every figure (runs older than the
@@ -57,6 +63,7 @@ class MergeReflexConfig:
         _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
         _check(n, "head_weight", self.head_weight, 0.0, 10.0)
         _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
+        _check(n, "tolerance", self.tolerance, 0.0, 0.5)
 
 
 def _read_run(run: pathlib.Path) -> tuple[dict, dict]:
@@ -87,6 +94,16 @@ def selection_costs(summary: dict, n_falls: int, cfg: MergeReflexConfig, where: 
     contact = np.asarray(v.get("head_contact", np.zeros(len(v["max_impulse"]))))
     return (np.asarray(v["max_impulse"]) + cfg.tumble_penalty * np.asarray(v["tumbles"]) / n_falls
             + cfg.head_weight * np.asarray(v["head_peak_g"]) + cfg.head_contact_weight * contact)
+
+
+def pick_runs(costs: np.ndarray, tolerance: float) -> tuple[np.ndarray, list[list[int]]]:
+    """(pick (S,), close (S lists)): per stance (column of ``costs`` (R, S), one row per run) the earliest run whose
+    cost is at most the lowest x (1 + ``tolerance``), and the runs other than the pick within that margin (the
+    stances decided within the tolerance, where rounding could have swapped the pick)."""
+    best = costs.min(0)
+    within = costs <= best + tolerance * np.abs(best)
+    pick = within.argmax(0)  # the first True of each column
+    return pick, [[int(r) for r in np.flatnonzero(within[:, s]) if r != pick[s]] for s in range(costs.shape[1])]
 
 
 def pad_keyframes(schedule, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -132,7 +149,7 @@ def merge(cfg: MergeReflexConfig) -> dict:
         for (_, summary), figures in zip(read, remeasure(first, schedules, k)):
             summary["validation_reflex"] = figures
     costs = np.stack([selection_costs(s, int(first["eval_falls"]), cfg, str(r)) for r, (_, s) in zip(runs, read)])
-    pick = costs.argmin(0)
+    pick, close = pick_runs(costs, cfg.tolerance)
     triggers = [reflex.stance_triggers(list(schedules[r].triggers), n_st)[s] for s, r in enumerate(pick)]
     poses = np.stack([pad_keyframes(schedules[r], k)[0][s] for s, r in enumerate(pick)])
     delays = np.stack([pad_keyframes(schedules[r], k)[1][s] for s, r in enumerate(pick)])
@@ -149,6 +166,7 @@ def merge(cfg: MergeReflexConfig) -> dict:
     unplanned = read[0][1]["validation_unplanned"]
     summary = {"stances": metas[0]["stances"], "sources": sources, "triggers": triggers,
                "selection_cost": {str(r): c.tolist() for r, c in zip(runs, costs)},
+               "tolerance": cfg.tolerance, "within_tolerance": [[str(runs[r]) for r in c] for c in close],
                "validation_unplanned": unplanned, "validation_reflex": figures,
                "reduction_vs_unplanned": [1 - r / u for r, u in zip(figures["max_impulse"], unplanned["max_impulse"])]}
     text = json.dumps(summary, indent=2) + "\n"
@@ -196,9 +214,10 @@ def main(cfg: MergeReflexConfig) -> dict:
         summary = merge(cfg)
     except ValueError as e:
         raise SystemExit(f"merge_reflex.py: {e}") from None
-    for name, src, trig, red in zip(summary["stances"], summary["sources"], summary["triggers"],
-                                    summary["reduction_vs_unplanned"]):
-        print(f"{name}: {src} ({trig} trigger), validation mean max impulse {-red:+.0%} against Unplanned")
+    for name, src, trig, red, close in zip(summary["stances"], summary["sources"], summary["triggers"],
+                                           summary["reduction_vs_unplanned"], summary["within_tolerance"]):
+        tie = f"; within {cfg.tolerance:.0%} of it: {', '.join(close)}" if close else ""
+        print(f"{name}: {src} ({trig} trigger), validation mean max impulse {-red:+.0%} against Unplanned{tie}")
     print(f"reflex: {pathlib.Path(cfg.out)}  (evaluate: python eval.py MACE_RUN --full-body --reflex {cfg.out})")
     return summary
 
