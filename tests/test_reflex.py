@@ -302,9 +302,12 @@ def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, caps
     costs = np.asarray([merged["selection_cost"][c] for c in copies])
     np.testing.assert_allclose(costs, np.broadcast_to(costs[0], costs.shape), rtol=POSITION_RTOL)
     assert merged["sources"] == [str(run)] * 3
-    for key in ("max_impulse", "head_peak_g"):
-        np.testing.assert_allclose(merged["validation_reflex"][key], summary["validation_reflex"][key],
-                                   rtol=POSITION_RTOL)
+    # The search measured the same falls in another batch: one fall's max impulse moves with its row by up to 0.3% on
+    # a CPU, its head peak by up to 2% (benchmarks/batch_position.py).
+    np.testing.assert_allclose(merged["validation_reflex"]["max_impulse"], summary["validation_reflex"]["max_impulse"],
+                               rtol=POSITION_RTOL)
+    np.testing.assert_allclose(merged["validation_reflex"]["head_peak_g"], summary["validation_reflex"]["head_peak_g"],
+                               rtol=2.5 * POSITION_RTOL)
     assert merged["validation_reflex"]["tumbles"] == summary["validation_reflex"]["tumbles"]
 
 
