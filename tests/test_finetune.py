@@ -142,3 +142,20 @@ def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run
     assert again["best_validation_max_impulse"] == pytest.approx(best)
     assert again["start_validation_max_impulse"] == pytest.approx(start)
     print(f"fine-tuning, tiny CPU setting: {start:.4f} -> {best:.4f} N s ({100 * (best / start - 1):+.1f}%)")
+
+
+def test_finetune_refuses_an_output_directory_another_writer_holds(tmp_path):
+    """finetune.py claims its output directory like the other trainers (``storage.DirectoryLock``): a held one is
+    refused by name before anything is read or written."""
+    from fallmace.apps import finetune as app
+    from fallmace.config import FinetuneConfig
+    from fallmace.infra.storage import DirectoryLock
+
+    held = DirectoryLock(tmp_path / "ft")
+    try:
+        cfg = FinetuneConfig(run_dir=tmp_path / "no-run", out=str(tmp_path / "ft"), progress=False)
+        with pytest.raises(SystemExit, match="ft is in use by"):
+            app.main(cfg)
+        assert sorted(p.name for p in (tmp_path / "ft").iterdir()) == [held.path.name]
+    finally:
+        held.release()

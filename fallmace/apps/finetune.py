@@ -26,23 +26,30 @@ def main(config: FinetuneConfig) -> dict:
     from fallmace.experiment import CONFIG_FILE, load_run
     from fallmace.infra.cli import write_config
     from fallmace.infra.runtime import prepare_mjx_process
+    from fallmace.infra.storage import DirectoryInUse, claim_directory
 
     out = output_dir(config)
     if out.resolve() == pathlib.Path(config.run_dir).resolve():
         raise SystemExit("finetune: --out must not be the run directory itself (its policy.npz would be replaced)")
-    if (out / CHECKPOINT).exists() and not config.resume:
-        raise SystemExit(f"{out} already holds a fine-tuning run; pass --resume or another --out")
     if config.resume and not (out / CHECKPOINT).exists():
         raise SystemExit(f"--resume: {out} holds no {CHECKPOINT}")
-    prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
     try:
-        run = load_run(config.run_dir)
-    except ValueError as e:
+        lock = claim_directory(out)  # one writer per run directory (docs/training.md), as the other trainers
+    except DirectoryInUse as e:
         raise SystemExit(f"finetune: {e}") from None
-    out.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(pathlib.Path(config.run_dir) / CONFIG_FILE, out / CONFIG_FILE)
-    write_config(config, out / "finetune.json")
-    summary = run_finetune(run, config, out)
+    try:
+        if (out / CHECKPOINT).exists() and not config.resume:
+            raise SystemExit(f"{out} already holds a fine-tuning run; pass --resume or another --out")
+        prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
+        try:
+            run = load_run(config.run_dir)
+        except ValueError as e:
+            raise SystemExit(f"finetune: {e}") from None
+        shutil.copyfile(pathlib.Path(config.run_dir) / CONFIG_FILE, out / CONFIG_FILE)
+        write_config(config, out / "finetune.json")
+        summary = run_finetune(run, config, out)
+    finally:
+        lock.release()
     print(f"validation falls' mean max impulse: {summary['start_validation_max_impulse']:.3f} N s (abstract-only) -> "
           f"{summary['best_validation_max_impulse']:.3f} N s (fine-tuned, iteration {summary['best_iteration']}); "
           f"tumbles {summary['start_validation_tumbles']:.0%} -> {summary['best_validation_tumbles']:.0%}")

@@ -101,12 +101,14 @@ def run_reflex(cfg: ReflexConfig, run_dir: pathlib.Path, resume: bool = False, l
 
     from fallmace.body import reflex, reflex_search
     from fallmace.infra.plots import reflex_curve
-    from fallmace.infra.storage import atomic_write
+    from fallmace.infra.storage import atomic_write, truncate_rows
 
     scene, kin = _scene_and_kinematics(cfg.robot)
     n_st, n_gr = len(scene.spec.stances), kin.lo.shape[0]
     n_params = cfg.keyframes * (n_gr + 1)
     state = load_checkpoint(run_dir, cfg, n_st, n_params) if resume else None
+    if state is not None:  # a row written after the checkpoint (a crash between the two) is done again: drop it
+        truncate_rows(run_dir / METRICS, "iteration", state.iteration)
     t0 = time.time()
     val = reflex_search.validation_falls(scene, cfg)  # pushed once: the baseline, the search and the kept schedule
     baseline = reflex_search.unplanned_validation(scene, cfg, val)

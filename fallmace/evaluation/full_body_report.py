@@ -152,8 +152,8 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bo
             log(f"filmstrips skipped: {why} "
                 f"(render them later where GL works: python -m fallmace.evaluation.full_body_report {out})")
             summary["filmstrips_skipped"] = why
-    (out / "full_body.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
-    (out / "full_body.md").write_text(markdown(summary))
+    _write_text(out / "full_body.json", json.dumps(summary, indent=2, default=float) + "\n")
+    _write_text(out / "full_body.md", markdown(summary))
     log(terminal(summary))
     return summary
 
@@ -381,9 +381,16 @@ def main(argv=None) -> None:
     if summary_path.is_file():
         summary = json.loads(summary_path.read_text())
         summary["filmstrips"], _ = names, summary.pop("filmstrips_skipped", None)
-        summary_path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
-        (out / "full_body.md").write_text(markdown(summary))
+        _write_text(summary_path, json.dumps(summary, indent=2, default=float) + "\n")
+        _write_text(out / "full_body.md", markdown(summary))
     print("\n".join(str(out / n) for n in names))
+
+
+def _write_text(path: pathlib.Path, text: str) -> None:
+    """``text`` into ``path`` atomically (``storage.atomic_write``): a reader never sees half a report."""
+    from fallmace.infra.storage import atomic_write
+
+    atomic_write(path, lambda f: f.write(text.encode()))
 
 
 if __name__ == "__main__":

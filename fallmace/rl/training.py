@@ -234,7 +234,8 @@ def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=pri
                "unplanned_eval_mean_max_impulse": rows[0].get("unplanned_episode_max_impulse") if rows else None,
                "control_hz": cfg.env.control_hz, "episode_steps": env.episode_steps,
                "observation_size": env.observation_size, "action_size": env.action_size}
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    text = json.dumps(summary, indent=2) + "\n"
+    atomic_write(run_dir / "summary.json", lambda f: f.write(text.encode()))
     return summary
 
 
