@@ -15,7 +15,7 @@ or the remainder), differently per CPU, and a fall amplifies a rounding differen
 (docs/reflex.md, "Batch position"). Prints, per set and controller, the largest and
 mean per-fall differences and the change of the set's mean: what any comparison of
 controllers or candidates measured in one batch must tolerate
-(``rollout.BATCH_POSITION_RTOL``).
+(``config.BATCH_POSITION_RTOL``).
 """
 
 from __future__ import annotations
@@ -97,9 +97,7 @@ def main() -> None:
             for shift in args.shifts:
                 order = np.roll(np.arange(n), shift)  # row i holds fall order[i]
                 got = run(scene, kin, table, controller, jax.tree.map(lambda x: x[order], start), args.duration_s)
-                back = {k: np.empty_like(v) for k, v in got.items()}
-                for k, v in got.items():
-                    back[k][order] = v
+                back = {k: v[np.argsort(order)] for k, v in got.items()}  # fall order again
                 r = {"set": name, "n": n, "controller": controller, "shift": shift, **compare(base, back)}
                 rows.append(r)
                 print(f"| {name} ({n}) | {controller} | {shift} | {r['falls_changed']} | {r['max_abs_Ns']:.2e} | "

@@ -17,6 +17,12 @@ from tyro.conf import Positional
 
 from fallmace import paper
 
+BATCH_POSITION_RTOL = 0.02
+"""Relative margin within which two figures of batched falls (a controller's mean max impulse, a candidate's cost)
+count as equal when comparing controllers or candidates. The same fall under the same controller at two rows of one
+batch can differ by rounding: XLA's vectorised loops treat rows by where they sit (a full SIMD block or the
+remainder), differently on different CPUs, and a fall amplifies the rounding (docs/reflex.md, "Batch position")."""
+
 
 def _check(cls_name: str, field: str, value: float, lo: float, hi: float, *, lo_open=False, hi_open=False) -> None:
     bad = (

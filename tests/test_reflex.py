@@ -9,7 +9,7 @@ import pytest
 
 from fallmace.body import falls, reflex
 from fallmace.body import reflex_search as rs
-from fallmace.body.rollout import BATCH_POSITION_RTOL as POSITION_RTOL
+from fallmace.config import BATCH_POSITION_RTOL as POSITION_RTOL
 
 
 def _table(scene, kin, value: float, delays=(0.0, 0.1), trigger: str = "time") -> reflex.Reflex:

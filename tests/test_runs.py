@@ -302,14 +302,15 @@ def test_one_cache_root(monkeypatch, tmp_path):
 
 
 def test_metrics_rows_past_the_checkpoint_are_dropped_on_resume(tmp_path):
-    """``storage.truncate_rows`` (train_reflex.py's resume): a metrics row appended after the last checkpoint (a crash
-    between the two writes) is dropped, so the iteration done again is logged once; the rest stay byte for byte."""
-    from fallmace.infra.storage import truncate_rows
+    """``training.truncate_metrics`` (train_reflex.py's resume, as train.py's and finetune.py's): a metrics row appended
+    after the last checkpoint (a crash between the two writes) is dropped, so the iteration done again is logged
+    once; the rest stay byte for byte."""
+    from fallmace.learning.training import truncate_metrics
 
     path = tmp_path / "metrics.jsonl"
     rows = [json.dumps({"iteration": i, "cost": 1.0 / i}) for i in (1, 2, 3)]
     path.write_text("".join(r + "\n" for r in rows))
-    assert truncate_rows(path, "iteration", 3) == 0 and path.read_text() == "".join(r + "\n" for r in rows)
-    assert truncate_rows(path, "iteration", 2) == 1
+    assert truncate_metrics(path, 3) == [1, 2, 3] and path.read_text() == "".join(r + "\n" for r in rows)
+    assert truncate_metrics(path, 2) == [1, 2]
     assert path.read_text() == rows[0] + "\n" + rows[1] + "\n" and not list(tmp_path.glob("*.tmp"))
-    assert truncate_rows(tmp_path / "none.jsonl", "iteration", 2) == 0
+    assert truncate_metrics(tmp_path / "none.jsonl", 2) == []

@@ -21,8 +21,7 @@ import pathlib
 
 import numpy as np
 
-from fallmace.body.rollout import BATCH_POSITION_RTOL
-from fallmace.config import _check
+from fallmace.config import BATCH_POSITION_RTOL, _check
 
 SAME_FALLS = ("robot", "seed", "eval_falls", "random", "duration_s")
 """The fields of the runs' configs that must agree for their validation falls to be the same falls."""
@@ -119,7 +118,7 @@ def merge(cfg: MergeReflexConfig) -> dict:
     """Choose each stance's schedule, write ``cfg.out``; returns its summary."""
     from fallmace.body import reflex
     from fallmace.infra.cli import write_config
-    from fallmace.infra.storage import atomic_write
+    from fallmace.infra.storage import atomic_write_text
 
     runs, out = [pathlib.Path(r) for r in cfg.runs], pathlib.Path(cfg.out)
     if (out / reflex.REFLEX_FILE).exists():
@@ -170,7 +169,7 @@ def merge(cfg: MergeReflexConfig) -> dict:
                "validation_unplanned": unplanned, "validation_reflex": figures,
                "reduction_vs_unplanned": [1 - r / u for r, u in zip(figures["max_impulse"], unplanned["max_impulse"])]}
     text = json.dumps(summary, indent=2) + "\n"
-    atomic_write(out / "summary.json", lambda f: f.write(text.encode()))
+    atomic_write_text(out / "summary.json", text)
     return summary
 
 

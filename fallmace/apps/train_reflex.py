@@ -101,14 +101,15 @@ def run_reflex(cfg: ReflexConfig, run_dir: pathlib.Path, resume: bool = False, l
 
     from fallmace.body import reflex, reflex_search
     from fallmace.infra.plots import reflex_curve
-    from fallmace.infra.storage import atomic_write, truncate_rows
+    from fallmace.infra.storage import atomic_write_text
+    from fallmace.learning.training import truncate_metrics
 
     scene, kin = _scene_and_kinematics(cfg.robot)
     n_st, n_gr = len(scene.spec.stances), kin.lo.shape[0]
     n_params = cfg.keyframes * (n_gr + 1)
     state = load_checkpoint(run_dir, cfg, n_st, n_params) if resume else None
     if state is not None:  # a row written after the checkpoint (a crash between the two) is done again: drop it
-        truncate_rows(run_dir / METRICS, "iteration", state.iteration)
+        truncate_metrics(run_dir / METRICS, state.iteration)
     t0 = time.time()
     val = reflex_search.validation_falls(scene, cfg)  # pushed once: the baseline, the search and the kept schedule
     baseline = reflex_search.unplanned_validation(scene, cfg, val)
@@ -145,7 +146,7 @@ def run_reflex(cfg: ReflexConfig, run_dir: pathlib.Path, resume: bool = False, l
                "validation_unplanned": baseline, "validation_reflex": kept,
                "reduction_vs_unplanned": [1 - r / u for r, u in zip(kept["max_impulse"], baseline["max_impulse"])]}
     text = json.dumps(summary, indent=2) + "\n"
-    atomic_write(run_dir / "summary.json", lambda f: f.write(text.encode()))
+    atomic_write_text(run_dir / "summary.json", text)
     return summary
 
 

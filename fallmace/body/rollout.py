@@ -79,13 +79,6 @@ TUMBLE_PITCH = math.pi
 """A fall tumbled (went over the head) when the torso's pitch passed this: upside down, past the vertical."""
 
 
-BATCH_POSITION_RTOL = 0.02
-"""Relative margin within which two figures of batched falls (a controller's mean max impulse, a candidate's cost)
-count as equal when comparing controllers or candidates. The same fall under the same controller at two rows of one
-batch can differ by rounding: XLA's vectorised loops treat rows by where they sit (a full SIMD block or the
-remainder), differently on different CPUs, and a fall amplifies the rounding (docs/reflex.md, "Batch position")."""
-
-
 def tumbled(max_pitch) -> jax.Array:
     """Whether a fall went over the robot's head: its torso pitched past upside down (``TUMBLE_PITCH``)."""
     return jnp.asarray(max_pitch) > TUMBLE_PITCH

@@ -18,6 +18,7 @@ from fallmace.evaluation import transfer
 from fallmace.evaluation.cases import write_csv
 from fallmace.infra import plots
 from fallmace.infra.runtime import release_compiled_code
+from fallmace.infra.storage import atomic_write_text
 from fallmace.model.initial import robot_cases, sweep_pushes
 
 TRACES = "traces_2017.npz"
@@ -152,8 +153,8 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bo
             log(f"filmstrips skipped: {why} "
                 f"(render them later where GL works: python -m fallmace.evaluation.full_body_report {out})")
             summary["filmstrips_skipped"] = why
-    _write_text(out / "full_body.json", json.dumps(summary, indent=2, default=float) + "\n")
-    _write_text(out / "full_body.md", markdown(summary))
+    atomic_write_text(out / "full_body.json", json.dumps(summary, indent=2, default=float) + "\n")
+    atomic_write_text(out / "full_body.md", markdown(summary))
     log(terminal(summary))
     return summary
 
@@ -381,16 +382,9 @@ def main(argv=None) -> None:
     if summary_path.is_file():
         summary = json.loads(summary_path.read_text())
         summary["filmstrips"], _ = names, summary.pop("filmstrips_skipped", None)
-        _write_text(summary_path, json.dumps(summary, indent=2, default=float) + "\n")
-        _write_text(out / "full_body.md", markdown(summary))
+        atomic_write_text(summary_path, json.dumps(summary, indent=2, default=float) + "\n")
+        atomic_write_text(out / "full_body.md", markdown(summary))
     print("\n".join(str(out / n) for n in names))
-
-
-def _write_text(path: pathlib.Path, text: str) -> None:
-    """``text`` into ``path`` atomically (``storage.atomic_write``): a reader never sees half a report."""
-    from fallmace.infra.storage import atomic_write
-
-    atomic_write(path, lambda f: f.write(text.encode()))
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ from fallmace.evaluation import compare as evaluation
 from fallmace.evaluation.cases import dp_tables_seconds, outside_domain, read_states, strategies, sweep, write_cases, write_csv
 from fallmace.experiment import TrainedRun
 from fallmace.infra import plots as report
-from fallmace.infra.storage import atomic_write
+from fallmace.infra.storage import atomic_write_text
 from fallmace.model.initial import fixed_states
 
 
@@ -75,11 +75,10 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
         a = body["sweep"]["all"]
         summary["full_body"] = {"mean_max_impulse": a["mean_max_impulse"], "tumbles": a["tumbles"],
                                 "policy_reduction_vs_unplanned": a["policy_reduction_vs_unplanned"], "n_falls": body["n_falls"]}
-    summary_text = json.dumps(summary, indent=2) + "\n"
-    atomic_write(out / "summary.json", lambda f: f.write(summary_text.encode()))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     text = (markdown(summary, strat, sweep_rows)
             + ("\nFull-body results: [full_body/full_body.md](full_body/full_body.md)\n" if body else ""))
-    atomic_write(out / "report.md", lambda f: f.write(text.encode()))
+    atomic_write_text(out / "report.md", text)
     log(terminal_table(summary, strat))
     log(f"outputs: {out}")
     return summary

@@ -40,10 +40,9 @@ def parse_plain(cls: type[T], args: Sequence[str] | None = None, description: st
 
 def write_config(config, path: pathlib.Path) -> None:
     """Write the resolved config as JSON (nested dataclasses become objects), atomically."""
-    from fallmace.infra.storage import atomic_write
+    from fallmace.infra.storage import atomic_write_text
 
-    text = json.dumps(dataclasses.asdict(config), indent=2, default=str) + "\n"
-    atomic_write(path, lambda f: f.write(text.encode()))
+    atomic_write_text(path, json.dumps(dataclasses.asdict(config), indent=2, default=str) + "\n")
 
 
 def given_fields(cls, args: Sequence[str]) -> set[str]:

@@ -53,20 +53,9 @@ def read_cache(path: pathlib.Path, key: str, what: str) -> dict | None:
         return None
 
 
-def truncate_rows(path: pathlib.Path, key: str, last: int) -> int:
-    """Keep the rows of the JSON-lines file ``path`` whose ``key`` is at most ``last`` (rewritten atomically; nothing
-    to do if the file is missing): on resume, the metrics rows a run wrote after its last checkpoint go, since the
-    run does that work again. Returns how many rows were dropped."""
-    import json
-
-    if not path.is_file():
-        return 0
-    rows = [line for line in path.read_text().splitlines() if line.strip()]
-    kept = [line for line in rows if json.loads(line)[key] <= last]
-    if len(kept) != len(rows):
-        text = "".join(line + "\n" for line in kept)
-        atomic_write(path, lambda f: f.write(text.encode()))
-    return len(rows) - len(kept)
+def atomic_write_text(path: pathlib.Path, text: str) -> None:
+    """``text`` into ``path`` (UTF-8) through ``atomic_write``: a reader never sees half a file."""
+    atomic_write(path, lambda f: f.write(text.encode()))
 
 
 def cache_root() -> pathlib.Path:

@@ -22,7 +22,7 @@ from flax import serialization
 from fallmace.body.scene import make_scene
 from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT, JointPolicy
 from fallmace.infra.export_format import export_writer
-from fallmace.infra.storage import atomic_write
+from fallmace.infra.storage import atomic_write, atomic_write_text
 from fallmace.learning.training import DeferredInterrupt
 from fallmace.model.robot import load_robot
 from fallmace.rl import jaxppo, ppo
@@ -234,8 +234,7 @@ def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=pri
                "unplanned_eval_mean_max_impulse": rows[0].get("unplanned_episode_max_impulse") if rows else None,
                "control_hz": cfg.env.control_hz, "episode_steps": env.episode_steps,
                "observation_size": env.observation_size, "action_size": env.action_size}
-    text = json.dumps(summary, indent=2) + "\n"
-    atomic_write(run_dir / "summary.json", lambda f: f.write(text.encode()))
+    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
