@@ -1,6 +1,6 @@
-"""Evaluate a trained run: ``python eval.py RUN_DIR [--full-body] [--sweep]`` (``--help`` lists every setting).
+"""Evaluate a run: ``python eval.py RUN_DIR [--full-body] [--sweep]`` (``--help`` lists every setting).
 
-The work is ``fallmace.apps.eval``; outside a checkout run ``fallmace-eval`` or ``python -m fallmace.apps.eval``.
+The same as ``fallmace eval`` (``fallmace.apps.eval``); ``fallmace --help`` lists every command.
 """
 
 from fallmace.apps.eval import cli, main, parse_cli  # noqa: F401  (main and parse_cli: for tests and scripts)

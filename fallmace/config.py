@@ -8,7 +8,6 @@ range is refused with a message that names the field and the range.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import pathlib
 from typing import Literal, get_args
@@ -322,30 +321,6 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be an integer in [{lo}, {hi}]; got {value!r}")
         return self
 
-    def identity(self) -> dict:
-        """The fields a checkpoint must share to be resumed (not paths, progress or the resume flag)."""
-        d = dataclasses.asdict(self)
-        for k in ("out_dir", "run_name", "resume", "cache_dir", "progress"):
-            d.pop(k)
-        return json.loads(json.dumps(d, default=str))
-
-
-RESUMABLE = ("learner.iterations",)
-"""The ``TrainConfig`` fields (dotted) that a resume may change: ``train.py --resume RUN --learner.iterations N``."""
-
-
-def drop_fields(config: dict, dotted: tuple[str, ...]) -> dict:
-    """A copy of the nested (JSON) dict ``config`` without the (dotted) keys ``dotted``."""
-    out = json.loads(json.dumps(config, default=str))
-    for name in dotted:
-        *path, last = name.split(".")
-        node = out
-        for k in path:
-            node = node.get(k) if isinstance(node, dict) else None
-        if isinstance(node, dict):
-            node.pop(last, None)
-    return out
-
 
 PRESETS = {
     "paper": ("the papers' settings (default)", TrainConfig()),
@@ -354,7 +329,7 @@ PRESETS = {
                           dp=DPConfig(n_rdot=5, n_theta2=7, n_theta1=16, n_dtheta1=15, n_r1=5, batch=128),
                           learner=LearnerConfig(iterations=20, eval_every=10, eval_states=50, checkpoint_every=10))),
 }
-"""train.py's ``--preset`` choices: (description, config)."""
+"""``fallmace train``'s ``--preset`` choices: (description, config)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -398,10 +373,12 @@ JointFilterFrom = Literal["landing", "onset"]
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    """eval.py: what to evaluate of a finished run, and where to write it."""
+    """``fallmace eval``: what to evaluate of a finished run, and where to write it."""
 
     run_dir: Positional[pathlib.Path]
-    """A run directory written by train.py (config.json and policy.npz)."""
+    """A run directory of any kind: a MACE run (``fallmace train``: config.json and policy.npz; the abstract
+    evaluation, and with --full-body the full robot), or a PPO or reflex run (``fallmace ppo``, ``fallmace reflex``,
+    ``fallmace merge-reflex``: with --full-body, its controller beside Unplanned)."""
     out: str = ""
     """Output directory (default: RUN_DIR/eval)."""
     states: str = ""
@@ -409,7 +386,7 @@ class EvalConfig:
     n_cases: int = 1000
     """Held-out states drawn from N0 when no --states file is given."""
     seed: int = paper.TEST_SEED
-    """Seed of the held-out states (train.py's final comparison uses 2018, its training curve 2017)."""
+    """Seed of the held-out states (``fallmace train``'s final comparison uses 2018, its training curve 2017)."""
     stance_cases: int = 1000
     """Held-out states drawn from each stance alone (N0's spread about it, seed ``seed``) for the tail table: the
     share of the policy's and the DP's falls that end on the torso, per stance (tail.csv); 0 skips it."""
@@ -425,11 +402,11 @@ class EvalConfig:
     """Pushes of the full-body sweep (N, on the back of the torso for 0.1 s); default 1, 2, ..., 8 N times the
     robot's push_scale (robot.toml; the BioloidGP's 1)."""
     finetuned: str = ""
-    """A fine-tuned run directory (finetune.py's output) whose policy the full-body evaluation runs beside the
+    """A fine-tuned run directory (``fallmace finetune``'s output) whose policy the full-body evaluation runs beside the
     abstract-only one (default: RUN_DIR/finetune where it holds a policy.npz; 'none': skip)."""
     joint_policy: str = ""
     """A joint-space policy that the full-body evaluation runs as a further controller: a run directory of
-    train_ppo.py (its joint_policy.npz), such a file, or 'robot' / 'robot:any' for the PPO policies that the robot
+    ``fallmace ppo`` (its joint_policy.npz), such a file, or 'robot' / 'robot:any' for the PPO policies that the robot
     folder ships (trained on forward pushes / on pushes from every direction)."""
     joint_guards: bool = True
     """Run the joint-space policy with its guards, as a robot runs it (docs/rl.md, "Guards"): the stance held until
@@ -444,9 +421,13 @@ class EvalConfig:
     joint_filter_from: JointFilterFrom = "landing"
     """When the target filter starts: landing (once a part other than a foot is the current contact) or onset
     (with the policy's first query: lower head peaks, more impulse and chest landings; docs/rl.md)."""
+    controllers: str = ""
+    """The full-body controllers, comma-separated, in their order (default: the run's own and Unplanned; a MACE run's
+    with --finetuned, --joint-policy and --reflex): unplanned, dp, mace, finetuned[:DIR], ppo:RUN, reflex:RUN (RUN a
+    run directory, its export, or robot / robot:any for the robot folder's own; fallmace.evaluation.controllers)."""
     reflex: str = ""
-    """A fall reflex that the full-body evaluation runs as a further controller: a train_reflex.py or merge_reflex.py
-    run directory, its reflex.npz, or "robot": the reflex the robot folder ships (robots/<name>/reflex.npz)."""
+    """A fall reflex that the full-body evaluation runs as a further controller: a ``fallmace reflex`` or
+    ``fallmace merge-reflex`` run directory, its reflex.npz, or "robot": the reflex the robot folder ships (robots/<name>/reflex.npz)."""
     random_falls: int = 0
     """Also this many randomised full-body falls (random_falls.csv; 1000 in docs/finetune.md, on a GPU)."""
     random_seed: int = paper.TEST_SEED
@@ -495,13 +476,13 @@ class EvalConfig:
 
 @dataclasses.dataclass(frozen=True)
 class FinetuneConfig:
-    """finetune.py: Algorithm 1 continued on full-body falls in MJX, from a trained run's policy
+    """``fallmace finetune``: Algorithm 1 continued on full-body falls in MJX, from a trained run's policy
     (``docs/finetune.md``). The learning fields mean what they mean in ``LearnerConfig``."""
 
     run_dir: Positional[pathlib.Path]
-    """A run directory written by train.py (config.json and policy.npz)."""
+    """A run directory written by ``fallmace train`` (config.json and policy.npz)."""
     out: str = ""
-    """Output directory (default: RUN_DIR/finetune); it becomes a run directory of its own that eval.py reads."""
+    """Output directory (default: RUN_DIR/finetune); it becomes a run directory of its own that ``fallmace eval`` reads."""
     resume: bool = False
     """Continue from the output directory's last checkpoint."""
     iterations: int = 30
@@ -510,7 +491,7 @@ class FinetuneConfig:
     """Full-body falls rolled out per iteration, randomised as ``random`` says."""
     random: RandomFallsConfig = RandomFallsConfig()
     settle: Literal["stance", "hold", "arms", "legs"] = "stance"
-    """The policy's pose where the abstract model ended the fall (as eval.py's --settle)."""
+    """The policy's pose where the abstract model ended the fall (as ``fallmace eval``'s --settle)."""
     duration_s: float = 1.5
     """Length of each fall from the push's start (s)."""
     temperature: float = 0.02
@@ -577,10 +558,3 @@ class FinetuneConfig:
                              actor_updates=self.actor_updates, minibatch=self.minibatch, buffer_size=self.buffer_size,
                              learning_rate=self.learning_rate, discount=self.discount, target_every=self.target_every,
                              action_noise=self.action_noise)
-
-    def identity(self) -> dict:
-        """The fields a checkpoint must share to be resumed."""
-        d = dataclasses.asdict(self)
-        for k in ("run_dir", "out", "resume", "progress"):
-            d.pop(k)
-        return json.loads(json.dumps(d, default=str))

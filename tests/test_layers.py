@@ -15,9 +15,9 @@ LAYERS = {
     "fallmace.planning": 2,
     "fallmace.learning": 3,
     "fallmace.body": 4,
-    "fallmace.experiment": 5, "fallmace.rl": 5,
+    "fallmace.experiment": 5, "fallmace.rl": 5, "fallmace.reflex": 5,
     "fallmace.evaluation": 6,
-    "fallmace.apps": 7,
+    "fallmace.apps": 7, "fallmace.__main__": 7,
 }
 DEPLOY_MAY_IMPORT = ("fallmace.deploy", "fallmace.infra.export_format", "fallmace.infra.state_domain")
 NOT_IN_DEPLOY = ("jax", "flax", "optax", "mujoco", "brax")

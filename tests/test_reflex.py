@@ -1,4 +1,4 @@
-"""The fall reflex (``body.reflex``) and its cross-entropy search (``body.reflex_search``, ``train_reflex.py``)."""
+"""The fall reflex (``reflex.controller``) and its cross-entropy search (``reflex.search``, ``fallmace reflex``)."""
 
 import dataclasses
 import json
@@ -7,9 +7,10 @@ import jax
 import numpy as np
 import pytest
 
-from fallmace.body import falls, reflex
-from fallmace.body import reflex_search as rs
+from fallmace.body import falls
 from fallmace.config import BATCH_POSITION_RTOL as POSITION_RTOL
+from fallmace.reflex import controller as reflex
+from fallmace.reflex import search as rs
 
 
 def _table(scene, kin, value: float, delays=(0.0, 0.1), trigger: str = "time") -> reflex.Reflex:
@@ -252,7 +253,7 @@ def test_the_reflex_waits_for_the_fall_and_zero_offsets_are_unplanned(scene, kin
 
 @pytest.mark.slow
 def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, capsys):
-    """train_reflex.py on one fixed fall per stance, 6 candidates, 2 iterations then resumed to 3: every file, one
+    """fallmace reflex on one fixed fall per stance, 6 candidates, 2 iterations then resumed to 3: every file, one
     metrics line per iteration across the resume, and the schedule kept lowers the falls' mean cost against
     Unplanned's (the zero reflex) by at least 10% (measured: docs/reflex.md). Then a checkpoint of
     another configuration is refused, a bad command-line value is refused by name, and eval.py's loader reads the
@@ -289,7 +290,7 @@ def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, caps
         fall_reflex(fake, types.SimpleNamespace(reflex=str(tmp_path / "none")))
     fake.experiment.spec = scene.spec  # "robot": the robot folder's shipped reflex
     assert np.asarray(fall_reflex(fake, types.SimpleNamespace(reflex="robot")).poses).shape == (3, 2, 8)
-    # merge_reflex.py --remeasure measures the kept schedules again on the shared validation falls: six copies of the
+    # fallmace merge-reflex --remeasure measures the kept schedules again on the shared validation falls: six copies of the
     # run (one batch of the search's own size, so its compiled rollout serves) give the search's own figures back.
     import shutil
 
@@ -330,7 +331,7 @@ def test_the_merge_takes_the_earliest_run_within_its_tolerance():
 
 
 def test_merge_takes_each_stance_from_the_run_best_on_the_shared_validation_falls(scene, kin, tmp_path):
-    """merge_reflex.py on two hand-made runs: per stance the schedule (and trigger) of the run with the lower cost
+    """fallmace merge-reflex on two hand-made runs: per stance the schedule (and trigger) of the run with the lower cost
     by the merge's own weights (hand-computed), the assembled file loads as one reflex; runs validated on other
     falls, an existing output, a missing file and too few runs are refused by name."""
     from fallmace.apps import merge_reflex as mr

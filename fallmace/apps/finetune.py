@@ -1,11 +1,11 @@
 """Fine-tune a trained policy on full-body falls in MJX (Algorithm 1 with MJX falls as the simulator).
 
-Reads a run directory written by train.py and writes RUN_DIR/finetune/ (or
---out), itself a run directory that eval.py reads: config.json (the run's),
-finetune.json (this command's settings), finetune_metrics.jsonl,
+Reads a run directory written by ``fallmace train`` and writes RUN_DIR/finetune/
+(or --out), itself a run directory that ``fallmace eval`` reads: config.json (the
+run's), finetune.json (this command's settings), finetune_metrics.jsonl,
 finetune_checkpoint.npz (--resume continues from it), policy.npz (the
 fine-tuned policy that did best on the validation falls), finetune_curve.png
-and finetune_summary.json. ``eval.py RUN_DIR --full-body`` then reports the
+and finetune_summary.json. ``fallmace eval RUN_DIR --full-body`` then reports the
 abstract-only and the fine-tuned policy side by side (docs/finetune.md).
 """
 
@@ -13,8 +13,11 @@ from __future__ import annotations
 
 import pathlib
 import shutil
+import sys
 
 from fallmace.config import FinetuneConfig
+
+PROG = "fallmace finetune"
 
 
 def output_dir(config: FinetuneConfig) -> pathlib.Path:
@@ -22,52 +25,51 @@ def output_dir(config: FinetuneConfig) -> pathlib.Path:
 
 
 def main(config: FinetuneConfig) -> dict:
-    from fallmace.body.finetune import CHECKPOINT, run_finetune
+    """Run (or resume) a fine-tuning; returns its summary. Bad input, a refused run directory or checkpoint exits
+    with one line."""
+    from fallmace.body.finetune import FINETUNE_RUN, run_finetune
     from fallmace.experiment import CONFIG_FILE, load_run
-    from fallmace.infra.cli import write_config
+    from fallmace.infra.run import RunDirectory
     from fallmace.infra.runtime import prepare_mjx_process
-    from fallmace.infra.storage import DirectoryInUse, claim_directory
+    from fallmace.infra.storage import DirectoryInUse
 
     out = output_dir(config)
     if out.resolve() == pathlib.Path(config.run_dir).resolve():
-        raise SystemExit("finetune: --out must not be the run directory itself (its policy.npz would be replaced)")
-    if config.resume and not (out / CHECKPOINT).exists():
-        raise SystemExit(f"--resume: {out} holds no {CHECKPOINT}")
+        raise SystemExit(f"{PROG}: --out must not be the run directory itself (its policy.npz would be replaced)")
     try:
-        lock = claim_directory(out)  # one writer per run directory (docs/training.md), as the other trainers
-    except DirectoryInUse as e:
-        raise SystemExit(f"finetune: {e}") from None
-    try:
-        if (out / CHECKPOINT).exists() and not config.resume:
-            raise SystemExit(f"{out} already holds a fine-tuning run; pass --resume or another --out")
-        prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
-        try:
-            run = load_run(config.run_dir)
-        except ValueError as e:
-            raise SystemExit(f"finetune: {e}") from None
-        shutil.copyfile(pathlib.Path(config.run_dir) / CONFIG_FILE, out / CONFIG_FILE)
-        write_config(config, out / "finetune.json")
-        summary = run_finetune(run, config, out)
-    finally:
-        lock.release()
+        with RunDirectory(FINETUNE_RUN, out, config, resume=config.resume) as run:
+            prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
+            trained = load_run(config.run_dir)
+            shutil.copyfile(pathlib.Path(config.run_dir) / CONFIG_FILE, out / CONFIG_FILE)
+            summary = run_finetune(trained, config, run)
+    except (ValueError, DirectoryInUse) as e:
+        raise SystemExit(f"{PROG}: {e}") from None
+    except KeyboardInterrupt:  # after the checkpoint that the loop wrote and logged
+        raise SystemExit(130) from None
     print(f"validation falls' mean max impulse: {summary['start_validation_max_impulse']:.3f} N s (abstract-only) -> "
           f"{summary['best_validation_max_impulse']:.3f} N s (fine-tuned, iteration {summary['best_iteration']}); "
           f"tumbles {summary['start_validation_tumbles']:.0%} -> {summary['best_validation_tumbles']:.0%}")
-    print(f"fine-tuned run directory: {out}  (evaluate: python eval.py {config.run_dir} --full-body)")
+    print(f"fine-tuned run directory: {out}  (evaluate: fallmace eval {config.run_dir} --full-body)")
     return summary
 
 
 def parse_cli(args=None) -> FinetuneConfig:
-    """``FinetuneConfig`` from the command line; a bad value exits with one line that names the field."""
-    from fallmace.infra.cli import parse_plain
+    """``FinetuneConfig`` from the command line; a bad value exits with one line that names the field. With
+    ``--resume``, the output directory's own settings, with the flags a resume may change."""
+    from fallmace.body.finetune import FINETUNE_RUN
+    from fallmace.infra.cli import given_fields, parse_plain
+    from fallmace.infra.run import RunError
 
-    return parse_plain(FinetuneConfig, args, __doc__, "finetune.py")
+    args = sys.argv[1:] if args is None else list(args)
+    config = parse_plain(FinetuneConfig, args, __doc__, PROG)
+    if not config.resume:
+        return config
+    try:
+        return FINETUNE_RUN.resume_config(output_dir(config), config, given_fields(FinetuneConfig, args))
+    except RunError as e:
+        raise SystemExit(f"{PROG}: {e}") from None
 
 
-def cli() -> None:
-    """The ``fallmace-finetune`` console script (same as ``python finetune.py``)."""
-    main(parse_cli())
-
-
-if __name__ == "__main__":
-    cli()
+def cli(args=None) -> None:
+    """``fallmace finetune``."""
+    main(parse_cli(args))

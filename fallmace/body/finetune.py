@@ -15,8 +15,6 @@ sharded over the devices like the rest.
 from __future__ import annotations
 
 import functools
-import json
-import pathlib
 import time
 
 import jax
@@ -31,10 +29,9 @@ from fallmace.body.scene import Scene
 from fallmace.config import FinetuneConfig
 from fallmace.infra import sharding
 from fallmace.infra.plots import finetune_curve
-from fallmace.infra.storage import atomic_write
+from fallmace.infra.run import RunDirectory, RunSpec, TrainLoop
 from fallmace.learning import learner, mace
-from fallmace.learning.checkpoint import export_policy, load_checkpoint, save_checkpoint
-from fallmace.learning.training import DeferredInterrupt, truncate_metrics
+from fallmace.learning.checkpoint import export_policy
 from fallmace.model.abstract import FallModel, reward
 from fallmace.model.fall import Transitions
 
@@ -165,14 +162,23 @@ def validation_falls(scene: Scene, config: FinetuneConfig, mesh):
     return sims, n
 
 
-def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> dict:
-    """Fine-tune ``run``'s policy (an ``experiment.TrainedRun``) as ``config`` says, into ``out``: metrics,
-    checkpoints (resumable), the best policy on the validation falls as ``policy.npz`` (rewritten whenever it
-    changes), a curve and a summary."""
-    exp, body = run.experiment, run.experiment.body
+FINETUNE_RUN = RunSpec(kind="finetune", config_cls=FinetuneConfig, command="fallmace finetune",
+                       volatile=("run_dir", "out", "resume", "progress"), resumable=("iterations",),
+                       location=("run_dir", "out"), config_file="finetune.json", checkpoint=CHECKPOINT,
+                       previous_checkpoint="finetune_checkpoint.prev.npz", metrics=METRICS, summary=SUMMARY)
+"""A fine-tuning run's lifecycle (``infra.run``); its files sit beside the source run's config.json (the run
+directory is one that eval.py reads), so they carry a ``finetune`` prefix."""
+
+
+def run_finetune(trained, config: FinetuneConfig, run: RunDirectory, log=print) -> dict:
+    """Fine-tune ``trained``'s policy (an ``experiment.TrainedRun``) as ``config`` says, in the run directory ``run``:
+    metrics, checkpoints (resumable), the best policy on the validation falls as ``policy.npz`` (rewritten whenever
+    it changes), a curve and a summary."""
+    exp, body = trained.experiment, trained.experiment.body
     scene, kin, net, model = body.scene, body.kin, exp.net, exp.model
+    out = run.path
     mesh = sharding.make_mesh()
-    step = make_iteration(Setting(scene=scene, kin=kin, net=net, config=config, mesh=mesh))
+    step_fn = make_iteration(Setting(scene=scene, kin=kin, net=net, config=config, mesh=mesh))
     pushed = {}  # the validation falls, pushed when first needed (a finished run's resume needs none)
     # Train on the validation falls themselves (fresh exploration each iteration), or on fresh randomised falls.
     fixed = (jax.tree.map(jnp.asarray, validation_starts(scene, config)),) if config.fixed_falls else ()
@@ -184,80 +190,53 @@ def run_finetune(run, config: FinetuneConfig, out: pathlib.Path, log=print) -> d
         n = pushed["n"]
         return float(np.mean(np.asarray(j)[:n])), float(np.mean(np.asarray(tumbles)[:n]))
 
-    ts = init_state(run.params, config)
-    ckpt, metrics_path = out / CHECKPOINT, out / METRICS
-    if config.resume:  # the starting policy's validation figures come from the checkpoint
-        (ts, best_params), extra = load_checkpoint(ckpt, (ts, jax.tree.map(np.asarray, ts.params)), config.identity())
-        best = extra["best"] | {"params": best_params}
+    ts = init_state(trained.params, config)
+    state = (ts, jax.tree.map(np.asarray, ts.params))  # the training state and the best parameters so far
+    prior_s = 0.0
+    if run.resumed:  # the starting policy's validation figures come from the checkpoint
+        state, _, extra = run.load(state)
+        best = extra["best"]
         start_score, start_tumbles = extra["start"]
-        log(f"resumed from {ckpt} at iteration {int(ts.iteration)}")
-    ts = place_state(ts, mesh)
-    if not config.resume:
-        start_score, start_tumbles = validate(ts.params)
-        best = {"score": start_score, "tumbles": start_tumbles, "iteration": 0,
-                "params": jax.tree.map(np.asarray, ts.params)}
-        metrics_path.unlink(missing_ok=True)
-        with metrics_path.open("a") as f:
-            f.write(json.dumps({"iteration": 0, "validation_max_impulse": start_score,
-                                "validation_tumbles": start_tumbles}) + "\n")
-    truncate_metrics(metrics_path, int(ts.iteration))
+        prior_s = float(extra.get("train_s", 0.0))
+        log(f"resumed from {out / CHECKPOINT} at iteration {int(state[0].iteration)}")
+    state = (place_state(state[0], mesh), state[1])
+    if not run.resumed:
+        start_score, start_tumbles = validate(state[0].params)
+        best = {"score": start_score, "tumbles": start_tumbles, "iteration": 0}
+        run.append_metrics({"iteration": 0, "validation_max_impulse": start_score, "validation_tumbles": start_tumbles})
+    run.truncate_metrics(int(state[0].iteration))
+    first_s = None
 
-    def checkpoint():
-        save_checkpoint(ckpt, (ts, best["params"]), config.identity(),
-                        {"best": {k: v for k, v in best.items() if k != "params"}, "start": [start_score, start_tumbles]})
+    def step(state, it):
+        nonlocal best, first_s
+        ts, best_params = state
+        t0 = time.perf_counter()
+        ts, m = step_fn(model, ts, jax.random.fold_in(jax.random.PRNGKey(config.seed), it), *fixed)
+        row = {k: float(v) for k, v in m.items()}
+        first_s = time.perf_counter() - t0 if first_s is None else first_s
+        if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
+            score, tumbles = validate(ts.params)
+            row |= {"validation_max_impulse": score, "validation_tumbles": tumbles}
+            if (tumbles, score) < (best["tumbles"], best["score"]):  # fewer tumbles first, then the impulse
+                best = {"score": score, "tumbles": tumbles, "iteration": it + 1}
+                best_params = jax.tree.map(np.asarray, ts.params)
+                # Written at once: a run stopped by a time limit (or killed) still leaves its kept policy.
+                export_policy(out / "policy.npz", best_params, exp.spec, model, net)
+        return (ts, best_params), row
 
-    bar = None
-    if config.progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=config.iterations, initial=int(ts.iteration), desc="finetune", unit="it", dynamic_ncols=True)
-    t_start, first_s = time.perf_counter(), None
-    interrupt = DeferredInterrupt()  # a first Ctrl-C (or `timeout -s INT`) ends the iteration, then checkpoints
-    try:
-        while int(ts.iteration) < config.iterations:
-            it = int(ts.iteration)
-            t0 = time.perf_counter()
-            ts, m = step(model, ts, jax.random.fold_in(jax.random.PRNGKey(config.seed), it), *fixed)
-            row = {"iteration": it + 1} | {k: float(v) for k, v in m.items()}
-            first_s = time.perf_counter() - t0 if first_s is None else first_s
-            if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
-                score, tumbles = validate(ts.params)
-                row |= {"validation_max_impulse": score, "validation_tumbles": tumbles}
-                if (tumbles, score) < (best["tumbles"], best["score"]):  # fewer tumbles first, then the impulse
-                    best = {"score": score, "tumbles": tumbles, "iteration": it + 1,
-                            "params": jax.tree.map(np.asarray, ts.params)}
-                    # Written at once: a run stopped by a time limit (or killed) still leaves its kept policy.
-                    export_policy(out / "policy.npz", best["params"], exp.spec, model, net)
-            with metrics_path.open("a") as f:
-                f.write(json.dumps(row) + "\n")
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(falls=f"{row['rollout_max_impulse']:.3f}", best=f"{best['score']:.3f}")
-            if (it + 1) % config.checkpoint_every == 0:
-                checkpoint()
-            if interrupt.requested:
-                raise KeyboardInterrupt
-    except KeyboardInterrupt:
-        try:  # the state after the last whole iteration, unless a second Ctrl-C came while an iteration consumed it
-            checkpoint()
-            log(f"\ninterrupted: checkpoint at iteration {int(ts.iteration)} in {ckpt}; continue with --resume")
-        except RuntimeError:
-            log(f"\ninterrupted mid-iteration: --resume continues from the last checkpoint in {ckpt}")
-        raise
-    finally:
-        interrupt.restore()
-        if bar is not None:
-            bar.close()
-    checkpoint()
-    export_policy(out / "policy.npz", best["params"], exp.spec, model, net)
-    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    loop = TrainLoop(run, config.iterations, int(state[0].iteration), config.checkpoint_every, config.progress,
+                     "finetune", prior_s, log)
+    state = loop.run_steps(state, step, extra=lambda: {"best": best, "start": [start_score, start_tumbles]},
+                           postfix=lambda row: {"falls": f"{row['rollout_max_impulse']:.3f}", "best": f"{best['score']:.3f}"})
+    export_policy(out / "policy.npz", state[1], exp.spec, model, net)
+    rows = run.rows()
     curve = [(r["iteration"], r["validation_max_impulse"]) for r in rows if "validation_max_impulse" in r]
     finetune_curve(out / "finetune_curve.png", [c[0] for c in curve], [c[1] for c in curve], start_score,
                    f"{exp.spec.name}: {config.eval_falls} validation falls in MJX")
     summary = {"start_validation_max_impulse": start_score, "start_validation_tumbles": start_tumbles,
                "best_validation_max_impulse": best["score"], "best_validation_tumbles": best["tumbles"],
                "best_iteration": best["iteration"], "iterations": config.iterations, "falls_per_iteration": config.falls,
-               "finetune_s": time.perf_counter() - t_start, "first_iteration_s": first_s,
+               "finetune_s": loop.train_s, "first_iteration_s": first_s,
                "device": jax.devices()[0].device_kind, "devices": jax.device_count()}
-    atomic_write(out / SUMMARY, lambda f: f.write((json.dumps(summary, indent=2) + "\n").encode()))
+    run.write_summary(summary)
     return summary

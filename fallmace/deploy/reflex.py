@@ -17,7 +17,7 @@ reached stays reached (pass the last ``reached`` back). ``start_targets`` are
 the actuator targets that held the pose when the fall began. A keyframe moves
 the robot's sagittal joint groups (``groups`` in the file) by its offsets, as
 actuator target offsets measured at the stance's keyframe (``offsets``); the
-simulation's controller (``fallmace.body.reflex``) applies the same offsets to
+simulation's controller (``fallmace.reflex.controller``) applies the same offsets to
 a perturbed start and keeps the groups within the joints' limits.
 
 A bad input raises ``InputError`` (a ``ValueError``; ``InputTypeError`` for a wrong type) naming the input.
@@ -34,7 +34,7 @@ __all__ = ["REFLEX_FORMAT", "InputError", "InputTypeError", "ReflexSchedule", "s
 
 TRIGGERS = ("time", "pitch", "push")
 """What starts each keyframe: the time since the onset (s), the torso's pitch (rad), or the time since the push
-began (s; not before the onset); see the module's docstring and ``fallmace.body.reflex``."""
+began (s; not before the onset); see the module's docstring and ``fallmace.reflex.controller``."""
 
 REFLEX_FORMAT = "fallmace-reflex-1"
 """``meta["format"]`` of a ``reflex.npz``; a file with another tag is refused."""

@@ -13,56 +13,36 @@ import jax
 import numpy as np
 
 from fallmace.body import falls
+from fallmace.evaluation.controllers import DP, FINETUNED, JOINT, POLICY, REFLEX, UNPLANNED, Controller, Subject
 from fallmace.infra import sharding
 
-CONTROLLERS = ("unplanned", "dp", "policy")
-FINETUNED = "finetuned"
-"""The fine-tuned policy's name in the results, where a run has one (``finetune.py``)."""
-JOINT = "joint"
-"""The joint-space (PPO) policy's name in the results, where one is given (``train_ppo.py``)."""
-REFLEX = "reflex"
-"""The fall reflex's name in the results, where one is given (``train_reflex.py``)."""
+__all__ = ["CONTROLLERS", "FINETUNED", "JOINT", "REFLEX", "run_scenarios", "scenario_rows", "sweep_summary"]
+
+CONTROLLERS = (UNPLANNED, DP, POLICY)
+"""A MACE run's controllers (the paper's three)."""
 
 
-def run_scenarios(run, stance: np.ndarray, push: np.ndarray, duration_s: float = falls.DURATION_S, trace: bool = False,
-                  mesh=None, start: falls.Starts | None = None, hold_s: float = 0.1, finetuned: dict | None = None,
-                  settle: str = "stance", last_parts: tuple[int, ...] = (), joint=None, reflex=None):
-    """(B,) scenarios of ``run`` (an ``experiment.TrainedRun``) under the three controllers:
-    ({controller: FallSummary}, {controller: trace}, measured s0).
+def run_scenarios(subject: Subject, controllers: list[Controller], stance: np.ndarray, push: np.ndarray,
+                  duration_s: float = falls.DURATION_S, trace: bool = False, mesh=None, start: falls.Starts | None = None,
+                  hold_s: float = 0.1, settle: str = "stance", last_parts: tuple[int, ...] = ()):
+    """(B,) scenarios on ``subject``'s robot under each of ``controllers`` (``evaluation.controllers``): ({name:
+    FallSummary}, {name: trace}, measured s0).
 
     The scenarios are the stances' keyframes pushed for 0.1 s, or ``start`` (``falls.Starts``, e.g. randomised; its
-    pose held for ``hold_s`` s). With ``finetuned`` (parameters of the same network) a fourth controller,
-    ``FINETUNED``, runs that policy; with ``joint`` (``rl.controller.JointPolicyInputs``) the joint-space policy runs
-    as ``JOINT``; with ``reflex`` (``body.reflex.Reflex``) the fall reflex runs as ``REFLEX``. ``settle``: the
-    planning controllers' pose where no contact is being prepared
-    (``controllers.SETTLE``); ``last_parts``: parts after whose landing they plan nothing more. They are sharded
-    over ``mesh`` (default: all of this process's devices), padded to
-    a multiple of its devices; the padding is dropped from every result.
+    pose held for ``hold_s`` s); every controller gets the same push phase. ``settle``: the planning controllers'
+    pose where no contact is being prepared (``controllers.SETTLE``); ``last_parts``: parts after whose landing they
+    plan nothing more. They are sharded over ``mesh`` (default: all of this process's devices), padded to a multiple
+    of its devices; the padding is dropped from every result.
     """
     mesh = sharding.make_mesh() if mesh is None else mesh
-    exp = run.experiment
-    body = exp.body
     if start is None:
-        start = falls.starts(body.scene, stance, push)
+        start = falls.starts(subject.scene, stance, push)
     start, n = sharding.put_batch(jax.tree.map(np.asarray, start), mesh)
-    sims, s0 = falls.push_starts(body.scene, start, hold_s)
+    sims, s0 = falls.push_starts(subject.scene, start, hold_s)
     out, traces = {}, {}
-    out["unplanned"], traces["unplanned"] = falls.unplanned_falls(body.scene, sims, duration_s=duration_s, trace=trace)
-    kw = {"duration_s": duration_s, "trace": trace, "settle": settle, "last_parts": tuple(last_parts)}
-    (out["dp"], traces["dp"]), _ = falls.dp_falls(body.scene, body.kin, exp.planner, sims, s0, **kw)
-    out["policy"], traces["policy"] = falls.policy_falls(body.scene, body.kin, exp.net, exp.model, run.params, sims, **kw)
-    if finetuned is not None:
-        out[FINETUNED], traces[FINETUNED] = falls.policy_falls(body.scene, body.kin, exp.net, exp.model, finetuned, sims,
-                                                               **kw)
-    if joint is not None:
-        from fallmace.rl.controller import joint_policy_falls
-
-        out[JOINT], traces[JOINT] = joint_policy_falls(body.scene, sims, joint, duration_s=duration_s, trace=trace)
-    if reflex is not None:
-        from fallmace.body.reflex import reflex_falls
-
-        out[REFLEX], traces[REFLEX] = reflex_falls(body.scene, body.kin, reflex, sims, start.stance,
-                                                   exp.model.gravity, duration_s=duration_s, trace=trace)
+    for c in controllers:
+        out[c.name], traces[c.name] = c.run(subject, sims, s0, start, duration_s=duration_s, trace=trace, settle=settle,
+                                            last_parts=tuple(last_parts))
     real = lambda tree: jax.tree.map(lambda x: np.asarray(x)[:n], tree)  # noqa: E731
     in_order = lambda d: {c: d[c] for c in out}  # noqa: E731  (tree maps sort a dict's keys)
     return in_order(real(out)), (in_order(real(traces)) if trace else traces), real(s0)

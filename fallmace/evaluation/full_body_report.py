@@ -1,4 +1,4 @@
-"""``eval.py --full-body``: the sweep and the 2017 cases in MJX, written as CSV, Markdown, plots and filmstrips."""
+"""``fallmace eval --full-body``: the sweep and the 2017 cases in MJX, written as CSV, Markdown, plots and filmstrips."""
 
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ def sideways_falls(push_angle: np.ndarray, push: np.ndarray, half_width_deg: flo
     return picks
 
 
-def trace_sideways(run, out: pathlib.Path, start: falls.Starts, hold_s: float, **ctrl) -> list[dict]:
+def trace_sideways(subject, controllers, out: pathlib.Path, start: falls.Starts, hold_s: float, **ctrl) -> list[dict]:
     """Rerun ``sideways_falls`` of the randomised ``start`` with traces into ``out/TRACES_SIDEWAYS`` (``ctrl``: as
     ``evaluate.run_scenarios``); returns one row per fall and controller (``evaluate.scenario_rows``, with its index
     in the set and its label)."""
@@ -77,40 +77,37 @@ def trace_sideways(run, out: pathlib.Path, start: falls.Starts, hold_s: float, *
         return []
     idx = np.asarray([i for i, _ in picks])
     sub = jax.tree.map(lambda x: np.asarray(x)[idx], start)
-    results, traces, s0 = evaluate.run_scenarios(run, sub.stance, sub.push, start=sub, hold_s=hold_s, trace=True, **ctrl)
+    results, traces, s0 = evaluate.run_scenarios(subject, controllers, sub.stance, sub.push, start=sub, hold_s=hold_s,
+                                                 trace=True, **ctrl)
     labels = [label for _, label in picks]
     write_traces(out / TRACES_SIDEWAYS, labels, {c: {k: np.asarray(v) for k, v in t.items()} for c, t in traces.items()},
-                 str(run.experiment.config.robot))
-    rows = evaluate.scenario_rows(run.experiment.spec, sub.stance, sub.push, results, s0)
+                 subject.robot)
+    rows = evaluate.scenario_rows(subject.spec, sub.stance, sub.push, results, s0)
     for r, j in zip(rows, np.repeat(np.arange(len(picks)), len(results))):
         r["index"], r["label"] = int(idx[j]), labels[j]
         r["push_angle_deg"] = float(np.degrees(sub.push_angle[j]))
     return rows
 
 
-def full_body(run, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bool = True, log=print,
-              finetuned: dict | None = None, random_falls: int = 0, random_seed: int = paper.TEST_SEED,
-              random: RandomFallsConfig = RandomFallsConfig(), settle: str = "stance",
-              last_parts: tuple[str, ...] = (), joint=None, reflex=None, duration_s: float = falls.DURATION_S) -> dict:
-    """Run the full-body evaluation of ``run`` into ``out``; returns its summary (also ``full_body.json``).
+def full_body(subject, controllers, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bool = True, log=print,
+              random_falls: int = 0, random_seed: int = paper.TEST_SEED, random: RandomFallsConfig = RandomFallsConfig(),
+              settle: str = "stance", last_parts: tuple[str, ...] = (), duration_s: float = falls.DURATION_S) -> dict:
+    """Run the full-body evaluation of ``controllers`` (``evaluation.controllers``) on ``subject``'s robot into
+    ``out``; returns its summary (also ``full_body.json``).
 
-    ``finetuned``: the parameters of a fine-tuned policy, evaluated beside the abstract-only one. ``random_falls``:
-    also that many randomised falls (``falls.random_starts`` with ``random``, drawn with ``random_seed``).
-    ``settle``: the planning controllers' idle pose (``controllers.SETTLE``); ``last_parts``: the parts after whose
-    landing they plan nothing more. ``joint``: a joint-space policy's controller inputs (``rl.controller``), evaluated
-    as a further controller; ``reflex``: a fall reflex (``body.reflex.Reflex``), likewise. ``duration_s``: every
-    fall's length from the push's start (s)."""
+    ``random_falls``: also that many randomised falls (``falls.random_starts`` with ``random``, drawn with
+    ``random_seed``). ``settle``: the planning controllers' idle pose (``controllers.SETTLE``); ``last_parts``: the
+    parts after whose landing they plan nothing more. ``duration_s``: every fall's length from the push's start (s)."""
     out.mkdir(parents=True, exist_ok=True)
-    spec = run.experiment.spec
-    body = run.experiment.body
+    spec = subject.spec
     stance_names = [st.name for st in spec.stances]
     pushes, cases = sweep_pushes(spec, pushes), robot_cases(spec)
-    ctrl = {"settle": settle, "last_parts": tuple(spec.part_index(p) for p in last_parts), "joint": joint, "reflex": reflex,
-            "duration_s": duration_s}
+    ctrl = {"settle": settle, "last_parts": tuple(spec.part_index(p) for p in last_parts), "duration_s": duration_s}
+    joint = next((c.inputs for c in controllers if c.name == evaluate.JOINT), None)
     # The sweep: every stance x push, one batch per controller.
     stance = np.repeat(np.arange(len(spec.stances)), len(pushes))
     push = np.tile(np.asarray(pushes, np.float32), len(spec.stances))
-    results, _, s0 = evaluate.run_scenarios(run, stance, push, finetuned=finetuned, **ctrl)
+    results, _, s0 = evaluate.run_scenarios(subject, controllers, stance, push, **ctrl)
     rows = evaluate.scenario_rows(spec, stance, push, results, s0)
     write_csv(out / "full_body_sweep.csv", rows)
     summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(stance),
@@ -124,12 +121,12 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bo
     summary["transfer"] = transfer.transfer_summary(moves)
     release_compiled_code()  # each stage compiles its own rollouts (other batch sizes): free the last stage's
     if random_falls:
-        summary["random"] = random_set(run, out, random_falls, random_seed, random, finetuned, log, **ctrl)
+        summary["random"] = random_set(subject, controllers, out, random_falls, random_seed, random, log, **ctrl)
         release_compiled_code()
     # The 2017 cases with traces: Table I, impulse profiles, filmstrips.
     cs = np.asarray([spec.stance_index(s) for s, _ in cases])
     cp = np.asarray([f for _, f in cases], np.float32)
-    res, traces, s0c = evaluate.run_scenarios(run, cs, cp, trace=True, finetuned=finetuned, **ctrl)
+    res, traces, s0c = evaluate.run_scenarios(subject, controllers, cs, cp, trace=True, **ctrl)
     table = evaluate.scenario_rows(spec, cs, cp, res, s0c)
     for r in table:
         published = paper.TABLE_I.get((r["stance"], r["push_N"]))
@@ -142,16 +139,16 @@ def full_body(run, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bo
     labels = [f"{s} {f:.0f}N" for s, f in cases]
     tr = {c: {k: np.asarray(v) for k, v in t.items()} for c, t in traces.items()}
     pictures.impulse_profiles(out / "impulse_profiles.png", labels, tr)
-    write_traces(out / TRACES, labels, tr, str(run.experiment.config.robot))
+    write_traces(out / TRACES, labels, tr, subject.robot)
     summary["targets"] = targets(summary)
     summary["filmstrips"] = []
     if render:
         ok, why = pictures.gl_available()
         if ok:
-            summary["filmstrips"] = render_filmstrips(out, body.scene)
+            summary["filmstrips"] = render_filmstrips(out, subject.scene)
         else:
             log(f"filmstrips skipped: {why} "
-                f"(render them later where GL works: python -m fallmace.evaluation.full_body_report {out})")
+                f"(render them later where GL works: fallmace filmstrips {out})")
             summary["filmstrips_skipped"] = why
     atomic_write_text(out / "full_body.json", json.dumps(summary, indent=2, default=float) + "\n")
     atomic_write_text(out / "full_body.md", markdown(summary))
@@ -163,18 +160,17 @@ RANDOM_STARTS = "random_falls.npz"
 """The randomised set's starts (``falls.Starts`` fields) and seed, to replay it."""
 
 
-def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig, finetuned=None, log=print,
-               settle: str = "stance", last_parts: tuple[int, ...] = (), joint=None, reflex=None,
-               duration_s: float = falls.DURATION_S) -> dict:
+def random_set(subject, controllers, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig, log=print,
+               settle: str = "stance", last_parts: tuple[int, ...] = (), duration_s: float = falls.DURATION_S) -> dict:
     """``n`` randomised falls in one batch per controller: ``random_falls.csv``, ``random_falls.npz`` and their
     summary (as the sweep's, with the wall time)."""
-    spec, scene = run.experiment.spec, run.experiment.body.scene
+    spec, scene = subject.spec, subject.scene
+    ctrl = {"settle": settle, "last_parts": last_parts, "duration_s": duration_s}
     start = jax.tree.map(np.asarray, falls.random_starts(scene, jax.random.PRNGKey(seed), n, cfg))
     np.savez_compressed(out / RANDOM_STARTS, seed=np.asarray(seed), **dataclasses.asdict(start))
     t0 = time.perf_counter()
-    results, _, s0 = evaluate.run_scenarios(run, start.stance, start.push, start=start, hold_s=cfg.push_s_max,
-                                            finetuned=finetuned, settle=settle, last_parts=last_parts, joint=joint, reflex=reflex,
-                                            duration_s=duration_s)
+    results, _, s0 = evaluate.run_scenarios(subject, controllers, start.stance, start.push, start=start,
+                                            hold_s=cfg.push_s_max, **ctrl)
     wall = time.perf_counter() - t0
     rows = evaluate.scenario_rows(spec, start.stance, start.push, results, s0)
     for r, i in zip(rows, np.repeat(np.arange(n), len(results))):
@@ -188,8 +184,7 @@ def random_set(run, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig
         summary["directions"] = evaluate.direction_summary(rows)
         plots.direction_plot(out / "directions.png", summary["directions"], {c: NAMES.get(c, c) for c in results})
         release_compiled_code()
-        summary["sideways"] = trace_sideways(run, out, start, cfg.push_s_max, finetuned=finetuned, settle=settle,
-                                             last_parts=last_parts, joint=joint, reflex=reflex, duration_s=duration_s)
+        summary["sideways"] = trace_sideways(subject, controllers, out, start, cfg.push_s_max, **ctrl)
     return summary
 
 
@@ -204,9 +199,14 @@ def targets(summary: dict) -> list[dict]:
         for name, a in sets:
             m, h = a["mean_max_impulse"], a["mean_head_peak_g"]
             change = 100 * (m[c] / m["unplanned"] - 1)
-            out.append({"target": f"{name}: mean max impulse at least 50% below Unplanned and below DP", "controller": c,
-                        "value": f"{m[c]:.3f} against {m['unplanned']:.3f} / {m['dp']:.3f} ({change:+.0f}%)",
-                        "met": bool(m[c] <= 0.5 * m["unplanned"] and m[c] < m["dp"])})
+            if "dp" in m:
+                out.append({"target": f"{name}: mean max impulse at least 50% below Unplanned and below DP",
+                            "controller": c, "value": f"{m[c]:.3f} against {m['unplanned']:.3f} / {m['dp']:.3f} "
+                            f"({change:+.0f}%)", "met": bool(m[c] <= 0.5 * m["unplanned"] and m[c] < m["dp"])})
+            else:
+                out.append({"target": f"{name}: mean max impulse at least 50% below Unplanned", "controller": c,
+                            "value": f"{m[c]:.3f} against {m['unplanned']:.3f} ({change:+.0f}%)",
+                            "met": bool(m[c] <= 0.5 * m["unplanned"])})
             out.append({"target": f"{name}: mean head peak at least 40% below Unplanned", "controller": c,
                         "value": f"{h[c]:.1f} G against {h['unplanned']:.1f} G ({100 * (h[c] / h['unplanned'] - 1):+.0f}%)",
                         "met": bool(h[c] <= 0.6 * h["unplanned"])})
@@ -217,6 +217,10 @@ def targets(summary: dict) -> list[dict]:
         for r in summary["table1"]:
             cases[(r["stance"], r["push_N"])][r["controller"]] = r["max_impulse"]
         for (st, f), v in cases.items():
+            if "dp" not in v:
+                out.append({"target": f"{st} {f:.0f} N: controller below Unplanned", "controller": c,
+                            "value": f"{v[c]:.3f} / {v['unplanned']:.3f}", "met": bool(v[c] < v["unplanned"])})
+                continue
             out.append({"target": f"{st} {f:.0f} N: controller below DP below Unplanned", "controller": c,
                         "value": f"{v[c]:.3f} / {v['dp']:.3f} / {v['unplanned']:.3f}",
                         "met": bool(v[c] < v["dp"] < v["unplanned"])})
@@ -357,9 +361,9 @@ def terminal(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> None:
-    """``python -m fallmace.evaluation.full_body_report FULL_BODY_DIR``: render the filmstrips of an earlier
-    ``eval.py --full-body`` (its traces file, which names the robot) on a machine with GL (MUJOCO_GL=egl or osmesa)."""
+def cli(argv=None) -> None:
+    """``fallmace filmstrips FULL_BODY_DIR``: render the filmstrips of an earlier ``fallmace eval --full-body`` (its
+    traces file, which names the robot) on a machine with GL (MUJOCO_GL=egl or osmesa)."""
     import sys
 
     from fallmace.body.scene import make_scene
@@ -367,10 +371,10 @@ def main(argv=None) -> None:
 
     args = sys.argv[1:] if argv is None else argv
     if not args or args[0] in ("-h", "--help"):
-        raise SystemExit(main.__doc__)
+        raise SystemExit(cli.__doc__)
     out = pathlib.Path(args[0])
     if not (out / TRACES).is_file():
-        raise SystemExit(f"no {TRACES} in {out}: run eval.py RUN_DIR --full-body first")
+        raise SystemExit(f"no {TRACES} in {out}: run fallmace eval RUN_DIR --full-body first")
     ok, why = pictures.gl_available()
     if not ok:
         raise SystemExit(f"cannot render: {why}")
@@ -387,5 +391,4 @@ def main(argv=None) -> None:
     print("\n".join(str(out / n) for n in names))
 
 
-if __name__ == "__main__":
-    main()
+main = cli  # the name earlier versions' instructions used

@@ -1,9 +1,8 @@
-"""``eval.py``'s outputs: the evaluation in order, then summary.json, CSVs, plots, report.md and the terminal table."""
+"""``fallmace eval``'s outputs: the evaluation in order, then summary.json, CSVs, plots, report.md and the terminal table."""
 
 from __future__ import annotations
 
 import json
-import math
 import pathlib
 
 import jax
@@ -12,6 +11,7 @@ import numpy as np
 from fallmace import paper
 from fallmace.evaluation import compare as evaluation
 from fallmace.evaluation.cases import dp_tables_seconds, outside_domain, read_states, strategies, sweep, write_cases, write_csv
+from fallmace.evaluation.controllers import Controller, JointGuards, Subject, parse_controllers, subject_of_run
 from fallmace.experiment import TrainedRun
 from fallmace.infra import plots as report
 from fallmace.infra.storage import atomic_write_text
@@ -25,9 +25,8 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
     if unknown:  # refused before the evaluation's minutes, not after them
         raise ValueError(f"EvalConfig.last_parts: unknown body part(s) {unknown}; "
                          f"known: {', '.join(run.experiment.spec.part_names)}")
-    finetuned = finetuned_policy(run, config) if config.full_body else None
-    joint = joint_policy(run, config) if config.full_body else None
-    reflex = fall_reflex(run, config) if config.full_body else None
+    subject = subject_of_run(run) if config.full_body else None
+    controllers = mace_run_controllers(config, subject) if config.full_body else None
     state_warnings = []
     if config.states:
         states = read_states(config.states, run.experiment.spec)
@@ -57,10 +56,9 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
     if config.full_body:
         from fallmace.evaluation.full_body_report import full_body
 
-        body = full_body(run, out / "full_body", config.pushes, config.render, log, finetuned=finetuned,
+        body = full_body(subject, controllers, out / "full_body", config.pushes, config.render, log,
                          random_falls=config.random_falls, random_seed=config.random_seed, random=config.random,
-                         settle=config.settle, last_parts=config.last_parts, joint=joint,
-                         reflex=reflex, duration_s=config.fall_duration_s)
+                         settle=config.settle, last_parts=config.last_parts, duration_s=config.fall_duration_s)
     strat = strategies(run, body["push_mapping"] if body else None)
     write_csv(out / "strategies.csv", strat)
     if config.stance_cases:
@@ -74,7 +72,8 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
     if body:
         a = body["sweep"]["all"]
         summary["full_body"] = {"mean_max_impulse": a["mean_max_impulse"], "tumbles": a["tumbles"],
-                                "policy_reduction_vs_unplanned": a["policy_reduction_vs_unplanned"], "n_falls": body["n_falls"]}
+                                "policy_reduction_vs_unplanned": a.get("policy_reduction_vs_unplanned"),
+                                "n_falls": body["n_falls"]}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     text = (markdown(summary, strat, sweep_rows)
             + ("\nFull-body results: [full_body/full_body.md](full_body/full_body.md)\n" if body else ""))
@@ -84,79 +83,53 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
     return summary
 
 
-SHIPPED_JOINT = {"robot": "joint_policy.npz", "robot:any": "joint_policy_any.npz"}
-"""``--joint-policy``'s names for the PPO policies that the robot folder ships: trained on forward pushes, and on
-pushes from every direction (docs/rl.md)."""
+def guards_of(config) -> JointGuards:
+    """How ``config`` (an ``EvalConfig``) runs a joint-space policy."""
+    return JointGuards(guards=config.joint_guards, onset_deg=config.joint_onset_deg,
+                       filter_tau_s=config.joint_filter_tau_s, filter_from=config.joint_filter_from)
 
 
-def joint_policy(run, config):
-    """The controller inputs of the joint-space policy that ``config.joint_policy`` names (None if none)."""
-    if not config.joint_policy:
-        return None
-    from fallmace.rl.controller import load_inputs
-    from fallmace.rl.training import EXPORT
+def mace_run_controllers(config, subject: Subject) -> list[Controller]:
+    """The full-body controllers of a MACE run's evaluation: ``config.controllers`` where given, else Unplanned, DP
+    and the policy, with the fine-tuned policy (``--finetuned``; RUN_DIR/finetune where it holds one), the joint
+    policy (``--joint-policy``) and the reflex (``--reflex``) where named."""
+    from fallmace.experiment import POLICY_FILE
 
-    if config.joint_policy in SHIPPED_JOINT:
-        path = pathlib.Path(run.experiment.spec.folder) / SHIPPED_JOINT[config.joint_policy]
-        if not path.is_file():
-            raise SystemExit(f"eval.py --joint-policy {config.joint_policy}: robot folder {run.experiment.spec.folder} "
-                             f"ships no {path.name}")
-    else:
-        path = pathlib.Path(config.joint_policy)
-        path = path / EXPORT if path.is_dir() else path
-    try:
-        return load_inputs(path, run.experiment.body.scene, guards=config.joint_guards,
-                           onset_tilt=math.radians(config.joint_onset_deg), filter_tau=config.joint_filter_tau_s,
-                           filter_from=config.joint_filter_from)
-    except (OSError, ValueError, KeyError) as e:
-        raise SystemExit(f"eval.py --joint-policy {config.joint_policy}: {e}") from None
+    if config.controllers:
+        return parse_controllers(config.controllers, subject, guards_of(config))
+    names = ["unplanned", "dp", "policy"]
+    default_finetune = subject.mace.run_dir / "finetune" / POLICY_FILE
+    if config.finetuned and config.finetuned != "none":
+        names.append(f"finetuned:{config.finetuned}")
+    elif not config.finetuned and default_finetune.is_file():
+        names.append("finetuned")
+    if config.joint_policy:
+        names.append(f"ppo:{config.joint_policy}")
+    if config.reflex:
+        names.append(f"reflex:{config.reflex}")
+    return parse_controllers(",".join(names), subject, guards_of(config))
 
 
-SHIPPED_REFLEX = "robot"
-"""``--reflex``'s name for the reflex that the robot folder ships (``robots/<name>/reflex.npz``)."""
+def run_body_evaluation(subject: Subject, controllers: list[Controller], config, out: pathlib.Path, run_dir,
+                        log=print) -> dict:
+    """The full-body evaluation alone, of a run without a MACE run (a PPO policy's, a reflex's): ``out/full_body/``
+    and ``out/summary.json``; returns the summary."""
+    from fallmace.evaluation.full_body_report import full_body
 
-
-def reflex_path(name: str, robot_folder: pathlib.Path | None) -> pathlib.Path:
-    """The reflex.npz that ``--reflex NAME`` means: "robot" the one ``robot_folder`` ships, a directory its
-    reflex.npz, else the file itself (``robot_folder`` is read for "robot" alone). Raises SystemExit if the robot
-    folder ships none."""
-    from fallmace.body.reflex import REFLEX_FILE, file_of
-
-    if name == SHIPPED_REFLEX:
-        path = pathlib.Path(robot_folder) / REFLEX_FILE
-        if not path.is_file():
-            raise SystemExit(f"eval.py --reflex robot: robot folder {robot_folder} ships no {REFLEX_FILE}")
-        return path
-    return file_of(name)
-
-
-def fall_reflex(run, config):
-    """The fall reflex that ``config.reflex`` names (``reflex_path``; None if none)."""
-    if not config.reflex:
-        return None
-    from fallmace.body.reflex import load
-
-    shipped = config.reflex == SHIPPED_REFLEX
-    path = reflex_path(config.reflex, run.experiment.spec.folder if shipped else None)
-    try:
-        return load(path, run.experiment.body.scene)[0]
-    except (OSError, ValueError, KeyError) as e:
-        raise SystemExit(f"eval.py --reflex {config.reflex}: {e}") from None
-
-
-def finetuned_policy(run, config) -> dict | None:
-    """The fine-tuned policy's parameters that ``config.finetuned`` names (default: RUN_DIR/finetune, if there)."""
-    from fallmace.experiment import POLICY_FILE, load_policy
-
-    if config.finetuned == "none":
-        return None
-    where = pathlib.Path(config.finetuned) if config.finetuned else run.run_dir / "finetune"
-    if not config.finetuned and not (where / POLICY_FILE).is_file():
-        return None
-    try:
-        return load_policy(where / POLICY_FILE, run.experiment)
-    except ValueError as e:
-        raise SystemExit(f"eval.py --finetuned {where}: {e}") from None
+    body = full_body(subject, controllers, out / "full_body", config.pushes, config.render, log,
+                     random_falls=config.random_falls, random_seed=config.random_seed, random=config.random,
+                     settle=config.settle, last_parts=config.last_parts, duration_s=config.fall_duration_s)
+    a = body["sweep"]["all"]
+    summary = {"run_dir": str(run_dir), "robot": subject.robot, "controllers": [c.name for c in controllers],
+               "sources": {c.name: c.source for c in controllers if c.source},
+               "device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
+               "full_body": {"mean_max_impulse": a["mean_max_impulse"], "mean_head_peak_g": a["mean_head_peak_g"],
+                             "tumbles": a["tumbles"], "head_contacts": a["head_contacts"], "n_falls": body["n_falls"]}}
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(out / "report.md", f"# Full-body evaluation of `{run_dir}`\n\n"
+                      "Results: [full_body/full_body.md](full_body/full_body.md)\n")
+    log(f"outputs: {out}")
+    return summary
 
 
 def _fmt(v) -> str:

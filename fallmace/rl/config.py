@@ -125,10 +125,13 @@ class PPOConfig:
     """Parent directory of the run directories."""
     run_name: str = ""
     """Run directory name under out_dir (default: ppo-<timestamp>)."""
+    resume: str = ""
+    """A run directory to continue from its last checkpoint, as its config.json says; beside it only --cache-dir and
+    --[no-]progress may be given, other flags are refused."""
     cache_dir: str = ""
     """Cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)."""
     progress: bool = True
-    """Print each evaluation."""
+    """Show a progress bar (one step per evaluation)."""
 
     def __post_init__(self):
         n = type(self).__name__

@@ -17,9 +17,9 @@ Differences: an ended fall restarts from a pool of fresh starts drawn at each
 evaluation interval (Brax returns each environment to its first start), and the
 normalised observation is clipped to +-``OBS_CLIP``.
 
-``train`` alternates jitted rollouts and jitted updates (``Trainer``), and
-``num_evals`` times evaluates the deterministic policy on one fixed set of
-``num_eval_envs`` falls and calls ``on_eval(step, metrics, state)``.
+A run (``Trainer.segment``, driven by ``rl.training.run_ppo``'s host loop)
+alternates jitted rollouts and jitted updates, and ``num_evals`` times
+evaluates the deterministic policy on one fixed set of ``num_eval_envs`` falls.
 """
 
 from __future__ import annotations
@@ -218,6 +218,36 @@ class Trainer:
     def updates_left(self, step: int) -> int:
         return max(0, math.ceil((self.cfg.num_timesteps - step) / self.steps_per_update))
 
+    # --- a run: num_evals segments of updates, each ending with an evaluation ---------------------------------------
+    def eval_bounds(self) -> np.ndarray:
+        """The update counts at which a run evaluates: 0, then ``num_evals`` points (fewer where the run has fewer
+        updates) up to the run's total."""
+        total = self.updates_left(0)
+        return np.unique(np.linspace(0, total, self.cfg.num_evals + 1).round().astype(int))
+
+    def segments(self) -> int:
+        """How many evaluation segments a run has (``eval_bounds`` less its 0)."""
+        return len(self.eval_bounds()) - 1
+
+    def baseline(self, ts: TrainState, starts) -> dict[str, float]:
+        """The evaluation of a run's starting policy on ``starts``, with the same falls under zero actions (the
+        start pose held, Unplanned) as ``unplanned_*``: a run's row 0."""
+        held = ts.replace(policy=jax.tree.map(jnp.zeros_like, ts.policy))
+        return self.evaluate(ts, starts) | {f"unplanned_{k}": v for k, v in self.evaluate(held, starts).items()}
+
+    def segment(self, ts: TrainState, i: int, starts, stop: Callable[[], bool] | None = None):
+        """The updates of segment ``i`` that ``ts`` has not done yet, then the evaluation on ``starts``: (state,
+        metrics), metrics None where ``stop()`` said True before the segment's last update (the state is then where
+        the updates stopped; the next call goes on from there)."""
+        lo, hi = self.eval_bounds()[i: i + 2]
+        done = self.updates_left(0) - self.updates_left(int(ts.step))
+        mean_return = float("nan")
+        if hi > max(lo, done):
+            ts, mean_return = self.run_updates(ts, int(hi - max(lo, done)), stop=stop)
+        if self.updates_left(0) - self.updates_left(int(ts.step)) < hi:
+            return ts, None
+        return ts, self.evaluate(ts, starts) | {"train_return": mean_return}
+
     def _collect(self, ts: TrainState, env_state, pool, key, explore):
         """``horizon`` control steps of the batch ``env_state``; an ended fall restarts from a random entry of
         ``pool`` (a batch of starts). ``explore`` 1: sampled actions, 0: the deterministic policy (tanh of the mean).
@@ -322,40 +352,6 @@ class Trainer:
         alive = first_episode(dones)
         sums = {"reward": rewards, **metrics}
         return {f"episode_{k}": float((v * alive).sum(0).mean()) for k, v in sums.items()}
-
-
-def train(env, cfg: PPOConfig, on_eval: Callable | None = None, restore: TrainState | None = None,
-          trainer: Trainer | None = None, stop: Callable[[], bool] | None = None) -> TrainState:
-    """PPO from ``restore`` (or fresh parameters) for the steps of ``cfg.num_timesteps`` that are left, evaluating
-    ``cfg.num_evals`` times (and once before a run at step 0, with the same falls under zero actions, Unplanned, as
-    ``unplanned_*``); ``on_eval(step, metrics, state)`` after each.
-    ``trainer``: a ``Trainer(env, cfg)`` whose compiled functions to reuse (default: a new one).
-    ``stop()``: asked after every update; once it says True (and from then on, as ``DeferredInterrupt.requested``),
-    the run evaluates (``on_eval``) and returns."""
-
-    trainer = Trainer(env, cfg) if trainer is None else trainer
-    if trainer.env is not env or trainer.cfg != cfg:
-        raise ValueError("train: the trainer was built for another environment or configuration")
-    ts = init_state(env, cfg, jax.random.PRNGKey(cfg.seed)) if restore is None else restore
-    starts = trainer.eval_starts()
-    total = trainer.updates_left(0)
-    done_updates = total - trainer.updates_left(int(ts.step))
-    bounds = np.unique(np.linspace(0, total, cfg.num_evals + 1).round().astype(int))
-    if int(ts.step) == 0 and on_eval is not None:  # a fresh run, or one started from another run's parameters
-        held = ts.replace(policy=jax.tree.map(jnp.zeros_like, ts.policy))  # action 0: the start pose held (Unplanned)
-        baseline = {f"unplanned_{k}": v for k, v in trainer.evaluate(held, starts).items()}
-        on_eval(0, trainer.evaluate(ts, starts) | baseline, ts)
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
-        n = int(hi - max(lo, done_updates))
-        if n <= 0:
-            continue
-        ts, mean_return = trainer.run_updates(ts, n, stop=stop)
-        metrics = trainer.evaluate(ts, starts) | {"train_return": mean_return}
-        if on_eval is not None:
-            on_eval(int(ts.step), metrics, ts)
-        if stop is not None and stop():
-            break
-    return ts
 
 
 def export_params(ts: TrainState):

@@ -1,37 +1,36 @@
 """A PPO run of the fall environment: the run directory, the metrics log, checkpoints and the numpy export.
 
-``run_ppo`` trains as ``PPOConfig`` says and writes, in the run directory:
-config.json (the resolved config), metrics.jsonl (one row per evaluation),
-checkpoint.msgpack (the latest parameters and their step, written atomically),
+``run_ppo`` trains as ``PPOConfig`` says and writes, in the run directory
+(``infra.run``'s lifecycle): config.json (the resolved config), metrics.jsonl
+(row 0 the starting policy and Unplanned, then one row per evaluation),
+checkpoint.npz (the training state after the last evaluation),
 joint_policy.npz (the deterministic policy for ``fallmace.deploy.joint_policy``),
-training_curve.png and summary.json. ``resume`` continues from the checkpoint
+training_curve.png and summary.json. A resume continues from the checkpoint
 for the steps that are left.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import pathlib
 import time
 
 import jax
 import jax.numpy as jnp
-from flax import serialization
 
 from fallmace.body.scene import make_scene
 from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT, JointPolicy
+from fallmace.infra.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 from fallmace.infra.export_format import export_writer
-from fallmace.infra.storage import atomic_write, atomic_write_text
-from fallmace.learning.training import DeferredInterrupt
+from fallmace.infra.run import CHECKPOINT, METRICS, RunDirectory, RunSpec, TrainLoop
+from fallmace.infra.storage import atomic_write
 from fallmace.model.robot import load_robot
 from fallmace.rl import jaxppo, ppo
 from fallmace.rl.config import EnvConfig, PPOConfig
 from fallmace.rl.env import FallEnv
 
-CHECKPOINT = "checkpoint.msgpack"
 EXPORT = "joint_policy.npz"
-METRICS = "metrics.jsonl"
+__all__ = ["CHECKPOINT", "EXPORT", "METRICS", "PPO_RUN", "export", "initial_state", "run_ppo"]
 
 
 def make_env(cfg: PPOConfig) -> FallEnv:
@@ -61,48 +60,15 @@ def landing_parts(scene, feet) -> list[int]:
     return [i for i, p in enumerate(scene.spec.parts) if i not in feet and not p.pivot_only]
 
 
-def save_checkpoint(run_dir: pathlib.Path, step: int, params, identity: dict) -> None:
-    blob = serialization.to_bytes({"params": jax.device_get(params)})
-    head = json.dumps({"step": int(step), "identity": identity}).encode()
-    atomic_write(run_dir / CHECKPOINT, lambda f: f.write(len(head).to_bytes(8, "little") + head + blob))
-
-
-def _read_checkpoint(path: pathlib.Path, template) -> tuple[dict, object]:
-    """(head, params) of a checkpoint file: its JSON head (step, identity) and the params in ``template``'s tree."""
-    raw = path.read_bytes()
-    n = int.from_bytes(raw[:8], "little")
-    return json.loads(raw[8: 8 + n]), serialization.from_bytes({"params": template}, raw[8 + n:])["params"]
-
-
-def load_checkpoint(run_dir: pathlib.Path, template, identity: dict):
-    """(step, params) of the run's checkpoint; a corrupt one, or one of another config, is refused."""
-    path = run_dir / CHECKPOINT
-    try:
-        head, params = _read_checkpoint(path, template)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is refused alike
-        raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(e).__name__}: {e})") from e
-    if head["identity"] != identity:
-        raise ValueError(f"checkpoint {path} was written by another configuration; not resumed")
-    return head["step"], params
-
-
-def identity(cfg: PPOConfig) -> dict:
-    """The fields a checkpoint must share to be resumed (not paths, names or progress)."""
-    d = cfg.to_json()
-    for k in ("out_dir", "run_name", "cache_dir", "progress", "init_from"):
-        d.pop(k, None)
-    for fields, where in ((LATER_ENV_FIELDS, d["env"]), (LATER_FIELDS, d)):  # added later: left out at their defaults
-        for k, default in fields.items():                                     # (older runs resume)
-            if where.get(k) == default:
-                where.pop(k)
-    return d
-
-
-LATER_ENV_FIELDS = {k: getattr(EnvConfig(), k) for k in ("head_contact_weight", "filter_tau", "pitch_limit", "pitch_weight")}
-"""EnvConfig fields added after runs were made, with their defaults (the identity of a run that leaves them there
-is the identity it had before)."""
-LATER_FIELDS = {"value_warmup_steps": PPOConfig().value_warmup_steps}
-"""PPOConfig fields added after runs were made, with their defaults (as ``LATER_ENV_FIELDS``)."""
+PPO_RUN = RunSpec(
+    kind="ppo", config_cls=PPOConfig, command="fallmace ppo",
+    volatile=("out_dir", "run_name", "resume", "cache_dir", "progress", "init_from"),
+    added_later=tuple((f"env.{k}", getattr(EnvConfig(), k)) for k in ("head_contact_weight", "filter_tau", "pitch_limit",
+                                                                        "pitch_weight"))
+    + (("value_warmup_steps", PPOConfig().value_warmup_steps), ("resume", "")))
+"""A PPO run's lifecycle (``infra.run``). Its identity leaves out ``init_from`` (a resume goes on from its own
+checkpoint) and the fields added after runs were made, at their defaults. A resume changes nothing: the evaluation
+grid is the run's."""
 EXPORT_NORMALIZER_COUNT = 1e7
 """The observation count a normaliser read from an export (mean and std only) starts with: the weight of what the
 exported run saw, so that the fine-tuning's first observations move it little."""
@@ -125,12 +91,12 @@ def initial_state(env: FallEnv, cfg: PPOConfig) -> jaxppo.TrainState:
         saved = _state_of_export(env, fresh, src)
     else:
         try:
-            head, saved = _read_checkpoint(src / CHECKPOINT, fresh)
-        except Exception as e:  # noqa: BLE001 - any unreadable or mismatched file is refused alike
-            raise ValueError(f"init_from {src}: {CHECKPOINT} is missing, corrupt or of other network sizes "
-                             f"({type(e).__name__}: {e})") from e
-        if head["identity"].get("trainer", "jax") != "jax":
-            raise ValueError(f"init_from {src}: a checkpoint of the {head['identity']['trainer']} trainer; needs jax")
+            if read_checkpoint(src / CHECKPOINT)[0]["identity"].get("trainer", "jax") != "jax":
+                raise CheckpointError("a checkpoint of the brax trainer; needs jax")
+            saved, _, _ = load_checkpoint(src / CHECKPOINT, fresh, None)
+        except CheckpointError as e:  # any unreadable or mismatched file is refused alike
+            raise ValueError(f"init_from {src}: {CHECKPOINT} is missing, corrupt or of other network sizes ({e}); "
+                             f"a run of an earlier version: pass its {EXPORT} instead") from e
     shapes = jax.tree.map(lambda x: getattr(x, "shape", ()), (saved.policy, saved.value, saved.normalizer))
     if shapes != jax.tree.map(lambda x: getattr(x, "shape", ()), (fresh.policy, fresh.value, fresh.normalizer)):
         raise ValueError(f"init_from {src}: its networks or observation size differ from this run's")
@@ -162,79 +128,92 @@ def _state_of_export(env: FallEnv, fresh: jaxppo.TrainState, path: pathlib.Path)
     return fresh.replace(policy={**fresh.policy, "params": layers}, normalizer=normalizer)
 
 
-def run_ppo(cfg: PPOConfig, run_dir: pathlib.Path, resume: bool = False, log=print, trainer=None) -> dict:
-    """Train (or continue) the run in ``run_dir``; returns the summary (also written to summary.json). ``trainer``:
-    a ``jaxppo.Trainer`` of ``cfg`` to reuse (its compiled functions; the jax trainer only)."""
+def run_ppo(cfg: PPOConfig, run: RunDirectory, log=print, trainer=None) -> dict:
+    """Train (or, where ``run`` is a resume, continue) the run in ``run``; returns the summary (also written to
+    summary.json). ``trainer``: a ``jaxppo.Trainer`` of ``cfg`` to reuse (its compiled functions; the jax trainer
+    only)."""
     env = make_env(cfg) if trainer is None else trainer.env
-    ident = identity(cfg)
-    start_step, restore, train_s = 0, None, 0.0
-    rows: list[dict] = []
-    if resume:
-        start_step, restore = load_checkpoint(run_dir, _template(env, cfg), ident)
-        if (run_dir / METRICS).is_file():
-            rows = [json.loads(line) for line in (run_dir / METRICS).read_text().splitlines() if line.strip()]
-            rows = [r for r in rows if r["step"] <= start_step]
-        # The training time so far: the last kept evaluation's (a run that was stopped wrote no summary.json).
-        train_s = rows[-1]["wall_s"] if rows else 0.0
-    elif cfg.init_from:
-        restore = initial_state(env, cfg)
-    t0 = time.perf_counter()
-    state = {"step": start_step}
-
-    def record(step, metrics):
-        row = {"step": int(step), "wall_s": round(train_s + time.perf_counter() - t0, 2)}
-        row |= {k: float(v) for k, v in metrics.items()}
-        rows.append(row)
-        atomic_write(run_dir / METRICS, lambda f: f.write("".join(json.dumps(r) + "\n" for r in rows).encode()))
-        _curve(run_dir, rows)  # at every evaluation: a run stopped by a time limit keeps its curve
-        if cfg.progress:
-            log(f"step {row['step']:>10}  mean max impulse {row.get('episode_max_impulse', float('nan')):.3f} N s  "
-                f"head {row.get('episode_head_peak_g', float('nan')):.1f} G  "
-                f"tumbles {row.get('episode_tumbled', float('nan')):.1%}  ({row['wall_s']:.0f} s)", flush=True)
-
-    def keep(step, tree, params):
-        state["step"] = int(step)
-        save_checkpoint(run_dir, step, tree, ident)
-        export(run_dir / EXPORT, env, params, None if cfg.trainer == "brax" else jaxppo.OBS_CLIP)
-
     if cfg.trainer == "brax":
-        left = cfg.num_timesteps - start_step
-        if left > 0:
-            def progress(step, metrics):
-                record(start_step + step, {k.removeprefix("eval/"): v for k, v in metrics.items()
-                                           if k.startswith("eval/")})
-
-            def params_fn(step, make_policy, params):
-                keep(start_step + int(step), params, params)
-
-            _, params, _ = ppo.train(env, dataclasses.replace(cfg, num_timesteps=left), progress, params_fn, restore)
-            keep(cfg.num_timesteps, params, params)
+        return _run_brax(cfg, env, run, log)
+    trainer = jaxppo.Trainer(env, cfg) if trainer is None else trainer
+    if trainer.env is not env or trainer.cfg != cfg:
+        raise ValueError("run_ppo: the trainer was built for another environment or configuration")
+    done, prior_s = 0, 0.0
+    if run.resumed:
+        ts, done, extra = run.load(_template(env, cfg))
+        prior_s = float(extra.get("train_s", 0.0))
     else:
-        def on_eval(step, metrics, ts):
-            record(step, metrics)
-            keep(step, ts, jaxppo.export_params(ts))
+        ts = initial_state(env, cfg) if cfg.init_from else jaxppo.init_state(env, cfg, jax.random.PRNGKey(cfg.seed))
+    run.truncate_metrics(done)
+    starts = trainer.eval_starts()
+    loop = TrainLoop(run, trainer.segments(), done, 1, cfg.progress, "ppo", prior_s, log)
 
-        interrupt = DeferredInterrupt()  # a first Ctrl-C (or `timeout -s INT`) ends the update, evaluates, checkpoints
-        try:
-            ts = jaxppo.train(env, cfg, on_eval, restore, trainer, stop=lambda: interrupt.requested)
-        finally:
-            interrupt.restore()
-        if int(ts.step) != state["step"]:
-            keep(int(ts.step), ts, jaxppo.export_params(ts))
-        if interrupt.requested:
-            log(f"interrupted: checkpoint at step {int(ts.step)} in {run_dir / CHECKPOINT}; continue with --resume",
-                flush=True)
-            raise KeyboardInterrupt
-    train_s += time.perf_counter() - t0
+    def on_row(row):
+        _curve(run.path, run.rows())  # at every evaluation: a run stopped by a time limit keeps its curve
+
+    def postfix(row):
+        return {"steps": row["step"], "impulse": f"{row['episode_max_impulse']:.3f}",
+                "head": f"{row['episode_head_peak_g']:.1f}G", "tumbles": f"{row['episode_tumbled']:.1%}"}
+
+    if not run.resumed:  # row 0: the starting policy, and Unplanned on the same falls
+        row = {"iteration": 0, "step": 0, "wall_s": 0.0} | trainer.baseline(ts, starts)
+        run.append_metrics(row)
+        export(run.path / EXPORT, env, jaxppo.export_params(ts))
+        on_row(row)
+
+    def step(ts, i):
+        ts, metrics = trainer.segment(ts, i, starts, stop=loop.stop_requested)
+        if metrics is None:
+            return ts, None
+        export(run.path / EXPORT, env, jaxppo.export_params(ts))
+        return ts, {"step": int(ts.step), "wall_s": round(loop.train_s, 2)} | metrics
+
+    ts = loop.run_steps(ts, step, on_row=on_row, postfix=postfix)
+    return _summary(cfg, env, run, int(ts.step), loop.train_s)
+
+
+def _run_brax(cfg: PPOConfig, env: FallEnv, run: RunDirectory, log) -> dict:
+    """Brax's ``ppo.train``, which owns its loop: its evaluations become the rows and its parameters the checkpoint
+    (``run``'s files, as the jax trainer's); a resume continues for the steps that are left."""
+    start_step, restore, t0, counter, prior_s = 0, None, time.perf_counter(), -1, 0.0
+    if run.resumed:
+        restore, counter, extra = run.load(_template(env, cfg))
+        start_step, prior_s = int(extra["step"]), float(extra["train_s"])
+    run.truncate_metrics(counter)
+    rows = run.rows()
+    state = {"step": start_step, "params": restore}
+
+    def progress(step, metrics):
+        row = {"iteration": len(rows), "step": start_step + int(step),
+               "wall_s": round(prior_s + time.perf_counter() - t0, 2)}
+        rows.append(row | {k.removeprefix("eval/"): float(v) for k, v in metrics.items() if k.startswith("eval/")})
+        run.append_metrics(rows[-1])
+        _curve(run.path, rows)
+
+    def keep(step, params):
+        state.update(step=int(step), params=params)
+        run.save(params, len(rows) - 1, {"step": int(step), "train_s": prior_s + time.perf_counter() - t0})
+        export(run.path / EXPORT, env, params, None)
+
+    left = cfg.num_timesteps - start_step
+    if left > 0:
+        _, params, _ = ppo.train(env, dataclasses.replace(cfg, num_timesteps=left), progress,
+                                 lambda step, make_policy, params: keep(start_step + int(step), params), restore)
+        keep(cfg.num_timesteps, params)
+    return _summary(cfg, env, run, state["step"], prior_s + time.perf_counter() - t0)
+
+
+def _summary(cfg: PPOConfig, env: FallEnv, run: RunDirectory, env_steps: int, train_s: float) -> dict:
+    rows = run.rows()
     last = rows[-1] if rows else {}
-    summary = {"trainer": cfg.trainer, "env_steps": int(state["step"]), "train_s": round(train_s, 1),
+    summary = {"trainer": cfg.trainer, "env_steps": env_steps, "train_s": round(train_s, 1),
                "device": jax.devices()[0].device_kind, "eval_mean_max_impulse": last.get("episode_max_impulse"),
                "eval_head_peak_g": last.get("episode_head_peak_g"), "eval_tumble_rate": last.get("episode_tumbled"),
                "initial_eval_mean_max_impulse": rows[0].get("episode_max_impulse") if rows else None,
                "unplanned_eval_mean_max_impulse": rows[0].get("unplanned_episode_max_impulse") if rows else None,
                "control_hz": cfg.env.control_hz, "episode_steps": env.episode_steps,
                "observation_size": env.observation_size, "action_size": env.action_size}
-    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    run.write_summary(summary)
     return summary
 
 

@@ -17,7 +17,7 @@ offset (rad) of each of the robot's sagittal joint groups (``robot.toml``'s
 feasibility groups: hip pitch, knee and ankle pitch per leg, shoulder and
 elbow shared by the arms, mirrored as ``ik.Kinematics`` mirrors them) from the
 targets that held the start pose. The schedule is found by
-``body.reflex_search`` (the cross-entropy method over batched MJX falls) and
+``reflex.search`` (the cross-entropy method over batched MJX falls) and
 stored as ``reflex.npz``: two arrays and a JSON meta, read here and by the
 numpy deployment (``fallmace.deploy.reflex``) alike.
 """
@@ -41,7 +41,7 @@ from fallmace.infra.export_format import export_writer
 from fallmace.infra.storage import atomic_write
 
 REFLEX_FILE = "reflex.npz"
-"""The schedule's file in a train_reflex.py run directory."""
+"""The schedule's file in a fallmace reflex run directory."""
 
 
 
@@ -156,7 +156,7 @@ def save(path, scene: Scene, kin: ik.Kinematics, reflex: Reflex, extra: dict | N
 
 
 def file_of(path) -> pathlib.Path:
-    """The reflex.npz that ``path`` names: a run directory's (train_reflex.py, merge_reflex.py), else the file."""
+    """The reflex.npz that ``path`` names: a run directory's (fallmace reflex, fallmace merge-reflex), else the file."""
     path = pathlib.Path(path)
     return path / REFLEX_FILE if path.is_dir() else path
 

@@ -1,4 +1,4 @@
-"""Learning a fall reflex in MJX: the cross-entropy method over each stance's keyframe schedule (``body.reflex``).
+"""Learning a fall reflex in MJX: the cross-entropy method over each stance's keyframe schedule (``reflex.controller``).
 
 Per stance, a Gaussian over the schedule's parameters (K keyframes x G group
 offsets, and K delays) is sampled into ``population`` candidates; each runs the
@@ -14,135 +14,20 @@ schedule with the lowest validation cost is the one kept.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
-from fallmace.body import falls, ik, reflex
+from fallmace.body import falls, ik
 from fallmace.body.scene import Scene
-from fallmace.config import RandomFallsConfig, _check
-from fallmace.deploy.reflex import TRIGGERS, stance_triggers
+from fallmace.config import RandomFallsConfig
+from fallmace.deploy.reflex import TRIGGERS
+from fallmace.reflex import controller as reflex
+from fallmace.reflex.config import ReflexConfig
 
 
-@dataclasses.dataclass(frozen=True)
-class ReflexConfig:
-    """train_reflex.py: a fall reflex per stance learned by the cross-entropy method on batched MJX falls."""
-
-    robot: str = "bioloidgp"
-    """Robot: a folder name under fallmace/robots/ or a path to a robot folder."""
-    keyframes: int = 2
-    """Keyframes of each stance's schedule."""
-    trigger: str = "time"
-    """What starts each keyframe (``deploy.reflex.TRIGGERS``): "time", delays (s) from the detected onset (open loop);
-    "pitch", the torso's pitch (rad) reaching thresholds (the reflex reads how far the fall has gone); or "push",
-    times (s) from the push's start, not before the onset (``init_delays`` then count from the push). One name for
-    every stance, or one per stance in the robot's stance order, comma-separated (e.g. "pitch,push,push")."""
-    iterations: int = 20
-    """Cross-entropy iterations."""
-    population: int = 64
-    """Candidate schedules per stance and iteration."""
-    elites: int = 8
-    """The cheapest candidates that refit the Gaussian."""
-    falls: int = 32
-    """Randomised falls per stance and iteration, each run by every candidate."""
-    eval_falls: int = 32
-    """Validation falls per stance (drawn with ``seed`` + 1, fixed); the schedule kept is the one with the lowest
-    validation cost."""
-    eval_every: int = 1
-    """Iterations between validations of the Gaussian's mean."""
-    fixed_falls: bool = False
-    """Search on the validation falls themselves (``falls`` must equal ``eval_falls``) instead of fresh randomised
-    falls each iteration: fits a reflex to given scenarios (and the tiny CPU test)."""
-    init_pose_std: float = 0.6
-    """Initial standard deviation of the group offsets (rad)."""
-    init_delay_std: float = 0.05
-    """Initial standard deviation of the delays (s)."""
-    init_delays: tuple[float, ...] = (0.0, 0.1)
-    """Initial mean delays (s), one per keyframe (the last value repeats if there are more keyframes); trigger
-    "time"."""
-    init_pitch: tuple[float, ...] = (0.2, 0.3)
-    """Initial mean pitch increments (rad), one per keyframe (the last value repeats); trigger "pitch": keyframe k
-    starts at their running sum (0.2 and 0.5 rad: from upright to lying face down is 1.57)."""
-    init_pitch_std: float = 0.15
-    """Initial standard deviation of the pitch increments (rad); trigger "pitch"."""
-    init_from: str = ""
-    """A reflex (a train_reflex.py run directory or its reflex.npz) whose schedule is the initial mean, instead of
-    no offsets and ``init_delays``: a search that goes on from an earlier one with fresh deviations. It may have
-    fewer keyframes: its last one is then repeated, the added ones starting at the configured delays after it."""
-    min_std: float = 0.02
-    """Floor of every standard deviation (as a fraction of its initial value)."""
-    smoothing: float = 0.3
-    """Weight of the previous standard deviation in each refit (0: the elites' alone)."""
-    tumble_penalty: float = 1.0
-    """Cost (N s) of a fall that goes over the head (``rollout.tumbled``)."""
-    head_weight: float = 0.01
-    """Cost (N s per G) of the head's peak acceleration."""
-    head_contact_weight: float = 0.0
-    """Cost (N s per N s) of the head part's floor contact: its largest 20 ms impulse (robot.toml's "head" part, the
-    head and chest on the BioloidGP), added to the whole body's max impulse that already counts it once. A fall
-    that ends on the head or the torso is a failed fall, however soft."""
-    pitch_limit: float = 3.1416
-    """Torso pitch (rad, from upright, forward positive) past which ``pitch_weight`` charges (pi: upside down)."""
-    pitch_weight: float = 0.0
-    """Cost (N s per rad) of the torso's largest pitch past ``pitch_limit``: a fall that lands with the hips high and
-    the torso past 150 degrees (2.62 rad) is one small push from going over the head, which ``tumble_penalty``
-    charges only once it has happened."""
-    duration_s: float = 1.5
-    """Length of each fall from the push's start (s), as eval.py --full-body's."""
-    random: RandomFallsConfig = RandomFallsConfig()
-    """The randomised falls (as eval.py --full-body --random-falls draws them)."""
-    seed: int = 0
-    """Seed of the falls and of the sampling."""
-    out_dir: str = "runs"
-    """Parent directory of the run directory."""
-    run_name: str = ""
-    """Run directory name (default: reflex-<timestamp>)."""
-    chunk: int = 0
-    """Falls per MJX call (0: every candidate's falls in one batch, as on a GPU). The last chunk is padded to the same
-    size, so one compiled rollout serves them all. Smaller calls bound a CPU's memory; train_reflex.py starts JAX so that
-    no call size deadlocks jaxlib's batched Cholesky (docs/rl.md, "The CPU deadlock")."""
-    progress: bool = True
-    """Print a line per iteration."""
-
-    def __post_init__(self):
-        n = type(self).__name__
-        for field, lo in (("keyframes", 1), ("iterations", 1), ("population", 2), ("elites", 1), ("falls", 1),
-                          ("eval_falls", 1), ("eval_every", 1)):
-            _check(n, field, getattr(self, field), lo, 1e7)
-        _check(n, "elites", self.elites, 1, self.population - 1)
-        if self.fixed_falls and self.falls != self.eval_falls:
-            raise ValueError(f"{n}.falls must equal eval_falls ({self.eval_falls}) with fixed_falls; got {self.falls}")
-        _check(n, "init_pose_std", self.init_pose_std, 0.0, 3.0, lo_open=True)
-        _check(n, "init_delay_std", self.init_delay_std, 0.0, 1.0, lo_open=True)
-        _check(n, "init_pitch_std", self.init_pitch_std, 0.0, 1.5, lo_open=True)
-        names = self.trigger.split(",") if isinstance(self.trigger, str) else ()
-        if not names or any(t.strip() not in TRIGGERS for t in names):
-            raise ValueError(f"{n}.trigger must be one of {TRIGGERS}, or one per stance, comma-separated; got "
-                             f"{self.trigger!r}")
-        for d in self.init_delays:
-            _check(n, "init_delays", d, 0.0, 1.0)
-        for d in self.init_pitch:
-            _check(n, "init_pitch", d, 0.0, 3.2)
-        if not self.init_delays or not self.init_pitch:
-            raise ValueError(f"{n}.init_delays and init_pitch must name at least one value each")
-        _check(n, "min_std", self.min_std, 0.0, 1.0)
-        _check(n, "smoothing", self.smoothing, 0.0, 1.0, hi_open=True)
-        _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
-        _check(n, "head_weight", self.head_weight, 0.0, 10.0)
-        _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
-        _check(n, "pitch_limit", self.pitch_limit, 0.0, 6.3)
-        _check(n, "pitch_weight", self.pitch_weight, 0.0, 100.0)
-        _check(n, "duration_s", self.duration_s, self.random.push_s_max + 0.05, 10.0)
-
-
-    def stance_triggers(self, n_stances: int) -> tuple[str, ...]:
-        """(S,) each stance's trigger; refused if ``trigger`` names neither one nor ``n_stances``."""
-        return tuple(stance_triggers(self.trigger, n_stances, f"{type(self).__name__}.trigger"))
-
-
-@dataclasses.dataclass(frozen=True)
+@struct.dataclass
 class Gaussian:
     """The search distribution of every stance (numpy)."""
 
@@ -253,9 +138,9 @@ def sample(g: Gaussian, key, population: int) -> np.ndarray:
     return g.mean[:, None] + g.std[:, None] * noise
 
 
-@dataclasses.dataclass(frozen=True)
+@struct.dataclass
 class SearchState:
-    """Where a search stands (numpy; a checkpoint holds it)."""
+    """Where a search stands (numpy leaves; a pytree, which a checkpoint holds)."""
 
     iteration: int
     """Iterations done."""
@@ -290,37 +175,42 @@ def validation_falls(scene: Scene, cfg: ReflexConfig):
     return falls.push_starts(scene, start, cfg.random.push_s_max)[0]
 
 
-def search(scene: Scene, kin: ik.Kinematics, cfg: ReflexConfig, state: SearchState | None = None,
-           on_iteration=None, val=None) -> SearchState:
-    """Run the cross-entropy method to ``cfg.iterations`` (from ``state``, a resumed search, if given). After every
-    iteration ``on_iteration(state, metrics)`` is called (metrics: the iteration's figures, a dict); it is the only
-    way back to the caller (progress, metrics file, checkpoint). ``val``: the pushed validation falls, if the caller
-    has them already (``validation_falls``)."""
+def search_step(scene: Scene, kin: ik.Kinematics, cfg: ReflexConfig, state: SearchState, val) -> tuple[SearchState, dict]:
+    """One iteration of the cross-entropy method from ``state`` on the pushed validation falls ``val``
+    (``validation_falls``): sample, run, refit, and every ``eval_every`` iterations validate the new mean. Returns the
+    state after it and the iteration's figures (a dict of lists, one entry per stance)."""
+    n_st, n_gr = len(scene.spec.stances), kin.lo.shape[0]
+    floor = cfg.min_std * initial(cfg, n_st, n_gr).std
+    it = int(state.iteration)
+    k_falls, k_sample = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), it))
+    sims = val if cfg.fixed_falls else \
+        falls.push_starts(scene, stance_starts(scene, k_falls, cfg.falls, cfg.random), cfg.random.push_s_max)[0]
+    params = sample(state.gaussian, k_sample, cfg.population)
+    summary = run_candidates(scene, kin, sims, params, cfg.falls, cfg)
+    costs = cost(summary, cfg, head_part(scene)).reshape(n_st, cfg.population, cfg.falls).mean(-1)
+    g = refit(state.gaussian, params, costs, cfg, floor)
+    metrics = {"train_cost_mean": costs[:, 0].tolist(), "train_cost_best": costs.min(1).tolist(),
+               "std_pose": g.std[:, : cfg.keyframes * n_gr].mean(1).tolist()}
+    best, best_cost = state.best, state.best_cost
+    if (it + 1) % cfg.eval_every == 0 or it + 1 == cfg.iterations:
+        fig = stance_figures(run_candidates(scene, kin, val, g.mean[:, None], cfg.eval_falls, cfg), cfg, n_st,
+                             head_part(scene))
+        better = np.asarray(fig["cost"]) < best_cost
+        best = np.where(better[:, None], g.mean, best)
+        best_cost = np.where(better, fig["cost"], best_cost)
+        metrics |= {f"val_{k}": v for k, v in fig.items()} | {"val_best_cost": best_cost.tolist()}
+    return SearchState(iteration=it + 1, gaussian=g, best=best, best_cost=best_cost), metrics
+
+
+def search(scene: Scene, kin: ik.Kinematics, cfg: ReflexConfig, state: SearchState | None = None, val=None) -> SearchState:
+    """The cross-entropy method to ``cfg.iterations`` (from ``state``, a resumed search, if given), with no files:
+    ``search_step`` repeated (``reflex.training.run_reflex`` drives the same step through the run lifecycle).
+    ``val``: the pushed validation falls, if the caller has them already (``validation_falls``)."""
     n_st, n_gr = len(scene.spec.stances), kin.lo.shape[0]
     state = start_state(cfg, n_st, n_gr, scene) if state is None else state
-    floor = cfg.min_std * initial(cfg, n_st, n_gr).std
     val = validation_falls(scene, cfg) if val is None else val
-    for it in range(state.iteration, cfg.iterations):
-        k_falls, k_sample = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), it))
-        sims = val if cfg.fixed_falls else \
-            falls.push_starts(scene, stance_starts(scene, k_falls, cfg.falls, cfg.random), cfg.random.push_s_max)[0]
-        params = sample(state.gaussian, k_sample, cfg.population)
-        summary = run_candidates(scene, kin, sims, params, cfg.falls, cfg)
-        costs = cost(summary, cfg, head_part(scene)).reshape(n_st, cfg.population, cfg.falls).mean(-1)
-        g = refit(state.gaussian, params, costs, cfg, floor)
-        metrics = {"iteration": it + 1, "train_cost_mean": costs[:, 0].tolist(), "train_cost_best": costs.min(1).tolist(),
-                   "std_pose": g.std[:, : cfg.keyframes * n_gr].mean(1).tolist()}
-        best, best_cost = state.best, state.best_cost
-        if (it + 1) % cfg.eval_every == 0 or it + 1 == cfg.iterations:
-            fig = stance_figures(run_candidates(scene, kin, val, g.mean[:, None], cfg.eval_falls, cfg), cfg, n_st,
-                                 head_part(scene))
-            better = np.asarray(fig["cost"]) < best_cost
-            best = np.where(better[:, None], g.mean, best)
-            best_cost = np.where(better, fig["cost"], best_cost)
-            metrics |= {f"val_{k}": v for k, v in fig.items()} | {"val_best_cost": best_cost.tolist()}
-        state = SearchState(iteration=it + 1, gaussian=g, best=best, best_cost=best_cost)
-        if on_iteration is not None:
-            on_iteration(state, metrics)
+    while int(state.iteration) < cfg.iterations:
+        state, _ = search_step(scene, kin, cfg, state, val)
     return state
 
 

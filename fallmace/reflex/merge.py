@@ -1,4 +1,4 @@
-"""Assemble one reflex from several train_reflex.py runs: per stance, the schedule of the run that did best on the
+"""Assemble one reflex from several fallmace reflex runs: per stance, the schedule of the run that did best on the
 validation falls they share (docs/reflex.md).
 
 Each stance's falls run only that stance's schedule, so a reflex may take each
@@ -8,7 +8,7 @@ searched the same robot and validated on the same falls (same seed, validation
 count, randomisation and fall length); their validation figures are then
 comparable, and the choice is made on them alone, by one cost for all runs
 (``tumble_penalty``, ``head_weight`` and ``head_contact_weight`` below, not each
-run's own). Writes a run directory that ``eval.py --full-body --reflex`` reads:
+run's own). Writes a run directory that ``fallmace eval --full-body`` reads:
 config.json (these settings), reflex.npz and summary.json (which run gave each
 stance, and the validation figures of the assembled reflex against Unplanned).
 """
@@ -29,11 +29,11 @@ SAME_FALLS = ("robot", "seed", "eval_falls", "random", "duration_s")
 
 @dataclasses.dataclass(frozen=True)
 class MergeReflexConfig:
-    """merge_reflex.py: one reflex from several train_reflex.py runs, each stance's schedule from the run that did best
+    """fallmace merge-reflex: one reflex from several fallmace reflex runs, each stance's schedule from the run that did best
     on the validation falls they share."""
 
     runs: tuple[str, ...] = ()
-    """The train_reflex.py run directories to choose from (at least two)."""
+    """The fallmace reflex run directories to choose from (at least two)."""
     out: str = ""
     """The run directory to write (must not hold a reflex yet)."""
     tumble_penalty: float = 1.0
@@ -41,7 +41,7 @@ class MergeReflexConfig:
     head_weight: float = 0.01
     """Cost (N s per G) of the head's mean peak acceleration, in the same cost."""
     head_contact_weight: float = 0.0
-    """Cost (N s per N s) of the head part's mean largest 20 ms impulse (train_reflex.py's ``head_contact``), in the
+    """Cost (N s per N s) of the head part's mean largest 20 ms impulse (fallmace reflex's ``head_contact``), in the
     same cost; runs whose summary lacks the figure are then refused (unless ``remeasure``)."""
     tolerance: float = BATCH_POSITION_RTOL
     """Relative margin on the selection cost: each stance takes the earliest run (in ``runs``' order) whose cost is
@@ -66,14 +66,14 @@ class MergeReflexConfig:
 
 
 def _read_run(run: pathlib.Path) -> tuple[dict, dict]:
-    """(config, summary) of a finished train_reflex.py run; refused with the file that is missing or unreadable."""
-    from fallmace.body.reflex import REFLEX_FILE
+    """(config, summary) of a finished fallmace reflex run; refused with the file that is missing or unreadable."""
     from fallmace.experiment import CONFIG_FILE
+    from fallmace.reflex.controller import REFLEX_FILE
 
     out = []
     for name in (CONFIG_FILE, "summary.json", REFLEX_FILE):
         if not (run / name).is_file():
-            raise ValueError(f"{run} is not a finished train_reflex.py run: it has no {name}")
+            raise ValueError(f"{run} is not a finished fallmace reflex run: it has no {name}")
     for name in (CONFIG_FILE, "summary.json"):
         try:
             out.append(json.loads((run / name).read_text()))
@@ -116,9 +116,10 @@ def pad_keyframes(schedule, k: int) -> tuple[np.ndarray, np.ndarray]:
 
 def merge(cfg: MergeReflexConfig) -> dict:
     """Choose each stance's schedule, write ``cfg.out``; returns its summary."""
-    from fallmace.body import reflex
     from fallmace.infra.cli import write_config
-    from fallmace.infra.storage import atomic_write_text
+    from fallmace.infra.run import RUN_FILE
+    from fallmace.infra.storage import atomic_write_text, claim_directory
+    from fallmace.reflex import controller as reflex
 
     runs, out = [pathlib.Path(r) for r in cfg.runs], pathlib.Path(cfg.out)
     if (out / reflex.REFLEX_FILE).exists():
@@ -153,13 +154,10 @@ def merge(cfg: MergeReflexConfig) -> dict:
     poses = np.stack([pad_keyframes(schedules[r], k)[0][s] for s, r in enumerate(pick)])
     delays = np.stack([pad_keyframes(schedules[r], k)[1][s] for s, r in enumerate(pick)])
     merged = reflex.Reflex(poses=poses, delays=delays, triggers=tuple(triggers))
-    out.mkdir(parents=True, exist_ok=True)
-    write_config(cfg, out / "config.json")
-    scene, kin = _scene_and_kinematics(first["robot"])
+    from fallmace.reflex.training import scene_and_kinematics
+
+    scene, kin = scene_and_kinematics(first["robot"])
     sources = [str(runs[r]) for r in pick]
-    reflex.save(out / reflex.REFLEX_FILE, scene, kin, merged,
-                {"keyframes": k, "validation_cost": costs[pick, range(n_st)].tolist(),
-                 "sources": sources})
     figures = {key: [read[r][1]["validation_reflex"].get(key, [None] * n_st)[s] for s, r in enumerate(pick)]
                for key in ("max_impulse", "head_peak_g", "tumbles", "head_contact", "head_touched")}
     unplanned = read[0][1]["validation_unplanned"]
@@ -168,22 +166,29 @@ def merge(cfg: MergeReflexConfig) -> dict:
                "tolerance": cfg.tolerance, "within_tolerance": [[str(runs[r]) for r in c] for c in close],
                "validation_unplanned": unplanned, "validation_reflex": figures,
                "reduction_vs_unplanned": [1 - r / u for r, u in zip(figures["max_impulse"], unplanned["max_impulse"])]}
-    text = json.dumps(summary, indent=2) + "\n"
-    atomic_write_text(out / "summary.json", text)
+    with claim_directory(out):  # one writer, as every run directory (infra.run)
+        write_config(cfg, out / "config.json")
+        atomic_write_text(out / RUN_FILE, json.dumps({"kind": "reflex"}) + "\n")
+        reflex.save(out / reflex.REFLEX_FILE, scene, kin, merged,
+                    {"keyframes": k, "validation_cost": costs[pick, range(n_st)].tolist(), "sources": sources})
+        atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
 def remeasure(config: dict, schedules: list, k: int) -> list[dict]:
     """Per run, the validation figures (``reflex_search.stance_figures``) of its schedule on the validation falls of
-    the train_reflex.py ``config`` (a config.json), all runs in one batched rollout."""
-    from fallmace.body import reflex, reflex_search
+    the fallmace reflex ``config`` (a config.json), all runs in one batched rollout."""
     from fallmace.config import RandomFallsConfig
     from fallmace.infra.cli import from_dict
+    from fallmace.reflex import controller as reflex
+    from fallmace.reflex import search as reflex_search
+    from fallmace.reflex.config import ReflexConfig
+    from fallmace.reflex.training import scene_and_kinematics
 
-    rcfg = reflex_search.ReflexConfig(robot=config["robot"], seed=config["seed"], eval_falls=config["eval_falls"],
+    rcfg = ReflexConfig(robot=config["robot"], seed=config["seed"], eval_falls=config["eval_falls"],
                                       duration_s=config["duration_s"],
                                       random=from_dict(RandomFallsConfig, config["random"], "config.random"))
-    scene, kin = _scene_and_kinematics(rcfg.robot)
+    scene, kin = scene_and_kinematics(rcfg.robot)
     n_st, n, n_runs = len(scene.spec.stances), rcfg.eval_falls, len(schedules)
     val = reflex_search.validation_falls(scene, rcfg)  # (S x n,) in stance order
     padded = [pad_keyframes(t, k) for t in schedules]
@@ -199,12 +204,6 @@ def remeasure(config: dict, schedules: list, k: int) -> list[dict]:
     return [{key: v[r * n_st:(r + 1) * n_st] for key, v in fig.items()} for r in range(n_runs)]
 
 
-def _scene_and_kinematics(robot: str):
-    from fallmace.apps.train_reflex import _scene_and_kinematics as one_per_process
-
-    return one_per_process(robot)
-
-
 def main(cfg: MergeReflexConfig) -> dict:
     from fallmace.infra.runtime import prepare_mjx_process
 
@@ -212,12 +211,12 @@ def main(cfg: MergeReflexConfig) -> dict:
     try:
         summary = merge(cfg)
     except ValueError as e:
-        raise SystemExit(f"merge_reflex.py: {e}") from None
+        raise SystemExit(f"fallmace merge-reflex: {e}") from None
     for name, src, trig, red, close in zip(summary["stances"], summary["sources"], summary["triggers"],
                                            summary["reduction_vs_unplanned"], summary["within_tolerance"]):
         tie = f"; within {cfg.tolerance:.0%} of it: {', '.join(close)}" if close else ""
         print(f"{name}: {src} ({trig} trigger), validation mean max impulse {-red:+.0%} against Unplanned{tie}")
-    print(f"reflex: {pathlib.Path(cfg.out)}  (evaluate: python eval.py MACE_RUN --full-body --reflex {cfg.out})")
+    print(f"reflex: {pathlib.Path(cfg.out)}  (evaluate: fallmace eval {cfg.out} --full-body)")
     return summary
 
 
@@ -225,13 +224,9 @@ def parse_cli(args=None) -> MergeReflexConfig:
     """``MergeReflexConfig`` from the command line; a bad value exits with one line that names the field."""
     from fallmace.infra.cli import parse_plain
 
-    return parse_plain(MergeReflexConfig, args, __doc__.split("\n\n")[0], "merge_reflex.py")
+    return parse_plain(MergeReflexConfig, args, __doc__.split("\n\n")[0], "fallmace merge-reflex")
 
 
-def cli() -> None:
-    """The ``fallmace-merge-reflex`` console script (same as ``python merge_reflex.py``)."""
-    main(parse_cli())
-
-
-if __name__ == "__main__":
-    cli()
+def cli(args=None) -> None:
+    """``fallmace merge-reflex``."""
+    main(parse_cli(args))

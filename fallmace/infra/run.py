@@ -1,0 +1,449 @@
+"""One run lifecycle for every trainer (MACE, fine-tuning, PPO, the reflex search): the run directory and its lock,
+``config.json`` and the run's identity, resume, checkpoints, ``metrics.jsonl``, ``summary.json``, Ctrl-C and the
+progress bar, and the one host loop that drives a trainer's jitted step (``docs/training.md``, "Run directories").
+
+A trainer declares its ``RunSpec`` (its config class, which fields are no part of its identity, which a resume may
+change, which were added later) and hands ``TrainLoop.run`` a step ``(state, i) -> (state, row)``. The rules then
+hold for every trainer alike, and ``tests/test_lifecycle.py`` checks each of them against each trainer:
+
+- one writer per run directory (``storage.DirectoryLock``); a second is refused naming the holder;
+- a new run refuses a directory that holds one; ``--resume`` refuses a directory without a checkpoint;
+- ``--resume`` continues as the run's ``config.json`` says and refuses any other flag by name, except the ones the
+  spec declares resumable (the iteration count) and the run's own (``--progress``, ``--cache-dir``);
+- checkpoints are atomic, CRC-checked (``infra.checkpoint``) and rotated (the previous one is the fallback); one
+  of another identity, or a damaged one, is refused with nothing overwritten;
+- ``metrics.jsonl`` gets one row per iteration, appended after the step; a resume drops the rows past its
+  checkpoint, so each iteration is logged once;
+- a first Ctrl-C ends the iteration in flight, checkpoints it and stops; a second interrupts at once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import signal
+import threading
+import time
+import typing
+from collections.abc import Callable
+
+from fallmace.infra.checkpoint import CheckpointError, CorruptCheckpoint, load_checkpoint, save_checkpoint
+from fallmace.infra.storage import atomic_write, atomic_write_text, claim_directory
+
+CONFIG_FILE = "config.json"
+RUN_FILE = "run.json"
+"""What kind of run a directory holds (``{"kind": ...}``); runs written before it are told by their files."""
+CHECKPOINT = "checkpoint.npz"
+PREVIOUS_CHECKPOINT = "checkpoint.prev.npz"
+"""The checkpoint before the last one: the resume falls back on it when the newest is missing or damaged."""
+METRICS = "metrics.jsonl"
+SUMMARY = "summary.json"
+RUN_FLAGS = ("resume", "progress", "cache_dir")
+"""The fields of a run (not of its training) that a resume may always set."""
+
+
+class RunError(ValueError):
+    """A run directory or a resume that is refused (the message says what to do)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """How one trainer's runs are kept: its config, its identity, its file names."""
+
+    kind: str
+    """The run's kind ("mace", "finetune", "ppo", "reflex"), written to ``run.json``."""
+    config_cls: type
+    """The trainer's frozen config dataclass."""
+    command: str
+    """The command that runs it (for messages: "fallmace ppo")."""
+    volatile: tuple[str, ...] = ()
+    """Config fields (dotted) that are no part of the identity: paths, names, progress."""
+    resumable: tuple[str, ...] = ()
+    """Config fields (dotted) that a resume may change (the iteration count)."""
+    added_later: tuple[tuple[str, object], ...] = ()
+    """(dotted field, default) of fields added after runs were made: an identity leaves them out at their defaults
+    and a config.json without them reads them at the default, so older runs resume."""
+    location: tuple[str, ...] = ()
+    """Config fields that locate the run (finetune's source run and output directory): a resume takes them from
+    its command line, as it takes ``resume``."""
+    config_file: str = CONFIG_FILE
+    checkpoint: str = CHECKPOINT
+    previous_checkpoint: str = PREVIOUS_CHECKPOINT
+    metrics: str = METRICS
+    summary: str = SUMMARY
+
+    # --- identity ------------------------------------------------------------------------------------------------
+    def identity(self, config) -> dict:
+        """What a checkpoint must share to be resumed: the config without its volatile and resumable fields and
+        without the later fields at their defaults."""
+        return self.identity_of(json.loads(json.dumps(dataclasses.asdict(config), default=str)))
+
+    def identity_of(self, d: dict) -> dict:
+        """``identity`` of a config as JSON (also a stored identity: idempotent)."""
+        out = drop_fields(d, self.volatile + self.resumable)
+        for name, default in self.added_later:
+            if _get(out, name, _MISSING) == json.loads(json.dumps(default, default=str)):
+                out = drop_fields(out, (name,))
+        return out
+
+    # --- config.json and resume ----------------------------------------------------------------------------------
+    def read_config(self, directory: pathlib.Path):
+        """The run's config from its config file, later fields missing from it at their defaults; ``RunError`` if
+        it is missing or not a config of this kind."""
+        from fallmace.infra.cli import from_dict
+
+        path = pathlib.Path(directory) / self.config_file
+        try:
+            data = json.loads(path.read_text())
+            for name, default in self.added_later:
+                if _get(data, name, _MISSING) is _MISSING:
+                    _set(data, name, json.loads(json.dumps(default, default=str)))
+            return from_dict(self.config_cls, data)
+        except (OSError, ValueError) as e:
+            raise RunError(f"{directory}: no readable {self.config_file} of a {self.kind} run ({e})") from None
+
+    @property
+    def resume_flags(self) -> tuple[str, ...]:
+        return RUN_FLAGS + self.resumable
+
+    def resume_config(self, directory: pathlib.Path, cli, given: set[str]):
+        """The config of a resume: the run's own, with the resumable fields and the run flags that ``given`` (the
+        dotted fields set on the command line) names taken from ``cli``. Any other flag is refused by name."""
+        refused = sorted(set(given) - set(self.resume_flags) - set(self.location))
+        if refused:
+            names = ", ".join("--" + name.replace("_", "-") for name in refused)
+            allowed = ", ".join("--" + n.replace("_", "-") for n in self.resumable + ("cache_dir",)) + ", --[no-]progress"
+            raise RunError(f"--resume {directory} continues the run as its {self.config_file} says; {names} cannot "
+                           f"change on a resume (beside it: {allowed})")
+        config = self.read_config(directory)
+        for name in self.resume_flags + self.location:
+            if (name in given or name in ("resume", *self.location)) and _has_field(self.config_cls, name):
+                config = replace_dotted(config, name, _get_attr(cli, name))
+        return config
+
+
+_MISSING = object()
+
+
+def _get(d: dict, dotted: str, default=None):
+    node = d
+    for k in dotted.split("."):
+        if not isinstance(node, dict) or k not in node:
+            return default
+        node = node[k]
+    return node
+
+
+def _set(d: dict, dotted: str, value) -> None:
+    *path, last = dotted.split(".")
+    for k in path:
+        d = d.setdefault(k, {})
+    d[last] = value
+
+
+def _get_attr(obj, dotted: str):
+    for k in dotted.split("."):
+        obj = getattr(obj, k)
+    return obj
+
+
+def _has_field(cls, dotted: str) -> bool:
+    head, _, rest = dotted.partition(".")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    if head not in fields:
+        return False
+    if not rest:
+        return True
+    return _has_field(typing.get_type_hints(cls)[head], rest)
+
+
+def replace_dotted(config, dotted: str, value):
+    """``dataclasses.replace`` of a nested (dotted) field."""
+    head, _, rest = dotted.partition(".")
+    if not rest:
+        return dataclasses.replace(config, **{head: value})
+    return dataclasses.replace(config, **{head: replace_dotted(getattr(config, head), rest, value)})
+
+
+def drop_fields(config: dict, dotted: tuple[str, ...]) -> dict:
+    """A copy of the nested (JSON) dict ``config`` without the (dotted) keys ``dotted``."""
+    out = json.loads(json.dumps(config, default=str))
+    for name in dotted:
+        *path, last = name.split(".")
+        node = out
+        for k in path:
+            node = node.get(k) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(last, None)
+    return out
+
+
+def run_kind(directory: pathlib.Path) -> str | None:
+    """The kind of run in ``directory``: ``run.json``'s, or told by the files of a run written before it (a PPO
+    run's joint_policy.npz, a reflex's reflex.npz, a fine-tuning's finetune.json, a MACE run's policy.npz and
+    config.json); None if it holds none of these."""
+    directory = pathlib.Path(directory)
+    try:
+        return json.loads((directory / RUN_FILE).read_text())["kind"]
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    for name, kind in (("finetune.json", "finetune"), ("joint_policy.npz", "ppo"), ("reflex.npz", "reflex"),
+                       ("policy.npz", "mace")):
+        if (directory / name).is_file():
+            return kind
+    return None
+
+
+# ----------------------------------------------------------------------------- the run directory
+
+
+class RunDirectory:
+    """A run directory claimed by this process: a new run (its config written) or a resume (its checkpoint there).
+    ``writer`` False (processes other than the first of a ``jax.distributed`` run) claims and writes nothing but
+    reads the same checkpoints. Release it with ``release`` or a ``with`` block."""
+
+    def __init__(self, spec: RunSpec, path: pathlib.Path, config, resume: bool, writer: bool = True, log=print):
+        self.spec, self.path, self.config, self.resumed = spec, pathlib.Path(path), config, resume
+        self.writer, self.log = writer, log
+        self.identity = spec.identity(config)
+        self._lock = None
+        if resume and not self.has_checkpoint():
+            raise RunError(f"{self.path} holds no checkpoint ({spec.checkpoint}): the run stopped before its first "
+                           f"one; start it again without --resume")
+        if writer:
+            self._lock = claim_directory(self.path, log)
+        try:
+            if not resume and self.has_checkpoint():
+                raise RunError(f"{self.path} already holds a {spec.kind} run; pass --resume {self.path} or another "
+                               f"run directory")
+            if writer:
+                from fallmace.infra.cli import write_config
+
+                if not resume:  # rows of a run killed before its first checkpoint: this run starts afresh
+                    self.metrics_path.unlink(missing_ok=True)
+                write_config(config, self.path / spec.config_file)
+                atomic_write_text(self.path / RUN_FILE, json.dumps({"kind": spec.kind}) + "\n")
+        except BaseException:
+            self.release()
+            raise
+
+    def has_checkpoint(self) -> bool:
+        return any((self.path / n).is_file() for n in (self.spec.checkpoint, self.spec.previous_checkpoint))
+
+    # --- checkpoints ---------------------------------------------------------------------------------------------
+    def save(self, state, counter: int, extra: dict | None = None) -> None:
+        """Write the checkpoint of ``state`` at ``counter``, keeping the one it replaces as the previous (a kill
+        between the two renames leaves the previous one alone, which ``load`` then uses). Nothing where not the
+        writer."""
+        if not self.writer:
+            return
+        ckpt = self.path / self.spec.checkpoint
+        if ckpt.is_file():
+            os.replace(ckpt, self.path / self.spec.previous_checkpoint)
+        save_checkpoint(ckpt, state, self.identity, counter, extra)
+
+    def load(self, template) -> tuple[object, int | None, dict]:
+        """(state, counter, extra) of the newest readable checkpoint: the current one, or, when it is missing or
+        damaged, the previous (said, and made the current one). One of another identity is refused, not passed
+        over; nothing is overwritten by a refusal."""
+        paths = [self.path / self.spec.checkpoint, self.path / self.spec.previous_checkpoint]
+        problems = []
+        for path in paths:
+            if not path.is_file():
+                problems.append(f"{path} is missing")
+                continue
+            try:
+                state, counter, extra = load_checkpoint(path, template, self.identity, self.spec.identity_of)
+            except CorruptCheckpoint as e:
+                problems.append(str(e))
+                continue
+            if problems:
+                self.log(f"{problems[0]}; resuming from the previous checkpoint {path}")
+                if self.writer:
+                    os.replace(path, paths[0])
+            return state, counter, extra
+        raise CorruptCheckpoint("; ".join(problems))
+
+    # --- metrics and summary -------------------------------------------------------------------------------------
+    @property
+    def metrics_path(self) -> pathlib.Path:
+        return self.path / self.spec.metrics
+
+    def append_metrics(self, row: dict) -> None:
+        if self.writer:
+            with self.metrics_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+
+    def truncate_metrics(self, counter: int) -> list[int]:
+        """Keep the rows up to ``counter`` (``truncate_metrics``); the iterations kept."""
+        return truncate_metrics(self.metrics_path, counter) if self.writer else []
+
+    def rows(self) -> list[dict]:
+        """The rows of ``metrics.jsonl`` (a torn last line left out)."""
+        return read_rows(self.metrics_path)
+
+    def write_summary(self, summary: dict) -> None:
+        if self.writer:
+            atomic_write_text(self.path / self.spec.summary, json.dumps(summary, indent=2, default=str) + "\n")
+
+    # --- the lock ------------------------------------------------------------------------------------------------
+    def release(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+def read_rows(path: pathlib.Path) -> list[dict]:
+    """The JSON rows of a metrics file (none if it is absent; a torn line left out)."""
+    out = []
+    if pathlib.Path(path).is_file():
+        for line in pathlib.Path(path).read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(row, dict):
+                out.append(row)
+    return out
+
+
+def truncate_metrics(path: pathlib.Path, iteration: int) -> list[int]:
+    """Keep the rows of a metrics file up to ``iteration`` (the checkpoint's; 0 for a fresh start, which keeps only
+    an iteration-0 row: a trainer's starting evaluation), each iteration's first: after a crash a resume repeats the
+    later iterations, and their rows must not appear twice. A torn line is dropped too. Returns the iterations kept."""
+    if not pathlib.Path(path).is_file():
+        return []
+    kept, lines = [], []
+    for line in pathlib.Path(path).read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        it = row.get("iteration") if isinstance(row, dict) else None
+        if isinstance(it, int) and 0 <= it <= iteration and it not in kept:
+            kept.append(it)
+            lines.append(line)
+    atomic_write(path, lambda f: f.write("".join(k + "\n" for k in lines).encode()))
+    return kept
+
+
+# ----------------------------------------------------------------------------- the host loop
+
+
+class DeferredInterrupt:
+    """While installed (from construction to ``restore``), a first Ctrl-C (SIGINT) only sets ``requested``: the loop
+    finishes the iteration, logs its row, checkpoints and stops there, so the checkpoint and ``metrics.jsonl`` agree. A
+    second Ctrl-C interrupts at once. Where SIGINT has another handler, or is ignored, or off the main thread (where
+    signals cannot be handled), it does nothing."""
+
+    def __init__(self):
+        self.requested = False
+        self._old = None
+        main = threading.current_thread() is threading.main_thread()
+        if main and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            self._old = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def restore(self) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
+
+
+class TrainLoop:
+    """The host loop of every trainer: iterations ``done`` .. ``total`` - 1 of a step ``(state, i) -> (state, row)``.
+
+    After each step its row (with ``"iteration": i + 1``) is appended to ``metrics.jsonl``, ``on_row(row)`` is
+    called (Brax's ``progress_fn``) and the bar advances; every ``checkpoint_every`` iterations and at the end the
+    state is checkpointed with ``extra()`` and the training time so far (``train_s``, summed over resumes). A step
+    that returns row None was cut short (``stop_requested`` said so inside it): its state is checkpointed at ``i``
+    and the loop stops. A first Ctrl-C ends the iteration in flight, checkpoints and raises ``KeyboardInterrupt``."""
+
+    def __init__(self, run: RunDirectory, total: int, done: int = 0, checkpoint_every: int = 1, progress: bool = True,
+                 desc: str = "train", prior_s: float = 0.0, log=print):
+        self.run, self.total, self.done, self.every = run, total, done, max(1, checkpoint_every)
+        self.progress, self.desc, self.prior_s, self.log = progress, desc, prior_s, log
+        self._interrupt = None
+        self._t0 = None
+
+    @property
+    def train_s(self) -> float:
+        """The training time so far (s), over every resume."""
+        return self.prior_s + (time.perf_counter() - self._t0 if self._t0 is not None else 0.0)
+
+    def stop_requested(self) -> bool:
+        """Whether a Ctrl-C has asked the loop to stop (a long step may end early on it)."""
+        return bool(self._interrupt is not None and self._interrupt.requested)
+
+    def run_steps(self, state, step: Callable, extra: Callable[[], dict] = dict, on_row: Callable | None = None,
+                  postfix: Callable[[dict], dict] | None = None):
+        """Run the loop from ``state``; returns the state reached (``self.done`` its iteration)."""
+        run = self.run
+        saved, dirty = self.done, False
+
+        def checkpoint():
+            nonlocal saved, dirty
+            if dirty or self.done != saved:
+                run.save(state, self.done, extra() | {"train_s": self.train_s})
+            saved, dirty = self.done, False
+
+        bar = None
+        if self.progress and run.writer:
+            from tqdm import tqdm
+
+            bar = tqdm(total=self.total, initial=self.done, desc=self.desc, unit="it", dynamic_ncols=True)
+        self._t0 = time.perf_counter()
+        self._interrupt = DeferredInterrupt()
+        try:
+            while self.done < self.total:
+                i = self.done
+                new, row = step(state, i)
+                state, dirty = new, True
+                if row is None:  # cut short by a stop request: checkpointed where it stands
+                    raise KeyboardInterrupt
+                row = {"iteration": i + 1, **row}
+                run.append_metrics(row)
+                self.done = i + 1
+                if on_row is not None:
+                    on_row(row)
+                if bar is not None:
+                    bar.update(1)
+                    if postfix is not None:
+                        bar.set_postfix(postfix(row))
+                if self.done % self.every == 0:
+                    checkpoint()
+                if self._interrupt.requested:
+                    raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            try:  # the state of the last step, unless a second Ctrl-C came while a step consumed it
+                checkpoint()
+                self.log(f"\ninterrupted: checkpoint at iteration {self.done} in {run.path / run.spec.checkpoint}; "
+                         f"continue with {run.spec.command} --resume {run.path}")
+            except RuntimeError:
+                self.log(f"\ninterrupted mid-iteration: {run.spec.command} --resume {run.path} continues from the last "
+                         f"checkpoint")
+            raise
+        finally:
+            self._interrupt.restore()
+            if bar is not None:
+                bar.close()
+        checkpoint()
+        self.prior_s, self._t0 = self.train_s, None
+        return state
+
+
+__all__ = ["CHECKPOINT", "CONFIG_FILE", "METRICS", "PREVIOUS_CHECKPOINT", "RUN_FILE", "SUMMARY", "CheckpointError",
+           "CorruptCheckpoint", "DeferredInterrupt", "RunDirectory", "RunError", "RunSpec", "TrainLoop", "read_rows",
+           "replace_dotted", "run_kind", "truncate_metrics"]
