@@ -427,7 +427,8 @@ class EvalConfig:
     run directory, its export, or robot / robot:any for the robot folder's own; fallmace.evaluation.controllers)."""
     reflex: str = ""
     """A fall reflex that the full-body evaluation runs as a further controller: a ``fallmace reflex`` or
-    ``fallmace merge-reflex`` run directory, its reflex.npz, or "robot": the reflex the robot folder ships (robots/<name>/reflex.npz)."""
+    ``fallmace merge-reflex`` run directory, its reflex.npz, or "robot": the reflex the robot folder ships
+    (robots/<name>/reflex.npz)."""
     random_falls: int = 0
     """Also this many randomised full-body falls (random_falls.csv; 1000 in docs/finetune.md, on a GPU)."""
     random_seed: int = paper.TEST_SEED

@@ -14,8 +14,8 @@ import numpy as np
 import scale_jobs
 
 import train
-from fallmace.infra import storage
-from fallmace.learning import learner, training
+from fallmace.infra import run, storage
+from fallmace.learning import learner
 
 out, cache, name, mode, n = sys.argv[1:6]
 n = int(n)
@@ -34,13 +34,13 @@ if mode == "step":
 
     learner.make_iteration = make
 else:
-    real_save = training.save_checkpoint
+    real_save = run.save_checkpoint
 
-    def save(path, state, config, extra=None):
+    def save(path, state, identity, counter, extra=None):
         if int(np.max(np.asarray(state.iteration))) == n:
             storage.atomic_write(path, lambda f: (f.write(b"PK\x03\x04" + bytes(4096)), f.flush(), die()))
-        real_save(path, state, config, extra)
+        real_save(path, state, identity, counter, extra)
 
-    training.save_checkpoint = save
+    run.save_checkpoint = save
 
 train.main(train.parse_cli([*scale_jobs.TINY, "--out-dir", out, "--run-name", name, "--cache-dir", cache, *sys.argv[6:]]))

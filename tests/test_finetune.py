@@ -83,29 +83,10 @@ MARGIN = 0.08
 the 2-core CPU: 0.9415 -> 0.7817 N s, -17%; -26% after 6 iterations)."""
 
 
-class CtrlCAfter:
-    """Stands in for ``DeferredInterrupt``: a Ctrl-C (``timeout -s INT``) that arrives during iteration ``n``."""
-
-    def __init__(self, n: int):
-        self.n, self.checks = n, 0
-
-    def __call__(self):
-        return self
-
-    @property
-    def requested(self) -> bool:
-        self.checks += 1
-        return self.checks == self.n
-
-    def restore(self):
-        pass
-
-
-def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run, tmp_path, monkeypatch):
+def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run, tmp_path):
     """Algorithm 1 over MJX falls, on a tiny CPU setting, from the tiny abstract-only run: the greedy policy's mean max
-    impulse on the fixed falls drops by ``MARGIN``; the outputs are a run directory that eval.py reads. A Ctrl-C ends
-    the iteration in flight, checkpoints it and stops; ``--resume`` then finishes the run, and a resume of a finished
-    run changes nothing."""
+    impulse on the fixed falls drops by ``MARGIN``; the outputs are a run directory that ``fallmace eval`` reads (its
+    resume and refusals: tests/test_lifecycle.py)."""
     import dataclasses
     import json
 
@@ -117,16 +98,7 @@ def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run
     out = tmp_path / "ft"
     cfg = FinetuneConfig(run_dir=run_dir, out=str(out), progress=False, random=RandomFallsConfig(push_min=3.0, push_max=6.0),
                          **FIXED)
-    with monkeypatch.context() as m:
-        m.setattr(finetune, "DeferredInterrupt", CtrlCAfter(3))
-        with pytest.raises(KeyboardInterrupt):
-            app.main(cfg)
-    rows = [json.loads(line) for line in (out / "finetune_metrics.jsonl").read_text().splitlines()]
-    assert [r["iteration"] for r in rows] == [0, 1, 2, 3]  # the iteration in flight was finished and logged
-    with np.load(out / finetune.CHECKPOINT) as z:  # and checkpointed at iteration 3
-        names = json.loads(str(z["__meta__"]))["names"]
-        assert [int(z[f"leaf{i}"]) for i, n in enumerate(names) if n.endswith(".iteration")] == [3], names
-    summary = app.main(dataclasses.replace(cfg, resume=True))
+    summary = app.main(cfg)
     start, best = summary["start_validation_max_impulse"], summary["best_validation_max_impulse"]
     assert summary["best_iteration"] == FIXED["iterations"], summary
     assert best <= (1 - MARGIN) * start, f"{start:.4f} -> {best:.4f}: {summary}"

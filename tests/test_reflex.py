@@ -144,7 +144,7 @@ def test_reflex_file_round_trips_and_refuses_what_does_not_fit(scene, kin, tmp_p
 
 def test_the_shipped_reflex_fits_its_robot_and_eval_finds_it(scene, tmp_path):
     from fallmace.deploy.reflex import ReflexSchedule
-    from fallmace.evaluation.report import reflex_path
+    from fallmace.evaluation.controllers import reflex_path
 
     path = reflex_path("robot", scene.spec.folder)
     assert path == scene.spec.folder / reflex.REFLEX_FILE
@@ -154,7 +154,7 @@ def test_the_shipped_reflex_fits_its_robot_and_eval_finds_it(scene, tmp_path):
     sched = ReflexSchedule.load(path)  # the numpy deployment reads the same file
     np.testing.assert_array_equal(sched.poses, table.poses)
     assert reflex_path(str(tmp_path), scene.spec.folder) == tmp_path / reflex.REFLEX_FILE
-    with pytest.raises(SystemExit, match="ships no reflex.npz"):
+    with pytest.raises(ValueError, match="ships no reflex.npz"):
         reflex_path("robot", tmp_path)
 
 
@@ -252,49 +252,42 @@ def test_the_reflex_waits_for_the_fall_and_zero_offsets_are_unplanned(scene, kin
 
 
 @pytest.mark.slow
-def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, capsys):
-    """fallmace reflex on one fixed fall per stance, 6 candidates, 2 iterations then resumed to 3: every file, one
-    metrics line per iteration across the resume, and the schedule kept lowers the falls' mean cost against
-    Unplanned's (the zero reflex) by at least 10% (measured: docs/reflex.md). Then a checkpoint of
-    another configuration is refused, a bad command-line value is refused by name, and eval.py's loader reads the
-    schedule (and refuses a missing one)."""
-    import types
-
-    from fallmace.apps import train_reflex
-    from fallmace.evaluation.report import fall_reflex
+def test_a_tiny_search_beats_unplanned(tmp_path, scene, capsys):
+    """fallmace reflex on one fixed fall per stance, 6 candidates, 2 iterations: every file, one metrics line per
+    iteration, and the schedule kept lowers the falls' mean cost against Unplanned's (the zero reflex) by at least 10%
+    (measured: docs/reflex.md). A bad command-line value is refused by name, and the evaluation's loader reads the
+    schedule (and refuses a missing one). Its resume and refusals are tests/test_lifecycle.py's."""
+    from fallmace.evaluation.controllers import Subject, load_reflex
+    from fallmace.reflex import training
 
     cfg = rs.ReflexConfig(iterations=2, population=6, elites=2, falls=1, eval_falls=1, fixed_falls=True, seed=3,
                           duration_s=1.2, progress=False, out_dir=str(tmp_path), run_name="r")
-    run = train_reflex.main(cfg)
-    for name in ("config.json", "metrics.jsonl", "checkpoint.npz", "reflex.npz", "reflex_curve.png", "summary.json"):
+    run = training.main(cfg)
+    for name in ("config.json", "run.json", "metrics.jsonl", "checkpoint.npz", "reflex.npz", "reflex_curve.png",
+                 "summary.json"):
         assert (run / name).is_file(), name
-    train_reflex.main(dataclasses.replace(cfg, iterations=3), resume=str(run), given=frozenset({"iterations"}))
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert [r["iteration"] for r in rows] == [1, 2, 3] and all("val_cost" in r for r in rows)
+    assert [r["iteration"] for r in rows] == [1, 2] and all("val_cost" in r for r in rows)
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["iterations"] == 3 and len(summary["validation_reflex"]["max_impulse"]) == 3
+    assert summary["iterations"] == 2 and len(summary["validation_reflex"]["max_impulse"]) == 3
     kept, base = np.mean(summary["validation_reflex"]["cost"]), np.mean(summary["validation_unplanned"]["cost"])
     with capsys.disabled():
         print(f"\ntiny reflex search: mean validation cost {base:.3f} (Unplanned) -> {kept:.3f}")
     assert kept < 0.9 * base, (kept, base)
-    with pytest.raises(ValueError, match="another configuration"):
-        train_reflex.load_checkpoint(run, dataclasses.replace(cfg, head_weight=0.5), 3, 18)
     capsys.readouterr()
     with pytest.raises(SystemExit):
-        train_reflex.parse_cli(["--population", "4", "--elites", "4"])
+        training.parse_cli(["--population", "4", "--elites", "4"])
     assert "ReflexConfig.elites must be in [1, 3]; got 4" in capsys.readouterr().err
-    fake = types.SimpleNamespace(experiment=types.SimpleNamespace(body=types.SimpleNamespace(scene=scene)))
-    table = fall_reflex(fake, types.SimpleNamespace(reflex=str(run)))
-    assert np.asarray(table.poses).shape == (3, 2, 8)
-    with pytest.raises(SystemExit, match="--reflex"):
-        fall_reflex(fake, types.SimpleNamespace(reflex=str(tmp_path / "none")))
-    fake.experiment.spec = scene.spec  # "robot": the robot folder's shipped reflex
-    assert np.asarray(fall_reflex(fake, types.SimpleNamespace(reflex="robot")).poses).shape == (3, 2, 8)
+    subject = Subject(spec=scene.spec, scene=scene, kin=None, gravity=9.8, robot="bioloidgp")
+    assert np.asarray(load_reflex(str(run), subject).inputs.poses).shape == (3, 2, 8)
+    with pytest.raises(ValueError, match="reflex:"):
+        load_reflex(str(tmp_path / "none"), subject)
+    assert np.asarray(load_reflex("robot", subject).inputs.poses).shape == (3, 2, 8)  # the robot folder's
     # fallmace merge-reflex --remeasure measures the kept schedules again on the shared validation falls: six copies of the
     # run (one batch of the search's own size, so its compiled rollout serves) give the search's own figures back.
     import shutil
 
-    from fallmace.apps import merge_reflex as mr
+    from fallmace.reflex import merge as mr
 
     copies = [str(run)] + [str(shutil.copytree(run, tmp_path / f"copy{i}")) for i in range(5)]
     merged = mr.merge(mr.MergeReflexConfig(runs=tuple(copies), out=str(tmp_path / "merged"), remeasure=True))
@@ -315,7 +308,7 @@ def test_a_tiny_search_beats_unplanned_and_its_run_resumes(tmp_path, scene, caps
 def test_the_merge_takes_the_earliest_run_within_its_tolerance():
     """``merge_reflex.pick_runs``: per stance the earliest run whose cost is within the relative tolerance of the
     lowest; a later run wins only by more than it; tolerance 0 is the plain minimum; the close calls are listed."""
-    from fallmace.apps import merge_reflex as mr
+    from fallmace.reflex import merge as mr
 
     costs = np.array([[1.010, 0.50, 0.80],
                       [0.990, 0.40, 0.80],
@@ -334,8 +327,8 @@ def test_merge_takes_each_stance_from_the_run_best_on_the_shared_validation_fall
     """fallmace merge-reflex on two hand-made runs: per stance the schedule (and trigger) of the run with the lower cost
     by the merge's own weights (hand-computed), the assembled file loads as one reflex; runs validated on other
     falls, an existing output, a missing file and too few runs are refused by name."""
-    from fallmace.apps import merge_reflex as mr
     from fallmace.infra.cli import write_config
+    from fallmace.reflex import merge as mr
 
     base = {"max_impulse": [0.8, 0.8, 1.2], "head_peak_g": [8.0, 9.0, 20.0], "tumbles": [0, 0, 0]}
     runs = {  # (trigger, offset, the kept schedule's validation figures per stance)

@@ -116,28 +116,25 @@ def test_export_matches_braxs_deterministic_policy_and_the_jax_controller(env, t
         JointPolicy.load(tmp_path / "bad.npz")
 
 
-def test_checkpoints_round_trip_and_refuse_corrupt_or_foreign_ones(env, tmp_path):
+def test_brax_parameters_round_trip_through_the_one_checkpoint_format(env, tmp_path):
+    """Brax's PPO parameters (normaliser, policy, value) are a pytree like every trainer's state: they round-trip
+    through ``infra.checkpoint`` (the lifecycle's refusals are tests/test_lifecycle.py's)."""
+    from fallmace.infra.checkpoint import load_checkpoint, save_checkpoint
     from fallmace.rl import ppo
-    from fallmace.rl.training import CHECKPOINT, identity, load_checkpoint, save_checkpoint
+    from fallmace.rl.training import PPO_RUN
 
     _, _, params = _brax_params(env, QUICK, seed=3)
-    ident = identity(QUICK)
-    save_checkpoint(tmp_path, 4096, params, ident)
+    ident = PPO_RUN.identity(QUICK)
+    save_checkpoint(tmp_path / "c.npz", params, ident, 3, {"step": 4096})
     template = ppo.init_params(env, QUICK, jax.random.PRNGKey(0))
-    step, back = load_checkpoint(tmp_path, template, ident)
-    assert step == 4096
+    back, counter, extra = load_checkpoint(tmp_path / "c.npz", template, ident)
+    assert counter == 3 and extra == {"step": 4096}
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(back)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    with pytest.raises(ValueError, match="another configuration"):
-        load_checkpoint(tmp_path, template, identity(dataclasses.replace(QUICK, learning_rate=0.5)))
-    (tmp_path / CHECKPOINT).write_bytes((tmp_path / CHECKPOINT).read_bytes()[:100])
-    with pytest.raises(ValueError, match="unreadable or corrupt"):
-        load_checkpoint(tmp_path, template, ident)
-    assert not list(tmp_path.glob("*.tmp"))
 
 
-def test_train_ppo_cli_refuses_bad_values_and_a_resume_without_checkpoint(tmp_path, capsys):
-    import train_ppo
+def test_ppo_cli_refuses_bad_values_by_name(capsys):
+    from fallmace.apps import train_ppo
 
     for flags, message in ((["--num-envs", "0"], "PPOConfig.num_envs must be an integer"),
                            (["--num-envs", "48"], "must be a multiple of num_envs"),
@@ -146,10 +143,6 @@ def test_train_ppo_cli_refuses_bad_values_and_a_resume_without_checkpoint(tmp_pa
             train_ppo.parse_cli(["--preset", "quick", *flags])
         captured = capsys.readouterr()
         assert message in " ".join((captured.out + captured.err).replace("│", " ").split()), flags
-    cfg, resume = train_ppo.parse_cli(["--preset", "quick", "--resume", str(tmp_path)])
-    assert resume == str(tmp_path) and cfg.num_envs == QUICK.num_envs
-    with pytest.raises(SystemExit, match="config.json"):
-        train_ppo.main(cfg, resume=str(tmp_path))
 
 
 def _first_episode(traj, n_steps):
@@ -234,8 +227,9 @@ def test_jaxppo_export_matches_its_deterministic_policy_and_checkpoints_round_tr
     mean after the clipped normaliser), here on observations far outside the normaliser's spread; the whole
     training state round-trips through a checkpoint."""
     from fallmace.deploy.joint_policy import JointPolicy
+    from fallmace.infra.checkpoint import load_checkpoint, save_checkpoint
     from fallmace.rl import controller, jaxppo
-    from fallmace.rl.training import export, identity, load_checkpoint, save_checkpoint
+    from fallmace.rl.training import PPO_RUN, export
 
     cfg = dataclasses.replace(QUICK, trainer="jax")
     ts = jaxppo.init_state(env, cfg, jax.random.PRNGKey(3))
@@ -251,9 +245,10 @@ def test_jaxppo_export_matches_its_deterministic_policy_and_checkpoints_round_tr
     inputs = controller.load_inputs(tmp_path / "p.npz", env.scene)
     np.testing.assert_allclose(np.asarray(jax.vmap(lambda o: controller.action(inputs, o))(obs)), ref, atol=1e-5)
 
-    save_checkpoint(tmp_path, 1234, ts, identity(cfg))
-    step, back = load_checkpoint(tmp_path, jaxppo.init_state(env, cfg, jax.random.PRNGKey(0)), identity(cfg))
-    assert step == 1234
+    save_checkpoint(tmp_path / "c.npz", ts, PPO_RUN.identity(cfg), 1)
+    back, counter, _ = load_checkpoint(tmp_path / "c.npz", jaxppo.init_state(env, cfg, jax.random.PRNGKey(0)),
+                                       PPO_RUN.identity(cfg))
+    assert counter == 1
     for a, b in zip(jax.tree.leaves(ts), jax.tree.leaves(back)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -277,55 +272,22 @@ def test_a_tiny_ppo_run_lowers_the_max_impulse_of_its_falls(env, tiny_trainer):
     assert after["episode_max_impulse"] <= 0.95 * before["episode_max_impulse"], (before, after)
 
 
-def test_a_ppo_run_interrupted_after_its_first_checkpoint_resumes_to_the_same_policy(tmp_path, tiny_trainer,
-                                                                                      monkeypatch):
-    """``run_ppo`` at TINY (two updates, an evaluation after each; the module's compiled trainer): stopped by an
-    error after its first checkpoint, or by a Ctrl-C during its first update, then resumed, it ends with the training
-    state of an uninterrupted run, one metrics row per evaluation and a loadable export."""
+def test_a_tiny_ppo_run_writes_its_rows_export_and_summary(tmp_path, tiny_trainer):
+    """``run_ppo`` at TINY (two updates, an evaluation after each; the module's compiled trainer): row 0 is the
+    starting policy with Unplanned on the same falls, then one row per evaluation; the export loads (its resume and
+    refusals: tests/test_lifecycle.py)."""
     from fallmace.deploy.joint_policy import JointPolicy
-    from fallmace.infra.cli import write_config
-    from fallmace.rl import training
-    from fallmace.rl.training import CHECKPOINT, EXPORT, METRICS, run_ppo
+    from fallmace.infra.run import RunDirectory
+    from fallmace.rl.training import EXPORT, METRICS, PPO_RUN, run_ppo
 
-    def stop_at_second(line, **_):
-        if line.split()[1] == "640":  # the second evaluation's line, after the first checkpoint
-            raise KeyboardInterrupt
-
-    whole, cut = tmp_path / "whole", tmp_path / "cut"
-    for d in (whole, cut):
-        write_config(TINY, d / "config.json")
-    quiet = lambda *a, **k: None  # noqa: E731
-    run_ppo(TINY, whole, log=quiet, trainer=tiny_trainer)
-    with pytest.raises(KeyboardInterrupt):
-        run_ppo(TINY, cut, log=stop_at_second, trainer=tiny_trainer)
-    summary = run_ppo(TINY, cut, resume=True, log=quiet, trainer=tiny_trainer)
-    rows = [json.loads(line) for line in (cut / METRICS).read_text().splitlines()]
-    assert [r["step"] for r in rows] == [0, 320, 640]
+    with RunDirectory(PPO_RUN, tmp_path / "r", TINY, resume=False) as run:
+        summary = run_ppo(TINY, run, trainer=tiny_trainer)
+    rows = [json.loads(line) for line in (tmp_path / "r" / METRICS).read_text().splitlines()]
+    assert [r["step"] for r in rows] == [0, 320, 640] and [r["iteration"] for r in rows] == [0, 1, 2]
     assert rows[0]["unplanned_episode_max_impulse"] > 0.3  # the same falls with the start pose held, for reference
     assert summary["env_steps"] == 640 and summary["trainer"] == "jax"
-    a, b = ((d / CHECKPOINT).read_bytes() for d in (whole, cut))
-    assert a == b  # the same parameters, optimiser state, normaliser and key
-    JointPolicy.load(cut / EXPORT)
-
-    # A Ctrl-C (``timeout -s INT``) during the first update: that update ends, is evaluated and checkpointed, and the
-    # run stops; --resume then finishes it to the uninterrupted run's checkpoint.
-    class CtrlC:  # stands in for DeferredInterrupt: SIGINT has arrived
-        requested = True
-
-        def restore(self):
-            pass
-
-    ctrl_c = tmp_path / "ctrl_c"
-    write_config(TINY, ctrl_c / "config.json")
-    monkeypatch.setattr(training, "DeferredInterrupt", CtrlC)
-    lines = []
-    with pytest.raises(KeyboardInterrupt):
-        run_ppo(TINY, ctrl_c, log=lambda line, **_: lines.append(line), trainer=tiny_trainer)
-    assert [json.loads(line)["step"] for line in (ctrl_c / METRICS).read_text().splitlines()] == [0, 320]
-    assert lines[-1].startswith("interrupted: checkpoint at step 320")
-    monkeypatch.undo()
-    run_ppo(TINY, ctrl_c, resume=True, log=quiet, trainer=tiny_trainer)
-    assert (ctrl_c / CHECKPOINT).read_bytes() == a
+    assert summary["unplanned_eval_mean_max_impulse"] == rows[0]["unplanned_episode_max_impulse"]
+    JointPolicy.load(tmp_path / "r" / EXPORT)
 
 
 def test_batched_steps_in_chunks_what_vmap_steps_at_once():
@@ -344,21 +306,6 @@ def test_batched_steps_in_chunks_what_vmap_steps_at_once():
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-def test_train_ppo_refuses_a_run_directory_another_writer_holds(tmp_path):
-    """A PPO run directory is claimed like train.py's (``storage.DirectoryLock``): a held one is refused, untouched."""
-    import train_ppo
-    from fallmace.infra.storage import DirectoryLock
-
-    held = DirectoryLock(tmp_path / "busy")
-    try:
-        cfg = dataclasses.replace(TINY, out_dir=str(tmp_path), run_name="busy")
-        with pytest.raises(SystemExit, match="busy is in use by"):
-            train_ppo.main(cfg)
-        assert sorted(p.name for p in (tmp_path / "busy").iterdir()) == [held.path.name]
-    finally:
-        held.release()
-
-
 def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, tmp_path):
     """``--joint-policy robot`` / ``robot:any``: the robot folder's PPO exports load for its scene (refused if for
     another robot or actuator set), act within [-1, 1] at 50 Hz and run with their guards (onset, target filter,
@@ -367,12 +314,17 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
 
     from fallmace.config import EvalConfig
     from fallmace.deploy.joint_policy import JointPolicy
+    from fallmace.evaluation.controllers import SHIPPED_JOINT, Subject, load_joint_policy
     from fallmace.evaluation.full_body_report import guard_settings, guard_text
-    from fallmace.evaluation.report import SHIPPED_JOINT, joint_policy
+    from fallmace.evaluation.report import guards_of
 
-    fake = types.SimpleNamespace(experiment=types.SimpleNamespace(body=types.SimpleNamespace(scene=scene), spec=scene.spec))
+    fake = Subject(spec=scene.spec, scene=scene, kin=None, gravity=9.8, robot="bioloidgp")
     defaults = {f.name: f.default for f in dataclasses.fields(EvalConfig)
                 if f.name.startswith("joint_") and f.name != "joint_policy"}  # the guards' defaults
+
+    def joint_policy(subject, config):
+        return load_joint_policy(config.joint_policy, subject, guards_of(config)).inputs
+
     # The forward policy was trained on 4 s falls under a 0.15 s target filter (docs/rl.md, "The shipped policies"),
     # the any-direction one on 1.5 s falls without: the guard filter, once landed, is its.
     expected = {"robot": (4.0, "from its first query, and held from 4 s."),
@@ -392,9 +344,9 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
     assert guard_text(guard_settings(bare)) == ("PPO (joint space) ran as trained, without its guards "
                                                 "(--no-joint-guards), with the target filter it was trained under "
                                                 "(0.15 s) from its first query.")
-    fake.experiment.spec = types.SimpleNamespace(folder=tmp_path)
-    with pytest.raises(SystemExit, match="ships no joint_policy.npz"):
-        joint_policy(fake, types.SimpleNamespace(**defaults, joint_policy="robot"))
+    elsewhere = dataclasses.replace(fake, spec=types.SimpleNamespace(folder=tmp_path))
+    with pytest.raises(ValueError, match="ships no joint_policy.npz"):
+        joint_policy(elsewhere, types.SimpleNamespace(**defaults, joint_policy="robot"))
 
 
 @pytest.mark.slow
@@ -406,8 +358,9 @@ def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_p
     from fallmace.config import RandomFallsConfig
     from fallmace.rl.config import PPOConfig
     from fallmace.rl.env import FallEnv
-    from fallmace.rl.training import identity
+    from fallmace.rl.training import PPO_RUN
 
+    identity = PPO_RUN.identity
     cfg = EnvConfig(control_hz=25.0, duration_s=1.5, head_contact_weight=2.0, pitch_limit=2.0, pitch_weight=1.5,
                     random=RandomFallsConfig(push_min=8.0, push_max=8.0))
     env = FallEnv(scene, cfg)
@@ -588,14 +541,16 @@ def test_init_from_starts_a_run_from_another_runs_networks_and_refuses_a_mismatc
     """``PPOConfig.init_from``: the policy, value and normaliser of the named run's checkpoint, a fresh optimiser at
     step 0 (the run then evaluates before training, as a fresh one); refused for another network size, a missing
     checkpoint or the brax trainer; not part of a checkpoint's identity (a resume ignores it)."""
+    from fallmace.infra.checkpoint import save_checkpoint
     from fallmace.rl import jaxppo
     from fallmace.rl.config import PPOConfig
-    from fallmace.rl.training import identity, initial_state, save_checkpoint
+    from fallmace.rl.training import CHECKPOINT, PPO_RUN, initial_state
 
+    identity = PPO_RUN.identity
     src = jaxppo.init_state(env, TINY, jax.random.PRNGKey(5))
     src = src.replace(normalizer=jaxppo.normalizer_update(src.normalizer, jnp.ones((8, env.observation_size))),
                       step=jnp.int32(4096))
-    save_checkpoint(tmp_path, 4096, src, identity(TINY))
+    save_checkpoint(tmp_path / CHECKPOINT, src, identity(TINY), 1)
     cfg = dataclasses.replace(TINY, init_from=str(tmp_path))
     ts = initial_state(env, cfg)
     for a, b in zip(jax.tree.leaves((src.policy, src.value, src.normalizer)),

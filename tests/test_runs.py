@@ -119,7 +119,7 @@ def test_lock_of_a_live_process_refused_of_a_dead_one_taken_over(tmp_path):
 @pytest.fixture
 def default_sigint():
     """Python's own Ctrl-C handler while the test runs, as in a fresh train.py process (the whole suite's earlier
-    tests import libraries that may replace it, and ``training.DeferredInterrupt`` then stands aside)."""
+    tests import libraries that may replace it, and ``infra.run.DeferredInterrupt`` then stands aside)."""
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     yield
     signal.signal(signal.SIGINT, previous)
@@ -187,20 +187,33 @@ def test_sigkill_while_writing_a_checkpoint_falls_back_to_the_previous(tiny_run,
 
 
 def test_damaged_newest_checkpoint_falls_back_with_a_message(tmp_path):
+    """``RunDirectory.load``: a damaged newest checkpoint is passed over for the previous one (said, and the previous
+    becomes the newest); one of another configuration is refused, not passed over."""
+    import dataclasses
+
     import jax.numpy as jnp
 
+    from fallmace.infra.checkpoint import CheckpointError
+    from fallmace.infra.run import RunDirectory, RunSpec
+
+    @dataclasses.dataclass(frozen=True)
+    class Toy:
+        a: int = 1
+
+    spec = RunSpec(kind="toy", config_cls=Toy, command="toy")
     state = {"w": jnp.zeros(3), "iteration": jnp.int32(0)}
-    for it in (1, 2):
-        training.save_rotating(tmp_path, state | {"w": jnp.full(3, float(it)), "iteration": jnp.int32(it)}, {"a": 1}, {})
+    with RunDirectory(spec, tmp_path, Toy(), resume=False) as run:
+        for it in (1, 2):
+            run.save(state | {"w": jnp.full(3, float(it)), "iteration": jnp.int32(it)}, it)
     (tmp_path / "checkpoint.npz").write_bytes((tmp_path / "checkpoint.npz").read_bytes()[:300])
     said = []
-    got, _, path = training.load_latest_checkpoint(tmp_path, state, {"a": 1}, said.append)
-    assert int(got["iteration"]) == 1 and float(got["w"][0]) == 1.0 and path.name == "checkpoint.prev.npz"
+    with RunDirectory(spec, tmp_path, Toy(), resume=True, log=said.append) as run:
+        got, counter, _ = run.load(state)
+    assert int(got["iteration"]) == 1 and float(got["w"][0]) == 1.0 and counter == 1
     assert "checkpoint.npz is unreadable or corrupt" in said[0] and "resuming from the previous checkpoint" in said[0]
-    with pytest.raises(training.CheckpointError, match="another configuration"):  # a mismatch is not passed over
-        training.load_latest_checkpoint(tmp_path, state, {"a": 2}, said.append)
-    with pytest.raises(training.CheckpointError, match="holds no checkpoint"):
-        training.load_latest_checkpoint(tmp_path / "none", state, {"a": 1})
+    assert (tmp_path / "checkpoint.npz").is_file() and not (tmp_path / "checkpoint.prev.npz").exists()
+    with pytest.raises(CheckpointError, match="another configuration .*differs in: a"):  # a mismatch is not passed over
+        RunDirectory(spec, tmp_path, Toy(a=2), resume=True)
 
 
 def test_resume_applies_iterations_and_refuses_other_flags(tiny_run, table_cache, tmp_path):
@@ -302,10 +315,10 @@ def test_one_cache_root(monkeypatch, tmp_path):
 
 
 def test_metrics_rows_past_the_checkpoint_are_dropped_on_resume(tmp_path):
-    """``training.truncate_metrics`` (train_reflex.py's resume, as train.py's and finetune.py's): a metrics row appended
+    """``infra.run.truncate_metrics`` (every trainer's resume): a metrics row appended
     after the last checkpoint (a crash between the two writes) is dropped, so the iteration done again is logged
     once; the rest stay byte for byte."""
-    from fallmace.learning.training import truncate_metrics
+    from fallmace.infra.run import truncate_metrics
 
     path = tmp_path / "metrics.jsonl"
     rows = [json.dumps({"iteration": i, "cost": 1.0 / i}) for i in (1, 2, 3)]

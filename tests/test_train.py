@@ -1,4 +1,5 @@
-"""train.py end to end on a tiny budget: outputs, exact resume after Ctrl-C, refused checkpoints."""
+"""train.py end to end on a tiny budget: outputs, the resume after a crash that left rows past its checkpoint
+(the lifecycle's rules for every trainer: tests/test_lifecycle.py)."""
 
 import json
 
@@ -8,7 +9,6 @@ import scale_jobs
 
 import train
 from fallmace.learning import learner
-from fallmace.learning.checkpoint import CheckpointError, load_checkpoint
 
 
 def tiny(tmp_path, cache, name, *extra):
@@ -63,30 +63,13 @@ def interrupted_at(real, iteration: int):
     return make
 
 
-def test_interrupted_and_resumed_equals_uninterrupted(full_run, table_cache, monkeypatch):
-    full_dir, out = full_run
-    real = learner.make_iteration
-    monkeypatch.setattr(learner, "make_iteration", interrupted_at(real, 2))
-    with pytest.raises(KeyboardInterrupt):
-        train.main(tiny(out, table_cache, "cut"))
-    cut = out / "cut"
-    meta = json.loads(str(np.load(cut / "checkpoint.npz")["__meta__"]))
-    assert len(meta["extra"]["history"]) >= 1  # Ctrl-C left a usable checkpoint
-    monkeypatch.setattr(learner, "make_iteration", real)
-    train.main(train.parse_cli(["--resume", str(cut), "--cache-dir", str(table_cache), "--no-progress"]))
-    a, b = leaves(full_dir / "checkpoint.npz"), leaves(cut / "checkpoint.npz")
-    assert a.keys() == b.keys()
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-
-
 def metrics_rows(run_dir):
     return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
 def test_resume_after_a_crash_writes_each_iteration_once(full_run, table_cache, monkeypatch):
     """A run dies after its checkpoint at iteration 2 with rows of later iterations already in metrics.jsonl, the last
-    one torn (killed mid-write). The resume (``training.truncate_metrics``) drops them and runs iterations 3 and 4
+    one torn (killed mid-write). The resume (``infra.run.truncate_metrics``) drops them and runs iterations 3 and 4
     again: one row per iteration, each equal to the uninterrupted run's."""
     full_dir, out = full_run
     real = learner.make_iteration
@@ -107,22 +90,6 @@ def test_resume_after_a_crash_writes_each_iteration_once(full_run, table_cache, 
     assert rows[2].get("critic_loss") != -1.0  # the stale row is gone, not kept beside the new one
     for got, want in zip(rows, full, strict=True):
         assert got.keys() == want.keys() and got == pytest.approx(want, rel=1e-6), got["iteration"]
-
-
-def test_mismatched_or_corrupt_checkpoint_is_refused(full_run, tmp_path):
-    run_dir, _ = full_run
-    template_config = json.loads((run_dir / "config.json").read_text())
-    from fallmace.infra.cli import from_dict
-
-    config = from_dict(train.TrainConfig, template_config)
-    other = json.loads(json.dumps(config.identity()))
-    other["learner"]["learning_rate"] = 0.5
-    with pytest.raises(CheckpointError, match="another configuration"):
-        load_checkpoint(run_dir / "checkpoint.npz", None, other)
-    bad = tmp_path / "checkpoint.npz"
-    bad.write_bytes(b"\x00" * 100)
-    with pytest.raises(CheckpointError, match="unreadable or corrupt"):
-        load_checkpoint(bad, None, config.identity())
 
 
 @pytest.mark.slow

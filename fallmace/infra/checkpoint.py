@@ -55,6 +55,25 @@ def save_checkpoint(path: pathlib.Path, state, identity: dict, counter: int, ext
     atomic_write(path, write)
 
 
+def read_head(path: pathlib.Path) -> dict:
+    """The JSON head of a checkpoint alone (format, identity, counter, extra, leaf names), its leaves not read;
+    ``CorruptCheckpoint`` where it cannot be read."""
+    try:
+        with np.load(pathlib.Path(path), allow_pickle=False) as z:
+            if "__meta__" not in z.files:
+                raise CorruptCheckpoint(f"checkpoint {path} is of an earlier version's format (no head)")
+            meta = json.loads(str(z["__meta__"]))
+    except CorruptCheckpoint:
+        raise
+    except Exception as e:  # noqa: BLE001 - a missing, truncated or foreign file is refused alike
+        raise CorruptCheckpoint(f"checkpoint {path} is unreadable or corrupt ({type(e).__name__}: {e})") from None
+    if meta.get("format") == FORMAT_1:
+        meta = meta | {"identity": meta.get("config", {}), "counter": None}
+    elif meta.get("format") != FORMAT:
+        raise CorruptCheckpoint(f"checkpoint {path} has format {meta.get('format')!r}, expected {FORMAT!r}")
+    return meta
+
+
 def read_checkpoint(path: pathlib.Path) -> tuple[dict, list[np.ndarray]]:
     """(head, leaves) of a checkpoint file, every leaf's CRC checked; ``CorruptCheckpoint`` for a file that is
     missing, truncated, damaged, of a foreign format, or of a format no longer read (saying which)."""

@@ -38,11 +38,16 @@ def parse_plain(cls: type[T], args: Sequence[str] | None = None, description: st
         raise SystemExit(f"{prog or cls.__name__}: {e}") from None
 
 
+def config_text(config) -> str:
+    """The resolved config as JSON text (nested dataclasses become objects): what ``config.json`` holds."""
+    return json.dumps(dataclasses.asdict(config), indent=2, default=str) + "\n"
+
+
 def write_config(config, path: pathlib.Path) -> None:
-    """Write the resolved config as JSON (nested dataclasses become objects), atomically."""
+    """Write the resolved config as JSON (``config_text``), atomically."""
     from fallmace.infra.storage import atomic_write_text
 
-    atomic_write_text(path, json.dumps(dataclasses.asdict(config), indent=2, default=str) + "\n")
+    atomic_write_text(path, config_text(config))
 
 
 def given_fields(cls, args: Sequence[str]) -> set[str]:

@@ -29,7 +29,14 @@ import time
 import typing
 from collections.abc import Callable
 
-from fallmace.infra.checkpoint import CheckpointError, CorruptCheckpoint, load_checkpoint, save_checkpoint
+from fallmace.infra.checkpoint import (
+    CheckpointError,
+    CorruptCheckpoint,
+    differences,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
 from fallmace.infra.storage import atomic_write, atomic_write_text, claim_directory
 
 CONFIG_FILE = "config.json"
@@ -218,16 +225,39 @@ class RunDirectory:
             if not resume and self.has_checkpoint():
                 raise RunError(f"{self.path} already holds a {spec.kind} run; pass --resume {self.path} or another "
                                f"run directory")
+            if resume:  # a checkpoint of another configuration is refused before anything is written
+                self._check_identity()
             if writer:
-                from fallmace.infra.cli import write_config
+                from fallmace.infra.cli import config_text
 
                 if not resume:  # rows of a run killed before its first checkpoint: this run starts afresh
                     self.metrics_path.unlink(missing_ok=True)
-                write_config(config, self.path / spec.config_file)
-                atomic_write_text(self.path / RUN_FILE, json.dumps({"kind": spec.kind}) + "\n")
+                for name, text in ((spec.config_file, config_text(config)), (RUN_FILE, json.dumps({"kind": spec.kind}) + "\n")):
+                    path = self.path / name
+                    if not path.is_file() or path.read_text() != text:  # a resume rewrites only what it changes
+                        atomic_write_text(path, text)
         except BaseException:
             self.release()
             raise
+
+    def _check_identity(self) -> None:
+        """Refuse, before anything is written: a directory whose checkpoints are all damaged (``CorruptCheckpoint``;
+        every leaf's CRC read) or whose newest readable one is of another configuration (``CheckpointError``, naming
+        the fields)."""
+        problems = []
+        for name in (self.spec.checkpoint, self.spec.previous_checkpoint):
+            if not (self.path / name).is_file():
+                continue
+            try:
+                theirs = self.spec.identity_of(read_checkpoint(self.path / name)[0]["identity"])
+            except CorruptCheckpoint as e:
+                problems.append(str(e))
+                continue
+            if theirs != json.loads(json.dumps(self.identity, default=str)):
+                raise CheckpointError(f"checkpoint {self.path / name} was written with another configuration (differs "
+                                      f"in: {', '.join(differences(self.identity, theirs))})")
+            return
+        raise CorruptCheckpoint("; ".join(problems))
 
     def has_checkpoint(self) -> bool:
         return any((self.path / n).is_file() for n in (self.spec.checkpoint, self.spec.previous_checkpoint))
