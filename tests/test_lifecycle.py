@@ -316,7 +316,30 @@ TINY_PPO = dict(num_envs=16, batch_size=16, num_minibatches=4, unroll_length=5, 
 """test_rl's tiny PPO (two updates, an evaluation after each)."""
 
 
-class TestPPO(Rules):
+class ResumedByPath(Rules):
+    """A trainer whose command is a module's ``main``/``parse_cli`` and whose config's ``resume`` names the run."""
+
+    def module(self):
+        raise NotImplementedError
+
+    def parse(self, args):
+        return self.module().parse_cli(args)
+
+    def main(self, config):
+        self.module().main(config)
+
+    def resume(self, directory, config, request):
+        self.main(dataclasses.replace(config, resume=str(directory)))
+
+    @slow_fixture(scope="class")
+    def reference(self, tmp_path_factory):
+        out = tmp_path_factory.mktemp(self.kind)
+        config = self.config(out, None)
+        self.main(config)
+        return self.run_path(config), out
+
+
+class TestPPO(ResumedByPath):
     kind, files = "ppo", ("joint_policy.npz",)
     refused, resumable = ("--learning-rate", "0.5"), None
     interrupt_after = 1
@@ -326,34 +349,19 @@ class TestPPO(Rules):
 
         return PPO_RUN
 
+    def module(self):
+        from fallmace.apps import train_ppo
+
+        return train_ppo
+
     def config(self, directory, request):
         from fallmace.rl.config import PPO_PRESETS
 
         return dataclasses.replace(PPO_PRESETS["quick"][1], out_dir=str(directory), run_name="r", progress=False,
                                    **TINY_PPO)
 
-    def parse(self, args):
-        from fallmace.apps import train_ppo
 
-        return train_ppo.parse_cli(args)
-
-    def main(self, config):
-        from fallmace.apps import train_ppo
-
-        train_ppo.main(config)
-
-    def resume(self, directory, config, request):
-        self.main(dataclasses.replace(config, resume=str(directory)))
-
-    @slow_fixture(scope="class")
-    def reference(self, tmp_path_factory):
-        out = tmp_path_factory.mktemp("ppo")
-        config = self.config(out, None)
-        self.main(config)
-        return self.run_path(config), out
-
-
-class TestReflex(Rules):
+class TestReflex(ResumedByPath):
     kind, files = "reflex", ("reflex.npz",)
     refused, resumable = ("--population", "12"), ("--iterations", "9", "iterations")
     interrupt_after = 1
@@ -363,31 +371,16 @@ class TestReflex(Rules):
 
         return REFLEX_RUN
 
+    def module(self):
+        from fallmace.reflex import training
+
+        return training
+
     def config(self, directory, request):
         from fallmace.reflex.config import ReflexConfig
 
         return ReflexConfig(iterations=2, population=6, elites=2, falls=1, eval_falls=1, fixed_falls=True, seed=3,
                             duration_s=1.2, progress=False, out_dir=str(directory), run_name="r")
-
-    def parse(self, args):
-        from fallmace.reflex import training
-
-        return training.parse_cli(args)
-
-    def main(self, config):
-        from fallmace.reflex import training
-
-        training.main(config)
-
-    def resume(self, directory, config, request):
-        self.main(dataclasses.replace(config, resume=str(directory)))
-
-    @slow_fixture(scope="class")
-    def reference(self, tmp_path_factory):
-        out = tmp_path_factory.mktemp("reflex")
-        config = self.config(out, None)
-        self.main(config)
-        return self.run_path(config), out
 
 
 class _Request:

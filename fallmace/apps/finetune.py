@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import pathlib
 import shutil
-import sys
 
 from fallmace.config import FinetuneConfig
 
@@ -29,23 +28,20 @@ def main(config: FinetuneConfig) -> dict:
     with one line."""
     from fallmace.body.finetune import FINETUNE_RUN, run_finetune
     from fallmace.experiment import CONFIG_FILE, load_run
-    from fallmace.infra.run import RunDirectory
+    from fallmace.infra.run import run_command
     from fallmace.infra.runtime import prepare_mjx_process
-    from fallmace.infra.storage import DirectoryInUse
 
     out = output_dir(config)
     if out.resolve() == pathlib.Path(config.run_dir).resolve():
         raise SystemExit(f"{PROG}: --out must not be the run directory itself (its policy.npz would be replaced)")
-    try:
-        with RunDirectory(FINETUNE_RUN, out, config, resume=config.resume) as run:
-            prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
-            trained = load_run(config.run_dir)
-            shutil.copyfile(pathlib.Path(config.run_dir) / CONFIG_FILE, out / CONFIG_FILE)
-            summary = run_finetune(trained, config, run)
-    except (ValueError, DirectoryInUse) as e:
-        raise SystemExit(f"{PROG}: {e}") from None
-    except KeyboardInterrupt:  # after the checkpoint that the loop wrote and logged
-        raise SystemExit(130) from None
+
+    def work(run):
+        prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
+        trained = load_run(config.run_dir)
+        shutil.copyfile(pathlib.Path(config.run_dir) / CONFIG_FILE, out / CONFIG_FILE)
+        return run_finetune(trained, config, run)
+
+    summary = run_command(FINETUNE_RUN, config, out, work, PROG)
     print(f"validation falls' mean max impulse: {summary['start_validation_max_impulse']:.3f} N s (abstract-only) -> "
           f"{summary['best_validation_max_impulse']:.3f} N s (fine-tuned, iteration {summary['best_iteration']}); "
           f"tumbles {summary['start_validation_tumbles']:.0%} -> {summary['best_validation_tumbles']:.0%}")
@@ -57,17 +53,9 @@ def parse_cli(args=None) -> FinetuneConfig:
     """``FinetuneConfig`` from the command line; a bad value exits with one line that names the field. With
     ``--resume``, the output directory's own settings, with the flags a resume may change."""
     from fallmace.body.finetune import FINETUNE_RUN
-    from fallmace.infra.cli import given_fields, parse_plain
-    from fallmace.infra.run import RunError
+    from fallmace.infra.run import parse_run_config
 
-    args = sys.argv[1:] if args is None else list(args)
-    config = parse_plain(FinetuneConfig, args, __doc__, PROG)
-    if not config.resume:
-        return config
-    try:
-        return FINETUNE_RUN.resume_config(output_dir(config), config, given_fields(FinetuneConfig, args))
-    except RunError as e:
-        raise SystemExit(f"{PROG}: {e}") from None
+    return parse_run_config(FINETUNE_RUN, args, PROG, __doc__, resume_dir=output_dir)
 
 
 def cli(args=None) -> None:

@@ -12,10 +12,8 @@ FALLMACE_COORDINATOR, FALLMACE_NUM_PROCESSES and FALLMACE_PROCESS_ID (docs/scale
 
 from __future__ import annotations
 
-import datetime
 import pathlib
 import shutil
-import sys
 
 from fallmace.config import PRESETS, TrainConfig
 from fallmace.infra.storage import DirectoryInUse
@@ -45,7 +43,7 @@ def _main(config: TrainConfig) -> pathlib.Path:
 
     from fallmace.evaluation.compare import training_summary
     from fallmace.experiment import check_feasible
-    from fallmace.infra.run import RunDirectory
+    from fallmace.infra.run import RunDirectory, new_run_path
     from fallmace.infra.runtime import enable_compilation_cache
     from fallmace.learning.mace import parameter_count
     from fallmace.learning.training import MACE_RUN, is_writer, saved_iteration, train
@@ -61,7 +59,7 @@ def _main(config: TrainConfig) -> pathlib.Path:
             raise ValueError(f"{run_dir}'s checkpoint is at iteration {done}, beyond LearnerConfig.iterations "
                              f"({config.learner.iterations}); pass at least that many")
     else:
-        run_dir = config.out_dir / (config.run_name or datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+        run_dir = new_run_path(config.out_dir, config.run_name)
     enable_compilation_cache()
     check_feasible(config)  # before any heavy work, and before a run directory exists
     created = not run_dir.exists()
@@ -104,18 +102,10 @@ def _build(config: TrainConfig, log):
 def parse_cli(args=None) -> TrainConfig:
     """``TrainConfig`` from the command line (``--preset`` picks the defaults); a bad value exits with one line. With
     ``--resume RUN``, the run's own config with the flags a resume may change (``RunSpec.resume_config``)."""
-    from fallmace.infra.cli import given_fields, parse
-    from fallmace.infra.run import RunError
+    from fallmace.infra.run import parse_run_config
     from fallmace.learning.training import MACE_RUN
 
-    args = sys.argv[1:] if args is None else list(args)
-    config = parse(TrainConfig, PRESETS, "paper", args, description=__doc__.split("\n\n")[0], prog="fallmace train")
-    if not config.resume:
-        return config
-    try:
-        return MACE_RUN.resume_config(pathlib.Path(config.resume), config, given_fields(TrainConfig, args))
-    except RunError as e:
-        raise SystemExit(f"train.py: {e}") from None
+    return parse_run_config(MACE_RUN, args, "fallmace train", __doc__.split("\n\n")[0], PRESETS, "paper")
 
 
 def cli(args=None) -> None:

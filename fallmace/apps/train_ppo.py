@@ -13,9 +13,7 @@ and stops.
 
 from __future__ import annotations
 
-import datetime
 import pathlib
-import sys
 
 from fallmace.rl.config import PPO_PRESETS, PPOConfig
 
@@ -24,23 +22,13 @@ PROG = "fallmace ppo"
 
 def main(config: PPOConfig) -> pathlib.Path:
     """Run (or, with ``config.resume``, continue) a PPO run; returns its run directory."""
-    from fallmace.infra.run import RunDirectory
+    from fallmace.infra.run import new_run_path, run_command
     from fallmace.infra.runtime import prepare_mjx_process
-    from fallmace.infra.storage import DirectoryInUse
     from fallmace.rl.training import PPO_RUN, run_ppo
 
     prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
-    if config.resume:
-        run_dir = pathlib.Path(config.resume)
-    else:
-        run_dir = pathlib.Path(config.out_dir) / (config.run_name or datetime.datetime.now().strftime("ppo-%Y%m%d-%H%M%S"))
-    try:
-        with RunDirectory(PPO_RUN, run_dir, config, resume=bool(config.resume)) as run:
-            summary = run_ppo(config, run)
-    except (ValueError, DirectoryInUse) as e:
-        raise SystemExit(f"{PROG}: {e}") from None
-    except KeyboardInterrupt:  # after the checkpoint that the loop wrote and logged
-        raise SystemExit(130) from None
+    run_dir = pathlib.Path(config.resume) if config.resume else new_run_path(config.out_dir, config.run_name, "ppo-")
+    summary = run_command(PPO_RUN, config, run_dir, lambda run: run_ppo(config, run), PROG)
     print(f"{summary['env_steps']} environment steps in {summary['train_s']:.0f} s on {summary['device']}; "
           f"evaluation falls' mean max impulse {summary['eval_mean_max_impulse']}")
     print(f"run directory: {run_dir}")
@@ -50,18 +38,10 @@ def main(config: PPOConfig) -> pathlib.Path:
 def parse_cli(args=None) -> PPOConfig:
     """``PPOConfig`` from the command line (``--preset`` picks the defaults); a bad value exits with one line. With
     ``--resume RUN``, the run's own config (a resume changes nothing else but the progress display)."""
-    from fallmace.infra.cli import given_fields, parse
-    from fallmace.infra.run import RunError
+    from fallmace.infra.run import parse_run_config
     from fallmace.rl.training import PPO_RUN
 
-    args = sys.argv[1:] if args is None else list(args)
-    config = parse(PPOConfig, PPO_PRESETS, "gpu", args, description=__doc__.split("\n\n")[0], prog=PROG)
-    if not config.resume:
-        return config
-    try:
-        return PPO_RUN.resume_config(pathlib.Path(config.resume), config, given_fields(PPOConfig, args))
-    except RunError as e:
-        raise SystemExit(f"{PROG}: {e}") from None
+    return parse_run_config(PPO_RUN, args, PROG, __doc__.split("\n\n")[0], PPO_PRESETS, "gpu")
 
 
 def cli(args=None) -> None:

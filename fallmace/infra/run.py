@@ -365,6 +365,53 @@ def truncate_metrics(path: pathlib.Path, iteration: int) -> list[int]:
     return kept
 
 
+# ----------------------------------------------------------------------------- the commands
+
+
+def parse_run_config(spec: RunSpec, args, prog: str, description: str, presets: dict | None = None,
+                     default: str = "", resume_dir: Callable | None = None):
+    """A trainer's config from its command line (``--preset`` picks the defaults where ``presets`` are given). With
+    ``--resume``, the run's own config with the flags a resume may change (``RunSpec.resume_config``), from the
+    directory ``resume_dir(config)`` (default: ``config.resume``). A bad value or a refused flag exits with one line."""
+    import sys
+
+    from fallmace.infra.cli import given_fields, parse, parse_plain
+
+    args = sys.argv[1:] if args is None else list(args)
+    if presets:
+        config = parse(spec.config_cls, presets, default, args, description=description, prog=prog)
+    else:
+        config = parse_plain(spec.config_cls, args, description, prog)
+    if not config.resume:
+        return config
+    directory = pathlib.Path(resume_dir(config) if resume_dir else config.resume)
+    try:
+        return spec.resume_config(directory, config, given_fields(spec.config_cls, args))
+    except RunError as e:
+        raise SystemExit(f"{prog}: {e}") from None
+
+
+def new_run_path(out_dir, run_name: str, prefix: str = "") -> pathlib.Path:
+    """``out_dir/run_name``, or ``out_dir/<prefix><timestamp>`` where no name is given."""
+    import datetime
+
+    return pathlib.Path(out_dir) / (run_name or datetime.datetime.now().strftime(f"{prefix}%Y%m%d-%H%M%S"))
+
+
+def run_command(spec: RunSpec, config, path: pathlib.Path, work: Callable, prog: str, log=print):
+    """``work(run)`` in the run directory ``path`` (a resume where ``config.resume`` says so): a refused directory,
+    config or checkpoint exits with one line; a Ctrl-C, after the checkpoint the loop wrote, exits with 130."""
+    from fallmace.infra.storage import DirectoryInUse
+
+    try:
+        with RunDirectory(spec, path, config, resume=bool(config.resume), log=log) as run:
+            return work(run)
+    except (ValueError, DirectoryInUse) as e:
+        raise SystemExit(f"{prog}: {e}") from None
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+
+
 # ----------------------------------------------------------------------------- the host loop
 
 

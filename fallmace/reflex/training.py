@@ -14,10 +14,8 @@ it beside Unplanned. ``--preset cpu`` is a real run on a CPU's cores,
 
 from __future__ import annotations
 
-import datetime
 import functools
 import pathlib
-import sys
 
 import numpy as np
 
@@ -100,21 +98,12 @@ def run_reflex(cfg: ReflexConfig, run: RunDirectory, log=print) -> dict:
 
 def main(config: ReflexConfig) -> pathlib.Path:
     """Run (or, with ``config.resume``, continue) a reflex search; returns its run directory."""
+    from fallmace.infra.run import new_run_path, run_command
     from fallmace.infra.runtime import prepare_mjx_process
-    from fallmace.infra.storage import DirectoryInUse
 
     prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
-    if config.resume:
-        run_dir = pathlib.Path(config.resume)
-    else:
-        run_dir = pathlib.Path(config.out_dir) / (config.run_name or datetime.datetime.now().strftime("reflex-%Y%m%d-%H%M%S"))
-    try:
-        with RunDirectory(REFLEX_RUN, run_dir, config, resume=bool(config.resume)) as run:
-            summary = run_reflex(config, run)
-    except (ValueError, DirectoryInUse) as e:
-        raise SystemExit(f"{PROG}: {e}") from None
-    except KeyboardInterrupt:  # after the checkpoint that the loop wrote and logged
-        raise SystemExit(130) from None
+    run_dir = pathlib.Path(config.resume) if config.resume else new_run_path(config.out_dir, config.run_name, "reflex-")
+    summary = run_command(REFLEX_RUN, config, run_dir, lambda run: run_reflex(config, run), PROG)
     change = ", ".join(f"{n} {-r:+.0%}" for n, r in zip(summary["stances"], summary["reduction_vs_unplanned"]))
     print(f"{summary['iterations']} iterations in {summary['search_s']:.0f} s on {summary['device']}; validation mean max "
           f"impulse against Unplanned: {change}")
@@ -125,17 +114,9 @@ def main(config: ReflexConfig) -> pathlib.Path:
 def parse_cli(args=None) -> ReflexConfig:
     """``ReflexConfig`` from the command line (``--preset`` picks the defaults); a bad value exits with one line. With
     ``--resume RUN``, the run's own config with the flags a resume may change."""
-    from fallmace.infra.cli import given_fields, parse
-    from fallmace.infra.run import RunError
+    from fallmace.infra.run import parse_run_config
 
-    args = sys.argv[1:] if args is None else list(args)
-    config = parse(ReflexConfig, REFLEX_PRESETS, "gpu", args, description=__doc__.split("\n\n")[0], prog=PROG)
-    if not config.resume:
-        return config
-    try:
-        return REFLEX_RUN.resume_config(pathlib.Path(config.resume), config, given_fields(ReflexConfig, args))
-    except RunError as e:
-        raise SystemExit(f"{PROG}: {e}") from None
+    return parse_run_config(REFLEX_RUN, args, PROG, __doc__.split("\n\n")[0], REFLEX_PRESETS, "gpu")
 
 
 def cli(args=None) -> None:
