@@ -12,7 +12,7 @@ cost is the fall's max 20 ms impulse (from ``mj_contactForce``, the metric of
 the best schedule of each case at every push 1-8 N of the same stance: how far a
 schedule found for one fall carries. This is the bound behind ``docs/reflex.md``:
 it says what the robot's servos can do, not what a controller learned on
-randomised falls does (``train_reflex.py`` is that).
+randomised falls does (``fallmace reflex`` is that).
 """
 
 from __future__ import annotations

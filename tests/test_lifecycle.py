@@ -391,3 +391,32 @@ class _Request:
 
     def getfixturevalue(self, name):
         return self.fixtures[name]
+
+
+@pytest.mark.slow
+class TestEvalAnyRun:
+    """``fallmace eval RUN --full-body`` takes a PPO or reflex run without a MACE run: its controller beside
+    Unplanned on the same pushed falls, on the robot its config.json names."""
+
+    @pytest.mark.parametrize("case", [TestPPO, TestReflex], ids=["ppo", "reflex"])
+    def test_a_run_of_another_kind_is_evaluated_beside_unplanned(self, case, tmp_path_factory, tmp_path):
+        from fallmace.apps.main import main
+
+        rules = case()
+        out = tmp_path_factory.mktemp(f"eval-{rules.kind}")
+        config = rules.config(out, None)
+        rules.main(config)  # a tiny run (its compiled code is the lifecycle tests')
+        run = rules.run_path(config)
+        main(["eval", str(run), "--full-body", "--pushes", "4", "--no-render", "--out", str(tmp_path / "eval")])
+        body = json.loads((tmp_path / "eval" / "full_body" / "full_body.json").read_text())
+        name = {"ppo": "joint", "reflex": "reflex"}[rules.kind]
+        assert body["controllers"] == ["unplanned", name] and body["n_falls"] == 3  # three stances at 4 N
+        assert {r["controller"] for r in body["table1"]} == {"unplanned", name} and len(body["table1"]) == 6
+        summary = json.loads((tmp_path / "eval" / "summary.json").read_text())
+        assert summary["controllers"] == ["unplanned", name] and summary["robot"] == "bioloidgp"
+        m = summary["full_body"]["mean_max_impulse"]
+        assert m["unplanned"] > 0.3 and np.isfinite(m[name])
+        with pytest.raises(SystemExit, match="needs a MACE run"):
+            main(["eval", str(run), "--full-body", "--controllers", "unplanned,dp", "--out", str(tmp_path / "x")])
+        with pytest.raises(SystemExit, match="add --full-body"):
+            main(["eval", str(run), "--out", str(tmp_path / "y")])

@@ -1,1 +1,2 @@
-"""Layer 7: the entry points (train.py, eval.py; console scripts fallmace-train, fallmace-eval)."""
+"""Layer 7: the entry points, one per command of ``fallmace`` (``apps.main``); train.py and eval.py at the top level
+are thin shims over two of them."""

@@ -18,7 +18,7 @@ from fallmace.infra.storage import atomic_write
 
 FORMAT = "fallmace-checkpoint-2"
 FORMAT_1 = "fallmace-checkpoint-1"
-"""The format before leaf CRCs and counters (train.py's and finetune.py's checkpoints until 2026-12): still read."""
+"""The format before leaf CRCs and counters (train.py's and fallmace finetune's checkpoints until 2026-12): still read."""
 
 
 class CheckpointError(ValueError):

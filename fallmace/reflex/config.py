@@ -51,7 +51,7 @@ class ReflexConfig:
     init_pitch_std: float = 0.15
     """Initial standard deviation of the pitch increments (rad); trigger "pitch"."""
     init_from: str = ""
-    """A reflex (a train_reflex.py run directory or its reflex.npz) whose schedule is the initial mean, instead of
+    """A reflex (a fallmace reflex run directory or its reflex.npz) whose schedule is the initial mean, instead of
     no offsets and ``init_delays``: a search that goes on from an earlier one with fresh deviations. It may have
     fewer keyframes: its last one is then repeated, the added ones starting at the configured delays after it."""
     min_std: float = 0.02
@@ -87,7 +87,7 @@ class ReflexConfig:
     (to search on) and --[no-]progress may be given, other flags are refused."""
     chunk: int = 0
     """Falls per MJX call (0: every candidate's falls in one batch, as on a GPU). The last chunk is padded to the same
-    size, so one compiled rollout serves them all. Smaller calls bound a CPU's memory; train_reflex.py starts JAX so that
+    size, so one compiled rollout serves them all. Smaller calls bound a CPU's memory; fallmace reflex starts JAX so that
     no call size deadlocks jaxlib's batched Cholesky (docs/rl.md, "The CPU deadlock")."""
     progress: bool = True
     """Show a progress bar."""

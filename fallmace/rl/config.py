@@ -1,6 +1,6 @@
 """Configuration of the joint-space fall environment and its PPO training (frozen dataclasses, validated when built).
 
-The field docstrings are ``train_ppo.py --help``. There is no paper setting to
+The field docstrings are ``fallmace ppo --help``. There is no paper setting to
 default to (the paper names deep RL in joint space as future work); the defaults
 are the real run on one GPU, the ``quick`` preset a CPU smoke run.
 """
@@ -31,13 +31,13 @@ class EnvConfig:
     """Penalty (N s) charged once when the torso passes upside down (a fall over the head)."""
     head_contact_weight: float = 0.0
     """Cost (N s per N s) of the head part's floor contact (robot.toml's "head": the head and chest on the
-    BioloidGP): the rises of its largest 20 ms impulse window, as train_reflex.py's --head-contact-weight."""
+    BioloidGP): the rises of its largest 20 ms impulse window, as fallmace reflex's --head-contact-weight."""
     pitch_limit: float = math.pi
     """Torso pitch (rad, from upright, forward positive; ``rollout.FallSim.max_pitch``) past which ``pitch_weight``
     charges (pi: upside down, ``rollout.TUMBLE_PITCH``)."""
     pitch_weight: float = 0.0
     """Cost (N s per rad) of the rise of the torso's running maximum pitch past ``pitch_limit``: a dense lead-up to
-    ``tumble_penalty``, which charges only once the fall has gone over the head (train_reflex.py's --pitch-weight)."""
+    ``tumble_penalty``, which charges only once the fall has gone over the head (fallmace reflex's --pitch-weight)."""
     filter_tau: float = 0.0
     """Time constant (s) of a first-order low-pass filter on the joint targets, from the first control step on (0:
     none): the policy learns with the smoothed servo commands it then always runs with (its export records it;
@@ -63,7 +63,7 @@ class EnvConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
-    """train_ppo.py: a joint-space fall policy learned end to end in MJX with Brax's PPO (docs/rl.md)."""
+    """fallmace ppo: a joint-space fall policy learned end to end in MJX with Brax's PPO (docs/rl.md)."""
 
     robot: str = "bioloidgp"
     """Robot: a folder name under fallmace/robots/ or a path to a robot folder."""
@@ -177,5 +177,5 @@ PPO_PRESETS: dict[str, tuple[str, PPOConfig]] = {
                         batch_size=32, num_minibatches=4, num_updates_per_batch=4, learning_rate=1e-3,
                         policy_hidden=(32, 32), value_hidden=(64, 64), num_evals=2, num_eval_envs=64)),
 }
-"""train_ppo.py's ``--preset`` choices: (description, config)."""
+"""fallmace ppo's ``--preset`` choices: (description, config)."""
 

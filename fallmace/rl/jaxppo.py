@@ -1,4 +1,4 @@
-"""A compact PPO (Schulman et al. 2017) in the PureJaxRL style: the trainer of ``train_ppo.py`` by default.
+"""A compact PPO (Schulman et al. 2017) in the PureJaxRL style: the trainer of ``fallmace ppo`` by default.
 
 Why not Brax's PPO alone: on the 2-core CPU this project is tested on (jaxlib
 0.10.2), Brax's trainer hangs in jaxlib's batched LAPACK kernels (docs/rl.md);
