@@ -138,11 +138,11 @@ def random_set_row(scene, n: int, cpu_falls: int) -> dict:
 def finetune_row(run, n: int) -> dict:
     """Wall time of one fine-tuning iteration of ``n`` falls (after its compile) and its falls per second."""
     from fallmace.body import finetune
-    from fallmace.config import FinetuneConfig
+    from fallmace.config import FINETUNE_LEARNER, FinetuneConfig
     from fallmace.infra import sharding
 
     exp = run.experiment
-    config = FinetuneConfig(run_dir=run.run_dir, falls=n)
+    config = FinetuneConfig(run_dir=run.run_dir, learner=dataclasses.replace(FINETUNE_LEARNER, rollouts=n))
     setting = finetune.Setting(scene=exp.body.scene, kin=exp.body.kin, net=exp.net, config=config,
                                mesh=sharding.make_mesh())
     step = finetune.make_iteration(setting)

@@ -8,6 +8,7 @@ range is refused with a message that names the field and the range.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import pathlib
 from typing import Literal, get_args
@@ -333,6 +334,50 @@ PRESETS = {
 
 
 @dataclasses.dataclass(frozen=True)
+class FallCostConfig:
+    """What a full-body fall costs beyond its max 20 ms impulse (N s): PPO's reward (``rl.env``, ``EnvConfig.cost``)
+    and the reflex search's cost (``reflex.search.cost``, ``ReflexConfig.cost``) add the same terms."""
+
+    tumble_penalty: float = 0.0
+    """Cost (N s) of a fall that goes over the head: the torso past upside down (``rollout.tumbled``)."""
+    head_weight: float = 0.0
+    """Cost (N s per G) of the head's peak acceleration."""
+    head_contact_weight: float = 0.0
+    """Cost (N s per N s) of the head part's floor contact (robot.toml's "head": the head and chest on the
+    BioloidGP): its largest 20 ms impulse window, added to the whole body's max impulse that already counts it
+    once. A fall that ends on the head or the torso is a failed fall, however soft."""
+    pitch_limit: float = math.pi
+    """Torso pitch (rad, from upright, forward positive; ``rollout.FallSim.max_pitch``) past which ``pitch_weight``
+    charges (pi: upside down, ``rollout.TUMBLE_PITCH``)."""
+    pitch_weight: float = 0.0
+    """Cost (N s per rad) of the torso's largest pitch past ``pitch_limit``: a dense lead-up to ``tumble_penalty``,
+    which charges only once the fall has gone over the head (a fall that lands with the hips high and the torso past
+    150 degrees, 2.62 rad, is one small push from it)."""
+
+    def __post_init__(self):
+        n = type(self).__name__
+        _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
+        _check(n, "head_weight", self.head_weight, 0.0, 10.0)
+        _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
+        _check(n, "pitch_limit", self.pitch_limit, 0.0, 2 * math.pi)
+        _check(n, "pitch_weight", self.pitch_weight, 0.0, 100.0)
+
+
+FALL_COST_FIELDS = tuple(f.name for f in dataclasses.fields(FallCostConfig))
+"""The fields that configs written before ``FallCostConfig`` held at their top (their migration moves them)."""
+
+
+def nest_fields(data: dict, fields: tuple[str, ...], into: str) -> dict:
+    """A config dict (JSON) of an earlier layout with ``fields`` moved from its top into the object ``into`` (the
+    migration of a config.json written before those fields were nested); a dict already nested is returned as is."""
+    if not isinstance(data, dict) or into in data or not any(f in data for f in fields):
+        return data
+    out = {k: v for k, v in data.items() if k not in fields}
+    out[into] = {f: data[f] for f in fields if f in data}
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
 class RandomFallsConfig:
     """Randomised full-body falls (``body.falls.random_starts``): stance, push, push point and pose all jittered."""
 
@@ -475,57 +520,45 @@ class EvalConfig:
         return self
 
 
+FINETUNE_LEARNER = LearnerConfig(iterations=30, rollouts=64, buffer_size=20_000, target_every=100, temperature_start=0.02,
+                                 temperature_floor=0.02, anneal_iterations=1, action_noise=0.1, eval_every=5,
+                                 eval_states=48, checkpoint_every=5)
+"""The fine-tuning's Algorithm 1 (docs/finetune.md): 64 full-body falls per iteration, a buffer of full-body
+transitions only, a fixed temperature, every 5 iterations a validation and a checkpoint."""
+
+
 @dataclasses.dataclass(frozen=True)
 class FinetuneConfig:
     """``fallmace finetune``: Algorithm 1 continued on full-body falls in MJX, from a trained run's policy
-    (``docs/finetune.md``). The learning fields mean what they mean in ``LearnerConfig``."""
+    (``docs/finetune.md``)."""
 
     run_dir: Positional[pathlib.Path]
     """A run directory written by ``fallmace train`` (config.json and policy.npz)."""
     out: str = ""
     """Output directory (default: RUN_DIR/finetune); it becomes a run directory of its own that ``fallmace eval`` reads."""
     resume: bool = False
-    """Continue from the output directory's last checkpoint."""
-    iterations: int = 30
-    """Fine-tuning iterations."""
-    falls: int = 64
-    """Full-body falls rolled out per iteration, randomised as ``random`` says."""
+    """Continue from the output directory's last checkpoint, as its finetune.json says; beside it only
+    --learner.iterations (to train on) and --[no-]progress may be given, other flags are refused."""
+    learner: LearnerConfig = FINETUNE_LEARNER
+    """Algorithm 1 on MJX falls, as ``LearnerConfig`` means it: ``rollouts`` full-body falls per iteration
+    (randomised as ``random`` says), each explored with the Boltzmann expert choice at ``temperature_start`` (fixed:
+    the anneal's fields are not used) and ``action_noise``; the updates, buffer, Adam, discount and target copies;
+    a validation every ``eval_every`` iterations on ``eval_falls`` falls (``eval_states`` is not used)."""
     random: RandomFallsConfig = RandomFallsConfig()
     settle: Literal["stance", "hold", "arms", "legs"] = "stance"
     """The policy's pose where the abstract model ended the fall (as ``fallmace eval``'s --settle)."""
     duration_s: float = 1.5
     """Length of each fall from the push's start (s)."""
-    temperature: float = 0.02
-    """Boltzmann temperature of the exploring expert choice (the critics' values lie in [0, 1])."""
-    action_noise: float = 0.1
-    """Gaussian exploration noise on the chosen action, as a fraction of each action's range."""
     tumble_impulse: float = 2.1
     """Impulse (N s) that a fall going over the head counts at least, on its last planned contact (the paper's
     Unplanned torso impact in the one-foot 6 N case)."""
-    critic_updates: int = 100
-    """Critic minibatch updates per iteration."""
-    actor_updates: int = 100
-    """Actor minibatch updates per iteration."""
-    minibatch: int = 32
-    """Transitions per minibatch."""
-    buffer_size: int = 20_000
-    """Replay buffer capacity (transitions); it holds full-body transitions only."""
-    learning_rate: float = 1e-4
-    """Adam step size."""
-    discount: float = 0.9
-    """gamma in y = min(r, gamma max_j V_j(s'))."""
-    target_every: int = 100
-    """Critic updates between copies into the target critics."""
     eval_falls: int = 48
     """Validation falls (randomised alike, drawn with ``seed`` + 1): the policy kept is the one with the fewest
     tumbles on them, then the lowest mean max impulse."""
-    eval_every: int = 5
-    """Iterations between greedy evaluations on the validation falls."""
     fixed_falls: bool = False
-    """Train on the validation falls themselves, a fixed set explored afresh each iteration (``falls`` must equal
-    ``eval_falls``), instead of fresh randomised falls: fits a policy to given scenarios (and the tiny CPU test)."""
-    checkpoint_every: int = 5
-    """Iterations between checkpoints (one is always written at the end)."""
+    """Train on the validation falls themselves, a fixed set explored afresh each iteration (``learner.rollouts``
+    must equal ``eval_falls``), instead of fresh randomised falls: fits a policy to given scenarios (and the tiny
+    CPU test)."""
     seed: int = 0
     """Seed of the training falls and the exploration."""
     progress: bool = True
@@ -536,26 +569,38 @@ class FinetuneConfig:
 
     def validate(self) -> FinetuneConfig:
         n = type(self).__name__
-        for field, lo in (("iterations", 1), ("falls", 1), ("critic_updates", 0), ("actor_updates", 0), ("minibatch", 1),
-                          ("buffer_size", 1), ("target_every", 1), ("eval_falls", 1), ("eval_every", 1),
-                          ("checkpoint_every", 1), ("seed", 0)):
+        for field, lo in (("eval_falls", 1), ("seed", 0)):
             value = getattr(self, field)
             if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= 2**31 - 1:
                 raise ValueError(f"{n}.{field} must be an integer in [{lo}, {2**31 - 1}]; got {value!r}")
         _check(n, "duration_s", self.duration_s, self.random.push_s_max + 0.05, 10.0)
-        if self.fixed_falls and self.falls != self.eval_falls:
-            raise ValueError(f"{n}.fixed_falls trains on the validation falls: falls ({self.falls}) must equal "
-                             f"eval_falls ({self.eval_falls})")
-        _check(n, "temperature", self.temperature, 0.0, 1e6, lo_open=True)
-        _check(n, "action_noise", self.action_noise, 0.0, 10.0)
+        if self.fixed_falls and self.learner.rollouts != self.eval_falls:
+            raise ValueError(f"{n}.fixed_falls trains on the validation falls: learner.rollouts ({self.learner.rollouts}) "
+                             f"must equal eval_falls ({self.eval_falls})")
         _check(n, "tumble_impulse", self.tumble_impulse, 0.0, 100.0)
-        _check(n, "learning_rate", self.learning_rate, 0.0, 1.0, lo_open=True)
-        _check(n, "discount", self.discount, 0.0, 1.0, lo_open=True)
         return self
 
-    def learner(self) -> LearnerConfig:
-        """The ``LearnerConfig`` of the updates (the fields that ``learner.update`` reads)."""
-        return LearnerConfig(iterations=self.iterations, rollouts=self.falls, critic_updates=self.critic_updates,
-                             actor_updates=self.actor_updates, minibatch=self.minibatch, buffer_size=self.buffer_size,
-                             learning_rate=self.learning_rate, discount=self.discount, target_every=self.target_every,
-                             action_noise=self.action_noise)
+
+FINETUNE_FLAT = {"iterations": "iterations", "falls": "rollouts", "critic_updates": "critic_updates",
+                 "actor_updates": "actor_updates", "minibatch": "minibatch", "buffer_size": "buffer_size",
+                 "learning_rate": "learning_rate", "discount": "discount", "target_every": "target_every",
+                 "action_noise": "action_noise", "eval_every": "eval_every", "checkpoint_every": "checkpoint_every",
+                 "temperature": "temperature_start"}
+"""The fields a ``FinetuneConfig`` held at its top before it nested ``LearnerConfig`` (2026-12-24), and their names
+in ``learner``."""
+
+
+def migrate_finetune(data: dict) -> dict:
+    """A finetune.json (or a checkpoint's identity) of the flat layout in the nested one: the old fields moved into
+    ``learner``, the learner's other fields at ``FINETUNE_LEARNER``'s values (a temperature sets start and floor)."""
+    if not isinstance(data, dict) or "learner" in data:
+        return data
+    learner = json.loads(json.dumps(dataclasses.asdict(FINETUNE_LEARNER)))
+    out = {k: v for k, v in data.items() if k not in FINETUNE_FLAT}
+    for old, new in FINETUNE_FLAT.items():
+        if old in data:
+            learner[new] = data[old]
+    if "temperature" in data:
+        learner["temperature_floor"] = data["temperature"]
+    out["learner"] = learner
+    return out

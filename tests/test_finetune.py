@@ -1,12 +1,15 @@
 """Full-body fine-tuning: the measured transitions by hand, the randomised starts, and a tiny run that must lower the
 measured impulse of a fixed set of falls."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from fallmace.body import events, finetune
+from fallmace.config import FINETUNE_LEARNER
 from fallmace.model.abstract import FallState
 
 
@@ -73,9 +76,10 @@ def test_random_starts_are_seeded_jittered_and_seated(spec):
         assert heights[0] == pytest.approx(heights[1], abs=1e-5)
 
 
-FIXED = {"iterations": 4, "falls": 4, "eval_falls": 4, "fixed_falls": True, "duration_s": 0.5, "learning_rate": 1e-3,
-         "temperature": 0.2, "action_noise": 0.2, "critic_updates": 100, "actor_updates": 100, "eval_every": 4,
-         "checkpoint_every": 2}
+FIXED_LEARNER = dataclasses.replace(FINETUNE_LEARNER, iterations=4, rollouts=4, learning_rate=1e-3, temperature_start=0.2,
+                                    temperature_floor=0.2, action_noise=0.2, critic_updates=100, actor_updates=100,
+                                    eval_every=4, checkpoint_every=2)
+FIXED = {"learner": FIXED_LEARNER, "eval_falls": 4, "fixed_falls": True, "duration_s": 0.5}
 """The tiny CPU setting: 4 fixed falls (pushes 3-6 N), explored afresh for 4 iterations; one evaluation, at the end, so
 the policy kept is either the last iterate or the one it started from (no selection among many)."""
 MARGIN = 0.08
@@ -87,7 +91,6 @@ def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run
     """Algorithm 1 over MJX falls, on a tiny CPU setting, from the tiny abstract-only run: the greedy policy's mean max
     impulse on the fixed falls drops by ``MARGIN``; the outputs are a run directory that ``fallmace eval`` reads (its
     resume and refusals: tests/test_lifecycle.py)."""
-    import dataclasses
     import json
 
     from fallmace.apps import finetune as app
@@ -100,11 +103,11 @@ def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run
                          **FIXED)
     summary = app.main(cfg)
     start, best = summary["start_validation_max_impulse"], summary["best_validation_max_impulse"]
-    assert summary["best_iteration"] == FIXED["iterations"], summary
+    assert summary["best_iteration"] == FIXED_LEARNER.iterations, summary
     assert best <= (1 - MARGIN) * start, f"{start:.4f} -> {best:.4f}: {summary}"
     assert summary["best_validation_tumbles"] <= summary["start_validation_tumbles"]
     rows = [json.loads(line) for line in (out / "finetune_metrics.jsonl").read_text().splitlines()]
-    assert [r["iteration"] for r in rows] == list(range(FIXED["iterations"] + 1))
+    assert [r["iteration"] for r in rows] == list(range(FIXED_LEARNER.iterations + 1))
     tuned = load_run(out)  # config.json + policy.npz: a run directory of its own
     original = load_run(run_dir)
     assert not all(np.allclose(a, b) for a, b in zip(jax.tree.leaves(tuned.params), jax.tree.leaves(original.params)))
@@ -114,20 +117,3 @@ def test_finetuning_lowers_the_measured_impulse_of_a_fixed_set_of_falls(tiny_run
     assert again["best_validation_max_impulse"] == pytest.approx(best)
     assert again["start_validation_max_impulse"] == pytest.approx(start)
     print(f"fine-tuning, tiny CPU setting: {start:.4f} -> {best:.4f} N s ({100 * (best / start - 1):+.1f}%)")
-
-
-def test_finetune_refuses_an_output_directory_another_writer_holds(tmp_path):
-    """finetune.py claims its output directory like the other trainers (``storage.DirectoryLock``): a held one is
-    refused by name before anything is read or written."""
-    from fallmace.apps import finetune as app
-    from fallmace.config import FinetuneConfig
-    from fallmace.infra.storage import DirectoryLock
-
-    held = DirectoryLock(tmp_path / "ft")
-    try:
-        cfg = FinetuneConfig(run_dir=tmp_path / "no-run", out=str(tmp_path / "ft"), progress=False)
-        with pytest.raises(SystemExit, match="ft is in use by"):
-            app.main(cfg)
-        assert sorted(p.name for p in (tmp_path / "ft").iterdir()) == [held.path.name]
-    finally:
-        held.release()

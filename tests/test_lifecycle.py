@@ -260,14 +260,19 @@ class TestMACE(Rules):
         return tiny_run
 
 
-FINETUNE = {"iterations": 4, "falls": 4, "eval_falls": 4, "fixed_falls": True, "duration_s": 0.5, "learning_rate": 1e-3,
-            "temperature": 0.2, "action_noise": 0.2, "eval_every": 2, "checkpoint_every": 2}
-"""test_finetune's tiny CPU setting (its compiled iteration is read back from the persistent cache), evaluated twice."""
+def finetune_setting() -> dict:
+    """test_finetune's tiny CPU setting (its compiled iteration is read back from the persistent cache), validated
+    twice."""
+    from fallmace.config import FINETUNE_LEARNER
+
+    learner = dataclasses.replace(FINETUNE_LEARNER, iterations=4, rollouts=4, learning_rate=1e-3, temperature_start=0.2,
+                                  temperature_floor=0.2, action_noise=0.2, eval_every=2, checkpoint_every=2)
+    return {"learner": learner, "eval_falls": 4, "fixed_falls": True, "duration_s": 0.5}
 
 
 class TestFinetune(Rules):
     kind, files = "finetune", ("policy.npz",)
-    refused, resumable = ("--learning-rate", "0.5"), ("--iterations", "9", "iterations")
+    refused, resumable = ("--learner.learning-rate", "0.5"), ("--learner.iterations", "9", "learner.iterations")
     interrupt_after = 3  # between the checkpoints of 2 and 4
 
     def spec(self):
@@ -281,7 +286,7 @@ class TestFinetune(Rules):
         # The source run matters only where the run trains (the tests that hold ``reference``, which needs tiny_run).
         source = request.getfixturevalue("tiny_run")[0] if "tiny_run" in request.fixturenames else directory / "source"
         return FinetuneConfig(run_dir=source, out=str(directory / "r"), progress=False,
-                              random=RandomFallsConfig(push_min=3.0, push_max=6.0), **FINETUNE)
+                              random=RandomFallsConfig(push_min=3.0, push_max=6.0), **finetune_setting())
 
     def run_path(self, config):
         return pathlib.Path(config.out)

@@ -9,6 +9,7 @@ import pytest
 
 from fallmace.body import falls
 from fallmace.config import BATCH_POSITION_RTOL as POSITION_RTOL
+from fallmace.config import FallCostConfig
 from fallmace.reflex import controller as reflex
 from fallmace.reflex import search as rs
 
@@ -66,17 +67,21 @@ def test_the_cost_adds_the_tumble_the_head_peak_and_the_head_parts_contact():
                                 part_window_impulse=np.float32([[0.5, 0.0, 0.1], [0.6, 0.3, 0.8]]),
                                 first_touch=np.float32([[0.3, inf, 0.9], [0.3, 0.5, 0.6]]), touching0=None,
                                 peak_accel_g=np.float32([10.0, 20.0]), max_torso_pitch=np.float32([1.5, 3.5]))
-    cfg = rs.ReflexConfig(head_contact_weight=2.0)
+    cfg = rs.ReflexConfig(cost=FallCostConfig(tumble_penalty=1.0, head_weight=0.01, head_contact_weight=2.0))
     np.testing.assert_allclose(rs.cost(summary, cfg, 1), [0.5 + 0.1, 0.8 + 1.0 + 0.2 + 0.6], rtol=1e-6)
     np.testing.assert_allclose(rs.cost(summary, rs.ReflexConfig(), 1), [0.6, 2.0], rtol=1e-6)
     # 2 N s per rad past 1.0 rad: 0.5 rad and 2.5 rad over.
-    over = rs.ReflexConfig(pitch_limit=1.0, pitch_weight=2.0)
+    over = rs.ReflexConfig(cost=FallCostConfig(tumble_penalty=1.0, head_weight=0.01, pitch_limit=1.0, pitch_weight=2.0))
     np.testing.assert_allclose(rs.cost(summary, over, 1), [0.6 + 1.0, 2.0 + 5.0], rtol=1e-6)
     fig = rs.stance_figures(summary, cfg, 2, 1)
     assert fig["head_touched"] == [0, 1] and fig["tumbles"] == [0, 1]
     np.testing.assert_allclose(fig["head_contact"], [0.0, 0.3], atol=1e-7)
-    with pytest.raises(ValueError, match="head_contact_weight"):
-        rs.ReflexConfig(head_contact_weight=-1.0)
+    with pytest.raises(ValueError, match="FallCostConfig.head_contact_weight must be in"):
+        FallCostConfig(head_contact_weight=-1.0)
+    old = {"tumble_penalty": 2.0, "head_weight": 0.0, "seed": 4}  # a config.json written before ReflexConfig.cost
+    from fallmace.reflex.training import migrate_reflex
+
+    assert migrate_reflex(old) == {"seed": 4, "cost": {"tumble_penalty": 2.0, "head_weight": 0.0}}
 
 
 def test_the_config_refuses_bad_values_by_name():
@@ -364,11 +369,11 @@ def test_merge_takes_each_stance_from_the_run_best_on_the_shared_validation_fall
     reflex.save(tmp_path / "b" / reflex.REFLEX_FILE, scene, kin, _table(scene, kin, 0.2, trigger="pitch"))
     # Without the head's weight, b's lower impulse wins the two-feet stance too.
     again = mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(tmp_path / "m0"),
-                                          head_weight=0.0))
+                                          cost=FallCostConfig(tumble_penalty=1.0)))
     assert again["triggers"] == ["pitch", "pitch", "pitch"]
     with pytest.raises(ValueError, match="no head_contact figures"):  # the hand-made summaries have none
         mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(tmp_path / "h"),
-                                      head_contact_weight=1.0))
+                                      cost=FallCostConfig(tumble_penalty=1.0, head_weight=0.01, head_contact_weight=1.0)))
     with pytest.raises(ValueError, match="already holds a reflex"):
         mr.merge(mr.MergeReflexConfig(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(out)))
     write_config(rs.ReflexConfig(trigger="pitch", eval_falls=4, seed=7), tmp_path / "b" / "config.json")

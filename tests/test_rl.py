@@ -355,13 +355,14 @@ def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_p
     the head part's largest window + v x its torso's largest pitch past ``pitch_limit``): 8 N pushes held to the end
     (zero actions: Unplanned) of 1.5 s falls at 25 Hz, where the head lands and the torso pitches past the limit.
     A run that leaves w and v at 0 keeps the checkpoint identity it had before the fields existed."""
-    from fallmace.config import RandomFallsConfig
+    from fallmace.config import FallCostConfig, RandomFallsConfig
     from fallmace.rl.config import PPOConfig
     from fallmace.rl.env import FallEnv
     from fallmace.rl.training import PPO_RUN
 
     identity = PPO_RUN.identity
-    cfg = EnvConfig(control_hz=25.0, duration_s=1.5, head_contact_weight=2.0, pitch_limit=2.0, pitch_weight=1.5,
+    cfg = EnvConfig(control_hz=25.0, duration_s=1.5, cost=FallCostConfig(head_contact_weight=2.0, pitch_limit=2.0,
+                                                                          pitch_weight=1.5),
                     random=RandomFallsConfig(push_min=8.0, push_max=8.0))
     env = FallEnv(scene, cfg)
     head = scene.spec.part_index("head")
@@ -383,11 +384,11 @@ def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_p
     np.testing.assert_allclose(-returns, window + 2.0 * head_window + 1.5 * np.maximum(pitch - 2.0, 0.0),
                                rtol=1e-4, atol=1e-5)
     for field in ("head_contact_weight", "pitch_weight", "pitch_limit"):
-        with pytest.raises(ValueError, match=f"EnvConfig.{field} must be in"):
-            EnvConfig(**{field: -1.0})
-        assert field not in identity(PPOConfig())["env"]
-    assert identity(PPOConfig(env=cfg))["env"]["head_contact_weight"] == 2.0
-    assert identity(PPOConfig(env=cfg))["env"]["pitch_weight"] == 1.5
+        with pytest.raises(ValueError, match=f"FallCostConfig.{field} must be in"):
+            FallCostConfig(**{field: -1.0})
+        assert field not in identity(PPOConfig())["env"]["cost"]
+    assert identity(PPOConfig(env=cfg))["env"]["cost"]["head_contact_weight"] == 2.0
+    assert identity(PPOConfig(env=cfg))["env"]["cost"]["pitch_weight"] == 1.5
 
 
 @pytest.mark.slow

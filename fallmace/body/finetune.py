@@ -26,7 +26,7 @@ from fallmace.body import falls, rollout
 from fallmace.body.controllers import PolicyInputs, policy_control, triangle_state
 from fallmace.body.events import ContactLog, Prediction
 from fallmace.body.scene import Scene
-from fallmace.config import FinetuneConfig
+from fallmace.config import FinetuneConfig, migrate_finetune
 from fallmace.infra import sharding
 from fallmace.infra.plots import finetune_curve
 from fallmace.infra.run import RunDirectory, RunSpec, TrainLoop
@@ -78,7 +78,7 @@ def steps_after(scene: Scene, duration_s: float, hold_s: float) -> int:
 
 def init_state(params: dict, config: FinetuneConfig) -> learner.TrainState:
     """The fine-tuning state from trained parameters: fresh optimisers and an empty buffer."""
-    lc = config.learner()
+    lc = config.learner
     opt = learner.optimizer(lc)
     params = jax.tree.map(jnp.asarray, params)
     ts = learner.TrainState(params=params, target_critic=params["critic"], critic_opt=opt.init(params["critic"]),
@@ -100,23 +100,24 @@ class Setting:
 
 
 def iteration(setting: Setting, model: FallModel, ts: learner.TrainState, key, start: falls.Starts | None = None):
-    """One fine-tuning iteration: ``config.falls`` exploring full-body falls (fresh randomised starts, or ``start``,
+    """One fine-tuning iteration: ``config.learner.rollouts`` exploring full-body falls (fresh randomised starts, or ``start``,
     (falls,) of them), then the critic and actor updates. Returns (state, metrics)."""
     cfg, scene, mesh = setting.config, setting.scene, setting.mesh
+    lc, n_falls = cfg.learner, cfg.learner.rollouts
     k_sc, k_roll, k_critic, k_actor = jax.random.split(key, 4)
-    size = sharding.padded_size(cfg.falls, mesh)
-    start = falls.random_starts(scene, k_sc, cfg.falls, cfg.random) if start is None else start
+    size = sharding.padded_size(n_falls, mesh)
+    start = falls.random_starts(scene, k_sc, n_falls, cfg.random) if start is None else start
     start = sharding.constrain_batch(sharding.pad_batch(start, size), mesh)
     keys = sharding.constrain_batch(jax.random.split(k_roll, size), mesh)
     inputs = PolicyInputs(net=setting.net, model=model, params=ts.params, kin=setting.kin,
-                          temperature=jnp.float32(cfg.temperature), noise=cfg.action_noise, settle=cfg.settle)
+                          temperature=jnp.float32(lc.temperature_start), noise=lc.action_noise, settle=cfg.settle)
     hold = cfg.random.push_s_max
     sims, cs = policy_rollouts(scene, inputs, start, keys, hold, steps_after(scene, cfg.duration_s, hold))
     tr = measured_transitions(sims.log, cs.pred, rollout.tumbled(sims.max_pitch), cfg.tumble_impulse)
-    real = jnp.arange(size) < cfg.falls
-    new, metrics = learner.update(setting.net, model, cfg.learner(), mesh, ts, tr.replace(valid=tr.valid & real[None]),
+    real = jnp.arange(size) < n_falls
+    new, metrics = learner.update(setting.net, model, lc, mesh, ts, tr.replace(valid=tr.valid & real[None]),
                                   k_critic, k_actor)
-    w = real.astype(jnp.float32) / cfg.falls
+    w = real.astype(jnp.float32) / n_falls
     metrics = {"rollout_max_impulse": (w * sims.meter.max_window).sum(),
                "rollout_tumbles": (w * rollout.tumbled(sims.max_pitch)).sum(),
                "rollout_transitions": (tr.valid & real[None]).sum()} | metrics
@@ -163,9 +164,10 @@ def validation_falls(scene: Scene, config: FinetuneConfig, mesh):
 
 
 FINETUNE_RUN = RunSpec(kind="finetune", config_cls=FinetuneConfig, command="fallmace finetune",
-                       volatile=("run_dir", "out", "resume", "progress"), resumable=("iterations",),
+                       volatile=("run_dir", "out", "resume", "progress"), resumable=("learner.iterations",),
                        location=("run_dir", "out"), config_file="finetune.json", checkpoint=CHECKPOINT,
-                       previous_checkpoint="finetune_checkpoint.prev.npz", metrics=METRICS, summary=SUMMARY)
+                       previous_checkpoint="finetune_checkpoint.prev.npz", metrics=METRICS, summary=SUMMARY,
+                       migrate=migrate_finetune)
 """A fine-tuning run's lifecycle (``infra.run``); its files sit beside the source run's config.json (the run
 directory is one that eval.py reads), so they carry a ``finetune`` prefix."""
 
@@ -214,7 +216,7 @@ def run_finetune(trained, config: FinetuneConfig, run: RunDirectory, log=print) 
         ts, m = step_fn(model, ts, jax.random.fold_in(jax.random.PRNGKey(config.seed), it), *fixed)
         row = {k: float(v) for k, v in m.items()}
         first_s = time.perf_counter() - t0 if first_s is None else first_s
-        if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
+        if (it + 1) % config.learner.eval_every == 0 or it + 1 == config.learner.iterations:
             score, tumbles = validate(ts.params)
             row |= {"validation_max_impulse": score, "validation_tumbles": tumbles}
             if (tumbles, score) < (best["tumbles"], best["score"]):  # fewer tumbles first, then the impulse
@@ -224,7 +226,7 @@ def run_finetune(trained, config: FinetuneConfig, run: RunDirectory, log=print) 
                 export_policy(out / "policy.npz", best_params, exp.spec, model, net)
         return (ts, best_params), row
 
-    loop = TrainLoop(run, config.iterations, int(state[0].iteration), config.checkpoint_every, config.progress,
+    loop = TrainLoop(run, config.learner.iterations, int(state[0].iteration), config.learner.checkpoint_every, config.progress,
                      "finetune", prior_s, log)
     state = loop.run_steps(state, step, extra=lambda: {"best": best, "start": [start_score, start_tumbles]},
                            postfix=lambda row: {"falls": f"{row['rollout_max_impulse']:.3f}", "best": f"{best['score']:.3f}"})
@@ -235,7 +237,8 @@ def run_finetune(trained, config: FinetuneConfig, run: RunDirectory, log=print) 
                    f"{exp.spec.name}: {config.eval_falls} validation falls in MJX")
     summary = {"start_validation_max_impulse": start_score, "start_validation_tumbles": start_tumbles,
                "best_validation_max_impulse": best["score"], "best_validation_tumbles": best["tumbles"],
-               "best_iteration": best["iteration"], "iterations": config.iterations, "falls_per_iteration": config.falls,
+               "best_iteration": best["iteration"], "iterations": config.learner.iterations,
+               "falls_per_iteration": config.learner.rollouts,
                "finetune_s": loop.train_s, "first_iteration_s": first_s,
                "device": jax.devices()[0].device_kind, "devices": jax.device_count()}
     run.write_summary(summary)

@@ -75,6 +75,9 @@ class RunSpec:
     location: tuple[str, ...] = ()
     """Config fields that locate the run (finetune's source run and output directory): a resume takes them from
     its command line, as it takes ``resume``."""
+    migrate: Callable[[dict], dict] | None = None
+    """A config (JSON) of an earlier layout in this one (fields since nested); applied to every config.json read and
+    every stored identity, so older runs read and resume."""
     config_file: str = CONFIG_FILE
     checkpoint: str = CHECKPOINT
     previous_checkpoint: str = PREVIOUS_CHECKPOINT
@@ -88,8 +91,8 @@ class RunSpec:
         return self.identity_of(json.loads(json.dumps(dataclasses.asdict(config), default=str)))
 
     def identity_of(self, d: dict) -> dict:
-        """``identity`` of a config as JSON (also a stored identity: idempotent)."""
-        out = drop_fields(d, self.volatile + self.resumable)
+        """``identity`` of a config as JSON (also a stored identity, of an earlier layout too: idempotent)."""
+        out = drop_fields(self.migrate(d) if self.migrate else d, self.volatile + self.resumable)
         for name, default in self.added_later:
             if _get(out, name, _MISSING) == json.loads(json.dumps(default, default=str)):
                 out = drop_fields(out, (name,))
@@ -104,6 +107,7 @@ class RunSpec:
         path = pathlib.Path(directory) / self.config_file
         try:
             data = json.loads(path.read_text())
+            data = self.migrate(data) if self.migrate else data
             for name, default in self.added_later:
                 if _get(data, name, _MISSING) is _MISSING:
                     _set(data, name, json.loads(json.dumps(default, default=str)))

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from fallmace.config import RandomFallsConfig, _check
+from fallmace.config import FallCostConfig, RandomFallsConfig, _check
 from fallmace.deploy.reflex import TRIGGERS, stance_triggers
 
 
@@ -58,20 +58,8 @@ class ReflexConfig:
     """Floor of every standard deviation (as a fraction of its initial value)."""
     smoothing: float = 0.3
     """Weight of the previous standard deviation in each refit (0: the elites' alone)."""
-    tumble_penalty: float = 1.0
-    """Cost (N s) of a fall that goes over the head (``rollout.tumbled``)."""
-    head_weight: float = 0.01
-    """Cost (N s per G) of the head's peak acceleration."""
-    head_contact_weight: float = 0.0
-    """Cost (N s per N s) of the head part's floor contact: its largest 20 ms impulse (robot.toml's "head" part, the
-    head and chest on the BioloidGP), added to the whole body's max impulse that already counts it once. A fall
-    that ends on the head or the torso is a failed fall, however soft."""
-    pitch_limit: float = 3.1416
-    """Torso pitch (rad, from upright, forward positive) past which ``pitch_weight`` charges (pi: upside down)."""
-    pitch_weight: float = 0.0
-    """Cost (N s per rad) of the torso's largest pitch past ``pitch_limit``: a fall that lands with the hips high and
-    the torso past 150 degrees (2.62 rad) is one small push from going over the head, which ``tumble_penalty``
-    charges only once it has happened."""
+    cost: FallCostConfig = FallCostConfig(tumble_penalty=1.0, head_weight=0.01)
+    """A candidate's cost beyond its falls' mean max impulse (its tumbles, head peaks, head contact and pitch)."""
     duration_s: float = 1.5
     """Length of each fall from the push's start (s), as eval.py --full-body's."""
     random: RandomFallsConfig = RandomFallsConfig()
@@ -115,11 +103,6 @@ class ReflexConfig:
             raise ValueError(f"{n}.init_delays and init_pitch must name at least one value each")
         _check(n, "min_std", self.min_std, 0.0, 1.0)
         _check(n, "smoothing", self.smoothing, 0.0, 1.0, hi_open=True)
-        _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
-        _check(n, "head_weight", self.head_weight, 0.0, 10.0)
-        _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
-        _check(n, "pitch_limit", self.pitch_limit, 0.0, 6.3)
-        _check(n, "pitch_weight", self.pitch_weight, 0.0, 100.0)
         _check(n, "duration_s", self.duration_s, self.random.push_s_max + 0.05, 10.0)
 
 

@@ -7,7 +7,7 @@ fewer keyframes than the others repeats its last one). The runs must have
 searched the same robot and validated on the same falls (same seed, validation
 count, randomisation and fall length); their validation figures are then
 comparable, and the choice is made on them alone, by one cost for all runs
-(``tumble_penalty``, ``head_weight`` and ``head_contact_weight`` below, not each
+(``cost`` below, not each
 run's own). Writes a run directory that ``fallmace eval --full-body`` reads:
 config.json (these settings), reflex.npz and summary.json (which run gave each
 stance, and the validation figures of the assembled reflex against Unplanned).
@@ -21,7 +21,7 @@ import pathlib
 
 import numpy as np
 
-from fallmace.config import BATCH_POSITION_RTOL, _check
+from fallmace.config import BATCH_POSITION_RTOL, FallCostConfig, _check
 
 SAME_FALLS = ("robot", "seed", "eval_falls", "random", "duration_s")
 """The fields of the runs' configs that must agree for their validation falls to be the same falls."""
@@ -36,13 +36,11 @@ class MergeReflexConfig:
     """The fallmace reflex run directories to choose from (at least two)."""
     out: str = ""
     """The run directory to write (must not hold a reflex yet)."""
-    tumble_penalty: float = 1.0
-    """Cost (N s) of a validation fall that goes over the head, in the one cost that compares the runs."""
-    head_weight: float = 0.01
-    """Cost (N s per G) of the head's mean peak acceleration, in the same cost."""
-    head_contact_weight: float = 0.0
-    """Cost (N s per N s) of the head part's mean largest 20 ms impulse (fallmace reflex's ``head_contact``), in the
-    same cost; runs whose summary lacks the figure are then refused (unless ``remeasure``)."""
+    cost: FallCostConfig = FallCostConfig(tumble_penalty=1.0, head_weight=0.01)
+    """The one cost that compares the runs, of their validation figures: the mean max impulse, ``tumble_penalty``
+    per tumble, ``head_weight`` x the mean head peak, ``head_contact_weight`` x the head part's mean largest window
+    (runs whose summary lacks that figure are then refused, unless ``remeasure``); the summaries hold no pitch, so
+    ``pitch_weight`` must stay 0."""
     tolerance: float = BATCH_POSITION_RTOL
     """Relative margin on the selection cost: each stance takes the earliest run (in ``runs``' order) whose cost is
     within this fraction of the lowest, so a later run wins only by more than it. Identical schedules measured on the
@@ -59,9 +57,9 @@ class MergeReflexConfig:
             raise ValueError(f"{n}.runs must name at least two run directories; got {list(self.runs)}")
         if not self.out:
             raise ValueError(f"{n}.out must name the run directory to write")
-        _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
-        _check(n, "head_weight", self.head_weight, 0.0, 10.0)
-        _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
+        if self.cost.pitch_weight:
+            raise ValueError(f"{n}.cost.pitch_weight must be 0 (the runs' validation figures hold no pitch); got "
+                             f"{self.cost.pitch_weight!r}")
         _check(n, "tolerance", self.tolerance, 0.0, 0.5)
 
 
@@ -87,12 +85,13 @@ def selection_costs(summary: dict, n_falls: int, cfg: MergeReflexConfig, where: 
     falls that tumbled + head weight x mean head peak + head contact weight x the head part's mean largest window
     (N s), from its summary.json."""
     v = summary["validation_reflex"]
-    if cfg.head_contact_weight > 0 and "head_contact" not in v:
+    c = cfg.cost
+    if c.head_contact_weight > 0 and "head_contact" not in v:
         raise ValueError(f"{where}'s summary.json has no head_contact figures (a search older than them); pass "
-                         "--head-contact-weight 0 or leave the run out")
+                         "--cost.head-contact-weight 0 or leave the run out")
     contact = np.asarray(v.get("head_contact", np.zeros(len(v["max_impulse"]))))
-    return (np.asarray(v["max_impulse"]) + cfg.tumble_penalty * np.asarray(v["tumbles"]) / n_falls
-            + cfg.head_weight * np.asarray(v["head_peak_g"]) + cfg.head_contact_weight * contact)
+    return (np.asarray(v["max_impulse"]) + c.tumble_penalty * np.asarray(v["tumbles"]) / n_falls
+            + c.head_weight * np.asarray(v["head_peak_g"]) + c.head_contact_weight * contact)
 
 
 def pick_runs(costs: np.ndarray, tolerance: float) -> tuple[np.ndarray, list[list[int]]]:

@@ -5,8 +5,8 @@ offsets, and K delays) is sampled into ``population`` candidates; each runs the
 same ``falls`` randomised pushed falls of that stance (fresh ones every
 iteration: common random numbers within it, no over-fitting to one set), all
 stances and candidates in one batched MJX rollout. A candidate's cost is the
-mean over its falls of ``max impulse + tumble_penalty x tumbled + head_weight
-x head peak``; the ``elites`` cheapest move the Gaussian (mean and standard
+mean over its falls of its max impulse plus the ``cost`` terms (``config.FallCostConfig``: tumbles, head
+peak, head contact, pitch); the ``elites`` cheapest move the Gaussian (mean and standard
 deviation refitted, the deviation smoothed and floored). The Gaussian's mean
 runs a fixed set of validation falls every ``eval_every`` iterations; the
 schedule with the lowest validation cost is the one kept.
@@ -88,11 +88,12 @@ def cost(summary: falls.FallSummary, cfg: ReflexConfig, head: int) -> np.ndarray
     """(B,) per fall: max impulse + tumble penalty + head weight x head peak + head contact weight x the head part's
     largest window (part ``head`` of ``part_window_impulse``) + pitch weight x the torso's largest pitch past
     ``pitch_limit`` (N s)."""
-    over_pitch = np.maximum(np.asarray(summary.max_torso_pitch) - cfg.pitch_limit, 0.0)
-    return (np.asarray(summary.max_window_impulse) + cfg.tumble_penalty * summary.tumbled
-            + cfg.head_weight * np.asarray(summary.peak_accel_g)
-            + cfg.head_contact_weight * np.asarray(summary.part_window_impulse)[:, head]
-            + cfg.pitch_weight * over_pitch)
+    c = cfg.cost
+    over_pitch = np.maximum(np.asarray(summary.max_torso_pitch) - c.pitch_limit, 0.0)
+    return (np.asarray(summary.max_window_impulse) + c.tumble_penalty * summary.tumbled
+            + c.head_weight * np.asarray(summary.peak_accel_g)
+            + c.head_contact_weight * np.asarray(summary.part_window_impulse)[:, head]
+            + c.pitch_weight * over_pitch)
 
 
 def run_candidates(scene: Scene, kin: ik.Kinematics, sims, params, n_falls: int, cfg: ReflexConfig):

@@ -19,15 +19,21 @@ import pathlib
 
 import numpy as np
 
+from fallmace.config import FALL_COST_FIELDS, nest_fields
 from fallmace.infra.run import RunDirectory, RunSpec
 from fallmace.reflex.config import REFLEX_PRESETS, ReflexConfig
 
 PROG = "fallmace reflex"
 
+def migrate_reflex(data: dict) -> dict:
+    """A reflex config (JSON) written before ``ReflexConfig.cost`` (2026-12-24): its cost fields moved there."""
+    return nest_fields(data, FALL_COST_FIELDS, "cost")
+
+
 REFLEX_RUN = RunSpec(kind="reflex", config_cls=ReflexConfig, command=PROG,
                      volatile=("progress", "out_dir", "run_name", "resume"), resumable=("iterations",),
-                     added_later=(("head_contact_weight", 0.0), ("pitch_limit", 3.1416), ("pitch_weight", 0.0),
-                                  ("resume", "")))
+                     added_later=tuple((f"cost.{k}", getattr(ReflexConfig().cost, k)) for k in FALL_COST_FIELDS)
+                     + (("resume", ""),), migrate=migrate_reflex)
 """A reflex search's lifecycle (``infra.run``): ``--resume`` may change only ``--iterations``."""
 
 

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 
-from fallmace.config import RandomFallsConfig, _check
+from fallmace.config import FallCostConfig, RandomFallsConfig, _check
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,19 +24,10 @@ class EnvConfig:
     """Length of a fall from the push's start (s), as eval.py --full-body's."""
     action_scale: float = 1.0
     """Joint target offset (rad) from the start pose's at an action of +-1."""
-    head_weight: float = 0.0
-    """Weight (N s per G) of the rise of the head's peak acceleration in the reward (0: the max impulse alone)."""
-    tumble_penalty: float = 0.0
-    """Penalty (N s) charged once when the torso passes upside down (a fall over the head)."""
-    head_contact_weight: float = 0.0
-    """Cost (N s per N s) of the head part's floor contact (robot.toml's "head": the head and chest on the
-    BioloidGP): the rises of its largest 20 ms impulse window, as fallmace reflex's --head-contact-weight."""
-    pitch_limit: float = math.pi
-    """Torso pitch (rad, from upright, forward positive; ``rollout.FallSim.max_pitch``) past which ``pitch_weight``
-    charges (pi: upside down, ``rollout.TUMBLE_PITCH``)."""
-    pitch_weight: float = 0.0
-    """Cost (N s per rad) of the rise of the torso's running maximum pitch past ``pitch_limit``: a dense lead-up to
-    ``tumble_penalty``, which charges only once the fall has gone over the head (fallmace reflex's --pitch-weight)."""
+    cost: FallCostConfig = FallCostConfig()
+    """What the reward charges beyond the impulse, as the rises of each term (they telescope to the fall's totals:
+    minus the max impulse, ``tumble_penalty`` once the torso passes upside down, ``head_weight`` x the head peak,
+    ``head_contact_weight`` x the head part's largest window, ``pitch_weight`` x the pitch past ``pitch_limit``)."""
     filter_tau: float = 0.0
     """Time constant (s) of a first-order low-pass filter on the joint targets, from the first control step on (0:
     none): the policy learns with the smoothed servo commands it then always runs with (its export records it;
@@ -52,11 +42,6 @@ class EnvConfig:
         _check(n, "control_hz", self.control_hz, 1.0, 1000.0)
         _check(n, "duration_s", self.duration_s, self.random.push_s_max + 0.05, 10.0)
         _check(n, "action_scale", self.action_scale, 0.0, 3.2, lo_open=True)
-        _check(n, "head_weight", self.head_weight, 0.0, 10.0)
-        _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
-        _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
-        _check(n, "pitch_limit", self.pitch_limit, 0.0, 10.0)
-        _check(n, "pitch_weight", self.pitch_weight, 0.0, 100.0)
         _check(n, "filter_tau", self.filter_tau, 0.0, 10.0)
         _check(n, "settle_speed", self.settle_speed, 0.0, 10.0)
 

@@ -158,7 +158,7 @@ class FallEnv:
 
     def _pitch_excess(self, sim: rollout.FallSim) -> jax.Array:
         """The torso's running maximum pitch past ``pitch_limit`` (rad, >= 0)."""
-        return jnp.maximum(sim.max_pitch - self.config.pitch_limit, 0.0).astype(jnp.float32)
+        return jnp.maximum(sim.max_pitch - self.config.cost.pitch_limit, 0.0).astype(jnp.float32)
 
     def step(self, state: State, action) -> State:
         """One control period with the targets of ``action`` (nu,) in [-1, 1]."""
@@ -179,11 +179,12 @@ class FallEnv:
         tumbled = rollout.tumbled(sim.max_pitch)
         head_window = sim.meter.max_part_window[self.scene.spec.part_index("head")]
         info = state.info
-        reward = -(window - info["max_window"]) - cfg.head_weight * (peak - info["peak_g"])
-        reward = reward - cfg.tumble_penalty * (tumbled & ~info["tumbled"])
-        reward = reward - cfg.head_contact_weight * (head_window - info["head_window"])
+        c = cfg.cost
+        reward = -(window - info["max_window"]) - c.head_weight * (peak - info["peak_g"])
+        reward = reward - c.tumble_penalty * (tumbled & ~info["tumbled"])
+        reward = reward - c.head_contact_weight * (head_window - info["head_window"])
         pitch_excess = self._pitch_excess(sim)
-        reward = reward - cfg.pitch_weight * (pitch_excess - info["pitch_excess"])
+        reward = reward - c.pitch_weight * (pitch_excess - info["pitch_excess"])
         reward = jnp.where(finite, reward, 0.0).astype(jnp.float32)
         done = (~finite) | settled(sim, cfg.settle_speed) | (sim.data.time >= cfg.duration_s - 0.5 * self.scene.dt)
         # Per-step increments: Brax's episode metrics sum them to the fall's max impulse, head peak and tumble flag.

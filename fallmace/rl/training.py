@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from fallmace.body.scene import make_scene
+from fallmace.config import FALL_COST_FIELDS, FallCostConfig, nest_fields
 from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT, JointPolicy
 from fallmace.infra.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 from fallmace.infra.export_format import export_writer
@@ -60,12 +61,20 @@ def landing_parts(scene, feet) -> list[int]:
     return [i for i, p in enumerate(scene.spec.parts) if i not in feet and not p.pivot_only]
 
 
+def migrate_ppo(data: dict) -> dict:
+    """A PPO config (JSON) written before ``EnvConfig.cost`` (2026-12-24): its cost fields moved there."""
+    if isinstance(data, dict) and isinstance(data.get("env"), dict):
+        data = data | {"env": nest_fields(data["env"], FALL_COST_FIELDS, "cost")}
+    return data
+
+
 PPO_RUN = RunSpec(
     kind="ppo", config_cls=PPOConfig, command="fallmace ppo",
     volatile=("out_dir", "run_name", "resume", "cache_dir", "progress", "init_from"),
-    added_later=tuple((f"env.{k}", getattr(EnvConfig(), k)) for k in ("head_contact_weight", "filter_tau", "pitch_limit",
-                                                                        "pitch_weight"))
-    + (("value_warmup_steps", PPOConfig().value_warmup_steps), ("resume", "")))
+    added_later=tuple((f"env.cost.{k}", getattr(FallCostConfig(), k)) for k in FALL_COST_FIELDS)
+    + (("env.filter_tau", EnvConfig().filter_tau), ("value_warmup_steps", PPOConfig().value_warmup_steps),
+       ("resume", "")),
+    migrate=migrate_ppo)
 """A PPO run's lifecycle (``infra.run``). Its identity leaves out ``init_from`` (a resume goes on from its own
 checkpoint) and the fields added after runs were made, at their defaults. A resume changes nothing: the evaluation
 grid is the run's."""
