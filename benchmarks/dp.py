@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from fallmace import paper
-from fallmace.config import DPConfig, TrainConfig
+from fallmace.config import DPConfig, RunConfig, TrainConfig
 from fallmace.experiment import build_experiment
 from fallmace.infra.runtime import enable_compilation_cache
 from fallmace.model.initial import fixed_states
@@ -62,7 +62,7 @@ def main() -> None:
         # when they are there, else they are built and cached here (compilation included: then that is the cold build,
         # with the kinematic tables' build too if they were not cached either; "tables_from_cache" says which).
         t0 = time.perf_counter()
-        exp = build_experiment(TrainConfig(dp=config, cache_dir=args.cache_dir))
+        exp = build_experiment(TrainConfig(dp=config, run=RunConfig(cache_dir=args.cache_dir)))
         t_experiment = time.perf_counter() - t0
         if states is None:
             states = fixed_states(exp.start, args.seed, args.n_states)

@@ -42,7 +42,7 @@ def main() -> None:
     if not experience.is_file():
         raise SystemExit(f"dp_margin.py: {run_dir} holds no {EXPERIENCE} yet")
     if args.cache_dir:
-        config = dataclasses.replace(config, cache_dir=args.cache_dir)
+        config = dataclasses.replace(config, run=dataclasses.replace(config.run, cache_dir=args.cache_dir))
     model = build_experiment(config).model
     t, _ = load_experience(experience)
     s = FallState(**{f: jnp.asarray(t[f"s_{f}"]) for f in STATE_FIELDS})

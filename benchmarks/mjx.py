@@ -39,7 +39,7 @@ import numpy as np
 
 from fallmace.body import contacts, falls, ik, reference, rollout
 from fallmace.body.controllers import PolicyInputs, policy_control, policy_triangle, triangle_state
-from fallmace.config import PRESETS
+from fallmace.config import PRESETS, RunConfig
 from fallmace.evaluation.compare import median_time
 from fallmace.experiment import build_experiment, load_run
 from fallmace.infra.runtime import prepare_mjx_process
@@ -183,7 +183,8 @@ def main() -> None:
     # The robot's experiment: the run's with --run, else the quick preset's (only its robot and MJX scene are used
     # then; its DP tables are the cheapest to build).
     run = load_run(args.run, args.cache_dir or None) if args.run else None
-    exp = run.experiment if run else build_experiment(dataclasses.replace(PRESETS["quick"][1], cache_dir=args.cache_dir))
+    quick = dataclasses.replace(PRESETS["quick"][1], run=RunConfig(cache_dir=args.cache_dir))
+    exp = run.experiment if run else build_experiment(quick)
     spec, scene, kin = exp.spec, exp.body.scene, exp.body.kin
     report = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "steps": args.steps, "rows": []}
 

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fallmace.config import PRESETS
+from fallmace.config import PRESETS, RunConfig
 from fallmace.experiment import Experiment, build_experiment
 from fallmace.infra import sharding
 from fallmace.infra.runtime import enable_compilation_cache
@@ -96,7 +96,7 @@ def main() -> None:
     enable_compilation_cache()
     devices = jax.devices()
     meshes = {1: sharding.make_mesh(devices[:1]), len(devices): sharding.make_mesh(devices)}
-    config0 = dataclasses.replace(PRESETS[args.preset][1], cache_dir=args.cache_dir)
+    config0 = dataclasses.replace(PRESETS[args.preset][1], run=RunConfig(cache_dir=args.cache_dir))
     exp = build_experiment(config0)
     planner = exp.planner
     report = {"device": devices[0].device_kind, "backend": jax.default_backend(), "devices": len(devices), "rows": []}

@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from fallmace import paper
-from fallmace.config import PRESETS, LearnerConfig
+from fallmace.config import PRESETS, LearnerConfig, RunConfig
 from fallmace.deploy.policy import Policy
 from fallmace.experiment import Experiment, build_experiment
 from fallmace.infra import sharding
@@ -95,7 +95,7 @@ def main() -> None:
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     enable_compilation_cache()
-    config = dataclasses.replace(PRESETS[args.preset][1], cache_dir=args.cache_dir)
+    config = dataclasses.replace(PRESETS[args.preset][1], run=RunConfig(cache_dir=args.cache_dir))
     exp = build_experiment(config)
     tuples = dp_tuples(exp, config.seed, config.n_tuples)
     rows = []

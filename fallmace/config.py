@@ -11,9 +11,9 @@ import dataclasses
 import json
 import math
 import pathlib
-from typing import Literal, get_args
+from typing import Annotated, Literal, get_args
 
-from tyro.conf import Positional
+from tyro.conf import OmitArgPrefixes, Positional
 
 from fallmace import paper
 
@@ -279,6 +279,31 @@ class LearnerConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Where a run writes, whether it resumes, where its cache is and whether it shows progress: what every trainer's
+    run has (``infra.run``) and no part of what it trains (its identity). Its flags carry no prefix (``--out-dir``)."""
+
+    out_dir: pathlib.Path = pathlib.Path("runs")
+    """Parent directory of the run directories."""
+    run_name: str = ""
+    """Run directory name under out_dir (default: a timestamp, after the trainer's prefix)."""
+    resume: str = ""
+    """A run directory to continue from its last checkpoint, as its config.json says; beside it only the trainer's
+    resumable fields (its iteration count), --cache-dir and --[no-]progress may be given, other flags are refused."""
+    cache_dir: str = ""
+    """Cache of derived robot tables (default: the cache root, $FALLMACE_CACHE or ~/.cache/fallmace, whose jax/ holds
+    JAX's compiled code)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+RUN_FIELDS = tuple(f.name for f in dataclasses.fields(RunConfig))
+"""The fields that configs written before ``RunConfig`` held at their top (their migration moves them)."""
+RunFields = Annotated[RunConfig, OmitArgPrefixes]
+"""How a trainer's config nests ``RunConfig``: its flags without the ``run.`` prefix."""
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """A whole training run: the robot, the seeds, the sizes of the fixed sets, every section above, where it writes."""
 
@@ -293,18 +318,9 @@ class TrainConfig:
     """DP transition tuples (s, a, s', r, c, done) seeding the replay buffer (the paper: 5000)."""
     n_test: int = 1000
     """Held-out states of N0 for the final policy-against-DP comparison."""
-    out_dir: pathlib.Path = pathlib.Path("runs")
-    """Parent directory of the run directories."""
-    run_name: str = ""
-    """Run directory name under out_dir (default: a timestamp)."""
-    resume: str = ""
-    """A run directory to continue from its last checkpoint, as its config.json says; beside it only
-    --learner.iterations (to train on), --cache-dir and --[no-]progress may be given, other flags are refused."""
-    cache_dir: str = ""
-    """Cache of derived robot tables (default: the cache root, $FALLMACE_CACHE or ~/.cache/fallmace, whose jax/ holds
-    JAX's compiled code)."""
-    progress: bool = True
-    """Show a progress bar."""
+    run: RunFields = RunConfig()
+    """Where the run writes (``--out-dir``, ``--run-name``), ``--resume`` (beside it only --learner.iterations,
+    --cache-dir and --[no-]progress), ``--cache-dir``, ``--[no-]progress``."""
     learner: LearnerConfig = LearnerConfig()
     action_filter: ActionFilterConfig = ActionFilterConfig()
     dp: DPConfig = DPConfig()
@@ -579,6 +595,11 @@ class FinetuneConfig:
                              f"must equal eval_falls ({self.eval_falls})")
         _check(n, "tumble_impulse", self.tumble_impulse, 0.0, 100.0)
         return self
+
+
+def migrate_run_fields(data: dict) -> dict:
+    """A trainer's config (JSON) written before ``RunConfig`` (2026-12-24): its run fields moved into ``run``."""
+    return nest_fields(data, RUN_FIELDS, "run")
 
 
 FINETUNE_FLAT = {"iterations": "iterations", "falls": "rollouts", "critic_updates": "critic_updates",

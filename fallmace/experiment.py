@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import jax
 
-from fallmace.config import TrainConfig
+from fallmace.config import TrainConfig, migrate_run_fields
 from fallmace.infra.cli import from_dict
 from fallmace.learning import mace
 from fallmace.learning.checkpoint import load_exported_params
@@ -132,10 +132,10 @@ def build_experiment(config: TrainConfig, table_progress: Callable[[str, int, in
     """The robot spec, its kinematic tables, the abstract model, N0, the DP planner and the MACE network of ``config``.
 
     Refused first (``InfeasibleConfig``) if it cannot run here (``check_feasible``).
-    Derived tables come from the cache (``config.cache_dir``) when their keys match, else they are built and cached;
+    Derived tables come from the cache (``config.run.cache_dir``) when their keys match, else they are built and cached;
     ``table_progress(part_name, i, n)`` reports each DP value table built; ``mesh`` shards the DP sweeps.
     """
-    cache = config.cache_dir or None
+    cache = config.run.cache_dir or None
     spec = check_feasible(config)
     tables = load_tables(spec, config.tables, cache)
     model = make_model(spec, tables, config.model)
@@ -151,7 +151,7 @@ def read_config(run_dir: str | pathlib.Path) -> TrainConfig:
     if not path.is_file():
         raise ValueError(f"{run_dir} is not a run directory (no {CONFIG_FILE}); train one with train.py")
     try:
-        data = json.loads(path.read_text())
+        data = migrate_run_fields(json.loads(path.read_text()))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"{path}: unreadable or truncated ({type(e).__name__}: {e})") from None
     try:
@@ -178,7 +178,7 @@ def load_run(run_dir: str | pathlib.Path, cache_dir: str | None = None) -> Train
         raise ValueError(f"{run_dir} holds no {POLICY_FILE} "
                          f"(the run has not finished; continue it with train.py --resume {run_dir})")
     if cache_dir is not None:
-        config = dataclasses.replace(config, cache_dir=cache_dir)
+        config = dataclasses.replace(config, run=dataclasses.replace(config.run, cache_dir=cache_dir))
     exp = build_experiment(config)
     return TrainedRun(run_dir=run_dir, experiment=exp, params=load_policy(run_dir / POLICY_FILE, exp))
 

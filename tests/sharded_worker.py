@@ -27,7 +27,7 @@ def main(cache_dir: str) -> dict:
     import jax.numpy as jnp
 
     from fallmace.body import falls
-    from fallmace.config import PRESETS, DPConfig, LearnerConfig
+    from fallmace.config import PRESETS, DPConfig, LearnerConfig, RunConfig
     from fallmace.experiment import build_experiment
     from fallmace.infra import sharding
     from fallmace.infra.runtime import prepare_mjx_process
@@ -47,7 +47,7 @@ def main(cache_dir: str) -> dict:
     one, two = sharding.make_mesh(jax.devices()[:1]), sharding.make_mesh()
     # The quick preset's experiment (its kinematic tables) with a tiny DP grid: chunks of 3, padded to 4 on two devices.
     cfg = DPConfig(n_theta1=8, n_dtheta1=7, n_r1=3, n_rdot=3, n_theta2=5, batch=3)
-    exp = build_experiment(dataclasses.replace(PRESETS["quick"][1], dp=cfg, cache_dir=cache_dir), mesh=two)
+    exp = build_experiment(dataclasses.replace(PRESETS["quick"][1], dp=cfg, run=RunConfig(cache_dir=cache_dir)), mesh=two)
     spec, model = exp.spec, exp.model
     lap("experiment")
 

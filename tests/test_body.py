@@ -134,12 +134,12 @@ def test_mjx_matches_cpu_mujoco_on_a_pushed_fall(scene, spec, one_foot_push):
 
 
 def test_dp_controller_beats_unplanned_on_one_foot_6n(scene, kin, table_cache, one_foot_push):
-    from fallmace.config import DPConfig, TrainConfig
+    from fallmace.config import DPConfig, RunConfig, TrainConfig
     from fallmace.experiment import build_experiment
 
     stance, sims, s0 = one_foot_push
     dp_config = DPConfig(n_rdot=5, n_theta2=11, n_theta1=32, n_dtheta1=31, n_r1=5)
-    planner = build_experiment(TrainConfig(dp=dp_config, cache_dir=str(table_cache))).planner
+    planner = build_experiment(TrainConfig(dp=dp_config, run=RunConfig(cache_dir=str(table_cache)))).planner
     un, _ = falls.unplanned_falls(scene, sims, duration_s=1.0)
     (dp, _), plans = falls.dp_falls(scene, kin, planner, sims, s0, duration_s=1.0)
     assert (plans.parts[:, 0] >= 0).sum() >= 1  # time-major (K, B): the one fall's planned contacts

@@ -21,6 +21,7 @@ import pytest
 import scale_jobs
 from tiers import slow_fixture
 
+from fallmace.config import RunConfig
 from fallmace.infra.checkpoint import CheckpointError, CorruptCheckpoint
 from fallmace.infra.run import RUN_FILE, RunDirectory, RunError, TrainLoop, run_kind
 from fallmace.infra.storage import DirectoryLock
@@ -105,7 +106,7 @@ class Rules:
         raise NotImplementedError
 
     def run_path(self, config) -> pathlib.Path:
-        return pathlib.Path(config.out_dir) / config.run_name
+        return pathlib.Path(config.run.out_dir) / config.run.run_name
 
     # --- the rules ------------------------------------------------------------------------------------------------
     def test_a_second_writer_is_refused_and_touches_nothing(self, tmp_path, request):
@@ -141,6 +142,21 @@ class Rules:
 
     def resume_args(self, directory: pathlib.Path, extra: list[str]) -> list[str]:
         return ["--resume", str(directory), *extra]
+
+    def old_layout(self, data: dict) -> dict:
+        """The config (JSON) as runs written before 2026-12-24 held it (before RunConfig, FallCostConfig and the
+        fine-tuning's LearnerConfig were nested)."""
+        raise NotImplementedError
+
+    def test_a_config_of_the_earlier_layout_reads_and_keeps_its_identity(self, tmp_path, request):
+        spec = self.spec()
+        config = self.config(tmp_path / "runs", request)
+        old = self.old_layout(json.loads(json.dumps(dataclasses.asdict(config), default=str)))
+        assert old != json.loads(json.dumps(dataclasses.asdict(config), default=str))
+        (tmp_path / "old").mkdir()
+        (tmp_path / "old" / spec.config_file).write_text(json.dumps(old))
+        read = spec.read_config(tmp_path / "old")
+        assert spec.identity(read) == spec.identity(config) == spec.identity_of(old)
 
     def test_a_resume_needs_a_checkpoint_and_a_new_run_refuses_one(self, tmp_path, request):
         config = self.config(tmp_path / "runs", request)
@@ -253,7 +269,10 @@ class TestMACE(Rules):
     def resume(self, directory, config, request):
         import train
 
-        train.main(train.parse_cli(["--resume", str(directory), "--cache-dir", config.cache_dir, "--no-progress"]))
+        train.main(train.parse_cli(["--resume", str(directory), "--cache-dir", config.run.cache_dir, "--no-progress"]))
+
+    def old_layout(self, data):
+        return {k: v for k, v in data.items() if k != "run"} | data["run"]
 
     @pytest.fixture
     def reference(self, tiny_run):
@@ -290,6 +309,12 @@ class TestFinetune(Rules):
 
     def run_path(self, config):
         return pathlib.Path(config.out)
+
+    def old_layout(self, data):
+        from fallmace.config import FINETUNE_FLAT
+
+        learner = data.pop("learner")
+        return data | {old: learner[new] for old, new in FINETUNE_FLAT.items()}
 
     def resume_args(self, directory, extra):
         source = json.loads((directory / "finetune.json").read_text())["run_dir"]
@@ -334,7 +359,7 @@ class ResumedByPath(Rules):
         self.module().main(config)
 
     def resume(self, directory, config, request):
-        self.main(dataclasses.replace(config, resume=str(directory)))
+        self.main(dataclasses.replace(config, run=dataclasses.replace(config.run, resume=str(directory))))
 
     @slow_fixture(scope="class")
     def reference(self, tmp_path_factory):
@@ -359,10 +384,15 @@ class TestPPO(ResumedByPath):
 
         return train_ppo
 
+    def old_layout(self, data):
+        env = data["env"]
+        env = {k: v for k, v in env.items() if k != "cost"} | env["cost"]
+        return {k: v for k, v in data.items() if k not in ("run", "env")} | {"env": env} | data["run"]
+
     def config(self, directory, request):
         from fallmace.rl.config import PPO_PRESETS
 
-        return dataclasses.replace(PPO_PRESETS["quick"][1], out_dir=str(directory), run_name="r", progress=False,
+        return dataclasses.replace(PPO_PRESETS["quick"][1], run=RunConfig(out_dir=directory, run_name="r", progress=False),
                                    **TINY_PPO)
 
 
@@ -381,11 +411,14 @@ class TestReflex(ResumedByPath):
 
         return training
 
+    def old_layout(self, data):
+        return {k: v for k, v in data.items() if k not in ("run", "cost")} | data["cost"] | data["run"]
+
     def config(self, directory, request):
         from fallmace.reflex.config import ReflexConfig
 
         return ReflexConfig(iterations=2, population=6, elites=2, falls=1, eval_falls=1, fixed_falls=True, seed=3,
-                            duration_s=1.2, progress=False, out_dir=str(directory), run_name="r")
+                            duration_s=1.2, run=RunConfig(out_dir=directory, run_name="r", progress=False))
 
 
 class _Request:

@@ -9,7 +9,7 @@ import pytest
 
 from fallmace.body import falls
 from fallmace.config import BATCH_POSITION_RTOL as POSITION_RTOL
-from fallmace.config import FallCostConfig
+from fallmace.config import FallCostConfig, RunConfig
 from fallmace.reflex import controller as reflex
 from fallmace.reflex import search as rs
 
@@ -266,7 +266,7 @@ def test_a_tiny_search_beats_unplanned(tmp_path, scene, capsys):
     from fallmace.reflex import training
 
     cfg = rs.ReflexConfig(iterations=2, population=6, elites=2, falls=1, eval_falls=1, fixed_falls=True, seed=3,
-                          duration_s=1.2, progress=False, out_dir=str(tmp_path), run_name="r")
+                          duration_s=1.2, run=RunConfig(out_dir=tmp_path, run_name="r", progress=False))
     run = training.main(cfg)
     for name in ("config.json", "run.json", "metrics.jsonl", "checkpoint.npz", "reflex.npz", "reflex_curve.png",
                  "summary.json"):

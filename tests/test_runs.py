@@ -227,7 +227,7 @@ def test_resume_applies_iterations_and_refuses_other_flags(tiny_run, table_cache
         with pytest.raises(SystemExit, match=rf"{refused} cannot change on a resume"):
             train.parse_cli(["--resume", str(run_dir), *flags])
     config = train.parse_cli(["--resume", str(run_dir), "--learner.iterations", "6", "--no-progress"])
-    assert config.learner.iterations == 6 and config.n_tuples == 100 and not config.progress
+    assert config.learner.iterations == 6 and config.n_tuples == 100 and not config.run.progress
     with pytest.raises(SystemExit, match="beyond LearnerConfig.iterations"):
         resume(run_dir, table_cache, "--learner.iterations", "3")
     resume(run_dir, table_cache, "--learner.iterations", "6")

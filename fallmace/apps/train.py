@@ -52,18 +52,18 @@ def _main(config: TrainConfig) -> pathlib.Path:
     writer = is_writer()
     log = print if writer else (lambda *a, **k: None)
 
-    if config.resume:
-        run_dir = pathlib.Path(config.resume)
+    if config.run.resume:
+        run_dir = pathlib.Path(config.run.resume)
         done = saved_iteration(run_dir)
         if done is not None and done > config.learner.iterations:
             raise ValueError(f"{run_dir}'s checkpoint is at iteration {done}, beyond LearnerConfig.iterations "
                              f"({config.learner.iterations}); pass at least that many")
     else:
-        run_dir = new_run_path(config.out_dir, config.run_name)
+        run_dir = new_run_path(config.run.out_dir, config.run.run_name)
     enable_compilation_cache()
     check_feasible(config)  # before any heavy work, and before a run directory exists
     created = not run_dir.exists()
-    with RunDirectory(MACE_RUN, run_dir, config, resume=bool(config.resume), writer=writer, log=log) as run:
+    with RunDirectory(MACE_RUN, run_dir, config, resume=bool(config.run.resume), writer=writer, log=log) as run:
         try:
             exp = _build(config, log)
         except BaseException:

@@ -21,13 +21,14 @@ PROG = "fallmace ppo"
 
 
 def main(config: PPOConfig) -> pathlib.Path:
-    """Run (or, with ``config.resume``, continue) a PPO run; returns its run directory."""
+    """Run (or, with ``config.run.resume``, continue) a PPO run; returns its run directory."""
     from fallmace.infra.run import new_run_path, run_command
     from fallmace.infra.runtime import prepare_mjx_process
     from fallmace.rl.training import PPO_RUN, run_ppo
 
     prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
-    run_dir = pathlib.Path(config.resume) if config.resume else new_run_path(config.out_dir, config.run_name, "ppo-")
+    r = config.run
+    run_dir = pathlib.Path(r.resume) if r.resume else new_run_path(r.out_dir, r.run_name, "ppo-")
     summary = run_command(PPO_RUN, config, run_dir, lambda run: run_ppo(config, run), PROG)
     print(f"{summary['env_steps']} environment steps in {summary['train_s']:.0f} s on {summary['device']}; "
           f"evaluation falls' mean max impulse {summary['eval_mean_max_impulse']}")

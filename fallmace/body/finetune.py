@@ -165,6 +165,7 @@ def validation_falls(scene: Scene, config: FinetuneConfig, mesh):
 
 FINETUNE_RUN = RunSpec(kind="finetune", config_cls=FinetuneConfig, command="fallmace finetune",
                        volatile=("run_dir", "out", "resume", "progress"), resumable=("learner.iterations",),
+                       run_flags=("resume", "progress"),
                        location=("run_dir", "out"), config_file="finetune.json", checkpoint=CHECKPOINT,
                        previous_checkpoint="finetune_checkpoint.prev.npz", metrics=METRICS, summary=SUMMARY,
                        migrate=migrate_finetune)

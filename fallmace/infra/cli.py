@@ -52,26 +52,45 @@ def write_config(config, path: pathlib.Path) -> None:
 
 def given_fields(cls, args: Sequence[str]) -> set[str]:
     """The (dotted) fields of the config dataclass ``cls`` that the command line ``args`` sets (``--learner.iterations
-    40``, ``--no-progress``: 'learner.iterations', 'progress'); also 'preset' where ``--preset`` is given."""
-    import typing
-
-    def names(c, prefix=""):
-        hints = typing.get_type_hints(c)
-        for f in dataclasses.fields(c):
-            if dataclasses.is_dataclass(hints[f.name]):
-                yield from names(hints[f.name], f"{prefix}{f.name}.")
-            else:
-                yield prefix + f.name
-
-    fields, out = set(names(cls)) | {"preset"}, set()
+    40``, ``--no-progress``: 'learner.iterations', 'run.progress' where ``run`` is nested without its prefix,
+    ``tyro.conf.OmitArgPrefixes``); also 'preset' where ``--preset`` is given."""
+    flags = {"preset": "preset"} | {flag: dotted for flag, dotted in _flags(cls)}
+    out = set()
     for token in args:
         if not token.startswith("--"):
             continue
         name = token[2:].split("=", 1)[0].replace("-", "_")
         head, _, last = name.rpartition(".")
         negated = (f"{head}." if head else "") + last.removeprefix("no_")
-        out |= {n for n in (name, negated) if n in fields}
+        out |= {flags[n] for n in (name, negated) if n in flags}
     return out
+
+
+def flag_of(cls, dotted: str) -> str:
+    """The command-line flag of the (dotted) field ``dotted`` of ``cls`` ('run.resume': '--resume')."""
+    for flag, name in _flags(cls):
+        if name == dotted:
+            return "--" + flag.replace("_", "-")
+    return "--" + dotted.replace("_", "-")
+
+
+def _flags(cls, prefix: str = "", flag_prefix: str = ""):
+    """(flag, dotted field) of every leaf field of ``cls``; a field annotated with ``OmitArgPrefixes`` lends its
+    fields their names alone."""
+    import typing
+
+    from tyro.conf import OmitArgPrefixes
+
+    hints = typing.get_type_hints(cls, include_extras=True)
+    for f in dataclasses.fields(cls):
+        hint, omit = hints[f.name], False
+        if typing.get_origin(hint) is typing.Annotated:
+            omit = any(m is OmitArgPrefixes for m in typing.get_args(hint)[1:])
+            hint = typing.get_args(hint)[0]
+        if dataclasses.is_dataclass(hint):
+            yield from _flags(hint, f"{prefix}{f.name}.", flag_prefix if omit else f"{flag_prefix}{f.name}.")
+        else:
+            yield flag_prefix + f.name, prefix + f.name
 
 
 def from_dict(cls, data: dict, where: str = ""):

@@ -47,8 +47,8 @@ PREVIOUS_CHECKPOINT = "checkpoint.prev.npz"
 """The checkpoint before the last one: the resume falls back on it when the newest is missing or damaged."""
 METRICS = "metrics.jsonl"
 SUMMARY = "summary.json"
-RUN_FLAGS = ("resume", "progress", "cache_dir")
-"""The fields of a run (not of its training) that a resume may always set."""
+RUN_FLAGS = ("run.resume", "run.progress", "run.cache_dir")
+"""The fields of a run (``config.RunConfig``, not of its training) that a resume may always set."""
 
 
 class RunError(ValueError):
@@ -72,6 +72,9 @@ class RunSpec:
     added_later: tuple[tuple[str, object], ...] = ()
     """(dotted field, default) of fields added after runs were made: an identity leaves them out at their defaults
     and a config.json without them reads them at the default, so older runs resume."""
+    run_flags: tuple[str, ...] = RUN_FLAGS
+    """The run's own fields that a resume may always set, the first the resume itself (a trainer without a nested
+    ``RunConfig`` names its own)."""
     location: tuple[str, ...] = ()
     """Config fields that locate the run (finetune's source run and output directory): a resume takes them from
     its command line, as it takes ``resume``."""
@@ -117,20 +120,27 @@ class RunSpec:
 
     @property
     def resume_flags(self) -> tuple[str, ...]:
-        return RUN_FLAGS + self.resumable
+        return self.run_flags + self.resumable
+
+    def resume_of(self, config):
+        """The config's resume field (a run directory, or True for a trainer that resumes where it writes)."""
+        return _get_attr(config, self.run_flags[0])
 
     def resume_config(self, directory: pathlib.Path, cli, given: set[str]):
         """The config of a resume: the run's own, with the resumable fields and the run flags that ``given`` (the
         dotted fields set on the command line) names taken from ``cli``. Any other flag is refused by name."""
+        from fallmace.infra.cli import flag_of
+
         refused = sorted(set(given) - set(self.resume_flags) - set(self.location))
         if refused:
-            names = ", ".join("--" + name.replace("_", "-") for name in refused)
-            allowed = ", ".join("--" + n.replace("_", "-") for n in self.resumable + ("cache_dir",)) + ", --[no-]progress"
+            names = ", ".join(flag_of(self.config_cls, name) for name in refused)
+            allowed = ", ".join(flag_of(self.config_cls, n) for n in self.resume_flags[1:]
+                                if not n.endswith("progress")) + ", --[no-]progress"
             raise RunError(f"--resume {directory} continues the run as its {self.config_file} says; {names} cannot "
                            f"change on a resume (beside it: {allowed})")
         config = self.read_config(directory)
         for name in self.resume_flags + self.location:
-            if (name in given or name in ("resume", *self.location)) and _has_field(self.config_cls, name):
+            if (name in given or name in (self.run_flags[0], *self.location)) and _has_field(self.config_cls, name):
                 config = replace_dotted(config, name, _get_attr(cli, name))
         return config
 
@@ -376,7 +386,7 @@ def parse_run_config(spec: RunSpec, args, prog: str, description: str, presets: 
                      default: str = "", resume_dir: Callable | None = None):
     """A trainer's config from its command line (``--preset`` picks the defaults where ``presets`` are given). With
     ``--resume``, the run's own config with the flags a resume may change (``RunSpec.resume_config``), from the
-    directory ``resume_dir(config)`` (default: ``config.resume``). A bad value or a refused flag exits with one line."""
+    directory ``resume_dir(config)`` (default: the spec's resume field). A bad value or a refused flag exits with one line."""
     import sys
 
     from fallmace.infra.cli import given_fields, parse, parse_plain
@@ -386,9 +396,9 @@ def parse_run_config(spec: RunSpec, args, prog: str, description: str, presets: 
         config = parse(spec.config_cls, presets, default, args, description=description, prog=prog)
     else:
         config = parse_plain(spec.config_cls, args, description, prog)
-    if not config.resume:
+    if not spec.resume_of(config):
         return config
-    directory = pathlib.Path(resume_dir(config) if resume_dir else config.resume)
+    directory = pathlib.Path(resume_dir(config) if resume_dir else spec.resume_of(config))
     try:
         return spec.resume_config(directory, config, given_fields(spec.config_cls, args))
     except RunError as e:
@@ -403,12 +413,12 @@ def new_run_path(out_dir, run_name: str, prefix: str = "") -> pathlib.Path:
 
 
 def run_command(spec: RunSpec, config, path: pathlib.Path, work: Callable, prog: str, log=print):
-    """``work(run)`` in the run directory ``path`` (a resume where ``config.resume`` says so): a refused directory,
+    """``work(run)`` in the run directory ``path`` (a resume where the config's resume field says so): a refused directory,
     config or checkpoint exits with one line; a Ctrl-C, after the checkpoint the loop wrote, exits with 130."""
     from fallmace.infra.storage import DirectoryInUse
 
     try:
-        with RunDirectory(spec, path, config, resume=bool(config.resume), log=log) as run:
+        with RunDirectory(spec, path, config, resume=bool(spec.resume_of(config)), log=log) as run:
             return work(run)
     except (ValueError, DirectoryInUse) as e:
         raise SystemExit(f"{prog}: {e}") from None

@@ -16,7 +16,7 @@ import numpy as np
 from flax import struct
 
 from fallmace import paper
-from fallmace.config import LearnerConfig, TrainConfig
+from fallmace.config import LearnerConfig, TrainConfig, migrate_run_fields
 from fallmace.infra import sharding
 from fallmace.infra.checkpoint import CheckpointError, read_checkpoint
 from fallmace.infra.plots import training_curve
@@ -92,8 +92,8 @@ def iteration_key(key, iteration: int, stacked: bool):
     return fold(key, iteration)
 
 
-MACE_RUN = RunSpec(kind="mace", config_cls=TrainConfig, command="fallmace train",
-                   volatile=("out_dir", "run_name", "resume", "cache_dir", "progress"), resumable=("learner.iterations",))
+MACE_RUN = RunSpec(kind="mace", config_cls=TrainConfig, command="fallmace train", volatile=("run",),
+                   resumable=("learner.iterations",), migrate=migrate_run_fields)
 """A MACE training run's lifecycle (``infra.run``): ``--resume`` may change only ``--learner.iterations``."""
 
 
@@ -170,7 +170,7 @@ def train(exp, run: RunDirectory, log=print) -> TrainResult:
         return {"T": f"{row['temperature']:.2f}", "eval": f"{history[-1][1]:.3f}" if history else "-",
                 "dp": f"{dp_reward:.3f}"}
 
-    loop = TrainLoop(run, config.iterations, done, config.checkpoint_every, cfg.progress, "train", prior_s, log)
+    loop = TrainLoop(run, config.iterations, done, config.checkpoint_every, cfg.run.progress, "train", prior_s, log)
     state = loop.run_steps(state, step, extra=lambda: {"history": history}, on_row=on_row, postfix=postfix)
     result = TrainResult(params=jax.tree.map(np.asarray, state.params), untrained_params=untrained,
                          train_s=loop.train_s, first_iteration_s=compile_s, dp_eval_reward=dp_reward, seed=seed,

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from fallmace.config import FallCostConfig, RandomFallsConfig, _check
+from fallmace.config import FallCostConfig, RandomFallsConfig, RunConfig, RunFields, _check
 from fallmace.deploy.reflex import TRIGGERS, stance_triggers
 
 
@@ -66,19 +66,13 @@ class ReflexConfig:
     """The randomised falls (as eval.py --full-body --random-falls draws them)."""
     seed: int = 0
     """Seed of the falls and of the sampling."""
-    out_dir: str = "runs"
-    """Parent directory of the run directory."""
-    run_name: str = ""
-    """Run directory name (default: reflex-<timestamp>)."""
-    resume: str = ""
-    """A run directory to continue from its last checkpoint, as its config.json says; beside it only --iterations
-    (to search on) and --[no-]progress may be given, other flags are refused."""
+    run: RunFields = RunConfig()
+    """Where the run writes (``--out-dir``, ``--run-name``: default reflex-<timestamp>), ``--resume`` (beside it only
+    --iterations, to search on, and --[no-]progress), ``--[no-]progress``."""
     chunk: int = 0
     """Falls per MJX call (0: every candidate's falls in one batch, as on a GPU). The last chunk is padded to the same
     size, so one compiled rollout serves them all. Smaller calls bound a CPU's memory; fallmace reflex starts JAX so that
     no call size deadlocks jaxlib's batched Cholesky (docs/rl.md, "The CPU deadlock")."""
-    progress: bool = True
-    """Show a progress bar."""
 
     def __post_init__(self):
         n = type(self).__name__

@@ -19,21 +19,22 @@ import pathlib
 
 import numpy as np
 
-from fallmace.config import FALL_COST_FIELDS, nest_fields
+from fallmace.config import FALL_COST_FIELDS, migrate_run_fields, nest_fields
 from fallmace.infra.run import RunDirectory, RunSpec
 from fallmace.reflex.config import REFLEX_PRESETS, ReflexConfig
 
 PROG = "fallmace reflex"
 
 def migrate_reflex(data: dict) -> dict:
-    """A reflex config (JSON) written before ``ReflexConfig.cost`` (2026-12-24): its cost fields moved there."""
-    return nest_fields(data, FALL_COST_FIELDS, "cost")
+    """A reflex config (JSON) written before ``ReflexConfig.cost`` and ``ReflexConfig.run`` (2026-12-24): its cost
+    fields moved into ``cost``, its run fields into ``run``."""
+    return migrate_run_fields(nest_fields(data, FALL_COST_FIELDS, "cost"))
 
 
 REFLEX_RUN = RunSpec(kind="reflex", config_cls=ReflexConfig, command=PROG,
-                     volatile=("progress", "out_dir", "run_name", "resume"), resumable=("iterations",),
+                     volatile=("run",), resumable=("iterations",),
                      added_later=tuple((f"cost.{k}", getattr(ReflexConfig().cost, k)) for k in FALL_COST_FIELDS)
-                     + (("resume", ""),), migrate=migrate_reflex)
+                     + (("run.resume", ""), ("run.cache_dir", "")), migrate=migrate_reflex)
 """A reflex search's lifecycle (``infra.run``): ``--resume`` may change only ``--iterations``."""
 
 
@@ -77,7 +78,7 @@ def run_reflex(cfg: ReflexConfig, run: RunDirectory, log=print) -> dict:
                         {"keyframes": cfg.keyframes, "validation_cost": np.asarray(st.best_cost).tolist(),
                          "iteration": int(st.iteration)})
 
-    loop = TrainLoop(run, cfg.iterations, int(state.iteration), 1, cfg.progress, "reflex", prior_s, log)
+    loop = TrainLoop(run, cfg.iterations, int(state.iteration), 1, cfg.run.progress, "reflex", prior_s, log)
 
     def step(st, i):
         st, metrics = search.search_step(scene, kin, cfg, st, val)
@@ -103,12 +104,13 @@ def run_reflex(cfg: ReflexConfig, run: RunDirectory, log=print) -> dict:
 
 
 def main(config: ReflexConfig) -> pathlib.Path:
-    """Run (or, with ``config.resume``, continue) a reflex search; returns its run directory."""
+    """Run (or, with ``config.run.resume``, continue) a reflex search; returns its run directory."""
     from fallmace.infra.run import new_run_path, run_command
     from fallmace.infra.runtime import prepare_mjx_process
 
     prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
-    run_dir = pathlib.Path(config.resume) if config.resume else new_run_path(config.out_dir, config.run_name, "reflex-")
+    r = config.run
+    run_dir = pathlib.Path(r.resume) if r.resume else new_run_path(r.out_dir, r.run_name, "reflex-")
     summary = run_command(REFLEX_RUN, config, run_dir, lambda run: run_reflex(config, run), PROG)
     change = ", ".join(f"{n} {-r:+.0%}" for n, r in zip(summary["stances"], summary["reduction_vs_unplanned"]))
     print(f"{summary['iterations']} iterations in {summary['search_s']:.0f} s on {summary['device']}; validation mean max "

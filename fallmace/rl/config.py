@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
-from fallmace.config import FallCostConfig, RandomFallsConfig, _check
+from fallmace.config import FallCostConfig, RandomFallsConfig, RunConfig, RunFields, _check
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,17 +106,10 @@ class PPOConfig:
     """Environment steps at the start of a run in which only the value function learns (the policy and the
     observation normaliser are held), after which the optimiser starts afresh: a fresh critic's first, poor
     advantages do not move a trained policy (use with init_from an export). 0: none."""
-    out_dir: str = "runs"
-    """Parent directory of the run directories."""
-    run_name: str = ""
-    """Run directory name under out_dir (default: ppo-<timestamp>)."""
-    resume: str = ""
-    """A run directory to continue from its last checkpoint, as its config.json says; beside it only --cache-dir and
-    --[no-]progress may be given, other flags are refused."""
-    cache_dir: str = ""
-    """Cache of derived robot data (default: $FALLMACE_CACHE or ~/.cache/fallmace)."""
-    progress: bool = True
-    """Show a progress bar (one step per evaluation)."""
+    run: RunFields = RunConfig()
+    """Where the run writes (``--out-dir``, ``--run-name``: default ppo-<timestamp>), ``--resume`` (beside it only
+    --cache-dir and --[no-]progress: the evaluation grid is the run's), ``--[no-]progress`` (a bar, one step per
+    evaluation)."""
 
     def __post_init__(self):
         n = type(self).__name__

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from fallmace.body.scene import make_scene
-from fallmace.config import FALL_COST_FIELDS, FallCostConfig, nest_fields
+from fallmace.config import FALL_COST_FIELDS, FallCostConfig, migrate_run_fields, nest_fields
 from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT, JointPolicy
 from fallmace.infra.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 from fallmace.infra.export_format import export_writer
@@ -62,18 +62,19 @@ def landing_parts(scene, feet) -> list[int]:
 
 
 def migrate_ppo(data: dict) -> dict:
-    """A PPO config (JSON) written before ``EnvConfig.cost`` (2026-12-24): its cost fields moved there."""
+    """A PPO config (JSON) written before ``EnvConfig.cost`` and ``PPOConfig.run`` (2026-12-24): its cost fields
+    moved into ``env.cost``, its run fields into ``run``."""
     if isinstance(data, dict) and isinstance(data.get("env"), dict):
         data = data | {"env": nest_fields(data["env"], FALL_COST_FIELDS, "cost")}
-    return data
+    return migrate_run_fields(data)
 
 
 PPO_RUN = RunSpec(
     kind="ppo", config_cls=PPOConfig, command="fallmace ppo",
-    volatile=("out_dir", "run_name", "resume", "cache_dir", "progress", "init_from"),
+    volatile=("run", "init_from"),
     added_later=tuple((f"env.cost.{k}", getattr(FallCostConfig(), k)) for k in FALL_COST_FIELDS)
     + (("env.filter_tau", EnvConfig().filter_tau), ("value_warmup_steps", PPOConfig().value_warmup_steps),
-       ("resume", "")),
+       ("run.resume", "")),
     migrate=migrate_ppo)
 """A PPO run's lifecycle (``infra.run``). Its identity leaves out ``init_from`` (a resume goes on from its own
 checkpoint) and the fields added after runs were made, at their defaults. A resume changes nothing: the evaluation
@@ -155,7 +156,7 @@ def run_ppo(cfg: PPOConfig, run: RunDirectory, log=print, trainer=None) -> dict:
         ts = initial_state(env, cfg) if cfg.init_from else jaxppo.init_state(env, cfg, jax.random.PRNGKey(cfg.seed))
     run.truncate_metrics(done)
     starts = trainer.eval_starts()
-    loop = TrainLoop(run, trainer.segments(), done, 1, cfg.progress, "ppo", prior_s, log)
+    loop = TrainLoop(run, trainer.segments(), done, 1, cfg.run.progress, "ppo", prior_s, log)
 
     def on_row(row):
         _curve(run.path, run.rows())  # at every evaluation: a run stopped by a time limit keeps its curve
