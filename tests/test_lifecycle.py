@@ -23,7 +23,8 @@ from tiers import slow_fixture
 
 from fallmace.config import RunConfig
 from fallmace.infra.checkpoint import CheckpointError, CorruptCheckpoint
-from fallmace.infra.run import RUN_FILE, RunDirectory, RunError, TrainLoop, run_kind
+from fallmace.infra.loop import TrainLoop
+from fallmace.infra.run import RUN_FILE, RunDirectory, RunError, run_kind
 from fallmace.infra.storage import DirectoryLock
 
 TIMING = ("wall_s",)
@@ -186,8 +187,10 @@ class Rules:
         assert [r["iteration"] for r in got] == [r["iteration"] for r in want]
         assert len({r["iteration"] for r in got}) == len(got)  # each once
         for a, b in zip(got, want, strict=True):
-            a, b = ({k: v for k, v in r.items() if k not in TIMING} for r in (a, b))
-            assert a == pytest.approx(b, rel=1e-6), a["iteration"]
+            assert a.keys() == b.keys(), a["iteration"]
+            for key in a.keys() - set(TIMING):
+                np.testing.assert_allclose(np.asarray(a[key], float), np.asarray(b[key], float), rtol=1e-6,
+                                           err_msg=f"iteration {a['iteration']}: {key}")
         a, b = leaves(cut / self.spec().checkpoint), leaves(whole / self.spec().checkpoint)
         assert a.keys() == b.keys()
         for name in a:
@@ -334,11 +337,12 @@ class TestFinetune(Rules):
         self.main(dataclasses.replace(config, out=str(directory), resume=True))
 
     @slow_fixture(scope="class")
-    def reference(self, tiny_run, tmp_path_factory):
-        out = tmp_path_factory.mktemp("finetune")
-        config = self.config(out, _Request(tiny_run=tiny_run))
-        self.main(config)
-        return self.run_path(config), out
+    @classmethod
+    def reference(cls, tiny_run, tmp_path_factory):
+        rules, out = cls(), tmp_path_factory.mktemp("finetune")
+        config = rules.config(out, _Request(tiny_run=tiny_run))
+        rules.main(config)
+        return rules.run_path(config), out
 
 
 TINY_PPO = dict(num_envs=16, batch_size=16, num_minibatches=4, unroll_length=5, num_eval_envs=16,
@@ -362,11 +366,33 @@ class ResumedByPath(Rules):
         self.main(dataclasses.replace(config, run=dataclasses.replace(config.run, resume=str(directory))))
 
     @slow_fixture(scope="class")
-    def reference(self, tmp_path_factory):
-        out = tmp_path_factory.mktemp(self.kind)
-        config = self.config(out, None)
-        self.main(config)
-        return self.run_path(config), out
+    @classmethod
+    def reference(cls, tmp_path_factory):
+        rules = cls()
+        out = tmp_path_factory.mktemp(rules.kind)
+        config = rules.config(out, None)
+        rules.main(config)
+        return rules.run_path(config), out
+
+    def test_fallmace_eval_runs_it_beside_unplanned_without_a_mace_run(self, reference, tmp_path):
+        """``fallmace eval RUN --full-body`` of a PPO or reflex run: its controller beside Unplanned on the same
+        pushed falls, on the robot its config.json names; a controller that needs a MACE run is refused."""
+        from fallmace.apps.main import main
+
+        run, _ = reference
+        main(["eval", str(run), "--full-body", "--pushes", "4", "--no-render", "--out", str(tmp_path / "eval")])
+        body = json.loads((tmp_path / "eval" / "full_body" / "full_body.json").read_text())
+        name = {"ppo": "joint", "reflex": "reflex"}[self.kind]
+        assert body["controllers"] == ["unplanned", name] and body["n_falls"] == 3  # three stances at 4 N
+        assert {r["controller"] for r in body["table1"]} == {"unplanned", name} and len(body["table1"]) == 6
+        summary = json.loads((tmp_path / "eval" / "summary.json").read_text())
+        assert summary["controllers"] == ["unplanned", name] and summary["robot"] == "bioloidgp"
+        m = summary["full_body"]["mean_max_impulse"]
+        assert m["unplanned"] > 0.3 and np.isfinite(m[name])
+        with pytest.raises(SystemExit, match="needs a MACE run"):
+            main(["eval", str(run), "--full-body", "--controllers", "unplanned,dp", "--out", str(tmp_path / "x")])
+        with pytest.raises(SystemExit, match="add --full-body"):
+            main(["eval", str(run), "--out", str(tmp_path / "y")])
 
 
 class TestPPO(ResumedByPath):
@@ -429,32 +455,3 @@ class _Request:
 
     def getfixturevalue(self, name):
         return self.fixtures[name]
-
-
-@pytest.mark.slow
-class TestEvalAnyRun:
-    """``fallmace eval RUN --full-body`` takes a PPO or reflex run without a MACE run: its controller beside
-    Unplanned on the same pushed falls, on the robot its config.json names."""
-
-    @pytest.mark.parametrize("case", [TestPPO, TestReflex], ids=["ppo", "reflex"])
-    def test_a_run_of_another_kind_is_evaluated_beside_unplanned(self, case, tmp_path_factory, tmp_path):
-        from fallmace.apps.main import main
-
-        rules = case()
-        out = tmp_path_factory.mktemp(f"eval-{rules.kind}")
-        config = rules.config(out, None)
-        rules.main(config)  # a tiny run (its compiled code is the lifecycle tests')
-        run = rules.run_path(config)
-        main(["eval", str(run), "--full-body", "--pushes", "4", "--no-render", "--out", str(tmp_path / "eval")])
-        body = json.loads((tmp_path / "eval" / "full_body" / "full_body.json").read_text())
-        name = {"ppo": "joint", "reflex": "reflex"}[rules.kind]
-        assert body["controllers"] == ["unplanned", name] and body["n_falls"] == 3  # three stances at 4 N
-        assert {r["controller"] for r in body["table1"]} == {"unplanned", name} and len(body["table1"]) == 6
-        summary = json.loads((tmp_path / "eval" / "summary.json").read_text())
-        assert summary["controllers"] == ["unplanned", name] and summary["robot"] == "bioloidgp"
-        m = summary["full_body"]["mean_max_impulse"]
-        assert m["unplanned"] > 0.3 and np.isfinite(m[name])
-        with pytest.raises(SystemExit, match="needs a MACE run"):
-            main(["eval", str(run), "--full-body", "--controllers", "unplanned,dp", "--out", str(tmp_path / "x")])
-        with pytest.raises(SystemExit, match="add --full-body"):
-            main(["eval", str(run), "--out", str(tmp_path / "y")])

@@ -119,7 +119,7 @@ def test_lock_of_a_live_process_refused_of_a_dead_one_taken_over(tmp_path):
 @pytest.fixture
 def default_sigint():
     """Python's own Ctrl-C handler while the test runs, as in a fresh train.py process (the whole suite's earlier
-    tests import libraries that may replace it, and ``infra.run.DeferredInterrupt`` then stands aside)."""
+    tests import libraries that may replace it, and ``infra.loop.DeferredInterrupt`` then stands aside)."""
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     yield
     signal.signal(signal.SIGINT, previous)

@@ -28,8 +28,9 @@ from fallmace.body.events import ContactLog, Prediction
 from fallmace.body.scene import Scene
 from fallmace.config import FinetuneConfig, migrate_finetune
 from fallmace.infra import sharding
+from fallmace.infra.loop import TrainLoop
 from fallmace.infra.plots import finetune_curve
-from fallmace.infra.run import RunDirectory, RunSpec, TrainLoop
+from fallmace.infra.run import RunDirectory, RunSpec
 from fallmace.learning import learner, mace
 from fallmace.learning.checkpoint import export_policy
 from fallmace.model.abstract import FallModel, reward

@@ -3,7 +3,8 @@
 progress bar, and the one host loop that drives a trainer's jitted step (``docs/training.md``, "Run directories").
 
 A trainer declares its ``RunSpec`` (its config class, which fields are no part of its identity, which a resume may
-change, which were added later) and hands ``TrainLoop.run`` a step ``(state, i) -> (state, row)``. The rules then
+change, which were added later) and hands the host loop (``infra.loop.TrainLoop``) a step ``(state, i) -> (state,
+row)``. The rules then
 hold for every trainer alike, and ``tests/test_lifecycle.py`` checks each of them against each trainer:
 
 - one writer per run directory (``storage.DirectoryLock``); a second is refused naming the holder;
@@ -23,9 +24,6 @@ import dataclasses
 import json
 import os
 import pathlib
-import signal
-import threading
-import time
 import typing
 from collections.abc import Callable
 
@@ -108,15 +106,20 @@ class RunSpec:
         from fallmace.infra.cli import from_dict
 
         path = pathlib.Path(directory) / self.config_file
+        if not path.is_file():
+            raise RunError(f"{directory} is not a {self.kind} run directory (no {self.config_file})")
         try:
             data = json.loads(path.read_text())
-            data = self.migrate(data) if self.migrate else data
-            for name, default in self.added_later:
-                if _get(data, name, _MISSING) is _MISSING:
-                    _set(data, name, json.loads(json.dumps(default, default=str)))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise RunError(f"{path}: unreadable or truncated ({type(e).__name__}: {e})") from None
+        data = self.migrate(data) if self.migrate else data
+        for name, default in self.added_later:
+            if _get(data, name, _MISSING) is _MISSING:
+                _set(data, name, json.loads(json.dumps(default, default=str)))
+        try:
             return from_dict(self.config_cls, data)
-        except (OSError, ValueError) as e:
-            raise RunError(f"{directory}: no readable {self.config_file} of a {self.kind} run ({e})") from None
+        except (TypeError, ValueError) as e:
+            raise RunError(f"{path}: not a valid {self.kind} run config ({e})") from None
 
     @property
     def resume_flags(self) -> tuple[str, ...]:
@@ -426,115 +429,6 @@ def run_command(spec: RunSpec, config, path: pathlib.Path, work: Callable, prog:
         raise SystemExit(130) from None
 
 
-# ----------------------------------------------------------------------------- the host loop
-
-
-class DeferredInterrupt:
-    """While installed (from construction to ``restore``), a first Ctrl-C (SIGINT) only sets ``requested``: the loop
-    finishes the iteration, logs its row, checkpoints and stops there, so the checkpoint and ``metrics.jsonl`` agree. A
-    second Ctrl-C interrupts at once. Where SIGINT has another handler, or is ignored, or off the main thread (where
-    signals cannot be handled), it does nothing."""
-
-    def __init__(self):
-        self.requested = False
-        self._old = None
-        main = threading.current_thread() is threading.main_thread()
-        if main and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-            self._old = signal.signal(signal.SIGINT, self._handle)
-
-    def _handle(self, signum, frame):
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-
-    def restore(self) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-            self._old = None
-
-
-class TrainLoop:
-    """The host loop of every trainer: iterations ``done`` .. ``total`` - 1 of a step ``(state, i) -> (state, row)``.
-
-    After each step its row (with ``"iteration": i + 1``) is appended to ``metrics.jsonl``, ``on_row(row)`` is
-    called (Brax's ``progress_fn``) and the bar advances; every ``checkpoint_every`` iterations and at the end the
-    state is checkpointed with ``extra()`` and the training time so far (``train_s``, summed over resumes). A step
-    that returns row None was cut short (``stop_requested`` said so inside it): its state is checkpointed at ``i``
-    and the loop stops. A first Ctrl-C ends the iteration in flight, checkpoints and raises ``KeyboardInterrupt``."""
-
-    def __init__(self, run: RunDirectory, total: int, done: int = 0, checkpoint_every: int = 1, progress: bool = True,
-                 desc: str = "train", prior_s: float = 0.0, log=print):
-        self.run, self.total, self.done, self.every = run, total, done, max(1, checkpoint_every)
-        self.progress, self.desc, self.prior_s, self.log = progress, desc, prior_s, log
-        self._interrupt = None
-        self._t0 = None
-
-    @property
-    def train_s(self) -> float:
-        """The training time so far (s), over every resume."""
-        return self.prior_s + (time.perf_counter() - self._t0 if self._t0 is not None else 0.0)
-
-    def stop_requested(self) -> bool:
-        """Whether a Ctrl-C has asked the loop to stop (a long step may end early on it)."""
-        return bool(self._interrupt is not None and self._interrupt.requested)
-
-    def run_steps(self, state, step: Callable, extra: Callable[[], dict] = dict, on_row: Callable | None = None,
-                  postfix: Callable[[dict], dict] | None = None):
-        """Run the loop from ``state``; returns the state reached (``self.done`` its iteration)."""
-        run = self.run
-        saved, dirty = self.done, False
-
-        def checkpoint():
-            nonlocal saved, dirty
-            if dirty or self.done != saved:
-                run.save(state, self.done, extra() | {"train_s": self.train_s})
-            saved, dirty = self.done, False
-
-        bar = None
-        if self.progress and run.writer:
-            from tqdm import tqdm
-
-            bar = tqdm(total=self.total, initial=self.done, desc=self.desc, unit="it", dynamic_ncols=True)
-        self._t0 = time.perf_counter()
-        self._interrupt = DeferredInterrupt()
-        try:
-            while self.done < self.total:
-                i = self.done
-                new, row = step(state, i)
-                state, dirty = new, True
-                if row is None:  # cut short by a stop request: checkpointed where it stands
-                    raise KeyboardInterrupt
-                row = {"iteration": i + 1, **row}
-                run.append_metrics(row)
-                self.done = i + 1
-                if on_row is not None:
-                    on_row(row)
-                if bar is not None:
-                    bar.update(1)
-                    if postfix is not None:
-                        bar.set_postfix(postfix(row))
-                if self.done % self.every == 0:
-                    checkpoint()
-                if self._interrupt.requested:
-                    raise KeyboardInterrupt
-        except KeyboardInterrupt:
-            try:  # the state of the last step, unless a second Ctrl-C came while a step consumed it
-                checkpoint()
-                self.log(f"\ninterrupted: checkpoint at iteration {self.done} in {run.path / run.spec.checkpoint}; "
-                         f"continue with {run.spec.command} --resume {run.path}")
-            except RuntimeError:
-                self.log(f"\ninterrupted mid-iteration: {run.spec.command} --resume {run.path} continues from the last "
-                         f"checkpoint")
-            raise
-        finally:
-            self._interrupt.restore()
-            if bar is not None:
-                bar.close()
-        checkpoint()
-        self.prior_s, self._t0 = self.train_s, None
-        return state
-
-
 __all__ = ["CHECKPOINT", "CONFIG_FILE", "METRICS", "PREVIOUS_CHECKPOINT", "RUN_FILE", "SUMMARY", "CheckpointError",
-           "CorruptCheckpoint", "DeferredInterrupt", "RunDirectory", "RunError", "RunSpec", "TrainLoop", "read_rows",
-           "replace_dotted", "run_kind", "truncate_metrics"]
+           "CorruptCheckpoint", "RunDirectory", "RunError", "RunSpec", "read_rows", "replace_dotted", "run_kind",
+           "truncate_metrics"]

@@ -19,8 +19,9 @@ from fallmace import paper
 from fallmace.config import LearnerConfig, TrainConfig, migrate_run_fields
 from fallmace.infra import sharding
 from fallmace.infra.checkpoint import CheckpointError, read_checkpoint
+from fallmace.infra.loop import TrainLoop
 from fallmace.infra.plots import training_curve
-from fallmace.infra.run import CHECKPOINT, PREVIOUS_CHECKPOINT, RunDirectory, RunSpec, TrainLoop
+from fallmace.infra.run import CHECKPOINT, PREVIOUS_CHECKPOINT, RunDirectory, RunSpec
 from fallmace.learning import learner
 from fallmace.learning.checkpoint import export_policy
 from fallmace.model.initial import fixed_states, sample_initial_states

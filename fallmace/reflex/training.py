@@ -56,8 +56,8 @@ def run_reflex(cfg: ReflexConfig, run: RunDirectory, log=print) -> dict:
     returns the summary."""
     import jax
 
+    from fallmace.infra.loop import TrainLoop
     from fallmace.infra.plots import reflex_curve
-    from fallmace.infra.run import TrainLoop
     from fallmace.reflex import controller, search
 
     scene, kin = scene_and_kinematics(cfg.robot)

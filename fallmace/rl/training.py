@@ -23,7 +23,8 @@ from fallmace.config import FALL_COST_FIELDS, FallCostConfig, migrate_run_fields
 from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT, JointPolicy
 from fallmace.infra.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 from fallmace.infra.export_format import export_writer
-from fallmace.infra.run import CHECKPOINT, METRICS, RunDirectory, RunSpec, TrainLoop
+from fallmace.infra.loop import TrainLoop
+from fallmace.infra.run import CHECKPOINT, METRICS, RunDirectory, RunSpec
 from fallmace.infra.storage import atomic_write
 from fallmace.model.robot import load_robot
 from fallmace.rl import jaxppo, ppo
