@@ -50,6 +50,15 @@ def pytest_unconfigure(config):
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+@pytest.fixture(scope="class", autouse=True)
+def release_compiled_code_after_each_class(request):
+    """As ``release_compiled_code_after_each_module``, after each test class too: test_lifecycle's classes each
+    compile a whole trainer (30,000 mappings for three of them in one process)."""
+    yield
+    if request.cls is not None:
+        release_compiled_code()
+
+
 @pytest.fixture(scope="module", autouse=True)
 def release_compiled_code_after_each_module(request):
     """Drop JAX's compiled programs after each test module. On the CPU every compiled kernel is a few memory

@@ -114,7 +114,7 @@ def differences(a: dict, b: dict, prefix: str = "") -> list[str]:
 
 def load_checkpoint(path: pathlib.Path, template, identity: dict | None, normalize=None) -> tuple[object, int | None, dict]:
     """(state, counter, extra) of a checkpoint, read into the structure of ``template`` (a pytree of arrays of the
-    same shapes and dtypes). Refused: a corrupt file (``CorruptCheckpoint``), one whose identity differs from
+    same shapes and dtypes), its leaves numpy arrays. Refused: a corrupt file (``CorruptCheckpoint``), one whose identity differs from
     ``identity`` (naming the fields; ``normalize`` maps the stored identity first, e.g. an older one's later fields
     dropped at their defaults; None skips the check), or one of another structure."""
     import jax
@@ -133,5 +133,7 @@ def load_checkpoint(path: pathlib.Path, template, identity: dict | None, normali
         if want.shape != got.shape or want.dtype != got.dtype:
             raise CheckpointError(f"checkpoint {path}: {name} is {got.dtype}{list(got.shape)}, "
                                   f"expected {want.dtype}{list(want.shape)}")
-    state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), [jax.numpy.asarray(a) for a in arrays])
+    # numpy leaves, exactly as saved (a float64 leaf stays float64 where JAX would make it float32): a resumed
+    # search that computes on the host goes on as the uninterrupted one did; jitted steps take them as they come.
+    state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), list(arrays))
     return state, meta["counter"], meta["extra"]
