@@ -114,9 +114,9 @@ def differences(a: dict, b: dict, prefix: str = "") -> list[str]:
 
 def load_checkpoint(path: pathlib.Path, template, identity: dict | None, normalize=None) -> tuple[object, int | None, dict]:
     """(state, counter, extra) of a checkpoint, read into the structure of ``template`` (a pytree of arrays of the
-    same shapes and dtypes), its leaves numpy arrays. Refused: a corrupt file (``CorruptCheckpoint``), one whose identity differs from
-    ``identity`` (naming the fields; ``normalize`` maps the stored identity first, e.g. an older one's later fields
-    dropped at their defaults; None skips the check), or one of another structure."""
+    same shapes and dtypes), its leaves numpy arrays. Refused: a corrupt file (``CorruptCheckpoint``), one whose
+    identity differs from ``identity`` (naming the fields; ``normalize`` maps the stored identity first, e.g. an
+    older one's later fields dropped at their defaults; None skips the check), or one of another structure."""
     import jax
 
     meta, arrays = read_checkpoint(path)
