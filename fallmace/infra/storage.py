@@ -96,7 +96,7 @@ class DirectoryLock:
                 holder = _read_holder(fd)
                 os.close(fd)
                 raise DirectoryInUse(f"{self.directory} is in use by {_describe(holder)}; wait for it to finish or "
-                                     f"pass another --run-name") from None
+                                     f"name another directory") from None
             if _same_file(fd, self.path):  # not a file that its holder unlinked meanwhile
                 break
             os.close(fd)
