@@ -8,7 +8,9 @@ run per trainer (``reference``, the slow tier). Each trainer's class is schedule
 
 from __future__ import annotations
 
+import abc
 import dataclasses
+import importlib
 import json
 import os
 import pathlib
@@ -75,7 +77,7 @@ def ctrl_c_after(monkeypatch, k: int) -> None:
     monkeypatch.setattr(TrainLoop, "run_steps", run_steps)
 
 
-class Rules:
+class Rules(abc.ABC):
     """The lifecycle's rules; a subclass names the trainer (its spec, its tiny config, how it runs)."""
 
     kind: str
@@ -88,23 +90,28 @@ class Rules:
     interrupt_after: int
 
     # --- per trainer ----------------------------------------------------------------------------------------------
-    def spec(self):
-        raise NotImplementedError
+    spec_at: str
+    """Where the trainer's ``RunSpec`` is: "module:NAME"."""
 
+    def spec(self):
+        module, name = self.spec_at.split(":")
+        return getattr(importlib.import_module(module), name)
+
+    @abc.abstractmethod
     def config(self, directory: pathlib.Path, request):
         """The tiny config of a fresh run in ``directory``."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def parse(self, args: list[str]):
-        raise NotImplementedError
+        """The command's config from its command line."""
 
+    @abc.abstractmethod
     def main(self, config) -> None:
         """The command's own entry point (``fallmace <command>``)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def resume(self, directory: pathlib.Path, config, request) -> None:
         """Continue the run in ``directory`` (as ``--resume`` does)."""
-        raise NotImplementedError
 
     def run_path(self, config) -> pathlib.Path:
         return pathlib.Path(config.run.out_dir) / config.run.run_name
@@ -144,10 +151,10 @@ class Rules:
     def resume_args(self, directory: pathlib.Path, extra: list[str]) -> list[str]:
         return ["--resume", str(directory), *extra]
 
+    @abc.abstractmethod
     def old_layout(self, data: dict) -> dict:
         """The config (JSON) as runs written before 2026-12-24 held it (before RunConfig, FallCostConfig and the
         fine-tuning's LearnerConfig were nested)."""
-        raise NotImplementedError
 
     def test_a_config_of_the_earlier_layout_reads_and_keeps_its_identity(self, tmp_path, request):
         spec = self.spec()
@@ -248,10 +255,7 @@ class TestMACE(Rules):
     refused, resumable = ("--learner.learning-rate", "0.5"), ("--learner.iterations", "9", "learner.iterations")
     interrupt_after = 2  # between the checkpoints of 3 and the end
 
-    def spec(self):
-        from fallmace.learning.training import MACE_RUN
-
-        return MACE_RUN
+    spec_at = "fallmace.learning.training:MACE_RUN"
 
     def config(self, directory, request):
         import train
@@ -297,10 +301,7 @@ class TestFinetune(Rules):
     refused, resumable = ("--learner.learning-rate", "0.5"), ("--learner.iterations", "9", "learner.iterations")
     interrupt_after = 3  # between the checkpoints of 2 and 4
 
-    def spec(self):
-        from fallmace.body.finetune import FINETUNE_RUN
-
-        return FINETUNE_RUN
+    spec_at = "fallmace.body.finetune:FINETUNE_RUN"
 
     def config(self, directory, request):
         from fallmace.config import FinetuneConfig, RandomFallsConfig
@@ -353,8 +354,11 @@ TINY_PPO = dict(num_envs=16, batch_size=16, num_minibatches=4, unroll_length=5, 
 class ResumedByPath(Rules):
     """A trainer whose command is a module's ``main``/``parse_cli`` and whose config's ``resume`` names the run."""
 
+    module_at: str
+    """The command's module (its ``main`` and ``parse_cli``)."""
+
     def module(self):
-        raise NotImplementedError
+        return importlib.import_module(self.module_at)
 
     def parse(self, args):
         return self.module().parse_cli(args)
@@ -400,15 +404,9 @@ class TestPPO(ResumedByPath):
     refused, resumable = ("--learning-rate", "0.5"), None
     interrupt_after = 1
 
-    def spec(self):
-        from fallmace.rl.training import PPO_RUN
+    spec_at = "fallmace.rl.training:PPO_RUN"
 
-        return PPO_RUN
-
-    def module(self):
-        from fallmace.apps import train_ppo
-
-        return train_ppo
+    module_at = "fallmace.apps.train_ppo"
 
     def old_layout(self, data):
         env = data["env"]
@@ -427,15 +425,9 @@ class TestReflex(ResumedByPath):
     refused, resumable = ("--population", "12"), ("--iterations", "9", "iterations")
     interrupt_after = 1
 
-    def spec(self):
-        from fallmace.reflex.training import REFLEX_RUN
+    spec_at = "fallmace.reflex.training:REFLEX_RUN"
 
-        return REFLEX_RUN
-
-    def module(self):
-        from fallmace.reflex import training
-
-        return training
+    module_at = "fallmace.reflex.training"
 
     def old_layout(self, data):
         return {k: v for k, v in data.items() if k not in ("run", "cost")} | data["cost"] | data["run"]

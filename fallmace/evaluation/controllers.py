@@ -162,9 +162,7 @@ def load_joint_policy(name: str, subj: Subject, guards: JointGuards = JointGuard
     try:
         inputs = load_inputs(path, subj.scene, guards=guards.guards, onset_tilt=math.radians(guards.onset_deg),
                              filter_tau=guards.filter_tau_s, filter_from=guards.filter_from)
-    except (OSError, KeyError) as e:
-        raise ValueError(f"ppo:{name}: {e}") from None
-    except ValueError as e:
+    except (OSError, KeyError, ValueError) as e:
         raise ValueError(f"ppo:{name}: {e}") from None
     return joint_policy(inputs, source=name)
 

@@ -55,28 +55,9 @@ def save_checkpoint(path: pathlib.Path, state, identity: dict, counter: int, ext
     atomic_write(path, write)
 
 
-def read_head(path: pathlib.Path) -> dict:
-    """The JSON head of a checkpoint alone (format, identity, counter, extra, leaf names), its leaves not read;
-    ``CorruptCheckpoint`` where it cannot be read."""
-    try:
-        with np.load(pathlib.Path(path), allow_pickle=False) as z:
-            if "__meta__" not in z.files:
-                raise CorruptCheckpoint(f"checkpoint {path} is of an earlier version's format (no head)")
-            meta = json.loads(str(z["__meta__"]))
-    except CorruptCheckpoint:
-        raise
-    except Exception as e:  # noqa: BLE001 - a missing, truncated or foreign file is refused alike
-        raise CorruptCheckpoint(f"checkpoint {path} is unreadable or corrupt ({type(e).__name__}: {e})") from None
-    if meta.get("format") == FORMAT_1:
-        meta = meta | {"identity": meta.get("config", {}), "counter": None}
-    elif meta.get("format") != FORMAT:
-        raise CorruptCheckpoint(f"checkpoint {path} has format {meta.get('format')!r}, expected {FORMAT!r}")
-    return meta
-
-
-def read_checkpoint(path: pathlib.Path) -> tuple[dict, list[np.ndarray]]:
-    """(head, leaves) of a checkpoint file, every leaf's CRC checked; ``CorruptCheckpoint`` for a file that is
-    missing, truncated, damaged, of a foreign format, or of a format no longer read (saying which)."""
+def _read(path: pathlib.Path, with_leaves: bool) -> tuple[dict, list[np.ndarray]]:
+    """(head, leaves or []) of a checkpoint file, its format checked (a ``FORMAT_1`` head in this format's keys);
+    ``CorruptCheckpoint`` for a file that is missing, truncated, damaged or of a foreign or earlier format."""
     path = pathlib.Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -84,7 +65,7 @@ def read_checkpoint(path: pathlib.Path) -> tuple[dict, list[np.ndarray]]:
                 raise CorruptCheckpoint(f"checkpoint {path} is of an earlier version's format (no head); it cannot be "
                                         f"resumed, but the run's exports still load")
             meta = json.loads(str(z["__meta__"]))
-            arrays = [z[f"leaf{i}"] for i in range(len(meta["names"]))]
+            arrays = [z[f"leaf{i}"] for i in range(len(meta["names"]))] if with_leaves else []
     except CorruptCheckpoint:
         raise
     except Exception as e:  # noqa: BLE001 - a missing, truncated or foreign file is refused alike
@@ -93,7 +74,19 @@ def read_checkpoint(path: pathlib.Path) -> tuple[dict, list[np.ndarray]]:
         meta = meta | {"identity": meta.get("config", {}), "counter": None}
     elif meta.get("format") != FORMAT:
         raise CorruptCheckpoint(f"checkpoint {path} has format {meta.get('format')!r}, expected {FORMAT!r}")
-    else:
+    return meta, arrays
+
+
+def read_head(path: pathlib.Path) -> dict:
+    """The JSON head of a checkpoint alone (format, identity, counter, extra, leaf names), its leaves not read."""
+    return _read(path, with_leaves=False)[0]
+
+
+def read_checkpoint(path: pathlib.Path) -> tuple[dict, list[np.ndarray]]:
+    """(head, leaves) of a checkpoint file, every leaf's CRC checked; ``CorruptCheckpoint`` for a file that is
+    missing, truncated, damaged, of a foreign format, or of a format no longer read (saying which)."""
+    meta, arrays = _read(path, with_leaves=True)
+    if meta["format"] == FORMAT:
         for name, a, want in zip(meta["names"], arrays, meta["crc32"]):
             if _crc(a) != want:
                 raise CorruptCheckpoint(f"checkpoint {path}: leaf {name} fails its CRC check (the file is damaged)")
@@ -112,22 +105,24 @@ def differences(a: dict, b: dict, prefix: str = "") -> list[str]:
     return out
 
 
-def load_checkpoint(path: pathlib.Path, template, identity: dict | None, normalize=None) -> tuple[object, int | None, dict]:
-    """(state, counter, extra) of a checkpoint, read into the structure of ``template`` (a pytree of arrays of the
-    same shapes and dtypes), its leaves numpy arrays. Refused: a corrupt file (``CorruptCheckpoint``), one whose
-    identity differs from ``identity`` (naming the fields; ``normalize`` maps the stored identity first, e.g. an
-    older one's later fields dropped at their defaults; None skips the check), or one of another structure."""
+def check_identity(path: pathlib.Path, head: dict, identity: dict, normalize=None) -> None:
+    """Refuse (``CheckpointError``, naming the fields) a checkpoint head whose identity differs from ``identity``
+    (``normalize`` maps the stored identity first, e.g. an older one's later fields dropped at their defaults)."""
+    theirs = head["identity"] if normalize is None else normalize(head["identity"])
+    mine = json.loads(json.dumps(identity, default=str))
+    if mine != theirs:
+        raise CheckpointError(f"checkpoint {path} was written with another configuration (differs in: "
+                              f"{', '.join(differences(mine, theirs))})")
+
+
+def restore(path: pathlib.Path, head: dict, arrays: list[np.ndarray], template) -> tuple[object, int | None, dict]:
+    """(state, counter, extra) of a read checkpoint (``read_checkpoint``), its leaves in the structure of
+    ``template`` (a pytree of arrays of the same shapes and dtypes) as numpy arrays; one of another structure is
+    refused."""
     import jax
 
-    meta, arrays = read_checkpoint(path)
-    if identity is not None:
-        theirs = meta["identity"] if normalize is None else normalize(meta["identity"])
-        mine = json.loads(json.dumps(identity, default=str))
-        if mine != theirs:
-            raise CheckpointError(f"checkpoint {path} was written with another configuration (differs in: "
-                                  f"{', '.join(differences(mine, theirs))})")
     expected = leaves(template)
-    if list(expected) != meta["names"]:
+    if list(expected) != head["names"]:
         raise CheckpointError(f"checkpoint {path} does not match this training state's structure")
     for (name, want), got in zip(expected.items(), arrays):
         if want.shape != got.shape or want.dtype != got.dtype:
@@ -136,4 +131,12 @@ def load_checkpoint(path: pathlib.Path, template, identity: dict | None, normali
     # numpy leaves, exactly as saved (a float64 leaf stays float64 where JAX would make it float32): a resumed
     # search that computes on the host goes on as the uninterrupted one did; jitted steps take them as they come.
     state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), list(arrays))
-    return state, meta["counter"], meta["extra"]
+    return state, head["counter"], head["extra"]
+
+
+def load_checkpoint(path: pathlib.Path, template, identity: dict | None, normalize=None) -> tuple[object, int | None, dict]:
+    """``read_checkpoint``, ``check_identity`` (None skips it) and ``restore`` of one file."""
+    head, arrays = read_checkpoint(path)
+    if identity is not None:
+        check_identity(path, head, identity, normalize)
+    return restore(path, head, arrays, template)

@@ -30,9 +30,9 @@ from collections.abc import Callable
 from fallmace.infra.checkpoint import (
     CheckpointError,
     CorruptCheckpoint,
-    differences,
-    load_checkpoint,
+    check_identity,
     read_checkpoint,
+    restore,
     save_checkpoint,
 )
 from fallmace.infra.storage import atomic_write, atomic_write_text, claim_directory
@@ -89,13 +89,13 @@ class RunSpec:
     def identity(self, config) -> dict:
         """What a checkpoint must share to be resumed: the config without its volatile and resumable fields and
         without the later fields at their defaults."""
-        return self.identity_of(json.loads(json.dumps(dataclasses.asdict(config), default=str)))
+        return self.identity_of(_as_json(dataclasses.asdict(config)))
 
     def identity_of(self, d: dict) -> dict:
         """``identity`` of a config as JSON (also a stored identity, of an earlier layout too: idempotent)."""
         out = drop_fields(self.migrate(d) if self.migrate else d, self.volatile + self.resumable)
         for name, default in self.added_later:
-            if _get(out, name, _MISSING) == json.loads(json.dumps(default, default=str)):
+            if _get(out, name, _MISSING) == _as_json(default):
                 out = drop_fields(out, (name,))
         return out
 
@@ -115,7 +115,7 @@ class RunSpec:
         data = self.migrate(data) if self.migrate else data
         for name, default in self.added_later:
             if _get(data, name, _MISSING) is _MISSING:
-                _set(data, name, json.loads(json.dumps(default, default=str)))
+                _set(data, name, _as_json(default))
         try:
             return from_dict(self.config_cls, data)
         except (TypeError, ValueError) as e:
@@ -149,6 +149,11 @@ class RunSpec:
 
 
 _MISSING = object()
+
+
+def _as_json(value):
+    """``value`` as JSON reads it back (paths as strings, tuples as lists)."""
+    return json.loads(json.dumps(value, default=str))
 
 
 def _get(d: dict, dotted: str, default=None):
@@ -193,7 +198,7 @@ def replace_dotted(config, dotted: str, value):
 
 def drop_fields(config: dict, dotted: tuple[str, ...]) -> dict:
     """A copy of the nested (JSON) dict ``config`` without the (dotted) keys ``dotted``."""
-    out = json.loads(json.dumps(config, default=str))
+    out = _as_json(config)
     for name in dotted:
         *path, last = name.split(".")
         node = out
@@ -202,6 +207,17 @@ def drop_fields(config: dict, dotted: tuple[str, ...]) -> dict:
         if isinstance(node, dict):
             node.pop(last, None)
     return out
+
+
+def write_if_changed(path: pathlib.Path, text: str) -> None:
+    """``text`` into ``path`` atomically, unless it holds that text already."""
+    if not path.is_file() or path.read_text() != text:
+        atomic_write_text(path, text)
+
+
+def write_run_kind(directory: pathlib.Path, kind: str) -> None:
+    """``run.json``: the kind of run ``directory`` holds (``run_kind`` reads it)."""
+    write_if_changed(pathlib.Path(directory) / RUN_FILE, json.dumps({"kind": kind}) + "\n")
 
 
 def run_kind(directory: pathlib.Path) -> str | None:
@@ -242,38 +258,37 @@ class RunDirectory:
             if not resume and self.has_checkpoint():
                 raise RunError(f"{self.path} already holds a {spec.kind} run; pass --resume {self.path} or another "
                                f"run directory")
-            if resume:  # a checkpoint of another configuration is refused before anything is written
-                self._check_identity()
+            # Read once, before anything is written: all checkpoints damaged, or the newest readable one of another
+            # configuration, is refused here; ``load`` restores what was read.
+            self._newest = self._read_newest() if resume else None
             if writer:
                 from fallmace.infra.cli import config_text
 
                 if not resume:  # rows of a run killed before its first checkpoint: this run starts afresh
                     self.metrics_path.unlink(missing_ok=True)
-                for name, text in ((spec.config_file, config_text(config)), (RUN_FILE, json.dumps({"kind": spec.kind}) + "\n")):
-                    path = self.path / name
-                    if not path.is_file() or path.read_text() != text:  # a resume rewrites only what it changes
-                        atomic_write_text(path, text)
+                write_if_changed(self.path / spec.config_file, config_text(config))  # a resume rewrites what changes
+                write_run_kind(self.path, spec.kind)
         except BaseException:
             self.release()
             raise
 
-    def _check_identity(self) -> None:
-        """Refuse, before anything is written: a directory whose checkpoints are all damaged (``CorruptCheckpoint``;
-        every leaf's CRC read) or whose newest readable one is of another configuration (``CheckpointError``, naming
-        the fields)."""
+    def _read_newest(self) -> tuple[pathlib.Path, dict, list, list[str]]:
+        """(path, head, leaves, the problems of the newer ones) of the newest readable checkpoint, every leaf's CRC
+        checked: the current one, or the previous where the current is missing or damaged. All damaged is refused
+        (``CorruptCheckpoint``); so is the newest readable one of another configuration (``CheckpointError``, naming
+        the fields), not passed over."""
         problems = []
-        for name in (self.spec.checkpoint, self.spec.previous_checkpoint):
-            if not (self.path / name).is_file():
+        for path in (self.path / self.spec.checkpoint, self.path / self.spec.previous_checkpoint):
+            if not path.is_file():
+                problems.append(f"{path} is missing")
                 continue
             try:
-                theirs = self.spec.identity_of(read_checkpoint(self.path / name)[0]["identity"])
+                head, arrays = read_checkpoint(path)
             except CorruptCheckpoint as e:
                 problems.append(str(e))
                 continue
-            if theirs != json.loads(json.dumps(self.identity, default=str)):
-                raise CheckpointError(f"checkpoint {self.path / name} was written with another configuration (differs "
-                                      f"in: {', '.join(differences(self.identity, theirs))})")
-            return
+            check_identity(path, head, self.identity, self.spec.identity_of)
+            return path, head, arrays, problems
         raise CorruptCheckpoint("; ".join(problems))
 
     def has_checkpoint(self) -> bool:
@@ -292,26 +307,16 @@ class RunDirectory:
         save_checkpoint(ckpt, state, self.identity, counter, extra)
 
     def load(self, template) -> tuple[object, int | None, dict]:
-        """(state, counter, extra) of the newest readable checkpoint: the current one, or, when it is missing or
-        damaged, the previous (said, and made the current one). One of another identity is refused, not passed
-        over; nothing is overwritten by a refusal."""
-        paths = [self.path / self.spec.checkpoint, self.path / self.spec.previous_checkpoint]
-        problems = []
-        for path in paths:
-            if not path.is_file():
-                problems.append(f"{path} is missing")
-                continue
-            try:
-                state, counter, extra = load_checkpoint(path, template, self.identity, self.spec.identity_of)
-            except CorruptCheckpoint as e:
-                problems.append(str(e))
-                continue
-            if problems:
-                self.log(f"{problems[0]}; resuming from the previous checkpoint {path}")
-                if self.writer:
-                    os.replace(path, paths[0])
-            return state, counter, extra
-        raise CorruptCheckpoint("; ".join(problems))
+        """(state, counter, extra) of the newest readable checkpoint (read when the directory was opened): the
+        current one, or, when it is missing or damaged, the previous (said, and made the current one)."""
+        path, head, arrays, problems = self._newest
+        state = restore(path, head, arrays, template)
+        if problems:
+            self.log(f"{problems[0]}; resuming from the previous checkpoint {path}")
+            if self.writer:
+                os.replace(path, self.path / self.spec.checkpoint)
+        self._newest = None  # the leaves are the state's now
+        return state
 
     # --- metrics and summary -------------------------------------------------------------------------------------
     @property

@@ -13,14 +13,10 @@ from fallmace.infra.export_format import EXPORT_FORMAT, export_writer, read_expo
 from fallmace.infra.storage import atomic_write
 
 
-def _leaves(tree) -> dict[str, np.ndarray]:
-    return leaves(tree)
-
-
 def export_policy(path: pathlib.Path, params: dict, spec, model, net) -> None:
     """Everything the numpy policy (``fallmace.deploy.policy``) needs, in one ``.npz``."""
-    arrays = {f"critic{k}": v for k, v in _leaves(params["critic"]).items()}
-    arrays |= {f"actor{k}": v for k, v in _leaves(params["actor"]).items()}
+    arrays = {f"critic{k}": v for k, v in leaves(params["critic"]).items()}
+    arrays |= {f"actor{k}": v for k, v in leaves(params["actor"]).items()}
     meta = {
         "format": EXPORT_FORMAT, "robot": spec.name, "parts": list(spec.part_names), "n_experts": net.n_experts,
         "features": net.features.as_dict(),

@@ -18,7 +18,7 @@ from flax import struct
 from fallmace import paper
 from fallmace.config import LearnerConfig, TrainConfig, migrate_run_fields
 from fallmace.infra import sharding
-from fallmace.infra.checkpoint import CheckpointError, read_checkpoint
+from fallmace.infra.checkpoint import CheckpointError, read_checkpoint, read_head
 from fallmace.infra.loop import TrainLoop
 from fallmace.infra.plots import training_curve
 from fallmace.infra.run import CHECKPOINT, PREVIOUS_CHECKPOINT, RunDirectory, RunSpec
@@ -189,11 +189,15 @@ def train(exp, run: RunDirectory, log=print) -> TrainResult:
 
 
 def saved_iteration(run_dir: pathlib.Path) -> int | None:
-    """The iteration of the run's newest readable checkpoint, None if none."""
+    """The iteration of the run's newest readable checkpoint (its head's counter; the ``iteration`` leaf of one
+    written before counters), None if none."""
     for path in (run_dir / CHECKPOINT, run_dir / PREVIOUS_CHECKPOINT):
         try:
+            head = read_head(path)
+            if head["counter"] is not None:
+                return int(head["counter"])
             meta, arrays = read_checkpoint(path)
-        except CheckpointError:  # missing or damaged: the next one, as RunDirectory.load does
+        except CheckpointError:  # missing or damaged: the next one, as RunDirectory does
             continue
         return int(np.max(arrays[meta["names"].index(".iteration")]))
     return None

@@ -116,7 +116,7 @@ def pad_keyframes(schedule, k: int) -> tuple[np.ndarray, np.ndarray]:
 def merge(cfg: MergeReflexConfig) -> dict:
     """Choose each stance's schedule, write ``cfg.out``; returns its summary."""
     from fallmace.infra.cli import write_config
-    from fallmace.infra.run import RUN_FILE
+    from fallmace.infra.run import write_run_kind
     from fallmace.infra.storage import atomic_write_text, claim_directory
     from fallmace.reflex import controller as reflex
 
@@ -167,7 +167,7 @@ def merge(cfg: MergeReflexConfig) -> dict:
                "reduction_vs_unplanned": [1 - r / u for r, u in zip(figures["max_impulse"], unplanned["max_impulse"])]}
     with claim_directory(out):  # one writer, as every run directory (infra.run)
         write_config(cfg, out / "config.json")
-        atomic_write_text(out / RUN_FILE, json.dumps({"kind": "reflex"}) + "\n")
+        write_run_kind(out, "reflex")
         reflex.save(out / reflex.REFLEX_FILE, scene, kin, merged,
                     {"keyframes": k, "validation_cost": costs[pick, range(n_st)].tolist(), "sources": sources})
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")

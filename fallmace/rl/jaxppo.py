@@ -240,11 +240,11 @@ class Trainer:
         metrics), metrics None where ``stop()`` said True before the segment's last update (the state is then where
         the updates stopped; the next call goes on from there)."""
         lo, hi = self.eval_bounds()[i: i + 2]
-        done = self.updates_left(0) - self.updates_left(int(ts.step))
+        done = lambda ts: self.updates_left(0) - self.updates_left(int(ts.step))  # noqa: E731  (updates so far)
         mean_return = float("nan")
-        if hi > max(lo, done):
-            ts, mean_return = self.run_updates(ts, int(hi - max(lo, done)), stop=stop)
-        if self.updates_left(0) - self.updates_left(int(ts.step)) < hi:
+        if hi > max(lo, done(ts)):
+            ts, mean_return = self.run_updates(ts, int(hi - max(lo, done(ts))), stop=stop)
+        if done(ts) < hi:
             return ts, None
         return ts, self.evaluate(ts, starts) | {"train_return": mean_return}
 

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from fallmace.body.scene import make_scene
 from fallmace.config import FALL_COST_FIELDS, FallCostConfig, migrate_run_fields, nest_fields
 from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT, JointPolicy
-from fallmace.infra.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
+from fallmace.infra.checkpoint import CheckpointError, read_checkpoint, restore
 from fallmace.infra.export_format import export_writer
 from fallmace.infra.loop import TrainLoop
 from fallmace.infra.run import CHECKPOINT, METRICS, RunDirectory, RunSpec
@@ -102,9 +102,10 @@ def initial_state(env: FallEnv, cfg: PPOConfig) -> jaxppo.TrainState:
         saved = _state_of_export(env, fresh, src)
     else:
         try:
-            if read_checkpoint(src / CHECKPOINT)[0]["identity"].get("trainer", "jax") != "jax":
+            head, arrays = read_checkpoint(src / CHECKPOINT)
+            if head["identity"].get("trainer", "jax") != "jax":
                 raise CheckpointError("a checkpoint of the brax trainer; needs jax")
-            saved, _, _ = load_checkpoint(src / CHECKPOINT, fresh, None)
+            saved, _, _ = restore(src / CHECKPOINT, head, arrays, fresh)
         except CheckpointError as e:  # any unreadable or mismatched file is refused alike
             raise ValueError(f"init_from {src}: {CHECKPOINT} is missing, corrupt or of other network sizes ({e}); "
                              f"a run of an earlier version: pass its {EXPORT} instead") from e
