@@ -349,6 +349,36 @@ PRESETS = {
 """``fallmace train``'s ``--preset`` choices: (description, config)."""
 
 
+Impl = Literal["jax", "warp"]
+"""MJX's backends (``PhysicsConfig.impl``)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsConfig:
+    """The simulator of the batched falls (MJX) and its options."""
+
+    impl: Impl = "jax"
+    """MJX's backend: ``jax`` (any device; the default) or ``warp`` (MuJoCo Warp's kernels through MJX, for NVIDIA GPUs;
+    also runs on the CPU; needs the extra ``fallmace[warp]``)."""
+    timestep: float = 0.0
+    """Physics time step (s); 0 keeps the robot's MJCF (1 ms for both robots shipped)."""
+    iterations: int = 0
+    """Constraint-solver iterations; 0 keeps the MJCF's (4)."""
+    ls_iterations: int = 0
+    """Line-search iterations of the solver; 0 keeps the MJCF's (8)."""
+    max_worlds: int = 16384
+    """Warp only: the largest batch one rollout runs; its contact buffers (shared by all worlds) are sized for this many
+    falls with every floor contact at once."""
+
+    def __post_init__(self):
+        if self.impl not in get_args(Impl):
+            raise ValueError(f"PhysicsConfig.impl must be one of {', '.join(get_args(Impl))}; got {self.impl!r}")
+        _check("PhysicsConfig", "timestep", self.timestep, 0.0, 0.01)
+        _check("PhysicsConfig", "iterations", self.iterations, 0, 1000)
+        _check("PhysicsConfig", "ls_iterations", self.ls_iterations, 0, 1000)
+        _check("PhysicsConfig", "max_worlds", self.max_worlds, 1, 1 << 20)
+
+
 @dataclasses.dataclass(frozen=True)
 class FallCostConfig:
     """What a full-body fall costs beyond its max 20 ms impulse (N s): PPO's reward (``rl.env``, ``EnvConfig.cost``)
@@ -459,6 +489,8 @@ class EvalConfig:
     """Falls per sweep cell (the stance's N0 spread in theta1 and r1 at a fixed angular velocity)."""
     full_body: bool = False
     """Also evaluate in MJX on the full robot: stance x push under Unplanned, DP and the policy (full_body/)."""
+    physics: PhysicsConfig = PhysicsConfig()
+    """The simulator of the full-body falls (MJX's backend, time step, solver iterations; docs/body.md, "Physics")."""
     pushes: tuple[float, ...] = ()
     """Pushes of the full-body sweep (N, on the back of the torso for 0.1 s); default 1, 2, ..., 8 N times the
     robot's push_scale (robot.toml; the BioloidGP's 1)."""

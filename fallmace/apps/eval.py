@@ -75,7 +75,7 @@ def _evaluate_controller_run(config: EvalConfig, kind: str, out: pathlib.Path) -
 
     if not config.full_body:
         raise ValueError(f"{config.run_dir} is a {kind} run: it is evaluated on full-body falls; add --full-body")
-    subject = subject_of_robot(run_robot(config.run_dir, kind))
+    subject = subject_of_robot(run_robot(config.run_dir, kind), config.physics)
     names = config.controllers or f"unplanned,{kind}:{config.run_dir}"
     controllers = parse_controllers(names, subject, guards_of(config))
     return run_body_evaluation(subject, controllers, config, out, config.run_dir)

@@ -6,10 +6,12 @@ time. Each step's impulse is shared among the body parts in proportion to their
 vertical contact force, so that the parts' windows add up to the body's and the
 contact sequence can be printed with each contact's impulse.
 
-MJX's contacts are read from its JAX implementation's contact table (the same
-data its contact sensors use): every contact slot's ``efc_address`` and, with
-the pyramidal cone and condim 3 of this scene, four pyramid rows whose forces
-sum to the normal force.
+On MJX's JAX backend the contacts are read from its contact table: every
+contact slot's ``efc_address`` and, with the pyramidal cone and condim 3 of this
+scene, four pyramid rows whose forces sum to the normal force. On the Warp
+backend, whose contact arrays are shared by all worlds of a batch, they are read
+from the floor contact sensors (``physics.prepare_model``): each contact's force
+in its frame (the normal force first) and its normal, the same two numbers.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ WINDOW_S = 0.02
 
 def part_forces(scene: Scene, d: mjx.Data) -> jax.Array:
     """(P + 1,) vertical floor force on each body part (N); the last entry is geoms of no part."""
+    if scene.impl == "warp":
+        return part_forces_sensed(scene, d.sensordata)
     c = d._impl.contact
     rows = c.efc_address[:, None] + jnp.arange(4)
     normal = jnp.where(c.efc_address >= 0, d._impl.efc_force[jnp.maximum(rows, 0)].sum(-1), 0.0)
@@ -35,6 +39,14 @@ def part_forces(scene: Scene, d: mjx.Data) -> jax.Array:
     geom_part = jnp.asarray(scene.geom_part)
     part = jnp.maximum(geom_part[c.geom[:, 0]], geom_part[c.geom[:, 1]])  # the non-floor geom's part (the floor is -1)
     return jax.ops.segment_sum(vertical, part, num_segments=scene.n_parts + 1)
+
+
+def part_forces_sensed(scene: Scene, sensordata) -> jax.Array:
+    """(P + 1,) the same from the floor contact sensors' values in ``sensordata`` (nsensordata,)."""
+    adr = jnp.asarray(scene.floor_sensors.adr)
+    slots = sensordata[jnp.maximum(adr, 0)[..., None] + jnp.arange(6)]  # (G, K, 6): force (3), normal (3)
+    vertical = jnp.where(adr >= 0, slots[..., 0] * jnp.abs(slots[..., 5]), 0.0).sum(-1)
+    return jax.ops.segment_sum(vertical, jnp.asarray(scene.floor_sensors.part), num_segments=scene.n_parts + 1)
 
 
 def part_forces_cpu(scene: Scene, d: mujoco.MjData) -> np.ndarray:

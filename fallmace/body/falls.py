@@ -89,6 +89,8 @@ def push_starts(scene: Scene, start: Starts, hold_s: float):
     """(B,) starts -> (sims after ``hold_s`` s, their measured abstract states): each start's pose is held while it is
     pushed for its own duration (at most ``hold_s``) and until ``hold_s``."""
 
+    scene.check_batch(start.stance.shape[0])
+
     def one(s: Starts):
         sim = pushed_sim(scene, s, hold_s)
         return sim, project(scene, sim.data, sim.contact)
@@ -198,7 +200,7 @@ def random_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig, stance_only
     ctrl = jnp.asarray(scene.stance_ctrl, jnp.float32)[stance] + (joints - base[:, adr])
 
     def lowest(q, st):
-        d = mjx.kinematics(scene.mjx_model, mjx.make_data(scene.mjx_model).replace(qpos=q))
+        d = mjx.kinematics(scene.kin_model, mjx.make_data(scene.kin_model).replace(qpos=q))
         return d.site_xpos[jnp.asarray(sites)[st], 2].min()
 
     drop = jax.vmap(lowest)(qpos, stance) - jax.vmap(lowest)(base, stance)

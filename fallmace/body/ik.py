@@ -145,7 +145,7 @@ def reference(kin: Kinematics, base_qpos, c2) -> jax.Array:
 
 def triple(scene: Scene, kin: Kinematics, base_qpos, z, c1, c2) -> jax.Array:
     """(r1, r2, theta2 in [0, 2 pi)) of edge c1 -> c2 in the pose z."""
-    m = scene.mjx_model
+    m = scene.kin_model
     d = mjx.kinematics(m, mjx.make_data(m).replace(qpos=pose(kin, base_qpos, z)))
     mass = m.body_mass
     com = (mass[:, None] * d.xipos).sum(0) / mass.sum()

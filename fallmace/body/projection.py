@@ -22,9 +22,15 @@ def part_point(scene: Scene, d: mjx.Data, part) -> jax.Array:
 
 
 def com_and_velocity(scene: Scene, d: mjx.Data) -> tuple[jax.Array, jax.Array]:
-    """Whole-body COM (3,) and its velocity (3,) in the world (m, m/s); ``d`` after forward kinematics."""
-    d = mjx.subtree_vel(scene.mjx_model, d)
-    return d.subtree_com[0], d._impl.subtree_linvel[0]
+    """Whole-body COM (3,) and its velocity (3,) in the world (m, m/s); ``d`` after forward kinematics and velocities.
+
+    The velocity is the mass-weighted mean of the bodies' COM velocities, each moved from ``cvel``'s reference point
+    (the subtree COM of the body's root) to the body's COM: ``v = lin + ang x (xipos - subtree_com[root])``; MuJoCo's
+    ``subtree_linvel[0]`` (``mj_subtreeVel``) is the same sum, and only public fields of both backends are read."""
+    mass = jnp.asarray(scene.mj_model.body_mass, d.cvel.dtype)
+    ref = d.subtree_com[jnp.asarray(scene.mj_model.body_rootid)]
+    vel = d.cvel[:, 3:] + jnp.cross(d.cvel[:, :3], d.xipos - ref)
+    return d.subtree_com[0], (mass[:, None] * vel).sum(0) / mass.sum()
 
 
 def sagittal(scene: Scene, p) -> jax.Array:

@@ -21,7 +21,8 @@ def push_cpu(scene: Scene, d: mujoco.MjData, force: float, offset=None) -> None:
 
 def cpu_fall(scene: Scene, stance: int, push: float, push_s: float = 0.1, duration_s: float = 1.5, qpos=None, ctrl=None,
              push_offset=None) -> dict:
-    """One Unplanned fall in CPU MuJoCo (float64): max impulse, per-part windows, first touches, force trace.
+    """One Unplanned fall in CPU MuJoCo (float64): max impulse, per-part windows, first touches, force trace, the head
+    accelerometer's peak (G).
     ``qpos``/``ctrl``/``push_offset``: a perturbed start (``falls.Starts``'s fields) instead of the keyframe."""
     m = scene.mj_model
     d = mujoco.MjData(m)
@@ -32,10 +33,12 @@ def cpu_fall(scene: Scene, stance: int, push: float, push_s: float = 0.1, durati
     first = np.full(scene.n_parts + 1, np.inf)
     n = int(round(duration_s / scene.dt))
     totals, shares = np.zeros(n), np.zeros((n, scene.n_parts + 1))
+    peak_g = 0.0
     for k in range(n):
         push_cpu(scene, d, push if d.time < push_s else 0.0, push_offset)
         mujoco.mj_step(m, d)
         forces = contacts.part_forces_cpu(scene, d)
+        peak_g = max(peak_g, float(np.linalg.norm(d.sensordata[scene.imu_adr: scene.imu_adr + 3])) / GRAVITY)
         totals[k] = forces.sum()
         shares[k] = forces / forces.sum() if forces.sum() > 0 else 0.0
         landed = (forces > TOUCH_N) & ~touching0 & np.isinf(first)
@@ -45,4 +48,4 @@ def cpu_fall(scene: Scene, stance: int, push: float, push_s: float = 0.1, durati
     window = contacts.window_sums(j, scene.dt)
     part_window = contacts.window_sums(j[:, None] * shares, scene.dt)
     return {"max_window_impulse": float(window.max()), "part_window_impulse": part_window.max(0), "first_touch": first,
-            "touching0": touching0, "force": totals}
+            "touching0": touching0, "force": totals, "peak_accel_g": peak_g}

@@ -89,7 +89,7 @@ def reset(scene: Scene, stance, push, push_s=0.1, qpos=None, ctrl=None, push_off
     ``push_s`` s; ``qpos``/``ctrl`` replace the stance's keyframe (a perturbed stance), ``push_offset`` (3,) moves the
     push point (m, world), ``push_angle`` turns the push from the forward axis to the left (rad)."""
     m = scene.mjx_model
-    d = mjx.make_data(m)
+    d = scene.make_data()
     qpos = jnp.asarray(scene.stance_qpos)[stance] if qpos is None else qpos
     ctrl = jnp.asarray(scene.stance_ctrl)[stance] if ctrl is None else ctrl
     d = d.replace(qpos=jnp.asarray(qpos, jnp.float32), ctrl=jnp.asarray(ctrl, jnp.float32))

@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from fallmace.body.physics import FloorSensors, PhysicsConfig, constraint_rows_per_world, floor_sensors, prepare_model
 from fallmace.model.robot import RobotSpec
 
 PUSH_SITE = "site_push"
@@ -29,7 +30,14 @@ class Scene:
 
     spec: RobotSpec
     mj_model: mujoco.MjModel
+    """The MuJoCo model with ``physics``'s options (and, for Warp, its floor contact sensors)."""
     mjx_model: mjx.Model
+    """The simulated model, on ``physics.impl``'s backend."""
+    kin_model: mjx.Model
+    """The same on MJX's JAX backend, for kinematics-only queries (IK, a pose's contact points)."""
+    physics: PhysicsConfig
+    floor_sensors: FloorSensors
+    """Warp: where ``sensordata`` holds each collision geom's floor contacts (empty for JAX)."""
     geom_part: np.ndarray
     """(ngeom,) int: contact body part of each collision geom, P for a geom of no part ("other"), -1 for the floor."""
     part_sites: np.ndarray
@@ -53,6 +61,28 @@ class Scene:
     def n_parts(self) -> int:
         return len(self.spec.parts)
 
+    @property
+    def impl(self) -> str:
+        return self.physics.impl
+
+    def make_data(self) -> mjx.Data:
+        """A fresh ``mjx.Data`` of one fall (vmap what uses it for a batch). For Warp its contact buffers hold
+        ``physics.max_worlds`` worlds; the template is made once per scene."""
+        if self.impl == "jax":
+            return mjx.make_data(self.mjx_model)
+        if "_warp_data" not in self.__dict__:
+            n = self.floor_sensors.contacts_per_world
+            data = mjx.make_data(self.mj_model, impl="warp", naconmax=n * self.physics.max_worlds,
+                                 njmax=constraint_rows_per_world(self.mj_model, n))
+            object.__setattr__(self, "_warp_data", data)
+        return self.__dict__["_warp_data"]
+
+    def check_batch(self, n: int) -> None:
+        """Refuse a batch of ``n`` falls larger than Warp's contact buffers (``physics.max_worlds``)."""
+        if self.impl == "warp" and n > self.physics.max_worlds:
+            raise ValueError(f"a batch of {n} falls is more than physics.max_worlds = {self.physics.max_worlds} "
+                             f"(Warp's contact buffers); raise --physics.max-worlds")
+
 
 def _id(model, kind, name: str) -> int:
     i = mujoco.mj_name2id(model, kind, name)
@@ -61,9 +91,11 @@ def _id(model, kind, name: str) -> int:
     return i
 
 
-def make_scene(spec: RobotSpec) -> Scene:
-    """The scene of ``spec``'s MJCF (contact parts from robot.toml; push site, IMU and floor by name)."""
-    m = spec.load_model()
+def make_scene(spec: RobotSpec, physics: PhysicsConfig | None = None) -> Scene:
+    """The scene of ``spec``'s MJCF (contact parts from robot.toml; push site, IMU and floor by name) on ``physics``'s
+    backend and options (default: JAX, the MJCF's options)."""
+    physics = PhysicsConfig() if physics is None else physics
+    m = prepare_model(spec.mjcf_path, physics)
     geom_part = np.full(m.ngeom, -2, np.int32)
     for g in range(m.ngeom):
         if m.geom_contype[g] or m.geom_conaffinity[g]:
@@ -85,7 +117,11 @@ def make_scene(spec: RobotSpec) -> Scene:
     free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
     if len(free) != 1:
         raise ValueError(f"the MJCF must have one free joint (the floating torso); it has {len(free)}")
-    return Scene(spec=spec, mj_model=m, mjx_model=mjx.put_model(m), geom_part=geom_part, part_sites=part_sites,
+    kin_model = mjx.put_model(m)
+    sim_model = kin_model if physics.impl == "jax" else mjx.put_model(m, impl="warp")
+    sensors = floor_sensors(m, geom_part)
+    return Scene(spec=spec, mj_model=m, mjx_model=sim_model, kin_model=kin_model, physics=physics,
+                 floor_sensors=sensors, geom_part=geom_part, part_sites=part_sites,
                  push_body=int(m.site_bodyid[push_site]), push_site=push_site, torso_body=int(m.jnt_bodyid[free[0]]),
                  imu_adr=int(m.sensor_adr[imu]),
                  stance_qpos=np.asarray(m.key_qpos[keys]), stance_ctrl=np.asarray(m.key_ctrl[keys]),

@@ -51,21 +51,32 @@ class Subject:
     """An ``experiment.TrainedRun`` whose DP and policy can run; None for a run of another kind."""
 
 
-def subject_of_run(trained) -> Subject:
-    """The subject of a MACE run (``experiment.TrainedRun``): its robot and the run."""
+def subject_of_run(trained, physics=None) -> Subject:
+    """The subject of a MACE run (``experiment.TrainedRun``): its robot and the run, simulated with ``physics``
+    (``PhysicsConfig``; default: the JAX backend and the MJCF's options)."""
+    from fallmace.config import PhysicsConfig
+
     exp = trained.experiment
-    return Subject(spec=exp.spec, scene=exp.body.scene, kin=exp.body.kin, gravity=float(exp.model.gravity),
+    scene, kin = exp.body.scene, exp.body.kin
+    if physics is not None and physics != PhysicsConfig():
+        from fallmace.body import ik
+        from fallmace.body.scene import make_scene
+
+        scene = make_scene(exp.spec, physics)
+        kin = ik.make_kinematics(scene)
+    return Subject(spec=exp.spec, scene=scene, kin=kin, gravity=float(exp.model.gravity),
                    robot=str(exp.config.robot), mace=trained)
 
 
-def subject_of_robot(robot: str) -> Subject:
-    """The subject of a run without a MACE run (a PPO policy's, a reflex's): the robot alone."""
+def subject_of_robot(robot: str, physics=None) -> Subject:
+    """The subject of a run without a MACE run (a PPO policy's, a reflex's): the robot alone, simulated with
+    ``physics`` (``PhysicsConfig``; default: the JAX backend and the MJCF's options)."""
     from fallmace.body import ik
     from fallmace.body.scene import make_scene
     from fallmace.config import ModelConfig
     from fallmace.model.robot import load_robot
 
-    scene = make_scene(load_robot(robot))
+    scene = make_scene(load_robot(robot), physics)
     return Subject(spec=scene.spec, scene=scene, kin=ik.make_kinematics(scene), gravity=ModelConfig().gravity,
                    robot=str(robot))
 

@@ -111,7 +111,8 @@ def full_body(subject, controllers, out: pathlib.Path, pushes: tuple[float, ...]
     rows = evaluate.scenario_rows(spec, stance, push, results, s0)
     write_csv(out / "full_body_sweep.csv", rows)
     summary = {"sweep": evaluate.sweep_summary(rows), "pushes_N": list(pushes), "n_falls": len(stance),
-               "controllers": list(results), "settle": settle, "last_parts": list(last_parts), "duration_s": duration_s}
+               "controllers": list(results), "settle": settle, "last_parts": list(last_parts), "duration_s": duration_s,
+               "physics": dataclasses.asdict(subject.scene.physics)}
     if joint is not None:
         summary["joint_guards"] = guard_settings(joint)
     moves = transfer.transfer_rows(spec.part_names, stance_names, stance, push, results)

@@ -25,7 +25,7 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
     if unknown:  # refused before the evaluation's minutes, not after them
         raise ValueError(f"EvalConfig.last_parts: unknown body part(s) {unknown}; "
                          f"known: {', '.join(run.experiment.spec.part_names)}")
-    subject = subject_of_run(run) if config.full_body else None
+    subject = subject_of_run(run, config.physics) if config.full_body else None
     controllers = mace_run_controllers(config, subject) if config.full_body else None
     state_warnings = []
     if config.states:

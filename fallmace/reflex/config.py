@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from fallmace.config import FallCostConfig, RandomFallsConfig, RunConfig, RunFields, _check
+from fallmace.config import FallCostConfig, PhysicsConfig, RandomFallsConfig, RunConfig, RunFields, _check
 from fallmace.deploy.reflex import TRIGGERS, stance_triggers
 
 
@@ -62,6 +62,8 @@ class ReflexConfig:
     """A candidate's cost beyond its falls' mean max impulse (its tumbles, head peaks, head contact and pitch)."""
     duration_s: float = 1.5
     """Length of each fall from the push's start (s), as eval.py --full-body's."""
+    physics: PhysicsConfig = PhysicsConfig()
+    """The simulator of the search's falls (MJX's backend, time step, solver iterations; docs/body.md, "Physics")."""
     random: RandomFallsConfig = RandomFallsConfig()
     """The randomised falls (as eval.py --full-body --random-falls draws them)."""
     seed: int = 0

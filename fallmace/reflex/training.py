@@ -14,12 +14,13 @@ it beside Unplanned. ``--preset cpu`` is a real run on a CPU's cores,
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import pathlib
 
 import numpy as np
 
-from fallmace.config import FALL_COST_FIELDS, migrate_run_fields, nest_fields
+from fallmace.config import FALL_COST_FIELDS, PhysicsConfig, migrate_run_fields, nest_fields
 from fallmace.infra.run import RunDirectory, RunSpec
 from fallmace.reflex.config import REFLEX_PRESETS, ReflexConfig
 
@@ -34,12 +35,13 @@ def migrate_reflex(data: dict) -> dict:
 REFLEX_RUN = RunSpec(kind="reflex", config_cls=ReflexConfig, command=PROG,
                      volatile=("run",), resumable=("iterations",),
                      added_later=tuple((f"cost.{k}", getattr(ReflexConfig().cost, k)) for k in FALL_COST_FIELDS)
-                     + (("run.resume", ""), ("run.cache_dir", "")), migrate=migrate_reflex)
+                     + (("run.resume", ""), ("run.cache_dir", ""), ("physics", dataclasses.asdict(PhysicsConfig()))),
+                     migrate=migrate_reflex)
 """A reflex search's lifecycle (``infra.run``): ``--resume`` may change only ``--iterations``."""
 
 
 @functools.lru_cache(maxsize=4)
-def scene_and_kinematics(robot: str):
+def scene_and_kinematics(robot: str, physics: PhysicsConfig | None = None):
     """One scene (and IK) per robot in a process. The rollouts are jitted with the scene as a static argument, hashed
     by identity: a second search in the same process (a resume, a merge) then reuses the compiled rollouts instead of
     compiling, or reading back from the persistent cache, a second copy of each."""
@@ -47,7 +49,7 @@ def scene_and_kinematics(robot: str):
     from fallmace.body.scene import make_scene
     from fallmace.model.robot import load_robot
 
-    scene = make_scene(load_robot(robot))
+    scene = make_scene(load_robot(robot), physics)
     return scene, ik.make_kinematics(scene)
 
 
@@ -60,7 +62,7 @@ def run_reflex(cfg: ReflexConfig, run: RunDirectory, log=print) -> dict:
     from fallmace.infra.plots import reflex_curve
     from fallmace.reflex import controller, search
 
-    scene, kin = scene_and_kinematics(cfg.robot)
+    scene, kin = scene_and_kinematics(cfg.robot, cfg.physics)
     n_st, n_gr = len(scene.spec.stances), kin.lo.shape[0]
     state, prior_s = search.start_state(cfg, n_st, n_gr, scene), 0.0
     if run.resumed:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
-from fallmace.config import FallCostConfig, RandomFallsConfig, RunConfig, RunFields, _check
+from fallmace.config import FallCostConfig, PhysicsConfig, RandomFallsConfig, RunConfig, RunFields, _check
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +36,8 @@ class EnvConfig:
     """The episode ends once every joint moves slower than this after the push (rad/s, m/s): the fall is over."""
     random: RandomFallsConfig = RandomFallsConfig()
     """The starts (``falls.random_starts``); ``random.push_angle_max`` pi: pushes from any horizontal direction."""
+    physics: PhysicsConfig = PhysicsConfig()
+    """The simulator (MJX's backend, time step, solver iterations; docs/body.md, "Physics")."""
 
     def __post_init__(self):
         n = type(self).__name__

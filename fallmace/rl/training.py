@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from fallmace.body.scene import make_scene
-from fallmace.config import FALL_COST_FIELDS, FallCostConfig, migrate_run_fields, nest_fields
+from fallmace.config import FALL_COST_FIELDS, FallCostConfig, PhysicsConfig, migrate_run_fields, nest_fields
 from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT, JointPolicy
 from fallmace.infra.checkpoint import CheckpointError, read_checkpoint, restore
 from fallmace.infra.export_format import export_writer
@@ -36,7 +36,9 @@ __all__ = ["CHECKPOINT", "EXPORT", "METRICS", "PPO_RUN", "export", "initial_stat
 
 
 def make_env(cfg: PPOConfig) -> FallEnv:
-    return FallEnv(make_scene(load_robot(cfg.robot)), cfg.env)
+    scene = make_scene(load_robot(cfg.robot), cfg.env.physics)
+    scene.check_batch(max(cfg.num_envs, cfg.num_eval_envs))
+    return FallEnv(scene, cfg.env)
 
 
 def export(path: pathlib.Path, env: FallEnv, params, obs_clip: float | None = jaxppo.OBS_CLIP) -> None:
@@ -75,7 +77,7 @@ PPO_RUN = RunSpec(
     volatile=("run", "init_from"),
     added_later=tuple((f"env.cost.{k}", getattr(FallCostConfig(), k)) for k in FALL_COST_FIELDS)
     + (("env.filter_tau", EnvConfig().filter_tau), ("value_warmup_steps", PPOConfig().value_warmup_steps),
-       ("run.resume", "")),
+       ("run.resume", ""), ("env.physics", dataclasses.asdict(PhysicsConfig()))),
     migrate=migrate_ppo)
 """A PPO run's lifecycle (``infra.run``). Its identity leaves out ``init_from`` (a resume goes on from its own
 checkpoint) and the fields added after runs were made, at their defaults. A resume changes nothing: the evaluation
