@@ -1,7 +1,8 @@
 """The fall environment's throughput (control steps per second of ``FallEnv.step``, batched, random actions) and
 PPO's training throughput (``jaxppo.Trainer``: control steps per second of whole updates, rollout and SGD).
 
-    python benchmarks/rl.py [--batches 64] [--steps 10] [--preset quick|cpu|gpu] [--ppo-updates 3] [--out FILE.json]
+    python benchmarks/rl.py [--batches 64] [--steps 10] [--preset quick|cpu|gpu] [--ppo-updates 3] [--impls jax warp]
+        [--out FILE.json]
 
 For each batch size: ``reset`` (timed apart, compile included: it runs the push
 phase) and ``--steps`` control steps in one jitted ``lax.scan`` under random
@@ -10,7 +11,8 @@ step is ``substeps`` physics steps (40 at the quick preset's 25 Hz, 20 at the
 default 50 Hz); physics steps per second are reported beside. With ``--ppo-updates N``, for each
 batch size the preset's PPO at ``num_envs`` = batch (``batch_size`` = batch,
 ``num_minibatches`` 4: four segments of ``unroll_length`` per fall and update)
-runs one update (compile) and then N, timed.
+runs one update (compile) and then N, timed. ``--impls``: each row on each of MJX's
+backends (``PhysicsConfig.impl``), the preset's environment otherwise unchanged.
 """
 
 from __future__ import annotations
@@ -50,12 +52,16 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--preset", choices=list(PPO_PRESETS), default="quick")
     ap.add_argument("--ppo-updates", type=int, default=0, help="timed PPO updates per batch size (0: none)")
+    ap.add_argument("--impls", nargs="+", default=["jax"], choices=["jax", "warp"], help="MJX's backends to time")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
-    env = make_env(PPO_PRESETS[args.preset][1])
     rows = []
-    for b in args.batches:
+    for impl, b in [(impl, b) for impl in args.impls for b in args.batches]:
+        preset = PPO_PRESETS[args.preset][1]
+        physics = dataclasses.replace(preset.env.physics, impl=impl, max_worlds=max(args.batches))
+        preset = dataclasses.replace(preset, env=dataclasses.replace(preset.env, physics=physics))
+        env = make_env(dataclasses.replace(preset, num_envs=b, num_eval_envs=min(preset.num_eval_envs, b)))
         reset = jax.jit(jax.vmap(env.reset))
 
         @jax.jit
@@ -79,17 +85,22 @@ def main() -> None:
             walls.append(time.perf_counter() - t0)
         wall = min(walls)
         sps = b * args.steps / wall
-        row = {"batch": b, "control_steps": args.steps, "substeps": env.substeps, "wall_s": wall, "env_steps_per_s": sps,
-               "physics_steps_per_s": sps * env.substeps, "reset_s_with_compile": reset_s, "first_call_s": first}
-        print(f"batch {b:6d}: {sps:10.0f} env steps/s ({sps * env.substeps:12.0f} physics steps/s); "
+        row = {"impl": impl, "batch": b, "control_steps": args.steps, "substeps": env.substeps, "wall_s": wall,
+               "env_steps_per_s": sps, "physics_steps_per_s": sps * env.substeps, "reset_s_with_compile": reset_s,
+               "first_call_s": first}
+        print(f"{impl:5s} batch {b:6d}: {sps:10.0f} env steps/s ({sps * env.substeps:12.0f} physics steps/s); "
               f"reset {reset_s:.1f} s, first call {first:.1f} s (compile)", flush=True)
         if args.ppo_updates:
-            row |= ppo_throughput(env, dataclasses.replace(PPO_PRESETS[args.preset][1], num_envs=b, batch_size=b,
-                                                           num_minibatches=4), args.ppo_updates)
-            print(f"batch {b:6d}: PPO {row['ppo_env_steps_per_s']:10.0f} env steps/s of training "
+            row |= ppo_throughput(env, dataclasses.replace(preset, num_envs=b, batch_size=b, num_minibatches=4),
+                                  args.ppo_updates)
+            print(f"{impl:5s} batch {b:6d}: PPO {row['ppo_env_steps_per_s']:10.0f} env steps/s of training "
                   f"({row['ppo_update_s']:.2f} s per update of {row['ppo_steps_per_update']} steps; first "
                   f"{row['ppo_first_update_s']:.1f} s)", flush=True)
         rows.append(row)
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump({"device": jax.devices()[0].device_kind, "preset": args.preset, "rows": rows,
+                           "control_hz": env.config.control_hz}, f, indent=2)
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"device": jax.devices()[0].device_kind, "preset": args.preset, "rows": rows,

@@ -72,8 +72,9 @@ class Scene:
             return mjx.make_data(self.mjx_model)
         if "_warp_data" not in self.__dict__:
             n = self.floor_sensors.contacts_per_world
-            data = mjx.make_data(self.mj_model, impl="warp", naconmax=n * self.physics.max_worlds,
-                                 njmax=constraint_rows_per_world(self.mj_model, n))
+            with jax.ensure_compile_time_eval():  # concrete arrays, also when first asked for inside a trace
+                data = mjx.make_data(self.mj_model, impl="warp", naconmax=n * self.physics.max_worlds,
+                                     njmax=constraint_rows_per_world(self.mj_model, n))
             object.__setattr__(self, "_warp_data", data)
         return self.__dict__["_warp_data"]
 
@@ -118,7 +119,7 @@ def make_scene(spec: RobotSpec, physics: PhysicsConfig | None = None) -> Scene:
     if len(free) != 1:
         raise ValueError(f"the MJCF must have one free joint (the floating torso); it has {len(free)}")
     kin_model = mjx.put_model(m)
-    sim_model = kin_model if physics.impl == "jax" else mjx.put_model(m, impl="warp")
+    sim_model = kin_model if physics.impl == "jax" else quiet_iteration_limits(mjx.put_model(m, impl="warp"))
     sensors = floor_sensors(m, geom_part)
     return Scene(spec=spec, mj_model=m, mjx_model=sim_model, kin_model=kin_model, physics=physics,
                  floor_sensors=sensors, geom_part=geom_part, part_sites=part_sites,
@@ -127,6 +128,16 @@ def make_scene(spec: RobotSpec, physics: PhysicsConfig | None = None) -> Scene:
                  stance_qpos=np.asarray(m.key_qpos[keys]), stance_ctrl=np.asarray(m.key_ctrl[keys]),
                  mass=float(m.body_mass.sum()), forward=np.asarray(spec.forward), up=np.asarray(spec.up),
                  dt=float(m.opt.timestep))
+
+
+def quiet_iteration_limits(model: mjx.Model) -> mjx.Model:
+    """A Warp model that does not print when the solver stops at its iteration limit: the MJCF's 4 iterations are a
+    chosen budget (CPU MuJoCo stops there as silently), while buffer overflows still print."""
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    impl = model.opt._impl
+    quiet = int(impl.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    return model.replace(opt=model.opt.replace(_impl=impl.replace(warn_overflow=quiet)))
 
 
 def push_direction(scene: Scene, angle) -> jax.Array:

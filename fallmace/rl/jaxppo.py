@@ -189,8 +189,22 @@ def first_episode(dones):
     return np.cumsum(np.concatenate([np.zeros_like(dones[:1]), dones[:-1]]), axis=0) == 0
 
 
+def _tree_take(tree, idx):
+    """Entries ``idx`` of a batch ``tree`` (its ``obs`` has the batch's leading axis); a leaf without that axis (MJX
+    Warp's shared contact buffers) is kept as it is."""
+    n = tree.obs.shape[0]
+    return jax.tree.map(lambda x: x[idx] if x.shape[:1] == (n,) else x, tree)
+
+
 def _tree_where(mask, a, b):
-    return jax.tree.map(lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), a, b)
+    """``a`` where ``mask`` (n,), else ``b``, leaf by leaf over the leading (env) axis; a leaf without that axis (MJX
+    Warp's contact buffers, shared by all worlds and rebuilt every step) is ``b``'s."""
+    def pick(x, y):
+        if x.shape[:1] != mask.shape:
+            return y
+        return jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y)
+
+    return jax.tree.map(pick, a, b)
 
 
 class Trainer:
@@ -209,7 +223,9 @@ class Trainer:
         self.horizon = cfg.batch_size * cfg.num_minibatches // cfg.num_envs * cfg.unroll_length
         """Control steps per update and environment (Brax's batch layout)."""
         self.steps_per_update = self.horizon * cfg.num_envs
-        self.chunk = CPU_CHUNK if jax.default_backend() == "cpu" else None
+        # Warp's worlds share their contact buffers, which a lax.map over chunks cannot split: one vmap for it.
+        warp = getattr(getattr(env, "scene", None), "impl", "jax") == "warp"  # any Brax-shaped env trains too
+        self.chunk = CPU_CHUNK if jax.default_backend() == "cpu" and not warp else None
         self.step_batch = batched(env.step, self.chunk)
         self.reset = jax.jit(batched(env.reset, self.chunk))
         self.collect = jax.jit(self._collect)
@@ -259,7 +275,7 @@ class Trainer:
             loc, scale = gaussian(self.policy_net, ts.policy, normalize(ts.normalizer, state.obs))
             u = loc + explore * scale * jax.random.normal(k_act, loc.shape)
             nxt = self.step_batch(state, jnp.tanh(u))
-            fresh = jax.tree.map(lambda p: p[jax.random.randint(k_pick, (n,), 0, p.shape[0])], pool)
+            fresh = _tree_take(pool, jax.random.randint(k_pick, (n,), 0, pool.obs.shape[0]))
             done = nxt.done > 0
             out = (state.obs, u, log_prob(u, loc, scale), nxt.reward, done.astype(jnp.float32), nxt.metrics)
             return _tree_where(done, fresh, nxt), out
