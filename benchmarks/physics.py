@@ -3,7 +3,8 @@
     python benchmarks/physics.py [--robots bioloidgp op3] [--impls jax warp] [--batches 1024 8192] [--steps 500]
         [--metrics-falls 1000] [--variants jax:0.001 warp:0.001 jax:0.002 warp:0.002] [--out FILE.json]
 
-Throughput (per robot, backend and batch): pushed Unplanned falls (the scene, the
+Throughput (per robot, simulator and batch; ``--impls`` as the variants, e.g. ``jax
+warp jax:0.002 jax:0.001:2``): pushed Unplanned falls (the scene, the
 floor-force readout and the impulse metric at every step; ``falls.max_window_impulses``),
 ``--steps`` physics steps in one jitted ``lax.scan`` vmapped over the batch, after
 the push phase; timed twice, the first call compiling (``compile_s`` is the
@@ -13,9 +14,10 @@ Metrics (``--metrics-falls N``, BioloidGP): one batch of the sweep (every stance
 pushes of 1..8 N for 0.1 s), the 2017 cases and N randomised falls
 (``falls.random_starts``, seed 2018, the evaluation's set), all Unplanned, each
 start's pose held until the longest push ends; for each variant (backend:time
-step[:iterations]) the mean max impulse, head peak and tumbles, each fall's
-figures against the first variant's and against CPU MuJoCo (float64, the first
-``--cpu-falls`` falls) and the wall time of the whole batch after its compile.
+step[:iterations], the backend ``jax/mujoco`` for JAX with ``PhysicsConfig.mujoco_implicit``)
+the mean max impulse, head peak and tumbles, each fall's figures against the first
+variant's and against CPU MuJoCo (float64, the first ``--cpu-falls`` falls) and the wall
+time of the whole batch after its compile.
 """
 
 from __future__ import annotations
@@ -44,10 +46,11 @@ def _timed(fn, *args):
     return out, time.perf_counter() - t0
 
 
-def throughput(robot: str, impl: str, batches: list[int], steps: int) -> list[dict]:
-    """Physics steps per second of pushed Unplanned falls of ``robot`` on ``impl`` at each batch size."""
+def throughput(robot: str, variant: str, batches: list[int], steps: int) -> list[dict]:
+    """Physics steps per second of pushed Unplanned falls of ``robot`` on ``variant`` (``parse_variant``) at each batch
+    size, and the simulated seconds per second."""
     spec = load_robot(robot)
-    scene = make_scene(spec, PhysicsConfig(impl=impl, max_worlds=max(batches)))
+    scene = make_scene(spec, dataclasses.replace(parse_variant(variant), max_worlds=max(batches)))
     rng = np.random.default_rng(0)
     rows = []
     for b in batches:
@@ -60,10 +63,11 @@ def throughput(robot: str, impl: str, batches: list[int], steps: int) -> list[di
         fn = lambda s, t: falls.max_window_impulses(scene, rollout.unplanned, s, t, steps)  # noqa: E731
         _, first = _timed(fn, sims, targets)
         _, again = _timed(fn, sims, targets)
-        row = {"robot": robot, "impl": impl, "batch": b, "steps": steps, "first_call_s": first,
-               "compile_s": first - again, "run_s": again, "steps_per_s": b * steps / again,
+        row = {"robot": robot, "variant": variant, "physics": dataclasses.asdict(scene.physics), "batch": b,
+               "steps": steps, "first_call_s": first, "compile_s": first - again, "run_s": again,
+               "steps_per_s": b * steps / again, "simulated_s_per_s": b * steps * scene.dt / again,
                "push_phase_s_with_compile": push_s}
-        print(f"{robot:10s} {impl:5s} batch {b:6d}: {row['steps_per_s']:12,.0f} physics steps/s "
+        print(f"{robot:10s} {variant:12s} batch {b:6d}: {row['steps_per_s']:12,.0f} physics steps/s "
               f"(compile {row['compile_s']:.1f} s; push phase {push_s:.1f} s with its compile)", flush=True)
         rows.append(row)
     return rows
@@ -90,11 +94,14 @@ def metric_starts(scene, n_random: int, seed: int) -> tuple[falls.Starts, dict]:
 
 
 def parse_variant(text: str) -> PhysicsConfig:
-    """``impl:timestep[:iterations]`` -> ``PhysicsConfig``."""
+    """``backend[:time step[:iterations]]`` -> ``PhysicsConfig``; the backend ``jax/mujoco`` is JAX with
+    ``mujoco_implicit``."""
     parts = text.split(":")
     impl, dt = parts[0], float(parts[1]) if len(parts) > 1 else 0.0
     it = int(parts[2]) if len(parts) > 2 else 0
-    return PhysicsConfig(impl=impl, timestep=dt, iterations=it)
+    mujoco_implicit = impl == "jax/mujoco"
+    return PhysicsConfig(impl="jax" if mujoco_implicit else impl, timestep=dt, iterations=it,
+                         mujoco_implicit=mujoco_implicit)
 
 
 def metrics(robot: str, variants: list[str], n_random: int, cpu_falls: int) -> dict:
@@ -162,7 +169,8 @@ def metrics(robot: str, variants: list[str], n_random: int, cpu_falls: int) -> d
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--robots", nargs="+", default=["bioloidgp"])
-    ap.add_argument("--impls", nargs="+", default=["jax"], choices=["jax", "warp"])
+    ap.add_argument("--impls", nargs="+", default=["jax"],
+                    help="the throughput rows' simulators: backend[:time step[:solver iterations]] (jax, warp:0.002, ...)")
     ap.add_argument("--batches", type=int, nargs="+", default=[64])
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--metrics-falls", type=int, default=-1, help="randomised falls of the metrics batch (-1: no metrics)")

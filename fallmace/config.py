@@ -369,6 +369,10 @@ class PhysicsConfig:
     max_worlds: int = 16384
     """Warp only: the largest batch one rollout runs; its contact buffers (shared by all worlds) are sized for this many
     falls with every floor contact at once."""
+    mujoco_implicit: bool = False
+    """JAX only: integrate ``implicitfast`` as MuJoCo (and Warp) do, leaving a force-clamped actuator's velocity gain
+    out of the implicit damping. MJX's JAX step keeps it, which damps the saturated servos and makes the falls about
+    6% softer than MuJoCo's (docs/body.md, "MJX against CPU MuJoCo"); off keeps the figures of the runs made so far."""
 
     def __post_init__(self):
         if self.impl not in get_args(Impl):

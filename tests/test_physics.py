@@ -152,3 +152,38 @@ def test_jax_and_warp_falls_agree_where_mjx_jax_integrates_as_mujoco(spec, tmp_p
           for impl in ("jax", "warp")}
     np.testing.assert_allclose(on["warp"].max_window_impulse, on["jax"].max_window_impulse, rtol=0.02)
     np.testing.assert_allclose(on["warp"].peak_accel_g, on["jax"].peak_accel_g, rtol=0.03)
+
+
+def test_mujoco_implicit_step_is_mj_steps_where_mjx_jax_is_not(scene):
+    """From a fall's state with servos at their torque limit, one step of ``physics.implicitfast_step`` gives CPU
+    MuJoCo's velocities (float32 against float64), where ``mjx.step`` gives others: it keeps the clamped servos'
+    velocity gain in the implicit damping."""
+    from mujoco import mjx
+
+    from fallmace.body.physics import implicitfast_step
+
+    m = scene.mj_model
+    d = _fallen_state(m, scene, 450)
+    assert np.any(np.isclose(np.abs(d.actuator_force), 0.75)), "some servo at its torque limit"
+    md = mjx.put_data(m, d)
+    ours = jax.jit(implicitfast_step)(scene.mjx_model, md)
+    theirs = jax.jit(mjx.step)(scene.mjx_model, md)
+    mujoco.mj_step(m, d)
+    np.testing.assert_allclose(np.asarray(ours.qvel), d.qvel, atol=2e-3)
+    assert np.abs(np.asarray(theirs.qvel) - d.qvel).max() > 10 * np.abs(np.asarray(ours.qvel) - d.qvel).max()
+
+
+@pytest.mark.slow
+def test_mujoco_implicit_falls_are_cpu_mujocos(spec):
+    """The 2017 cases and a sweep on the JAX backend with ``mujoco_implicit``: max impulses within 2% of CPU
+    MuJoCo's, head peaks within 3%."""
+    from fallmace.evaluation.full_body_report import robot_cases
+
+    cases = robot_cases(spec)
+    stance = np.asarray([spec.stance_index(s) for s, _ in cases] + [0, 1, 2, 0, 1, 2], np.int32)
+    push = np.asarray([f for _, f in cases] + [2.0, 4.0, 7.0, 8.0, 1.0, 3.0], np.float32)
+    scene = make_scene(spec, PhysicsConfig(mujoco_implicit=True))
+    got = _falls(scene, stance, push)
+    ref = [reference.cpu_fall(scene, int(s), float(p), duration_s=1.5) for s, p in zip(stance, push)]
+    np.testing.assert_allclose(got.max_window_impulse, [r["max_window_impulse"] for r in ref], rtol=0.02)
+    np.testing.assert_allclose(got.peak_accel_g, [r["peak_accel_g"] for r in ref], rtol=0.03)

@@ -17,8 +17,11 @@ from __future__ import annotations
 import dataclasses
 import pathlib
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import mjx
 
 from fallmace.config import PhysicsConfig
 
@@ -130,3 +133,35 @@ def constraint_rows_per_world(model: mujoco.MjModel, contacts: int) -> int:
     joint, equality and friction-loss rows), rounded up to a multiple of 16."""
     rows = 4 * contacts + int(model.jnt_limited.sum()) + 6 * model.neq + int((model.dof_frictionloss > 0).sum())
     return int(-(-rows // 16) * 16)
+
+
+def step(physics: PhysicsConfig, m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """One physics step (``mjx.step``), or with ``physics.mujoco_implicit`` on the JAX backend MuJoCo's implicitfast
+    step (``implicitfast_step``)."""
+    if physics.mujoco_implicit and physics.impl == "jax" and m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
+        return implicitfast_step(m, d)
+    return mjx.step(m, d)
+
+
+def implicitfast_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """MJX-JAX's ``implicitfast`` step as MuJoCo takes it: the smooth forces' velocity derivative without the
+    velocity gain of an actuator whose force sits at its ``forcerange`` (MuJoCo's ``mjd_actuator_vel``: "skip if force
+    is clamped"), then MJX's own solve and position update (``mjx._src.forward.implicit``, pinned mujoco-mjx 3.17.0).
+    """
+    from mujoco.mjx._src import derivative, support
+    from mujoco.mjx._src.forward import _advance
+
+    d = mjx.forward(m, d)
+    qderiv = derivative.deriv_smooth_vel(m, d)
+    affine_bias = m.actuator_biastype == mujoco.mjtBias.mjBIAS_AFFINE
+    affine_gain = m.actuator_gaintype == mujoco.mjtGain.mjGAIN_AFFINE
+    ctrl = d.ctrl.at[m.actuator_dyntype != mujoco.mjtDyn.mjDYN_NONE].set(d.act)
+    vel = m.actuator_biasprm[:, 2] * affine_bias + m.actuator_gainprm[:, 2] * affine_gain * ctrl
+    lo, hi = m.actuator_forcerange[:, 0], m.actuator_forcerange[:, 1]
+    clamped = m.actuator_forcelimited & ((d.actuator_force <= lo) | (d.actuator_force >= hi))
+    moment = d._impl.actuator_moment
+    qderiv = qderiv - moment.T @ (moment * jnp.where(clamped, vel, 0.0)[:, None])
+    qm = support.full_m(m, d) if support.is_sparse(m) else d._impl.M
+    qh, _ = jax.scipy.linalg.cho_factor(qm - m.opt.timestep * qderiv)
+    qacc = jax.scipy.linalg.cho_solve((qh, False), d.qfrc_smooth + d.qfrc_constraint)
+    return _advance(m, d, d.act_dot, qacc)

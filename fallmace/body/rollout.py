@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
-from fallmace.body import contacts, events
+from fallmace.body import contacts, events, physics
 from fallmace.body.projection import project
 from fallmace.body.scene import Scene, push_direction, push_wrench
 
@@ -112,7 +112,7 @@ def step(scene: Scene, sim: FallSim, targets, log_contacts: bool = True) -> Fall
     m, d = scene.mjx_model, sim.data
     pushing = d.time < sim.push_s
     xfrc = jnp.where(pushing, push_wrench(scene, d, sim.push, sim.push_offset, sim.push_dir), 0.0)
-    d = mjx.step(m, d.replace(ctrl=targets, xfrc_applied=xfrc))
+    d = physics.step(scene.physics, m, d.replace(ctrl=targets, xfrc_applied=xfrc))
     forces = contacts.part_forces(scene, d)
     meter = contacts.meter_update(sim.meter, forces, scene.mass, GRAVITY, scene.dt)
     touch = forces > TOUCH_N

@@ -133,7 +133,10 @@ def make_scene(spec: RobotSpec, physics: PhysicsConfig | None = None) -> Scene:
 def quiet_iteration_limits(model: mjx.Model) -> mjx.Model:
     """A Warp model that does not print when the solver stops at its iteration limit: the MJCF's 4 iterations are a
     chosen budget (CPU MuJoCo stops there as silently), while buffer overflows still print."""
+    import warp
     from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    warp.config.quiet = True  # no line per kernel module loaded (hundreds per rollout compiled)
 
     impl = model.opt._impl
     quiet = int(impl.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
