@@ -119,6 +119,10 @@ def make_scene(spec: RobotSpec, physics: PhysicsConfig | None = None) -> Scene:
     if len(free) != 1:
         raise ValueError(f"the MJCF must have one free joint (the floating torso); it has {len(free)}")
     kin_model = mjx.put_model(m)
+    if physics.impl == "warp":
+        import warp
+
+        warp.config.log_level = warp.LOG_WARNING  # no line per kernel module loaded (hundreds per rollout compiled)
     sim_model = kin_model if physics.impl == "jax" else quiet_iteration_limits(mjx.put_model(m, impl="warp"))
     sensors = floor_sensors(m, geom_part)
     return Scene(spec=spec, mj_model=m, mjx_model=sim_model, kin_model=kin_model, physics=physics,
@@ -133,10 +137,7 @@ def make_scene(spec: RobotSpec, physics: PhysicsConfig | None = None) -> Scene:
 def quiet_iteration_limits(model: mjx.Model) -> mjx.Model:
     """A Warp model that does not print when the solver stops at its iteration limit: the MJCF's 4 iterations are a
     chosen budget (CPU MuJoCo stops there as silently), while buffer overflows still print."""
-    import warp
     from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
-
-    warp.config.quiet = True  # no line per kernel module loaded (hundreds per rollout compiled)
 
     impl = model.opt._impl
     quiet = int(impl.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
