@@ -110,15 +110,13 @@ def metrics(robot: str, variants: list[str], n_random: int, cpu_falls: int) -> d
     hold_s = RandomFallsConfig().push_s_max
     out, first = {"variants": {}}, None
     ref_cpu = None
+    start, where = metric_starts(make_scene(spec), n_random, paper.TEST_SEED)  # the same starts for every variant
+    n = len(start.stance)
+    dev = jax.tree.map(jnp.asarray, start)
     for v in variants:
-        physics = parse_variant(v)
-        scene = make_scene(spec, physics)
-        start, where = metric_starts(scene, n_random, paper.TEST_SEED)
-        n = len(start.stance)
-        scene = make_scene(spec, dataclasses.replace(physics, max_worlds=n))
-        dev = jax.tree.map(jnp.asarray, start)
+        scene = make_scene(spec, dataclasses.replace(parse_variant(v), max_worlds=n))
 
-        def run(dev=dev, scene=scene):
+        def run(scene=scene):
             sims, _ = falls.push_starts(scene, dev, hold_s)
             summary, _ = falls.unplanned_falls(scene, sims)
             return summary
@@ -126,7 +124,7 @@ def metrics(robot: str, variants: list[str], n_random: int, cpu_falls: int) -> d
         summary, first_s = _timed(run)
         summary, wall = _timed(run)
         s = jax.tree.map(np.asarray, summary)
-        figures = {"impulse": s.max_window_impulse, "head_g": s.peak_accel_g, "tumbled": s.max_torso_pitch > np.pi}
+        figures = {"impulse": s.max_window_impulse, "head_g": s.peak_accel_g, "tumbled": s.tumbled}
         if ref_cpu is None and cpu_falls:
             k = min(cpu_falls, n)
             ref_cpu = [reference.cpu_fall(scene, int(start.stance[i]), float(start.push[i]), float(start.push_s[i]),

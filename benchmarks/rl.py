@@ -57,11 +57,17 @@ def main() -> None:
     args = ap.parse_args()
     prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
     rows = []
+    preset, largest = PPO_PRESETS[args.preset][1], max(args.batches)
+
+    def on(impl: str):
+        """The preset on MJX's backend ``impl``, its Warp buffers sized for the largest batch."""
+        env = dataclasses.replace(preset.env, physics=dataclasses.replace(preset.env.physics, impl=impl,
+                                                                          max_worlds=largest))
+        return dataclasses.replace(preset, env=env, num_envs=largest, num_eval_envs=min(preset.num_eval_envs, largest))
+
+    envs = {impl: make_env(on(impl)) for impl in args.impls}  # one environment (one scene) per backend
     for impl, b in [(impl, b) for impl in args.impls for b in args.batches]:
-        preset = PPO_PRESETS[args.preset][1]
-        physics = dataclasses.replace(preset.env.physics, impl=impl, max_worlds=max(args.batches))
-        preset = dataclasses.replace(preset, env=dataclasses.replace(preset.env, physics=physics))
-        env = make_env(dataclasses.replace(preset, num_envs=b, num_eval_envs=min(preset.num_eval_envs, b)))
+        env = envs[impl]
         reset = jax.jit(jax.vmap(env.reset))
 
         @jax.jit
@@ -91,7 +97,7 @@ def main() -> None:
         print(f"{impl:5s} batch {b:6d}: {sps:10.0f} env steps/s ({sps * env.substeps:12.0f} physics steps/s); "
               f"reset {reset_s:.1f} s, first call {first:.1f} s (compile)", flush=True)
         if args.ppo_updates:
-            row |= ppo_throughput(env, dataclasses.replace(preset, num_envs=b, batch_size=b, num_minibatches=4),
+            row |= ppo_throughput(env, dataclasses.replace(on(impl), num_envs=b, batch_size=b, num_minibatches=4),
                                   args.ppo_updates)
             print(f"{impl:5s} batch {b:6d}: PPO {row['ppo_env_steps_per_s']:10.0f} env steps/s of training "
                   f"({row['ppo_update_s']:.2f} s per update of {row['ppo_steps_per_update']} steps; first "

@@ -63,16 +63,12 @@ def prepare_model(mjcf_path: pathlib.Path, physics: PhysicsConfig) -> mujoco.MjM
         if floor < 0:
             raise ValueError(f"{mjcf_path.name} has no geom named {FLOOR_GEOM!r}")
         geoms = [g for g in range(model.ngeom) if collides_with_floor(model, g, floor)]
-        names = []
-        for g in geoms:
-            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"collision_{g}"
-            names.append(name)
-        # Name the unnamed ones on the spec (its geoms compile to the same ids: naming moves nothing).
-        unnamed = {g for g in geoms if not mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g)}
-        if unnamed:
-            by_id = {i: ge for i, ge in enumerate(_geoms_in_compiled_order(spec))}
-            for g in unnamed:
-                by_id[g].name = f"collision_{g}"
+        names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in geoms]
+        if not all(names):  # name the unnamed ones on the spec (its geoms compile to the same ids)
+            in_order = _geoms_in_compiled_order(spec)
+            for i, g in enumerate(geoms):
+                if not names[i]:
+                    names[i] = in_order[g].name = f"collision_{g}"
         for g, name in zip(geoms, names):
             s = spec.add_sensor(name=SENSOR_PREFIX + name, type=mujoco.mjtSensor.mjSENS_CONTACT,
                                 objtype=mujoco.mjtObj.mjOBJ_GEOM, objname=name,

@@ -9,6 +9,7 @@ stances' keyframes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -68,15 +69,14 @@ class Scene:
     def make_data(self) -> mjx.Data:
         """A fresh ``mjx.Data`` of one fall (vmap what uses it for a batch). For Warp its contact buffers hold
         ``physics.max_worlds`` worlds; the template is made once per scene."""
-        if self.impl == "jax":
-            return mjx.make_data(self.mjx_model)
-        if "_warp_data" not in self.__dict__:
-            n = self.floor_sensors.contacts_per_world
-            with jax.ensure_compile_time_eval():  # concrete arrays, also when first asked for inside a trace
-                data = mjx.make_data(self.mj_model, impl="warp", naconmax=n * self.physics.max_worlds,
-                                     njmax=constraint_rows_per_world(self.mj_model, n))
-            object.__setattr__(self, "_warp_data", data)
-        return self.__dict__["_warp_data"]
+        return mjx.make_data(self.mjx_model) if self.impl == "jax" else self._warp_data
+
+    @functools.cached_property
+    def _warp_data(self) -> mjx.Data:
+        n = self.floor_sensors.contacts_per_world
+        with jax.ensure_compile_time_eval():  # concrete arrays, also when first asked for inside a trace
+            return mjx.make_data(self.mj_model, impl="warp", naconmax=n * self.physics.max_worlds,
+                                 njmax=constraint_rows_per_world(self.mj_model, n))
 
     def check_batch(self, n: int) -> None:
         """Refuse a batch of ``n`` falls larger than Warp's contact buffers (``physics.max_worlds``)."""
