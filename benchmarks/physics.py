@@ -14,7 +14,7 @@ Metrics (``--metrics-falls N``, BioloidGP): one batch of the sweep (every stance
 pushes of 1..8 N for 0.1 s), the 2017 cases and N randomised falls
 (``falls.random_starts``, seed 2018, the evaluation's set), all Unplanned, each
 start's pose held until the longest push ends; for each variant (backend:time
-step[:iterations], the backend ``jax/mujoco`` for JAX with ``PhysicsConfig.mujoco_implicit``)
+step[:iterations], the backend ``jax/mjx`` for JAX with MJX's own step, ``PhysicsConfig.mujoco_implicit`` off)
 the mean max impulse, head peak and tumbles, each fall's figures against the first
 variant's and against CPU MuJoCo (float64, the first ``--cpu-falls`` falls) and the wall
 time of the whole batch after its compile.
@@ -94,14 +94,13 @@ def metric_starts(scene, n_random: int, seed: int) -> tuple[falls.Starts, dict]:
 
 
 def parse_variant(text: str) -> PhysicsConfig:
-    """``backend[:time step[:iterations]]`` -> ``PhysicsConfig``; the backend ``jax/mujoco`` is JAX with
-    ``mujoco_implicit``."""
+    """``backend[:time step[:iterations]]`` -> ``PhysicsConfig``; the backend ``jax/mjx`` is JAX with MJX's own step
+    (``mujoco_implicit`` off, the simulator of the runs made before 2026-12-24), ``jax`` and ``jax/mujoco`` JAX with
+    MuJoCo's step (the default)."""
     parts = text.split(":")
     impl, dt = parts[0], float(parts[1]) if len(parts) > 1 else 0.0
     it = int(parts[2]) if len(parts) > 2 else 0
-    mujoco_implicit = impl == "jax/mujoco"
-    return PhysicsConfig(impl="jax" if mujoco_implicit else impl, timestep=dt, iterations=it,
-                         mujoco_implicit=mujoco_implicit)
+    return PhysicsConfig(impl=impl.split("/")[0], timestep=dt, iterations=it, mujoco_implicit=impl != "jax/mjx")
 
 
 def metrics(robot: str, variants: list[str], n_random: int, cpu_falls: int) -> dict:
@@ -167,7 +166,7 @@ def metrics(robot: str, variants: list[str], n_random: int, cpu_falls: int) -> d
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--robots", nargs="+", default=["bioloidgp"])
-    ap.add_argument("--impls", nargs="+", default=["jax"],
+    ap.add_argument("--impls", nargs="*", default=["jax"],
                     help="the throughput rows' simulators: backend[:time step[:solver iterations]] (jax, warp:0.002, ...)")
     ap.add_argument("--batches", type=int, nargs="+", default=[64])
     ap.add_argument("--steps", type=int, default=200)

@@ -349,17 +349,29 @@ PRESETS = {
 """``fallmace train``'s ``--preset`` choices: (description, config)."""
 
 
-Impl = Literal["jax", "warp"]
-"""MJX's backends (``PhysicsConfig.impl``)."""
+Impl = Literal["auto", "jax", "warp"]
+"""MJX's backends (``PhysicsConfig.impl``); ``auto`` picks one for the machine (``auto_impl``)."""
+
+
+def auto_impl() -> str:
+    """The backend ``impl="auto"`` runs on this machine: ``warp`` where JAX's default device is a GPU and warp-lang is
+    installed (4.4x the JAX backend's physics steps/s and 3.7x its PPO env steps/s on an H100, BENCHMARKS.md), else
+    ``jax`` (on the CPU the JAX backend is the faster one)."""
+    import importlib.util
+
+    import jax
+
+    return "warp" if jax.default_backend() == "gpu" and importlib.util.find_spec("warp") is not None else "jax"
 
 
 @dataclasses.dataclass(frozen=True)
 class PhysicsConfig:
     """The simulator of the batched falls (MJX) and its options."""
 
-    impl: Impl = "jax"
-    """MJX's backend: ``jax`` (any device; the default) or ``warp`` (MuJoCo Warp's kernels through MJX, for NVIDIA GPUs;
-    also runs on the CPU; needs the extra ``fallmace[warp]``)."""
+    impl: Impl = "auto"
+    """MJX's backend: ``jax`` (XLA, any device), ``warp`` (MuJoCo Warp's kernels through MJX, for NVIDIA GPUs; also
+    runs on the CPU; needs the extra ``fallmace[warp]``), or ``auto``: Warp on a GPU where it is installed, else JAX
+    (``auto_impl``; a run writes the backend it ran on)."""
     timestep: float = 0.0
     """Physics time step (s); 0 keeps the robot's MJCF (1 ms for both robots shipped)."""
     iterations: int = 0
@@ -369,10 +381,11 @@ class PhysicsConfig:
     max_worlds: int = 16384
     """Warp only: the largest batch one rollout runs; its contact buffers (shared by all worlds) are sized for this many
     falls with every floor contact at once."""
-    mujoco_implicit: bool = False
+    mujoco_implicit: bool = True
     """JAX only: integrate ``implicitfast`` as MuJoCo (and Warp) do, leaving a force-clamped actuator's velocity gain
     out of the implicit damping. MJX's JAX step keeps it, which damps the saturated servos and makes the falls about
-    6% softer than MuJoCo's (docs/body.md, "MJX against CPU MuJoCo"); off keeps the figures of the runs made so far."""
+    6% softer than MuJoCo's (docs/body.md, "MJX against CPU MuJoCo"); off: MJX's own step, the simulator of the runs
+    made before 2026-12-24 (``LEGACY_PHYSICS``)."""
 
     def __post_init__(self):
         if self.impl not in get_args(Impl):
@@ -381,6 +394,31 @@ class PhysicsConfig:
         _check("PhysicsConfig", "iterations", self.iterations, 0, 1000)
         _check("PhysicsConfig", "ls_iterations", self.ls_iterations, 0, 1000)
         _check("PhysicsConfig", "max_worlds", self.max_worlds, 1, 1 << 20)
+
+    def resolved(self) -> PhysicsConfig:
+        """This config with ``auto`` replaced by the backend it runs on here."""
+        return self if self.impl != "auto" else dataclasses.replace(self, impl=auto_impl())
+
+
+LEGACY_PHYSICS = PhysicsConfig(impl="jax", mujoco_implicit=False)
+"""The simulator of every run made before ``PhysicsConfig`` existed: MJX's JAX backend and its own step (a config
+without the field reads it as this)."""
+
+
+def resolve_physics(config):
+    """``config`` (a frozen dataclass) with every ``PhysicsConfig`` in it resolved (``PhysicsConfig.resolved``): what
+    a run writes as its config, so that it names the backend it ran on."""
+    if isinstance(config, PhysicsConfig):
+        return config.resolved()
+    if not dataclasses.is_dataclass(config) or isinstance(config, type):
+        return config
+    changed = {}
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        r = resolve_physics(v)
+        if r is not v:
+            changed[f.name] = r
+    return dataclasses.replace(config, **changed) if changed else config
 
 
 @dataclasses.dataclass(frozen=True)

@@ -13,7 +13,7 @@ from fallmace.body import contacts, falls, reference
 from fallmace.body.physics import SENSOR_PREFIX, floor_sensors, prepare_model
 from fallmace.body.projection import com_and_velocity
 from fallmace.body.scene import make_scene
-from fallmace.config import PhysicsConfig
+from fallmace.config import LEGACY_PHYSICS, PhysicsConfig, resolve_physics
 
 try:
     import warp  # noqa: F401
@@ -29,6 +29,46 @@ needs_warp = pytest.mark.skipif(not WARP, reason="MJX's Warp backend needs warp-
 def test_physics_config_refuses_a_bad_value_by_name(field, value):
     with pytest.raises(ValueError, match=f"PhysicsConfig.{field}"):
         PhysicsConfig(**{field: value})
+
+
+def test_auto_runs_jax_on_the_cpu_and_a_named_backend_stays():
+    assert PhysicsConfig().impl == "auto" and PhysicsConfig().mujoco_implicit
+    assert jax.default_backend() != "cpu" or PhysicsConfig().resolved() == PhysicsConfig(impl="jax")
+    for impl in ("jax", "warp"):
+        assert PhysicsConfig(impl=impl).resolved() == PhysicsConfig(impl=impl)
+
+
+def test_resolve_physics_names_the_backend_of_every_nested_config():
+    from fallmace.reflex.config import ReflexConfig
+    from fallmace.rl.config import PPOConfig
+
+    ppo = PPOConfig()
+    r = resolve_physics(ppo)
+    assert r.env.physics == ppo.env.physics.resolved() and r.env.physics.impl in ("jax", "warp")
+    assert dataclasses.replace(r, env=ppo.env) == ppo  # nothing else changed
+    assert resolve_physics(ReflexConfig()).physics == PhysicsConfig().resolved()
+    named = PPOConfig(env=dataclasses.replace(ppo.env, physics=LEGACY_PHYSICS))
+    assert resolve_physics(named) is named
+
+
+def test_a_run_names_its_backend_and_an_older_run_reads_mjx_step(tmp_path):
+    """A new run writes the backend ``auto`` resolved to; a config.json written before ``PhysicsConfig`` reads as
+    ``LEGACY_PHYSICS`` (MJX's JAX step), so that old runs resume on the simulator they were trained on."""
+    import json
+
+    from fallmace.infra.run import run_command
+    from fallmace.rl.config import PPOConfig, RunConfig
+    from fallmace.rl.training import PPO_RUN
+
+    cfg = PPOConfig(run=RunConfig(out_dir=tmp_path))
+    ran = run_command(PPO_RUN, cfg, tmp_path / "new", lambda run: run.config, "test")
+    assert ran.env.physics == PhysicsConfig().resolved()
+    written = json.loads((tmp_path / "new" / "config.json").read_text())
+    assert written["env"]["physics"]["impl"] == ran.env.physics.impl
+    del written["env"]["physics"]
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "config.json").write_text(json.dumps(written))
+    assert PPO_RUN.read_config(tmp_path / "old").env.physics == LEGACY_PHYSICS
 
 
 def test_prepare_model_applies_the_options_and_adds_a_floor_sensor_per_collision_geom(spec):

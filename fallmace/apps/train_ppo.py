@@ -29,7 +29,7 @@ def main(config: PPOConfig) -> pathlib.Path:
     prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
     r = config.run
     run_dir = pathlib.Path(r.resume) if r.resume else new_run_path(r.out_dir, r.run_name, "ppo-")
-    summary = run_command(PPO_RUN, config, run_dir, lambda run: run_ppo(config, run), PROG)
+    summary = run_command(PPO_RUN, config, run_dir, lambda run: run_ppo(run.config, run), PROG)
     print(f"{summary['env_steps']} environment steps in {summary['train_s']:.0f} s on {summary['device']}; "
           f"evaluation falls' mean max impulse {summary['eval_mean_max_impulse']}")
     print(f"run directory: {run_dir}")

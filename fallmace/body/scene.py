@@ -94,8 +94,8 @@ def _id(model, kind, name: str) -> int:
 
 def make_scene(spec: RobotSpec, physics: PhysicsConfig | None = None) -> Scene:
     """The scene of ``spec``'s MJCF (contact parts from robot.toml; push site, IMU and floor by name) on ``physics``'s
-    backend and options (default: JAX, the MJCF's options)."""
-    physics = PhysicsConfig() if physics is None else physics
+    backend and options (default: ``PhysicsConfig()``, ``auto`` resolved; the MJCF's options)."""
+    physics = (PhysicsConfig() if physics is None else physics).resolved()
     m = prepare_model(spec.mjcf_path, physics)
     geom_part = np.full(m.ngeom, -2, np.int32)
     for g in range(m.ngeom):

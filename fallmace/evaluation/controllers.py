@@ -53,12 +53,10 @@ class Subject:
 
 def subject_of_run(trained, physics=None) -> Subject:
     """The subject of a MACE run (``experiment.TrainedRun``): its robot and the run, simulated with ``physics``
-    (``PhysicsConfig``; default: the JAX backend and the MJCF's options)."""
-    from fallmace.config import PhysicsConfig
-
+    (``PhysicsConfig``; default: ``PhysicsConfig()``, its backend resolved)."""
     exp = trained.experiment
     scene, kin = exp.body.scene, exp.body.kin
-    if physics is not None and physics != PhysicsConfig():
+    if physics is not None and physics.resolved() != scene.physics:
         from fallmace.body import ik
         from fallmace.body.scene import make_scene
 
@@ -70,7 +68,7 @@ def subject_of_run(trained, physics=None) -> Subject:
 
 def subject_of_robot(robot: str, physics=None) -> Subject:
     """The subject of a run without a MACE run (a PPO policy's, a reflex's): the robot alone, simulated with
-    ``physics`` (``PhysicsConfig``; default: the JAX backend and the MJCF's options)."""
+    ``physics`` (``PhysicsConfig``; default: ``PhysicsConfig()``, its backend resolved)."""
     from fallmace.body import ik
     from fallmace.body.scene import make_scene
     from fallmace.config import ModelConfig

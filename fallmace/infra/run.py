@@ -421,10 +421,13 @@ def new_run_path(out_dir, run_name: str, prefix: str = "") -> pathlib.Path:
 
 
 def run_command(spec: RunSpec, config, path: pathlib.Path, work: Callable, prog: str, log=print):
-    """``work(run)`` in the run directory ``path`` (a resume where the config's resume field says so): a refused directory,
-    config or checkpoint exits with one line; a Ctrl-C, after the checkpoint the loop wrote, exits with 130."""
+    """``work(run)`` in the run directory ``path`` (a resume where the config's resume field says so), ``run.config``
+    the config as it runs (``config.resolve_physics``: the simulator's backend named): a refused directory, config or
+    checkpoint exits with one line; a Ctrl-C, after the checkpoint the loop wrote, exits with 130."""
+    from fallmace.config import resolve_physics
     from fallmace.infra.storage import DirectoryInUse
 
+    config = resolve_physics(config)
     try:
         with RunDirectory(spec, path, config, resume=bool(spec.resume_of(config)), log=log) as run:
             return work(run)

@@ -177,7 +177,7 @@ def merge(cfg: MergeReflexConfig) -> dict:
 def remeasure(config: dict, schedules: list, k: int) -> list[dict]:
     """Per run, the validation figures (``reflex_search.stance_figures``) of its schedule on the validation falls of
     the fallmace reflex ``config`` (a config.json), all runs in one batched rollout."""
-    from fallmace.config import PhysicsConfig, RandomFallsConfig
+    from fallmace.config import LEGACY_PHYSICS, PhysicsConfig, RandomFallsConfig
     from fallmace.infra.cli import from_dict
     from fallmace.reflex import controller as reflex
     from fallmace.reflex import search as reflex_search
@@ -187,7 +187,8 @@ def remeasure(config: dict, schedules: list, k: int) -> list[dict]:
     rcfg = ReflexConfig(robot=config["robot"], seed=config["seed"], eval_falls=config["eval_falls"],
                         duration_s=config["duration_s"],
                         random=from_dict(RandomFallsConfig, config["random"], "config.random"),
-                        physics=from_dict(PhysicsConfig, config.get("physics", {}), "config.physics"))
+                        physics=from_dict(PhysicsConfig, config.get("physics", dataclasses.asdict(LEGACY_PHYSICS)),
+                                          "config.physics"))
     scene, kin = scene_and_kinematics(rcfg.robot, rcfg.physics)
     n_st, n, n_runs = len(scene.spec.stances), rcfg.eval_falls, len(schedules)
     val = reflex_search.validation_falls(scene, rcfg)  # (S x n,) in stance order

@@ -20,7 +20,7 @@ import pathlib
 
 import numpy as np
 
-from fallmace.config import FALL_COST_FIELDS, PhysicsConfig, migrate_run_fields, nest_fields
+from fallmace.config import FALL_COST_FIELDS, LEGACY_PHYSICS, PhysicsConfig, migrate_run_fields, nest_fields
 from fallmace.infra.run import RunDirectory, RunSpec
 from fallmace.reflex.config import REFLEX_PRESETS, ReflexConfig
 
@@ -35,7 +35,7 @@ def migrate_reflex(data: dict) -> dict:
 REFLEX_RUN = RunSpec(kind="reflex", config_cls=ReflexConfig, command=PROG,
                      volatile=("run",), resumable=("iterations",),
                      added_later=tuple((f"cost.{k}", getattr(ReflexConfig().cost, k)) for k in FALL_COST_FIELDS)
-                     + (("run.resume", ""), ("run.cache_dir", ""), ("physics", dataclasses.asdict(PhysicsConfig()))),
+                     + (("run.resume", ""), ("run.cache_dir", ""), ("physics", dataclasses.asdict(LEGACY_PHYSICS))),
                      migrate=migrate_reflex)
 """A reflex search's lifecycle (``infra.run``): ``--resume`` may change only ``--iterations``."""
 
@@ -113,7 +113,7 @@ def main(config: ReflexConfig) -> pathlib.Path:
     prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
     r = config.run
     run_dir = pathlib.Path(r.resume) if r.resume else new_run_path(r.out_dir, r.run_name, "reflex-")
-    summary = run_command(REFLEX_RUN, config, run_dir, lambda run: run_reflex(config, run), PROG)
+    summary = run_command(REFLEX_RUN, config, run_dir, lambda run: run_reflex(run.config, run), PROG)
     change = ", ".join(f"{n} {-r:+.0%}" for n, r in zip(summary["stances"], summary["reduction_vs_unplanned"]))
     print(f"{summary['iterations']} iterations in {summary['search_s']:.0f} s on {summary['device']}; validation mean max "
           f"impulse against Unplanned: {change}")
