@@ -22,6 +22,7 @@ from fallmace.body import events, ik
 from fallmace.body.projection import project
 from fallmace.body.rollout import FallSim
 from fallmace.body.scene import Scene
+from fallmace.infra.batching import where_needed
 from fallmace.learning import mace
 from fallmace.model.abstract import Action, FallModel, FallState, free_phase, phase, stopper_geometry
 
@@ -139,16 +140,21 @@ class Query:
     """The phase's ``abstract.Transition``."""
 
 
-def policy_triangle(scene: Scene, net: mace.MACE, model: FallModel, params, d, contact, key=None, temperature=None,
-                    noise: float = 0.0, rescue: bool = False) -> Query:
-    """The policy's query from a robot state pivoting on ``contact``: greedy, or with ``key`` exploring (Boltzmann
+def policy_query(net: mace.MACE, model: FallModel, params, s: FallState, key=None, temperature=None, noise: float = 0.0,
+                 rescue: bool = False) -> Query:
+    """The policy's query from the projected abstract state ``s``: greedy, or with ``key`` exploring (Boltzmann
     expert choice at ``temperature``, Gaussian action noise of ``noise`` x the range; ``mace.act``)."""
-    s = project(scene, d, contact)
     part, action, _ = mace.act(net, model, params, jax.tree.map(lambda x: x[None], s), key, temperature, noise, rescue)
     part, action = part[0], jax.tree.map(lambda x: x[0], action)
     nxt, tr = phase(model, s, jnp.maximum(part, 0), action)
     return Query(state=s, part=part, action=action.as_array(), triangle=impact_triple(model, s, action),
                  final=tr.done | (part < 0), after=nxt, transition=tr)
+
+
+def policy_triangle(scene: Scene, net: mace.MACE, model: FallModel, params, d, contact, key=None, temperature=None,
+                    noise: float = 0.0, rescue: bool = False) -> Query:
+    """The policy's query from a robot state pivoting on ``contact`` (``policy_query`` of its projection)."""
+    return policy_query(net, model, params, project(scene, d, contact), key, temperature, noise, rescue)
 
 
 @struct.dataclass
@@ -168,12 +174,15 @@ class PolicyInputs:
     settle: str = struct.field(pytree_node=False, default="stance")
     """Where the abstract model ended the fall: ``SETTLE``."""
     rescue: bool = struct.field(pytree_node=False, default=False)
-    """The fallback's rescue search (``mace._rescue``) at the greedy queries. Off by default here: the controller
-    queries at every step of every fall (``vmap`` makes the query's conditionals into selects), and the rescue's
-    grid of every successor's whole box would then run at each step."""
+    """The fallback's rescue search (``mace._rescue``) at the greedy queries (off by default, as the rollouts that
+    made the project's figures ran it)."""
     last_parts: tuple[int, ...] = struct.field(pytree_node=False, default=())
     """Body parts after whose landing no further contact is prepared (the fall is taken as over and the pose
     settles), whatever the abstract model plans beyond them."""
+
+    query_slots: int = struct.field(pytree_node=False, default=16)
+    """Falls of a batch queried together (``infra.batching.where_needed``): at each physics step the policy runs on
+    the falls that need a query only, this many at a time."""
 
     @property
     def explores(self) -> bool:
@@ -186,15 +195,20 @@ def policy_control(scene: Scene, sim: FallSim, cs: TriangleState, inputs: Policy
     the contact just made (its transition is ``done``: the fall stops there), after which the pose is held.
     With ``inputs.temperature`` set it explores (a fresh draw per contact from the state's key)."""
     key = jax.random.fold_in(cs.key, sim.log.n) if inputs.explores else None
-    q = policy_triangle(scene, inputs.net, inputs.model, inputs.params, sim.data, sim.contact, key, inputs.temperature,
-                        inputs.noise, inputs.rescue)
-    first = cs.fresh & is_falling(q.state, inputs.model.gravity)
+    s = project(scene, sim.data, sim.contact)
+    first = cs.fresh & is_falling(s, inputs.model.gravity)
     query = first | (sim.new_contact & ~cs.fresh & ~cs.final)
+
+    def ask(s, key, model, params, temperature):
+        return policy_query(inputs.net, model, params, s, key, temperature, inputs.noise, inputs.rescue)
+
+    # Only the falls that query pay for it (the traced inputs passed, not closed over: ``where_needed``).
+    q = where_needed(query, ask, s, key, inputs.model, inputs.params, inputs.temperature, slots=inputs.query_slots)
     # The query prepares the fall's next contact, the log's next slot.
-    pred = events.predict(cs.pred, query & (q.part >= 0), sim.log.n, q.part, q.after, q.transition, q.state, q.action)
+    pred = events.predict(cs.pred, query & (q.part >= 0), sim.log.n, q.part, q.after, q.transition, s, q.action)
     hold = sim.new_contact & ~cs.fresh & cs.final
     c2 = jnp.where(hold, -1, jnp.where(query, q.part, cs.c2[0]))
-    cs = cs.replace(c1=jnp.where(query, q.state.c1[None], cs.c1), c2=c2[None],
+    cs = cs.replace(c1=jnp.where(query, s.c1[None], cs.c1), c2=c2[None],
                     target=jnp.where(query, q.triangle[None], cs.target), fresh=cs.fresh & ~first,
                     final=jnp.where(query, q.final | jnp.isin(q.part, jnp.asarray(inputs.last_parts, jnp.int32)), cs.final),
                     pred=pred)
