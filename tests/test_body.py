@@ -155,7 +155,8 @@ def test_full_body_tables_from_synthetic_falls():
     inf = np.inf
     s = falls.FallSummary(max_window_impulse=np.array([0.8]), part_window_impulse=np.array([[0.1, 0.6, 0.8, 0.0]]),
                           first_touch=np.array([[inf, 0.3, 0.5, 0.2]]), touching0=np.array([[True, False, False, False]]),
-                          peak_accel_g=np.array([5.0]), max_torso_pitch=np.array([1.9]))
+                          peak_accel_g=np.array([5.0]), max_torso_pitch=np.array([1.9]),
+                          max_torso_tilt=np.array([1.9]))
     assert not s.tumbled[0]
     assert evaluate.sequence_text(names, s, 0) == "hands 0.60 > head 0.80"  # the last bucket (no part) is left out
     rows = [{"stance": st, "controller": c, "max_impulse": j, "head_peak_g": g, "push_N": 3.0, "contacts": "hands 0.50",

@@ -66,7 +66,8 @@ def test_the_cost_adds_the_tumble_the_head_peak_and_the_head_parts_contact():
     summary = falls.FallSummary(max_window_impulse=np.float32([0.5, 0.8]),
                                 part_window_impulse=np.float32([[0.5, 0.0, 0.1], [0.6, 0.3, 0.8]]),
                                 first_touch=np.float32([[0.3, inf, 0.9], [0.3, 0.5, 0.6]]), touching0=None,
-                                peak_accel_g=np.float32([10.0, 20.0]), max_torso_pitch=np.float32([1.5, 3.5]))
+                                peak_accel_g=np.float32([10.0, 20.0]), max_torso_pitch=np.float32([1.5, 3.5]),
+                                max_torso_tilt=np.float32([1.5, 3.5]))
     cfg = rs.ReflexConfig(cost=FallCostConfig(tumble_penalty=1.0, head_weight=0.01, head_contact_weight=2.0))
     np.testing.assert_allclose(rs.cost(summary, cfg, 1), [0.5 + 0.1, 0.8 + 1.0 + 0.2 + 0.6], rtol=1e-6)
     np.testing.assert_allclose(rs.cost(summary, rs.ReflexConfig(), 1), [0.6, 2.0], rtol=1e-6)

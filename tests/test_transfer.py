@@ -57,7 +57,8 @@ def test_transfer_rows_pair_planned_and_measured_contacts():
     pred = jax.tree.map(lambda x: np.asarray(x)[None], pred)
     summary = falls.FallSummary(max_window_impulse=np.array([0.5]), part_window_impulse=np.zeros((1, 4)),
                                 first_touch=np.zeros((1, 4)), touching0=np.zeros((1, 4), bool), peak_accel_g=np.ones(1),
-                                max_torso_pitch=np.array([1.5]), log=log, prediction=pred)
+                                max_torso_pitch=np.array([1.5]), max_torso_tilt=np.array([1.5]), log=log,
+                                prediction=pred)
     rows = transfer.transfer_rows(NAMES, ["one_foot"], np.array([0]), np.array([6.0]), {"policy": summary})
     assert len(rows) == 2
     first, second = rows

@@ -40,7 +40,9 @@ class FallSummary:
     touching0: jax.Array
     peak_accel_g: jax.Array
     max_torso_pitch: jax.Array
-    """The torso's largest pitch (rad, unwrapped; ``rollout.torso_pitch``): past pi the fall went over the head."""
+    """The torso's largest pitch (rad, unwrapped; ``rollout.torso_pitch``): forward, past pi over the head."""
+    max_torso_tilt: jax.Array
+    """The torso's largest tilt (rad; ``rollout.FallSim.max_tilt``): past pi the fall tumbled, in any direction."""
     log: events.ContactLog | None = None
     """The measured contacts (``events.ContactLog``)."""
     prediction: events.Prediction | None = None
@@ -48,15 +50,16 @@ class FallSummary:
 
     @property
     def tumbled(self):
-        """The fall went over the robot's head (``rollout.tumbled``)."""
-        return np.asarray(rollout.tumbled(self.max_torso_pitch))
+        """The fall tumbled: the torso past upside down about any horizontal axis (``rollout.tumbled``)."""
+        return np.asarray(rollout.tumbled(self.max_torso_tilt))
 
 
 def fall_summary(sim: rollout.FallSim, ctrl_state=None) -> FallSummary:
     """The figures of (a batch of) finished full-body falls, with the controller's predictions if it kept any."""
     return FallSummary(max_window_impulse=sim.meter.max_window, part_window_impulse=sim.meter.max_part_window,
                        first_touch=sim.first_touch, touching0=sim.touching0, peak_accel_g=sim.peak_accel_g,
-                       max_torso_pitch=sim.max_pitch, log=sim.log, prediction=getattr(ctrl_state, "pred", None))
+                       max_torso_pitch=sim.max_pitch, max_torso_tilt=sim.max_tilt, log=sim.log,
+                       prediction=getattr(ctrl_state, "pred", None))
 
 
 @struct.dataclass

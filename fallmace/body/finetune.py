@@ -114,13 +114,13 @@ def iteration(setting: Setting, model: FallModel, ts: learner.TrainState, key, s
                           temperature=jnp.float32(lc.temperature_start), noise=lc.action_noise, settle=cfg.settle)
     hold = cfg.random.push_s_max
     sims, cs = policy_rollouts(scene, inputs, start, keys, hold, steps_after(scene, cfg.duration_s, hold))
-    tr = measured_transitions(sims.log, cs.pred, rollout.tumbled(sims.max_pitch), cfg.tumble_impulse)
+    tr = measured_transitions(sims.log, cs.pred, rollout.tumbled(sims.max_tilt), cfg.tumble_impulse)
     real = jnp.arange(size) < n_falls
     new, metrics = learner.update(setting.net, model, lc, mesh, ts, tr.replace(valid=tr.valid & real[None]),
                                   k_critic, k_actor)
     w = real.astype(jnp.float32) / n_falls
     metrics = {"rollout_max_impulse": (w * sims.meter.max_window).sum(),
-               "rollout_tumbles": (w * rollout.tumbled(sims.max_pitch)).sum(),
+               "rollout_tumbles": (w * rollout.tumbled(sims.max_tilt)).sum(),
                "rollout_transitions": (tr.valid & real[None]).sum()} | metrics
     return new, metrics
 

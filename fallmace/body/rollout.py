@@ -55,6 +55,12 @@ class FallSim:
     (0 standing, pi/2 lying face down, pi upside down, past pi over its head)."""
     max_pitch: jax.Array
     """The largest pitch so far (rad)."""
+    tilt: jax.Array
+    """(2,) the torso's tilt vector in the horizontal frame (forward, left): its up axis's angle from the vertical
+    (rad) along the direction it leans, unwrapped through upside down (``tilt_step``): its length passes pi when the
+    torso rotates past upside down about any horizontal axis, forward, backward or sideways."""
+    max_tilt: jax.Array
+    """The largest tilt angle so far (rad; the tilt vector's length): past pi the fall tumbled."""
     log: events.ContactLog
     """Each new contact's part, time, impulse and projected states (``events.ContactLog``)."""
     qpos0: jax.Array
@@ -76,12 +82,35 @@ def unwrap_step(previous, raw):
 
 
 TUMBLE_PITCH = math.pi
-"""A fall tumbled (went over the head) when the torso's pitch passed this: upside down, past the vertical."""
+"""A fall tumbled when the torso turned past this: upside down, past the vertical (``tumbled``)."""
 
 
-def tumbled(max_pitch) -> jax.Array:
-    """Whether a fall went over the robot's head: its torso pitched past upside down (``TUMBLE_PITCH``)."""
-    return jnp.asarray(max_pitch) > TUMBLE_PITCH
+def tilt_step(scene: Scene, d: mjx.Data, previous) -> jax.Array:
+    """(2,) the torso's tilt vector after the step (``FallSim.tilt``), from the last one ``previous`` (2,).
+
+    The torso's up axis u lies at angle a = atan2(|u_h|, u . up) in [0, pi] from the vertical, leaning along the
+    unit horizontal direction e = u_h / |u_h| (u_h: u in the frame (forward, left)). The same orientation of the axis
+    is a e and (a - 2 pi) e; the one nearer the last tilt is kept, so a torso that turns through upside down goes on
+    to a tilt longer than pi (in a forward fall the tilt is (pitch, 0) with the unwrapped pitch). Upright (u_h = 0)
+    the direction is the last one's."""
+    u = d.xmat[scene.torso_body][:, 2]
+    f = jnp.asarray(scene.forward, jnp.float32)
+    up = jnp.asarray(scene.up, jnp.float32)
+    h = jnp.stack([u @ f, u @ jnp.cross(up, f)])
+    norm = jnp.linalg.norm(h)
+    a = jnp.arctan2(norm, u @ up)
+    last = jnp.linalg.norm(previous)
+    e = jnp.where(norm > 1e-6, h / jnp.maximum(norm, 1e-12),
+                  jnp.where(last > 1e-6, previous / jnp.maximum(last, 1e-12), jnp.asarray([1.0, 0.0])))
+    near, far = a * e, (a - 2 * jnp.pi) * e
+    pick = jnp.linalg.norm(near - previous) <= jnp.linalg.norm(far - previous)
+    return jnp.where(pick, near, far)
+
+
+def tumbled(max_tilt) -> jax.Array:
+    """Whether a fall tumbled: its torso turned past upside down about any horizontal axis (``FallSim.max_tilt``
+    past ``TUMBLE_PITCH``): over the head, backward over the back, or rolled over sideways."""
+    return jnp.asarray(max_tilt) > TUMBLE_PITCH
 
 
 def reset(scene: Scene, stance, push, push_s=0.1, qpos=None, ctrl=None, push_offset=None, push_angle=0.0) -> FallSim:
@@ -98,11 +127,13 @@ def reset(scene: Scene, stance, push, push_s=0.1, qpos=None, ctrl=None, push_off
     p = scene.n_parts
     pivot = jnp.asarray([s.contact for s in scene.spec.stances], jnp.int32)[stance]
     pitch = torso_pitch(scene, d)
+    tilt = tilt_step(scene, d, jnp.zeros(2))
     offset = jnp.zeros(3) if push_offset is None else jnp.asarray(push_offset, jnp.float32)
     return FallSim(data=d, meter=contacts.meter_init(p, scene.dt), push=jnp.float32(push), push_s=jnp.float32(push_s),
                    push_offset=offset, push_dir=push_direction(scene, jnp.float32(push_angle)), touching0=forces > TOUCH_N,
                    first_touch=jnp.full(p + 1, jnp.inf), contact=pivot, new_contact=jnp.bool_(False),
-                   peak_accel_g=jnp.float32(0.0), forces=forces, pitch=pitch, max_pitch=pitch, log=events.log_init(),
+                   peak_accel_g=jnp.float32(0.0), forces=forces, pitch=pitch, max_pitch=pitch, tilt=tilt,
+                   max_tilt=jnp.linalg.norm(tilt), log=events.log_init(),
                    qpos0=d.qpos, ctrl0=d.ctrl)
 
 
@@ -128,13 +159,15 @@ def step(scene: Scene, sim: FallSim, targets, log_contacts: bool = True) -> Fall
     contact = jnp.where(new, jnp.argmax(stopper), sim.contact).astype(jnp.int32)
     accel = jnp.linalg.norm(d.sensordata[scene.imu_adr: scene.imu_adr + 3]) / GRAVITY
     pitch = unwrap_step(sim.pitch, torso_pitch(scene, d))
+    tilt = tilt_step(scene, d, sim.tilt)
     log = sim.log
     if log_contacts:
         log = events.log_update(log, new, contact, d.time, meter.ring.sum(), project(scene, d, contact),
                                 contacts.window_steps(scene.dt))
     return sim.replace(data=d, meter=meter, first_touch=first, contact=contact, new_contact=new,
                        peak_accel_g=jnp.maximum(sim.peak_accel_g, accel), forces=forces, pitch=pitch,
-                       max_pitch=jnp.maximum(sim.max_pitch, pitch), log=log)
+                       max_pitch=jnp.maximum(sim.max_pitch, pitch), tilt=tilt,
+                       max_tilt=jnp.maximum(sim.max_tilt, jnp.linalg.norm(tilt)), log=log)
 
 
 Controller = Callable[[Scene, FallSim, object, object], tuple[jax.Array, object]]

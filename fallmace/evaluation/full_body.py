@@ -71,6 +71,7 @@ def scenario_rows(spec, stance, push, results, s0) -> list[dict]:
                                 "max_impulse": float(s.max_window_impulse[i]),
                                 "head_peak_g": float(s.peak_accel_g[i]),
                                 "max_torso_pitch_deg": float(np.degrees(s.max_torso_pitch[i])),
+                                "max_torso_tilt_deg": float(np.degrees(s.max_torso_tilt[i])),
                                 "tumbled": bool(s.tumbled[i]),
                                 "head_contact": head is not None and bool(np.isfinite(s.first_touch[i][head]))})
     return rows

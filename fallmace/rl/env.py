@@ -176,7 +176,7 @@ class FallEnv:
         sim, sent = jax.lax.fori_loop(0, self.substeps, physics_step, (sim, state.info["sent"]))
         finite = jnp.all(jnp.isfinite(sim.data.qpos))
         window, peak = sim.meter.max_window, sim.peak_accel_g
-        tumbled = rollout.tumbled(sim.max_pitch)
+        tumbled = rollout.tumbled(sim.max_tilt)
         head_window = sim.meter.max_part_window[self.scene.spec.part_index("head")]
         info = state.info
         c = cfg.cost
