@@ -500,6 +500,52 @@ class RandomFallsConfig:
         return self
 
 
+@dataclasses.dataclass(frozen=True)
+class DynamicsConfig:
+    """Per-fall perturbations of the robot's dynamics (``body.dynamics``), for training and evaluating against a robot
+    that is not its MJCF. Every range is uniform and drawn per fall; 0 (the default) leaves that part as the MJCF
+    has it. ``ROBUST_DYNAMICS`` holds the ranges of the robustness evaluation."""
+
+    mass: float = 0.0
+    """Each body's mass and inertia scaled by a factor in [1 - mass, 1 + mass] (the whole robot's weight follows)."""
+    torso_com_m: float = 0.0
+    """The torso's centre of mass moved by up to this much along each axis (m)."""
+    friction_min: float = 0.0
+    """Smallest sliding friction coefficient of every contact (0 with friction_max 0: the MJCF's)."""
+    friction_max: float = 0.0
+    """Largest sliding friction coefficient of every contact."""
+    gain: float = 0.0
+    """Each actuator's position gain kp scaled by a factor in [1 - gain, 1 + gain]."""
+    damping: float = 0.0
+    """Each joint's damping scaled by a factor in [1 - damping, 1 + damping]."""
+    armature: float = 0.0
+    """Each joint's armature (reflected rotor inertia) scaled by a factor in [1 - armature, 1 + armature]."""
+    delay_s_max: float = 0.0
+    """The actuators receive every target up to this late (s, whole physics steps; 0: at once)."""
+
+    def __post_init__(self):
+        n = type(self).__name__
+        for f in ("mass", "gain", "damping", "armature"):
+            _check(n, f, getattr(self, f), 0.0, 0.9)
+        _check(n, "torso_com_m", self.torso_com_m, 0.0, 0.1)
+        _check(n, "friction_min", self.friction_min, 0.0, 5.0)
+        _check(n, "friction_max", self.friction_max, self.friction_min, 5.0)
+        if self.friction_max > 0 and self.friction_min <= 0:
+            raise ValueError(f"{n}.friction_min must be > 0 where friction_max is set; got {self.friction_min!r}")
+        _check(n, "delay_s_max", self.delay_s_max, 0.0, 0.2)
+
+    @property
+    def active(self) -> bool:
+        """Whether any part of the dynamics is perturbed."""
+        return self != DynamicsConfig()
+
+
+ROBUST_DYNAMICS = DynamicsConfig(mass=0.15, torso_com_m=0.01, friction_min=0.5, friction_max=1.2, gain=0.25,
+                                 damping=0.3, armature=0.3, delay_s_max=0.02)
+"""The robustness ranges: link masses ±15%, the torso's COM ±1 cm, friction 0.5–1.2, actuator gains ±25%, joint
+damping and armature ±30%, an action delay of 0–20 ms (the ranges of recent learned-falling work; docs/body.md)."""
+
+
 JointFilterFrom = Literal["landing", "onset"]
 """When the joint-space policy's target filter starts (``EvalConfig.joint_filter_from``)."""
 
@@ -569,6 +615,12 @@ class EvalConfig:
     random_seed: int = paper.TEST_SEED
     """Seed of the randomised falls."""
     random: RandomFallsConfig = RandomFallsConfig()
+    dynamics: DynamicsConfig = DynamicsConfig()
+    """Each randomised fall on a robot whose dynamics are perturbed (``body.dynamics``), the same robots for every
+    controller: --dynamics.mass 0.15 and the other ranges one by one, or --robust-dynamics for them all."""
+    robust_dynamics: bool = False
+    """The randomised falls on robots perturbed at ``ROBUST_DYNAMICS``'s ranges (masses ±15%, the torso's COM ±1 cm,
+    friction 0.5–1.2, gains ±25%, damping and armature ±30%, a delay of 0–20 ms); not beside --dynamics.*."""
     settle: Literal["stance", "hold", "arms", "legs"] = "stance"
     """The planning controllers' pose where no contact is being prepared (after DP's plan, or where the abstract
     model ended the policy's fall): back to the starting pose, hold the last IK pose (the 2017 controller), or back
@@ -589,6 +641,11 @@ class EvalConfig:
     """Cache of derived robot tables (default: the cache root, $FALLMACE_CACHE or ~/.cache/fallmace, whose jax/ holds
     JAX's compiled code)."""
 
+    @property
+    def random_dynamics(self) -> DynamicsConfig:
+        """The randomised falls' perturbed dynamics (``robust_dynamics`` or ``dynamics``)."""
+        return ROBUST_DYNAMICS if self.robust_dynamics else self.dynamics
+
     def __post_init__(self):
         self.validate()
 
@@ -598,6 +655,8 @@ class EvalConfig:
             if not isinstance(value, int) or not lo <= value <= 10_000_000:
                 raise ValueError(f"EvalConfig.{name} must be an integer in [{lo}, 10000000]; got {value!r}")
         _check("EvalConfig", "fall_duration_s", self.fall_duration_s, 0.3, 20.0)
+        if self.robust_dynamics and self.dynamics.active:
+            raise ValueError("EvalConfig.robust_dynamics sets every --dynamics.* range: give one or the other")
         _check("EvalConfig", "joint_onset_deg", self.joint_onset_deg, 0.0, 45.0)
         _check("EvalConfig", "joint_filter_tau_s", self.joint_filter_tau_s, 0.0, 10.0)
         if self.joint_filter_from not in get_args(JointFilterFrom):

@@ -17,11 +17,11 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from fallmace.body import events, ik, rollout
+from fallmace.body import dynamics, events, ik, rollout
 from fallmace.body.controllers import DPInputs, PolicyInputs, dp_control, policy_control, triangle_state
 from fallmace.body.projection import project
 from fallmace.body.scene import Scene
-from fallmace.config import RandomFallsConfig
+from fallmace.config import DynamicsConfig, RandomFallsConfig
 from fallmace.model.abstract import FallState
 
 DURATION_S = 1.5  # a fall is over well before this (first impacts at 0.15-0.5 s)
@@ -80,6 +80,8 @@ class Starts:
     """(B, nq) the pose at rest before the push."""
     ctrl: jax.Array
     """(B, nu) the actuators' targets that hold it."""
+    dyn: dynamics.Perturbation | None = None
+    """(B,) each fall's perturbed dynamics (``body.dynamics``); None: the MJCF's."""
 
 
 def starts(scene: Scene, stance, push, push_s: float = 0.1) -> Starts:
@@ -103,7 +105,7 @@ def push_starts(scene: Scene, start: Starts, hold_s: float):
 
 def pushed_sim(scene: Scene, s: Starts, hold_s: float) -> rollout.FallSim:
     """One start (unbatched) after ``hold_s`` s of its push phase: its pose held while pushed for its own duration."""
-    sim = rollout.reset(scene, s.stance, s.push, s.push_s, s.qpos, s.ctrl, s.push_offset, s.push_angle)
+    sim = rollout.reset(scene, s.stance, s.push, s.push_s, s.qpos, s.ctrl, s.push_offset, s.push_angle, s.dyn)
     sim, _, _ = rollout.simulate(scene, rollout.unplanned, sim, s.ctrl, int(round(hold_s / scene.dt)))
     return sim
 
@@ -176,12 +178,14 @@ def policy_falls(scene: Scene, kin: ik.Kinematics, net, model, params, sims, set
     return continue_falls(scene, policy_control, sims, cs, inputs=inputs, **kw)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 2, 3, 4))
-def random_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig, stance_only: int | None = None) -> Starts:
+@functools.partial(jax.jit, static_argnums=(0, 2, 3, 4, 5))
+def random_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig, stance_only: int | None = None,
+                  dyn: DynamicsConfig | None = None) -> Starts:
     """``n`` randomised starts (jittable): a uniform stance (or all of stance ``stance_only``), push force and
     duration, a Gaussian push point offset, and the stance's joint angles perturbed (the actuated joints, within
     their limits; the actuators hold the perturbed pose), the robot re-seated so that its pivot's sites keep the
-    keyframe's height."""
+    keyframe's height; with ``dyn`` active, each fall's dynamics perturbed (``body.dynamics``; its own key, so the
+    other draws are those of the unperturbed set)."""
     m = scene.mj_model
     adr = np.asarray(m.jnt_qposadr[m.actuator_trnid[:, 0]])
     lo, hi = np.asarray(m.jnt_range[m.actuator_trnid[:, 0]]).T
@@ -208,4 +212,9 @@ def random_starts(scene: Scene, key, n: int, cfg: RandomFallsConfig, stance_only
 
     drop = jax.vmap(lowest)(qpos, stance) - jax.vmap(lowest)(base, stance)
     qpos = qpos.at[:, 2].add(-drop)
-    return Starts(stance=stance, push=push, push_s=push_s, push_offset=offset, push_angle=angle, qpos=qpos, ctrl=ctrl)
+    perturbed = None
+    if dyn is not None and dyn.active:
+        keys = jax.random.split(jax.random.fold_in(key, 6), n)
+        perturbed = jax.vmap(lambda k, c: dynamics.sample(scene, dyn, k, c))(keys, ctrl)
+    return Starts(stance=stance, push=push, push_s=push_s, push_offset=offset, push_angle=angle, qpos=qpos, ctrl=ctrl,
+                  dyn=perturbed)

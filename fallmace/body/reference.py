@@ -5,7 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from fallmace.body import contacts
+from fallmace.body import contacts, dynamics
 from fallmace.body.rollout import GRAVITY, TOUCH_N
 from fallmace.body.scene import Scene
 
@@ -20,11 +20,13 @@ def push_cpu(scene: Scene, d: mujoco.MjData, force: float, offset=None) -> None:
 
 
 def cpu_fall(scene: Scene, stance: int, push: float, push_s: float = 0.1, duration_s: float = 1.5, qpos=None, ctrl=None,
-             push_offset=None) -> dict:
+             push_offset=None, dyn: dynamics.Perturbation | None = None) -> dict:
     """One Unplanned fall in CPU MuJoCo (float64): max impulse, per-part windows, first touches, force trace, the head
     accelerometer's peak (G).
-    ``qpos``/``ctrl``/``push_offset``: a perturbed start (``falls.Starts``'s fields) instead of the keyframe."""
-    m = scene.mj_model
+    ``qpos``/``ctrl``/``push_offset``: a perturbed start (``falls.Starts``'s fields) instead of the keyframe; ``dyn``
+    one fall's perturbed dynamics (``body.dynamics``; Unplanned's targets are constant, so its delay changes nothing)."""
+    m = scene.mj_model if dyn is None else dynamics.cpu_model(scene, dyn)
+    mass = scene.mass if dyn is None else float(dyn.mass)
     d = mujoco.MjData(m)
     d.qpos[:] = scene.stance_qpos[stance] if qpos is None else qpos
     d.ctrl[:] = scene.stance_ctrl[stance] if ctrl is None else ctrl
@@ -44,7 +46,7 @@ def cpu_fall(scene: Scene, stance: int, push: float, push_s: float = 0.1, durati
         landed = (forces > TOUCH_N) & ~touching0 & np.isinf(first)
         landed[-1] = False
         first[landed] = d.time
-    j = contacts.step_impulses(totals, scene.mass, GRAVITY, scene.dt)
+    j = contacts.step_impulses(totals, mass, GRAVITY, scene.dt)
     window = contacts.window_sums(j, scene.dt)
     part_window = contacts.window_sums(j[:, None] * shares, scene.dt)
     return {"max_window_impulse": float(window.max()), "part_window_impulse": part_window.max(0), "first_touch": first,

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
-from fallmace.body import contacts, events, physics
+from fallmace.body import contacts, dynamics, events, physics
 from fallmace.body.projection import project
 from fallmace.body.scene import Scene, push_direction, push_wrench
 
@@ -67,6 +67,16 @@ class FallSim:
     """(nq,) the pose the fall started from (the controllers hold its joints outside their groups)."""
     ctrl0: jax.Array
     """(nu,) the actuator targets that held it (Unplanned keeps them)."""
+    dyn: dynamics.Perturbation | None = None
+    """The fall's perturbed dynamics (``body.dynamics``); None: the scene's model as it is."""
+
+    def model(self, scene: Scene) -> mjx.Model:
+        """The model this fall is simulated on."""
+        return scene.mjx_model if self.dyn is None else dynamics.apply(scene.mjx_model, self.dyn)
+
+    def mass(self, scene: Scene):
+        """The robot's mass (kg) in this fall."""
+        return scene.mass if self.dyn is None else self.dyn.mass
 
 
 def torso_pitch(scene: Scene, d: mjx.Data) -> jax.Array:
@@ -113,11 +123,13 @@ def tumbled(max_tilt) -> jax.Array:
     return jnp.asarray(max_tilt) > TUMBLE_PITCH
 
 
-def reset(scene: Scene, stance, push, push_s=0.1, qpos=None, ctrl=None, push_offset=None, push_angle=0.0) -> FallSim:
+def reset(scene: Scene, stance, push, push_s=0.1, qpos=None, ctrl=None, push_offset=None, push_angle=0.0,
+          dyn: dynamics.Perturbation | None = None) -> FallSim:
     """A fall at rest in stance ``stance`` (index into the robot's stances), about to be pushed with ``push`` N for
     ``push_s`` s; ``qpos``/``ctrl`` replace the stance's keyframe (a perturbed stance), ``push_offset`` (3,) moves the
-    push point (m, world), ``push_angle`` turns the push from the forward axis to the left (rad)."""
-    m = scene.mjx_model
+    push point (m, world), ``push_angle`` turns the push from the forward axis to the left (rad); ``dyn`` perturbs
+    the robot's dynamics (``body.dynamics``)."""
+    m = scene.mjx_model if dyn is None else dynamics.apply(scene.mjx_model, dyn)
     d = scene.make_data()
     qpos = jnp.asarray(scene.stance_qpos)[stance] if qpos is None else qpos
     ctrl = jnp.asarray(scene.stance_ctrl)[stance] if ctrl is None else ctrl
@@ -134,18 +146,20 @@ def reset(scene: Scene, stance, push, push_s=0.1, qpos=None, ctrl=None, push_off
                    first_touch=jnp.full(p + 1, jnp.inf), contact=pivot, new_contact=jnp.bool_(False),
                    peak_accel_g=jnp.float32(0.0), forces=forces, pitch=pitch, max_pitch=pitch, tilt=tilt,
                    max_tilt=jnp.linalg.norm(tilt), log=events.log_init(),
-                   qpos0=d.qpos, ctrl0=d.ctrl)
+                   qpos0=d.qpos, ctrl0=d.ctrl, dyn=dyn)
 
 
 def step(scene: Scene, sim: FallSim, targets, log_contacts: bool = True) -> FallSim:
     """One physics step with actuator position targets ``targets`` (nu,); ``log_contacts`` False leaves ``sim.log`` as it is
     (no projection per step: the learning environment, which does not read it)."""
-    m, d = scene.mjx_model, sim.data
+    m, d, dyn = sim.model(scene), sim.data, sim.dyn
+    if dyn is not None:  # the actuators get the target sent ``dyn.delay`` steps ago
+        targets, dyn = dynamics.send(dyn, targets)
     pushing = d.time < sim.push_s
     xfrc = jnp.where(pushing, push_wrench(scene, d, sim.push, sim.push_offset, sim.push_dir), 0.0)
     d = physics.step(scene.physics, m, d.replace(ctrl=targets, xfrc_applied=xfrc))
     forces = contacts.part_forces(scene, d)
-    meter = contacts.meter_update(sim.meter, forces, scene.mass, GRAVITY, scene.dt)
+    meter = contacts.meter_update(sim.meter, forces, sim.mass(scene), GRAVITY, scene.dt)
     touch = forces > TOUCH_N
     landed = touch & ~sim.touching0 & jnp.isinf(sim.first_touch)
     landed = landed.at[-1].set(False)  # geoms of no part never become the contact
@@ -167,7 +181,7 @@ def step(scene: Scene, sim: FallSim, targets, log_contacts: bool = True) -> Fall
     return sim.replace(data=d, meter=meter, first_touch=first, contact=contact, new_contact=new,
                        peak_accel_g=jnp.maximum(sim.peak_accel_g, accel), forces=forces, pitch=pitch,
                        max_pitch=jnp.maximum(sim.max_pitch, pitch), tilt=tilt,
-                       max_tilt=jnp.maximum(sim.max_tilt, jnp.linalg.norm(tilt)), log=log)
+                       max_tilt=jnp.maximum(sim.max_tilt, jnp.linalg.norm(tilt)), log=log, dyn=dyn)
 
 
 Controller = Callable[[Scene, FallSim, object, object], tuple[jax.Array, object]]

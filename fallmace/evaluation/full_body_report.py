@@ -12,7 +12,7 @@ import numpy as np
 
 from fallmace import paper
 from fallmace.body import falls, pictures
-from fallmace.config import RandomFallsConfig
+from fallmace.config import DynamicsConfig, RandomFallsConfig
 from fallmace.evaluation import full_body as evaluate
 from fallmace.evaluation import transfer
 from fallmace.evaluation.cases import write_csv
@@ -91,12 +91,14 @@ def trace_sideways(subject, controllers, out: pathlib.Path, start: falls.Starts,
 
 def full_body(subject, controllers, out: pathlib.Path, pushes: tuple[float, ...] = (), render: bool = True, log=print,
               random_falls: int = 0, random_seed: int = paper.TEST_SEED, random: RandomFallsConfig = RandomFallsConfig(),
-              settle: str = "stance", last_parts: tuple[str, ...] = (), duration_s: float = falls.DURATION_S) -> dict:
+              settle: str = "stance", last_parts: tuple[str, ...] = (), duration_s: float = falls.DURATION_S,
+              dynamics: DynamicsConfig = DynamicsConfig()) -> dict:
     """Run the full-body evaluation of ``controllers`` (``evaluation.controllers``) on ``subject``'s robot into
     ``out``; returns its summary (also ``full_body.json``).
 
     ``random_falls``: also that many randomised falls (``falls.random_starts`` with ``random``, drawn with
-    ``random_seed``). ``settle``: the planning controllers' idle pose (``controllers.SETTLE``); ``last_parts``: the
+    ``random_seed``), each on a robot perturbed by ``dynamics`` (``body.dynamics``; every controller on the same
+    perturbed robots). ``settle``: the planning controllers' idle pose (``controllers.SETTLE``); ``last_parts``: the
     parts after whose landing they plan nothing more. ``duration_s``: every fall's length from the push's start (s)."""
     out.mkdir(parents=True, exist_ok=True)
     spec = subject.spec
@@ -122,7 +124,8 @@ def full_body(subject, controllers, out: pathlib.Path, pushes: tuple[float, ...]
     summary["transfer"] = transfer.transfer_summary(moves)
     release_compiled_code()  # each stage compiles its own rollouts (other batch sizes): free the last stage's
     if random_falls:
-        summary["random"] = random_set(subject, controllers, out, random_falls, random_seed, random, log, **ctrl)
+        summary["random"] = random_set(subject, controllers, out, random_falls, random_seed, random, log, **ctrl,
+                                       dynamics=dynamics)
         release_compiled_code()
     # The 2017 cases with traces: Table I, impulse profiles, filmstrips.
     cs = np.asarray([spec.stance_index(s) for s, _ in cases])
@@ -162,13 +165,17 @@ RANDOM_STARTS = "random_falls.npz"
 
 
 def random_set(subject, controllers, out: pathlib.Path, n: int, seed: int, cfg: RandomFallsConfig, log=print,
-               settle: str = "stance", last_parts: tuple[int, ...] = (), duration_s: float = falls.DURATION_S) -> dict:
-    """``n`` randomised falls in one batch per controller: ``random_falls.csv``, ``random_falls.npz`` and their
-    summary (as the sweep's, with the wall time)."""
+               settle: str = "stance", last_parts: tuple[int, ...] = (), duration_s: float = falls.DURATION_S,
+               dynamics: DynamicsConfig = DynamicsConfig()) -> dict:
+    """``n`` randomised falls in one batch per controller (on robots perturbed by ``dynamics``, the same for every
+    controller): ``random_falls.csv``, ``random_falls.npz`` and their summary (as the sweep's, with the wall time)."""
     spec, scene = subject.spec, subject.scene
     ctrl = {"settle": settle, "last_parts": last_parts, "duration_s": duration_s}
-    start = jax.tree.map(np.asarray, falls.random_starts(scene, jax.random.PRNGKey(seed), n, cfg))
-    np.savez_compressed(out / RANDOM_STARTS, seed=np.asarray(seed), **dataclasses.asdict(start))
+    start = jax.tree.map(np.asarray, falls.random_starts(scene, jax.random.PRNGKey(seed), n, cfg, None, dynamics))
+    fields = {f.name: getattr(start, f.name) for f in dataclasses.fields(start) if f.name != "dyn"}
+    if start.dyn is not None:  # each fall's perturbed model fields and delay, to replay it
+        fields |= {f"dyn_{f.name}": getattr(start.dyn, f.name) for f in dataclasses.fields(start.dyn)}
+    np.savez_compressed(out / RANDOM_STARTS, seed=np.asarray(seed), **fields)
     t0 = time.perf_counter()
     results, _, s0 = evaluate.run_scenarios(subject, controllers, start.stance, start.push, start=start,
                                             hold_s=cfg.push_s_max, **ctrl)
@@ -179,7 +186,8 @@ def random_set(subject, controllers, out: pathlib.Path, n: int, seed: int, cfg: 
         r["push_angle_deg"] = float(np.degrees(start.push_angle[i]))
     write_csv(out / "random_falls.csv", rows)
     log(f"randomised set: {n} falls x {len(results)} controllers in {wall:.0f} s")
-    summary = {"n": n, "seed": seed, "config": dataclasses.asdict(cfg), "wall_s": wall,
+    summary = {"n": n, "seed": seed, "config": dataclasses.asdict(cfg), "dynamics": dataclasses.asdict(dynamics),
+               "wall_s": wall,
                "summary": evaluate.sweep_summary(rows)}
     if cfg.push_angle_max > 0:
         summary["directions"] = evaluate.direction_summary(rows)
@@ -316,14 +324,17 @@ def markdown(summary: dict) -> str:
     lines += ["", "![impulse profiles](impulse_profiles.png)", "",
               f"## Sweep ({summary['n_falls']} falls per controller, pushes {summary['pushes_N']} N)", "",
               f"Means per stance, controllers in the order {order}; the percentages are the changes against "
-              "Unplanned (negative: lower); a tumble is a fall whose torso pitched past 180° (over the head); the last "
+              "Unplanned (negative: lower); a tumble is a fall whose torso turned past 180° about any horizontal axis (over "
+              "the head, backward over the back or rolled over sideways; ``rollout.tumbled``); the last "
               "column counts the falls whose head part (robot.toml's 'head': the head and chest on the BioloidGP) "
               "touched the floor.", ""]
     lines += _set_table(summary["sweep"], controllers)
     if "random" in summary:
         r = summary["random"]
         lines += ["", f"## Randomised set ({r['n']} falls, seed {r['seed']}, {r['wall_s']:.0f} s for all controllers)", "",
-                  f"Jitter: {r['config']} (`random_falls.csv`, `random_falls.npz`).", ""]
+                  f"Jitter: {r['config']} (`random_falls.csv`, `random_falls.npz`)."
+                  + (f" Perturbed dynamics per fall: {r['dynamics']}."
+                     if r.get("dynamics") and DynamicsConfig(**r["dynamics"]).active else ""), ""]
         lines += _set_table(r["summary"], controllers)
         if r.get("directions"):
             lines += ["", "### By push direction", ""] + direction_table(r["directions"], controllers)

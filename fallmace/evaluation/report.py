@@ -58,7 +58,8 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
 
         body = full_body(subject, controllers, out / "full_body", config.pushes, config.render, log,
                          random_falls=config.random_falls, random_seed=config.random_seed, random=config.random,
-                         settle=config.settle, last_parts=config.last_parts, duration_s=config.fall_duration_s)
+                         settle=config.settle, last_parts=config.last_parts, duration_s=config.fall_duration_s,
+                         dynamics=config.random_dynamics)
     strat = strategies(run, body["push_mapping"] if body else None)
     write_csv(out / "strategies.csv", strat)
     if config.stance_cases:
@@ -118,7 +119,8 @@ def run_body_evaluation(subject: Subject, controllers: list[Controller], config,
 
     body = full_body(subject, controllers, out / "full_body", config.pushes, config.render, log,
                      random_falls=config.random_falls, random_seed=config.random_seed, random=config.random,
-                     settle=config.settle, last_parts=config.last_parts, duration_s=config.fall_duration_s)
+                     settle=config.settle, last_parts=config.last_parts, duration_s=config.fall_duration_s,
+                     dynamics=config.random_dynamics)
     a = body["sweep"]["all"]
     summary = {"run_dir": str(run_dir), "robot": subject.robot, "controllers": [c.name for c in controllers],
                "sources": {c.name: c.source for c in controllers if c.source},

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
-from fallmace.config import FallCostConfig, PhysicsConfig, RandomFallsConfig, RunConfig, RunFields, _check
+from fallmace.config import DynamicsConfig, FallCostConfig, PhysicsConfig, RandomFallsConfig, RunConfig, RunFields, _check
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +38,9 @@ class EnvConfig:
     """The starts (``falls.random_starts``); ``random.push_angle_max`` pi: pushes from any horizontal direction."""
     physics: PhysicsConfig = PhysicsConfig()
     """The simulator (MJX's backend, time step, solver iterations; docs/body.md, "Physics")."""
+    dynamics: DynamicsConfig = DynamicsConfig()
+    """Each episode's robot perturbed (``body.dynamics``: masses, COM, friction, gains, damping, armature, an action
+    delay): a policy trained on many robots, not on one MJCF (``config.ROBUST_DYNAMICS``: the robustness ranges)."""
 
     def __post_init__(self):
         n = type(self).__name__

@@ -147,7 +147,8 @@ class FallEnv:
 
     def reset(self, rng) -> State:
         """A randomised start, pushed with the stance held until the push phase's end (``push_s_max``)."""
-        start = jax.tree.map(lambda x: x[0], falls.random_starts(self.scene, rng, 1, self.config.random))
+        start = jax.tree.map(lambda x: x[0], falls.random_starts(self.scene, rng, 1, self.config.random, None,
+                                                                     self.config.dynamics))
         sim = falls.pushed_sim(self.scene, start, self.config.random.push_s_max)
         zero = jnp.float32(0.0)
         info = {"max_window": zero, "peak_g": zero, "tumbled": jnp.bool_(False), "head_window": zero,

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from fallmace.body.scene import make_scene
-from fallmace.config import FALL_COST_FIELDS, LEGACY_PHYSICS, FallCostConfig, migrate_run_fields, nest_fields
+from fallmace.config import FALL_COST_FIELDS, LEGACY_PHYSICS, DynamicsConfig, FallCostConfig, migrate_run_fields, nest_fields
 from fallmace.deploy.joint_policy import JOINT_POLICY_FORMAT, JointPolicy
 from fallmace.infra.checkpoint import CheckpointError, read_checkpoint, restore
 from fallmace.infra.export_format import export_writer
@@ -77,7 +77,8 @@ PPO_RUN = RunSpec(
     volatile=("run", "init_from"),
     added_later=tuple((f"env.cost.{k}", getattr(FallCostConfig(), k)) for k in FALL_COST_FIELDS)
     + (("env.filter_tau", EnvConfig().filter_tau), ("value_warmup_steps", PPOConfig().value_warmup_steps),
-       ("run.resume", ""), ("env.physics", dataclasses.asdict(LEGACY_PHYSICS))),
+       ("run.resume", ""), ("env.physics", dataclasses.asdict(LEGACY_PHYSICS)),
+       ("env.dynamics", dataclasses.asdict(DynamicsConfig()))),
     migrate=migrate_ppo)
 """A PPO run's lifecycle (``infra.run``). Its identity leaves out ``init_from`` (a resume goes on from its own
 checkpoint) and the fields added after runs were made, at their defaults. A resume changes nothing: the evaluation
