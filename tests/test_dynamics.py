@@ -62,6 +62,7 @@ def _falls(scene, dyn):
     return start, falls.unplanned_falls(scene, sims)[0]
 
 
+@pytest.mark.slow
 def test_an_unperturbed_perturbation_changes_no_fall(scene):
     """A perturbation at the MJCF's values (every range 0) gives the same falls as none."""
     cfg = RandomFallsConfig()
