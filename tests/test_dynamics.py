@@ -95,7 +95,7 @@ def test_the_fall_environment_runs_on_perturbed_robots():
     from fallmace.rl.config import PPO_PRESETS
     from fallmace.rl.training import make_env
 
-    preset = PPO_PRESETS["quick"]
+    preset = PPO_PRESETS["quick"][1]
     cfg = dataclasses.replace(preset, env=dataclasses.replace(preset.env, dynamics=ROBUST_DYNAMICS))
     env = make_env(cfg)
 
