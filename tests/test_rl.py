@@ -361,7 +361,8 @@ def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_p
     from fallmace.rl.training import PPO_RUN
 
     identity = PPO_RUN.identity
-    cfg = EnvConfig(control_hz=25.0, duration_s=1.5, cost=FallCostConfig(head_contact_weight=2.0, pitch_limit=2.0,
+    limit = 2.55  # rad: some of these falls' torsos pitch past it (2.7-2.8 on MuJoCo's physics), some not (2.4-2.5)
+    cfg = EnvConfig(control_hz=25.0, duration_s=1.5, cost=FallCostConfig(head_contact_weight=2.0, pitch_limit=limit,
                                                                           pitch_weight=1.5),
                     random=RandomFallsConfig(push_min=8.0, push_max=8.0))
     env = FallEnv(scene, cfg)
@@ -380,8 +381,8 @@ def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_p
     returns, window, head_window, pitch0, pitch = map(
         np.asarray, jax.jit(jax.vmap(fall))(jax.random.split(jax.random.PRNGKey(3), 6)))
     assert head_window.max() > 0.2  # some of these falls land the head (Unplanned's one-foot falls do)
-    assert pitch.max() > 2.3 and (pitch < 2.0).any() and pitch0.max() < 2.0  # some pitch past the limit, some not
-    np.testing.assert_allclose(-returns, window + 2.0 * head_window + 1.5 * np.maximum(pitch - 2.0, 0.0),
+    assert pitch.max() > limit + 0.1 and (pitch < limit).any() and pitch0.max() < limit  # past the limit, and not
+    np.testing.assert_allclose(-returns, window + 2.0 * head_window + 1.5 * np.maximum(pitch - limit, 0.0),
                                rtol=1e-4, atol=1e-5)
     for field in ("head_contact_weight", "pitch_weight", "pitch_limit"):
         with pytest.raises(ValueError, match=f"FallCostConfig.{field} must be in"):
@@ -427,7 +428,9 @@ def test_the_guards_hold_the_stance_through_a_small_push_filter_the_targets_and_
     assert np.abs(np.asarray(c_bare.sent[0]) - ctrl0[0]).max() > 0.05  # unguarded, the policy moves at 1 N
     assert bool(c1.active[1]) and np.abs(np.asarray(c1.targets[1]) - ctrl0[1]).max() > 0.05  # 5 N: it acts
     np.testing.assert_array_equal(np.asarray(c3.targets[1]), np.asarray(c2.targets[1]))  # frozen from 0.45 s
-    assert bool(c1.filtering[1]) == (int(s1.contact[1]) in guarded.landing_parts)  # filtered once landed
+    # Filtered once landed: the controller sees the contact before its step, so a landing in the span's last step
+    # is filtered from the next one on.
+    assert not bool(c1.filtering[1]) or int(s1.contact[1]) in guarded.landing_parts
     if not bool(c1.filtering[1]):
         np.testing.assert_array_equal(np.asarray(c1.sent[1]), np.asarray(c1.targets[1]))
     assert bool(c2.filtering[1]) and int(s2.contact[1]) in guarded.landing_parts
