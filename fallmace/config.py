@@ -441,6 +441,12 @@ class FallCostConfig:
     """Cost (N s per rad) of the torso's largest pitch past ``pitch_limit``: a dense lead-up to ``tumble_penalty``,
     which charges only once the fall has gone over the head (a fall that lands with the hips high and the torso past
     150 degrees, 2.62 rad, is one small push from it)."""
+    tilt_limit: float = math.pi
+    """Torso tilt (rad, the angle between its up axis and the vertical, about any horizontal axis;
+    ``rollout.FallSim.max_tilt``, past pi once it has turned through upside down) past which ``tilt_weight``
+    charges: the pitch cost for falls in every direction, sideways rolls included."""
+    tilt_weight: float = 0.0
+    """Cost (N s per rad) of the torso's largest tilt past ``tilt_limit``."""
 
     def __post_init__(self):
         n = type(self).__name__
@@ -449,6 +455,8 @@ class FallCostConfig:
         _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
         _check(n, "pitch_limit", self.pitch_limit, 0.0, 2 * math.pi)
         _check(n, "pitch_weight", self.pitch_weight, 0.0, 100.0)
+        _check(n, "tilt_limit", self.tilt_limit, 0.0, 2 * math.pi)
+        _check(n, "tilt_weight", self.tilt_weight, 0.0, 100.0)
 
 
 FALL_COST_FIELDS = tuple(f.name for f in dataclasses.fields(FallCostConfig))

@@ -1,5 +1,7 @@
 """The full-body side: projection, IK, the impulse metric, MJX against CPU MuJoCo, DP against Unplanned."""
 
+import types
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -195,15 +197,18 @@ def test_direction_table_bins_pushes_by_sector(tmp_path):
     assert (tmp_path / "d.png").stat().st_size > 1000
 
 
-def test_sideways_falls_pick_the_strongest_push_of_each_side():
-    """The traced sideways falls: per side, the strongest push within 22.5° of 90° (from the right) or 270° (from
-    the left, also written -90°); a set without a push near a side gives none for it."""
+def test_direction_falls_pick_the_strongest_push_of_each_direction():
+    """The traced falls: per 45° direction, the strongest push within 22.5° of it (270° also written -90°); a
+    direction without a push near it gives none; each is filmed side-on to its push."""
     from fallmace.evaluation import full_body_report as outputs
 
-    angle = np.radians([0.0, 80.0, 100.0, 120.0, -95.0, 250.0, 180.0])
-    push = np.asarray([8.0, 3.0, 5.0, 7.9, 2.0, 6.0, 7.0])
-    assert outputs.sideways_falls(angle, push) == [(2, "sideways 5N from_right"), (5, "sideways 6N from_left")]
-    assert outputs.sideways_falls(np.radians([0.0, 45.0]), np.asarray([1.0, 2.0])) == []
+    angle = np.radians([0.0, 80.0, 100.0, 120.0, -95.0, 250.0, 180.0, 10.0])
+    push = np.asarray([8.0, 3.0, 5.0, 7.9, 2.0, 6.0, 7.0, 8.5])
+    assert outputs.direction_falls(angle, push) == [(7, "forward 8N"), (2, "left 5N"), (3, "back_left 8N"),
+                                                     (6, "back 7N"), (5, "right 6N")]
+    assert outputs.direction_falls(np.radians([200.0]), np.asarray([1.0])) == [(0, "back 1N")]
+    scene = types.SimpleNamespace(forward=(0.0, -1.0, 0.0), up=(0.0, 0.0, 1.0))
+    np.testing.assert_allclose(outputs.fall_direction(scene, np.pi / 2), [1.0, 0.0, 0.0], atol=1e-12)  # up x forward
 
 
 def test_fall_detection_is_the_energy_test():

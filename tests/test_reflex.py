@@ -74,6 +74,8 @@ def test_the_cost_adds_the_tumble_the_head_peak_and_the_head_parts_contact():
     # 2 N s per rad past 1.0 rad: 0.5 rad and 2.5 rad over.
     over = rs.ReflexConfig(cost=FallCostConfig(tumble_penalty=1.0, head_weight=0.01, pitch_limit=1.0, pitch_weight=2.0))
     np.testing.assert_allclose(rs.cost(summary, over, 1), [0.6 + 1.0, 2.0 + 5.0], rtol=1e-6)
+    tilted = rs.ReflexConfig(cost=FallCostConfig(tumble_penalty=1.0, head_weight=0.01, tilt_limit=1.0, tilt_weight=3.0))
+    np.testing.assert_allclose(rs.cost(summary, tilted, 1), [0.6 + 1.5, 2.0 + 7.5], rtol=1e-6)
     fig = rs.stance_figures(summary, cfg, 2, 1)
     assert fig["head_touched"] == [0, 1] and fig["tumbles"] == [0, 1]
     np.testing.assert_allclose(fig["head_contact"], [0.0, 0.3], atol=1e-7)

@@ -95,6 +95,18 @@ MODEL_FIELDS = ("body_mass", "body_inertia", "body_ipos", "geom_friction", "actu
 """The model fields a ``Perturbation`` replaces."""
 
 
+def narrowed(scene: Scene, p: Perturbation, width) -> Perturbation:
+    """``p`` (one fall's) with every perturbed field moved back toward the MJCF's by the factor ``width`` in [0, 1]
+    (1: ``p``, 0: the MJCF's fields), the delay likewise (rounded to whole steps): the draw of a narrower range,
+    for a curriculum (``rl.config.CurriculumConfig.dynamics_start``)."""
+    m = scene.mj_model
+    w = jnp.asarray(width, jnp.float32)
+    fields = {f: jnp.asarray(getattr(m, f), jnp.float32) + w * (getattr(p, f) - jnp.asarray(getattr(m, f), jnp.float32))
+              for f in MODEL_FIELDS}
+    delay = jnp.round(w * p.delay).astype(jnp.int32)
+    return p.replace(**fields, mass=fields["body_mass"].sum(), delay=delay)
+
+
 def apply(m: mjx.Model, p: Perturbation) -> mjx.Model:
     """The model ``m`` with the fall's perturbed fields."""
     return m.replace(**{f: getattr(p, f) for f in MODEL_FIELDS})

@@ -23,56 +23,71 @@ from fallmace.model.initial import robot_cases, sweep_pushes
 
 TRACES = "traces_2017.npz"
 """The 2017 cases' traces (per controller: qpos (3, T, nq), time (3, T)), for filmstrips and replays."""
-TRACES_SIDEWAYS = "traces_sideways.npz"
-"""Traces of the randomised set's hardest sideways falls (``sideways_falls``; written where pushes have directions),
-in ``TRACES``'s format."""
+TRACES_DIRECTIONS = "traces_directions.npz"
+"""Traces of the randomised set's hardest fall of each of the eight push directions (``direction_falls``; written
+where pushes have directions), in ``TRACES``'s format with each fall's push angle (``angles``, rad)."""
 
 
-def write_traces(path: pathlib.Path, labels: list[str], traces: dict, robot: str) -> None:
+def write_traces(path: pathlib.Path, labels: list[str], traces: dict, robot: str, angles=None) -> None:
     arrays = {f"{c}_{k}": np.asarray(t[k], np.float32) for c, t in traces.items() for k in ("qpos", "time")}
+    if angles is not None:
+        arrays["angles"] = np.asarray(angles, np.float32)
     np.savez_compressed(path, cases=np.asarray(labels), controllers=np.asarray(list(traces)), robot=np.asarray(robot), **arrays)
 
 
+def fall_direction(scene, angle: float) -> np.ndarray:
+    """The world direction (3,) of a push ``angle`` rad from the robot's forward axis, turning left."""
+    fw, up = np.asarray(scene.forward, float), np.asarray(scene.up, float)
+    return np.cos(angle) * fw + np.sin(angle) * np.cross(up, fw)
+
+
 def render_filmstrips(out: pathlib.Path, scene) -> list[str]:
-    """Filmstrip PNGs of the 2017 cases from ``out/traces_2017.npz`` (needs GL) of ``scene``'s robot, framed by its
-    camera settings (``RobotSpec.camera_distance``, ``camera_height``); returns their file names."""
+    """Filmstrip PNGs (needs GL) of the 2017 cases (``out/traces_2017.npz``, seen from the side of the forward axis)
+    and of the traced falls of every push direction (``out/traces_directions.npz``, each seen side-on to its push,
+    to 1.5 s) of ``scene``'s robot, framed by its camera settings (``RobotSpec.camera_distance``, ``camera_height``);
+    returns their file names."""
     spec = scene.spec
     names = []
-    for traces in (TRACES, TRACES_SIDEWAYS):
+    for traces in (TRACES, TRACES_DIRECTIONS):
         if not (out / traces).is_file():
             continue
         with np.load(out / traces) as z:
+            angles = z["angles"] if "angles" in z.files else None
             for c in z["controllers"]:
                 for i, label in enumerate(z["cases"]):
                     name = f"filmstrip_{str(label).replace(' ', '_')}_{c}.png"
-                    pictures.filmstrip(out / name, scene.mj_model, z[f"{c}_qpos"][i], z[f"{c}_time"][i], scene.forward,
-                                       distance=spec.camera_distance, height=spec.camera_height)
+                    forward = scene.forward if angles is None else fall_direction(scene, float(angles[i]))
+                    pictures.filmstrip(out / name, scene.mj_model, z[f"{c}_qpos"][i], z[f"{c}_time"][i], forward,
+                                       until_s=1.0 if angles is None else 1.5, distance=spec.camera_distance,
+                                       height=spec.camera_height)
                     names.append(name)
     return names
 
 
-SIDES = ((90.0, "from_right"), (270.0, "from_left"))
-"""Sideways push directions (degrees from forward, turning left: 90 pushes the robot from its right) and labels."""
+DIRECTIONS = ((0.0, "forward"), (45.0, "forward_left"), (90.0, "left"), (135.0, "back_left"), (180.0, "back"),
+              (225.0, "back_right"), (270.0, "right"), (315.0, "forward_right"))
+"""The eight push directions (degrees from forward, turning left: 90 pushes the robot to its left, from its right)
+and the labels of the falls they start."""
 
 
-def sideways_falls(push_angle: np.ndarray, push: np.ndarray, half_width_deg: float = 22.5) -> list[tuple[int, str]]:
-    """(index, label) of the strongest push within ``half_width_deg`` of each of ``SIDES``' directions (none for
-    a side without one); ``push_angle`` (B,) rad, ``push`` (B,) N. Label: 'sideways 6N from_right'."""
+def direction_falls(push_angle: np.ndarray, push: np.ndarray, half_width_deg: float = 22.5) -> list[tuple[int, str]]:
+    """(index, label) of the strongest push within ``half_width_deg`` of each of ``DIRECTIONS`` (none for a
+    direction without one); ``push_angle`` (B,) rad, ``push`` (B,) N. Label: 'left 6N'."""
     angle = np.degrees(np.asarray(push_angle)) % 360.0
     picks = []
-    for centre, side in SIDES:
+    for centre, name in DIRECTIONS:
         inside = np.flatnonzero(np.abs((angle - centre + 180.0) % 360.0 - 180.0) <= half_width_deg)
         if inside.size:
             i = int(inside[np.argmax(np.asarray(push)[inside])])
-            picks.append((i, f"sideways {float(push[i]):.0f}N {side}"))
+            picks.append((i, f"{name} {float(push[i]):.0f}N"))
     return picks
 
 
-def trace_sideways(subject, controllers, out: pathlib.Path, start: falls.Starts, hold_s: float, **ctrl) -> list[dict]:
-    """Rerun ``sideways_falls`` of the randomised ``start`` with traces into ``out/TRACES_SIDEWAYS`` (``ctrl``: as
+def trace_directions(subject, controllers, out: pathlib.Path, start: falls.Starts, hold_s: float, **ctrl) -> list[dict]:
+    """Rerun ``direction_falls`` of the randomised ``start`` with traces into ``out/TRACES_DIRECTIONS`` (``ctrl``: as
     ``evaluate.run_scenarios``); returns one row per fall and controller (``evaluate.scenario_rows``, with its index
     in the set and its label)."""
-    picks = sideways_falls(start.push_angle, start.push)
+    picks = direction_falls(start.push_angle, start.push)
     if not picks:
         return []
     idx = np.asarray([i for i, _ in picks])
@@ -80,8 +95,9 @@ def trace_sideways(subject, controllers, out: pathlib.Path, start: falls.Starts,
     results, traces, s0 = evaluate.run_scenarios(subject, controllers, sub.stance, sub.push, start=sub, hold_s=hold_s,
                                                  trace=True, **ctrl)
     labels = [label for _, label in picks]
-    write_traces(out / TRACES_SIDEWAYS, labels, {c: {k: np.asarray(v) for k, v in t.items()} for c, t in traces.items()},
-                 subject.robot)
+    write_traces(out / TRACES_DIRECTIONS, labels,
+                 {c: {k: np.asarray(v) for k, v in t.items()} for c, t in traces.items()}, subject.robot,
+                 angles=sub.push_angle)
     rows = evaluate.scenario_rows(subject.spec, sub.stance, sub.push, results, s0)
     for r, j in zip(rows, np.repeat(np.arange(len(picks)), len(results))):
         r["index"], r["label"] = int(idx[j]), labels[j]
@@ -193,7 +209,7 @@ def random_set(subject, controllers, out: pathlib.Path, n: int, seed: int, cfg: 
         summary["directions"] = evaluate.direction_summary(rows)
         plots.direction_plot(out / "directions.png", summary["directions"], {c: NAMES.get(c, c) for c in results})
         release_compiled_code()
-        summary["sideways"] = trace_sideways(subject, controllers, out, start, cfg.push_s_max, **ctrl)
+        summary["traced_directions"] = trace_directions(subject, controllers, out, start, cfg.push_s_max, **ctrl)
     return summary
 
 
@@ -339,13 +355,13 @@ def markdown(summary: dict) -> str:
         if r.get("directions"):
             lines += ["", "### By push direction", ""] + direction_table(r["directions"], controllers)
             lines += ["", "![max impulse by push direction](directions.png)"]
-        if r.get("sideways"):
-            lines += ["", "### The hardest sideways falls (traced; filmstrips below)", "",
+        if r.get("traced_directions"):
+            lines += ["", "### The hardest fall of each push direction (traced; filmstrips below)", "",
                       "| fall | set index | push direction (°) | controller | contact sequence (impulse N s) | "
                       "max impulse (N s) | head peak (G) |", "|---|---|---|---|---|---|---|"]
             lines += [f"| {w['label']} | {w['index']} | {w['push_angle_deg']:.0f} | "
                       f"{NAMES.get(w['controller'], w['controller'])} | {w['contacts']} | {w['max_impulse']:.3f} | "
-                      f"{w['head_peak_g']:.1f} |" for w in r["sideways"]]
+                      f"{w['head_peak_g']:.1f} |" for w in r["traced_directions"]]
     if summary.get("targets"):
         lines += ["", "## Targets", "", "| target | controller | measured | met |", "|---|---|---|---|"]
         lines += [f"| {t['target']} | {t['controller']} | {t['value']} | {'yes' if t['met'] else 'no'} |"

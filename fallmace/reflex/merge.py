@@ -39,8 +39,8 @@ class MergeReflexConfig:
     cost: FallCostConfig = FallCostConfig(tumble_penalty=1.0, head_weight=0.01)
     """The one cost that compares the runs, of their validation figures: the mean max impulse, ``tumble_penalty``
     per tumble, ``head_weight`` x the mean head peak, ``head_contact_weight`` x the head part's mean largest window
-    (runs whose summary lacks that figure are then refused, unless ``remeasure``); the summaries hold no pitch, so
-    ``pitch_weight`` must stay 0."""
+    (runs whose summary lacks that figure are then refused, unless ``remeasure``); the summaries hold no pitch or
+    tilt, so ``pitch_weight`` and ``tilt_weight`` must stay 0."""
     tolerance: float = BATCH_POSITION_RTOL
     """Relative margin on the selection cost: each stance takes the earliest run (in ``runs``' order) whose cost is
     within this fraction of the lowest, so a later run wins only by more than it. Identical schedules measured on the
@@ -57,9 +57,10 @@ class MergeReflexConfig:
             raise ValueError(f"{n}.runs must name at least two run directories; got {list(self.runs)}")
         if not self.out:
             raise ValueError(f"{n}.out must name the run directory to write")
-        if self.cost.pitch_weight:
-            raise ValueError(f"{n}.cost.pitch_weight must be 0 (the runs' validation figures hold no pitch); got "
-                             f"{self.cost.pitch_weight!r}")
+        for field in ("pitch_weight", "tilt_weight"):
+            if getattr(self.cost, field):
+                raise ValueError(f"{n}.cost.{field} must be 0 (the runs' validation figures hold no pitch or tilt); "
+                                 f"got {getattr(self.cost, field)!r}")
         _check(n, "tolerance", self.tolerance, 0.0, 0.5)
 
 

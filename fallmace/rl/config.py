@@ -9,8 +9,54 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
-from fallmace.config import DynamicsConfig, FallCostConfig, PhysicsConfig, RandomFallsConfig, RunConfig, RunFields, _check
+from fallmace.config import (
+    ROBUST_DYNAMICS,
+    DynamicsConfig,
+    FallCostConfig,
+    PhysicsConfig,
+    RandomFallsConfig,
+    RunConfig,
+    RunFields,
+    _check,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class CurriculumConfig:
+    """One progress variable p that rises from 0 to 1 over the first ``ramp_fraction`` of a PPO run (linearly in its
+    environment steps; 1 from the start where ``ramp_fraction`` is 0) and widens what the falls ask of the policy.
+    Each pool of fresh starts (drawn at every evaluation interval) takes the p of the step it is drawn at, so the
+    curriculum's stages are the run's evaluation segments and a resume continues them exactly. Every fraction below
+    is where its range starts at p = 0; at p = 1 each is the environment's full range, and the evaluation falls are
+    always the full ranges'."""
+
+    ramp_fraction: float = 0.0
+    """Fraction of ``num_timesteps`` over which p rises from 0 to 1 (0: no curriculum, p = 1 throughout)."""
+    push_start: float = 1.0
+    """The pushes' range at p = 0, as a fraction of (push_max - push_min) above push_min: 0.5 draws 1-4.5 N of the
+    1-8 N range first."""
+    dynamics_start: float = 1.0
+    """The perturbed dynamics' width at p = 0, as a fraction of every ``dynamics`` range (each drawn field moved that
+    fraction of its way from the MJCF's value; the delay likewise)."""
+    cost_start: float = 1.0
+    """The costs' weights at p = 0 (tumble, head peak, head contact, pitch, tilt), as a fraction of ``cost``'s."""
+
+    def __post_init__(self):
+        n = type(self).__name__
+        for field in ("ramp_fraction", "push_start", "dynamics_start", "cost_start"):
+            _check(n, field, getattr(self, field), 0.0, 1.0)
+
+    @property
+    def active(self) -> bool:
+        return self.ramp_fraction > 0 and (self.push_start, self.dynamics_start, self.cost_start) != (1.0, 1.0, 1.0)
+
+    def progress(self, step: int, num_timesteps: int) -> float:
+        """p at environment step ``step`` of a run of ``num_timesteps``."""
+        if self.ramp_fraction <= 0:
+            return 1.0
+        return float(min(1.0, step / (self.ramp_fraction * num_timesteps)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,7 +73,8 @@ class EnvConfig:
     cost: FallCostConfig = FallCostConfig()
     """What the reward charges beyond the impulse, as the rises of each term (they telescope to the fall's totals:
     minus the max impulse, ``tumble_penalty`` once the torso passes upside down, ``head_weight`` x the head peak,
-    ``head_contact_weight`` x the head part's largest window, ``pitch_weight`` x the pitch past ``pitch_limit``)."""
+    ``head_contact_weight`` x the head part's largest window, ``pitch_weight`` x the pitch past ``pitch_limit``,
+    ``tilt_weight`` x the tilt past ``tilt_limit``)."""
     filter_tau: float = 0.0
     """Time constant (s) of a first-order low-pass filter on the joint targets, from the first control step on (0:
     none): the policy learns with the smoothed servo commands it then always runs with (its export records it;
@@ -41,6 +88,12 @@ class EnvConfig:
     dynamics: DynamicsConfig = DynamicsConfig()
     """Each episode's robot perturbed (``body.dynamics``: masses, COM, friction, gains, damping, armature, an action
     delay): a policy trained on many robots, not on one MJCF (``config.ROBUST_DYNAMICS``: the robustness ranges)."""
+    obs_noise: float = 0.0
+    """Standard deviation of Gaussian noise added at every control step to the sensed part of the observation (the
+    joint angles, rad; the joint velocities, rad/s x 0.1; gravity's direction; the gyro, rad/s x 0.1; the
+    accelerometer, G), in those units: 0.02 is 1.1 degrees on an encoder and 0.2 rad/s on the gyro."""
+    curriculum: CurriculumConfig = CurriculumConfig()
+    """The stages of a run (``CurriculumConfig``): pushes, perturbed dynamics and costs widened as training goes."""
 
     def __post_init__(self):
         n = type(self).__name__
@@ -49,6 +102,7 @@ class EnvConfig:
         _check(n, "action_scale", self.action_scale, 0.0, 3.2, lo_open=True)
         _check(n, "filter_tau", self.filter_tau, 0.0, 10.0)
         _check(n, "settle_speed", self.settle_speed, 0.0, 10.0)
+        _check(n, "obs_noise", self.obs_noise, 0.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,8 +204,23 @@ class PPOConfig:
         return json.loads(json.dumps(dataclasses.asdict(self), default=str))
 
 
+SAFE_FALL_ENV = EnvConfig(
+    duration_s=4.0, filter_tau=0.15,
+    cost=FallCostConfig(tumble_penalty=3.0, head_weight=0.06, head_contact_weight=2.0, tilt_limit=1.92,
+                        tilt_weight=2.0),
+    random=RandomFallsConfig(push_angle_max=math.pi), dynamics=ROBUST_DYNAMICS, obs_noise=0.02,
+    curriculum=CurriculumConfig(ramp_fraction=0.3, push_start=0.5, dynamics_start=0.0))
+"""The safe-fall recipe's environment (docs/rl.md, "The safe-fall recipe"): pushes from every horizontal direction,
+a 4 s horizon, the servo targets low-passed (0.15 s), the costs of the shipped forward policy with the pitch cost
+turned into a tilt cost about any axis, every fall on a perturbed robot (``config.ROBUST_DYNAMICS``) with noisy
+sensors, and a curriculum that starts with half the push range on the MJCF's robot and widens both to the full
+ranges over the first 30% of the run."""
+
 PPO_PRESETS: dict[str, tuple[str, PPOConfig]] = {
     "gpu": ("the real run on one GPU (default)", PPOConfig()),
+    "safe-fall": ("the every-direction safe-fall recipe for any robot folder (--robot), from scratch on one GPU: "
+                  "perturbed robots, noisy sensors, a curriculum (SAFE_FALL_ENV)",
+                  PPOConfig(env=SAFE_FALL_ENV, num_timesteps=40_000_000, num_evals=20)),
     "cpu": ("a real run on a CPU's cores: 64 falls at a time, 600,000 steps (hours on 2 cores; the GPU run's env)",
             PPOConfig(num_timesteps=600_000, num_envs=64, unroll_length=10, batch_size=64, num_minibatches=4,
                       learning_rate=1e-3, num_evals=30, num_eval_envs=64)),

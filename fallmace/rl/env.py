@@ -14,8 +14,9 @@ period, so that an episode's return telescopes to minus the fall's max impulse
 (N s); optional terms subtract the rise of the head's peak acceleration (weighted,
 N s per G), a penalty the first time the torso passes upside down (a fall over
 the head, ``rollout.tumbled``), the rise of the head part's largest impulse window
-(weighted) and the rise of the torso's running maximum pitch past a limit
-(weighted, N s per rad). docs/rl.md gives the observation's layout.
+(weighted), the rises of the torso's running maximum pitch and tilt past their limits
+(weighted, N s per rad), all scaled by the curriculum's factor. docs/rl.md gives
+the observation's layout.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fallmace.body import falls, rollout
+from fallmace.body import dynamics, falls, rollout
 from fallmace.body.projection import project
 from fallmace.body.scene import Scene
 from fallmace.rl.config import EnvConfig
@@ -145,21 +146,52 @@ class FallEnv:
     def backend(self) -> str:
         return "mjx"
 
-    def reset(self, rng) -> State:
-        """A randomised start, pushed with the stance held until the push phase's end (``push_s_max``)."""
-        start = jax.tree.map(lambda x: x[0], falls.random_starts(self.scene, rng, 1, self.config.random, None,
-                                                                     self.config.dynamics))
-        sim = falls.pushed_sim(self.scene, start, self.config.random.push_s_max)
+    def reset(self, rng, progress=1.0) -> State:
+        """A randomised start, pushed with the stance held until the push phase's end (``push_s_max``); ``progress``
+        (the curriculum's p in [0, 1], traced) narrows the pushes and the perturbed dynamics and scales the costs as
+        ``config.curriculum`` says (1: the full ranges)."""
+        cfg = self.config
+        start = jax.tree.map(lambda x: x[0], falls.random_starts(self.scene, rng, 1, cfg.random, None, cfg.dynamics))
+        start, cost_w = self._curriculum(start, progress)
+        sim = falls.pushed_sim(self.scene, start, cfg.random.push_s_max)
         zero = jnp.float32(0.0)
         info = {"max_window": zero, "peak_g": zero, "tumbled": jnp.bool_(False), "head_window": zero,
-                "pitch_excess": self._pitch_excess(sim), "sent": sim.ctrl0}
+                "pitch_excess": self._pitch_excess(sim), "tilt_excess": self._tilt_excess(sim), "sent": sim.ctrl0,
+                "cost_w": cost_w, "key": jax.random.fold_in(rng, 7)}  # the noise's own key: the starts are those of rng
         metrics = {"max_impulse": zero, "head_peak_g": zero, "tumbled": zero}
-        return State(pipeline_state=sim, obs=observe(self.scene, self.feet, sim), reward=zero, done=zero,
-                     metrics=metrics, info=info)
+        obs, info = self._observe(sim, info)
+        return State(pipeline_state=sim, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
+
+    def _curriculum(self, start: falls.Starts, progress) -> tuple[falls.Starts, jax.Array]:
+        """The start with its push and dynamics narrowed to the curriculum's ranges at ``progress``, and the factor on
+        the costs' weights."""
+        cur = self.config.curriculum
+        p = jnp.clip(jnp.asarray(progress, jnp.float32), 0.0, 1.0)
+        lerp = lambda a: a + (1.0 - a) * p  # noqa: E731  (a fraction at p = 0, rising to 1 at p = 1)
+        lo = self.config.random.push_min * self.scene.spec.push_scale
+        start = start.replace(push=lo + lerp(cur.push_start) * (start.push - lo))
+        if start.dyn is not None and cur.dynamics_start < 1.0:
+            start = start.replace(dyn=dynamics.narrowed(self.scene, start.dyn, lerp(cur.dynamics_start)))
+        return start, lerp(cur.cost_start)
+
+    def _observe(self, sim: rollout.FallSim, info: dict) -> tuple[jax.Array, dict]:
+        """The observation, with ``obs_noise`` on its sensed part (the first 2 nu + 9 entries); the info's noise key
+        moved on."""
+        obs = observe(self.scene, self.feet, sim)
+        if self.config.obs_noise <= 0:
+            return obs, info
+        key, k = jax.random.split(info["key"])
+        sensed = 2 * self.action_size + 9
+        obs = obs.at[:sensed].add(self.config.obs_noise * jax.random.normal(k, (sensed,), jnp.float32))
+        return obs, {**info, "key": key}
 
     def _pitch_excess(self, sim: rollout.FallSim) -> jax.Array:
         """The torso's running maximum pitch past ``pitch_limit`` (rad, >= 0)."""
         return jnp.maximum(sim.max_pitch - self.config.cost.pitch_limit, 0.0).astype(jnp.float32)
+
+    def _tilt_excess(self, sim: rollout.FallSim) -> jax.Array:
+        """The torso's running maximum tilt past ``tilt_limit`` (rad, >= 0)."""
+        return jnp.maximum(sim.max_tilt - self.config.cost.tilt_limit, 0.0).astype(jnp.float32)
 
     def step(self, state: State, action) -> State:
         """One control period with the targets of ``action`` (nu,) in [-1, 1]."""
@@ -181,17 +213,19 @@ class FallEnv:
         head_window = sim.meter.max_part_window[self.scene.spec.part_index("head")]
         info = state.info
         c = cfg.cost
-        reward = -(window - info["max_window"]) - c.head_weight * (peak - info["peak_g"])
-        reward = reward - c.tumble_penalty * (tumbled & ~info["tumbled"])
-        reward = reward - c.head_contact_weight * (head_window - info["head_window"])
-        pitch_excess = self._pitch_excess(sim)
-        reward = reward - c.pitch_weight * (pitch_excess - info["pitch_excess"])
+        pitch_excess, tilt_excess = self._pitch_excess(sim), self._tilt_excess(sim)
+        costs = (c.head_weight * (peak - info["peak_g"]) + c.tumble_penalty * (tumbled & ~info["tumbled"])
+                 + c.head_contact_weight * (head_window - info["head_window"])
+                 + c.pitch_weight * (pitch_excess - info["pitch_excess"])
+                 + c.tilt_weight * (tilt_excess - info["tilt_excess"]))
+        reward = -(window - info["max_window"]) - info["cost_w"] * costs
         reward = jnp.where(finite, reward, 0.0).astype(jnp.float32)
         done = (~finite) | settled(sim, cfg.settle_speed) | (sim.data.time >= cfg.duration_s - 0.5 * self.scene.dt)
         # Per-step increments: Brax's episode metrics sum them to the fall's max impulse, head peak and tumble flag.
         metrics = {**state.metrics, "max_impulse": window - info["max_window"], "head_peak_g": peak - info["peak_g"],
                    "tumbled": (tumbled & ~info["tumbled"]).astype(jnp.float32)}
         info = {**info, "max_window": window, "peak_g": peak, "tumbled": tumbled, "head_window": head_window,
-                "pitch_excess": pitch_excess, "sent": sent}
-        return state.replace(pipeline_state=sim, obs=observe(self.scene, self.feet, sim), reward=reward,
-                             done=done.astype(jnp.float32), metrics=metrics, info=info)
+                "pitch_excess": pitch_excess, "tilt_excess": tilt_excess, "sent": sent}
+        obs, info = self._observe(sim, info)
+        return state.replace(pipeline_state=sim, obs=obs, reward=reward, done=done.astype(jnp.float32),
+                             metrics=metrics, info=info)

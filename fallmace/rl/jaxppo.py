@@ -227,9 +227,22 @@ class Trainer:
         warp = getattr(getattr(env, "scene", None), "impl", "jax") == "warp"  # any Brax-shaped env trains too
         self.chunk = CPU_CHUNK if jax.default_backend() == "cpu" and not warp else None
         self.step_batch = batched(env.step, self.chunk)
-        self.reset = jax.jit(batched(env.reset, self.chunk))
+        self.curriculum = getattr(getattr(env, "config", None), "curriculum", None)
+        if self.curriculum is not None and self.curriculum.active:  # the starts of a curriculum's progress p
+            reset_at = jax.jit(lambda keys, p: batched(lambda k: env.reset(k, p), self.chunk)(keys))
+            self.reset = lambda keys, p=1.0: reset_at(keys, jnp.float32(p))
+        else:
+            reset = jax.jit(batched(env.reset, self.chunk))
+            self.reset = lambda keys, p=1.0: reset(keys)
+        """(keys (n,), progress p) -> n fresh starts at the curriculum's p (1: the full ranges)."""
         self.collect = jax.jit(self._collect)
         self.learn = jax.jit(self._learn)
+
+    def progress(self, step: int) -> float:
+        """The curriculum's p at environment step ``step`` (1 without one)."""
+        if self.curriculum is None:
+            return 1.0
+        return self.curriculum.progress(step, self.cfg.num_timesteps)
 
     def updates_left(self, step: int) -> int:
         return max(0, math.ceil((self.cfg.num_timesteps - step) / self.steps_per_update))
@@ -262,7 +275,7 @@ class Trainer:
             ts, mean_return = self.run_updates(ts, int(hi - max(lo, done(ts))), stop=stop)
         if done(ts) < hi:
             return ts, None
-        return ts, self.evaluate(ts, starts) | {"train_return": mean_return}
+        return ts, self.evaluate(ts, starts) | {"train_return": mean_return, "progress": self.progress(int(ts.step))}
 
     def _collect(self, ts: TrainState, env_state, pool, key, explore):
         """``horizon`` control steps of the batch ``env_state``; an ended fall restarts from a random entry of
@@ -328,10 +341,12 @@ class Trainer:
     def run_updates(self, ts: TrainState, n_updates: int, pool=None, stop: Callable[[], bool] | None = None):
         """``n_updates`` updates, every environment starting from ``pool`` (a batch of ``num_envs`` starts; default: a
         fresh draw): (state, mean return of the falls that ended). ``stop()``, asked after each update (which is then
-        waited for), ends them early where it says True. Updates that start before ``cfg.value_warmup_steps`` train
+        waited for), ends them early where it says True. A fresh pool is drawn at the curriculum's progress of the
+        first update (``progress``). Updates that start before ``cfg.value_warmup_steps`` train
         the value alone; the optimiser starts afresh after the last of them."""
         key, k_pool = jax.random.split(ts.key)
-        pool = self.reset(jax.random.split(k_pool, self.cfg.num_envs)) if pool is None else pool
+        if pool is None:
+            pool = self.reset(jax.random.split(k_pool, self.cfg.num_envs), self.progress(int(ts.step)))
         env_state, returns, ended = pool, 0.0, 0.0
         step = int(ts.step)
         for _ in range(n_updates):

@@ -28,7 +28,7 @@ from fallmace.infra.run import CHECKPOINT, METRICS, RunDirectory, RunSpec
 from fallmace.infra.storage import atomic_write
 from fallmace.model.robot import load_robot
 from fallmace.rl import jaxppo, ppo
-from fallmace.rl.config import EnvConfig, PPOConfig
+from fallmace.rl.config import CurriculumConfig, EnvConfig, PPOConfig
 from fallmace.rl.env import FallEnv
 
 EXPORT = "joint_policy.npz"
@@ -78,7 +78,8 @@ PPO_RUN = RunSpec(
     added_later=tuple((f"env.cost.{k}", getattr(FallCostConfig(), k)) for k in FALL_COST_FIELDS)
     + (("env.filter_tau", EnvConfig().filter_tau), ("value_warmup_steps", PPOConfig().value_warmup_steps),
        ("run.resume", ""), ("env.physics", dataclasses.asdict(LEGACY_PHYSICS)),
-       ("env.dynamics", dataclasses.asdict(DynamicsConfig()))),
+       ("env.dynamics", dataclasses.asdict(DynamicsConfig())), ("env.obs_noise", EnvConfig().obs_noise),
+       ("env.curriculum", dataclasses.asdict(CurriculumConfig()))),
     migrate=migrate_ppo)
 """A PPO run's lifecycle (``infra.run``). Its identity leaves out ``init_from`` (a resume goes on from its own
 checkpoint) and the fields added after runs were made, at their defaults. A resume changes nothing: the evaluation
