@@ -50,6 +50,7 @@ def test_runs_without_the_recipes_fields_keep_their_identity_and_the_preset_sets
     assert cfg.robot == "bioloidgp" and dataclasses.replace(cfg, robot="op3").env == cfg.env  # any robot folder
 
 
+@pytest.mark.slow
 def test_the_curriculum_narrows_pushes_and_dynamics_and_scales_the_costs(scene):
     """At p = 0 with every start fraction 0: every push is push_min (x push_scale), every fall's dynamics are the
     MJCF's, the cost factor 0; at p = 1 the draws are those without a curriculum; in between, the push range's top
@@ -80,6 +81,7 @@ def test_the_curriculum_narrows_pushes_and_dynamics_and_scales_the_costs(scene):
     assert np.all(np.asarray(wh) == 0.5)
 
 
+@pytest.mark.slow
 def test_observation_noise_moves_the_sensed_entries_alone(scene):
     """``obs_noise`` adds noise of that std to the joint angles, velocities, gravity, gyro and accelerometer entries
     and leaves the contact flags, the time, the contact one-hot and the projected state as they are; each step draws

@@ -11,7 +11,7 @@ PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "fallmace"
 # Lowest first. A module may import its own layer and the layers below it.
 LAYERS = {
     "fallmace.paper": 0, "fallmace.config": 0, "fallmace.infra": 0,
-    "fallmace.model": 1,
+    "fallmace.model": 1, "fallmace.sim": 1,
     "fallmace.planning": 2,
     "fallmace.learning": 3,
     "fallmace.body": 4,
@@ -21,6 +21,8 @@ LAYERS = {
 }
 DEPLOY_MAY_IMPORT = ("fallmace.deploy", "fallmace.infra.export_format", "fallmace.infra.state_domain")
 NOT_IN_DEPLOY = ("jax", "flax", "optax", "mujoco", "brax")
+NOT_IN_SIM = ("jax", "flax", "optax", "brax")
+"""The CPU deployment loop (``fallmace.sim``) runs the numpy policies in CPU MuJoCo: no JAX either."""
 
 
 def layer_of(module: str) -> int | None:
@@ -64,6 +66,9 @@ def test_imports_run_downward(name, path):
                or m.split(".")[0] in NOT_IN_DEPLOY]
         assert not bad, f"{name} (the numpy deployment) imports {bad}"
         return
+    if name.startswith("fallmace.sim"):
+        bad = [m for m in imports(path) if m.split(".")[0] in NOT_IN_SIM]
+        assert not bad, f"{name} (the CPU deployment loop) imports {bad}"
     own = layer_of(name)
     if own is None:
         return

@@ -486,6 +486,12 @@ def test_the_numpy_guarded_policy_holds_the_stance_then_queries_at_its_rate_then
     tilted = obs(8.0)
     a = 1.0 - np.exp(-0.02 / 0.15)
     np.testing.assert_allclose(onset.targets(tilted, 0.12), start + a * (policy.targets(tilted, start) - start))
+    # A first call already past the onset: the filter starts from the start targets (no time has passed), as the
+    # JAX controller's does from the first step, instead of sending the policy's first targets unfiltered.
+    late = GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], filter_from="onset")
+    np.testing.assert_allclose(late.targets(tilted, 0.10), start)
+    b = 1.0 - np.exp(-0.001 / 0.15)
+    np.testing.assert_allclose(late.targets(tilted, 0.101), start + b * (policy.targets(tilted, start) - start))
 
     filtered = GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0])  # the default: filtered once landed, 0.15 s
     assert filtered.filter_tau == 0.15 and filtered.filter_from == "landing"

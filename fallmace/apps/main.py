@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reflex": ("fallmace.reflex.training", "search a per-stance fall reflex by the cross-entropy method in MJX"),
     "merge-reflex": ("fallmace.reflex.merge", "assemble one reflex from several reflex runs, stance by stance"),
     "filmstrips": ("fallmace.evaluation.full_body_report", "render the filmstrips of an earlier full-body evaluation"),
+    "deploy-sim": ("fallmace.apps.deploy_sim", "run an exported policy as a robot does, in CPU MuJoCo, beside MJX"),
 }
 """command: (module whose ``cli(args)`` runs it, one line of help)."""
 

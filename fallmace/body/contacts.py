@@ -24,8 +24,7 @@ from flax import struct
 from mujoco import mjx
 
 from fallmace.body.scene import Scene
-
-WINDOW_S = 0.02
+from fallmace.sim.metrics import WINDOW_S, step_impulses, window_steps, window_sums, windowed_impulse  # noqa: F401  (numpy refs)
 
 
 def part_forces(scene: Scene, d: mjx.Data) -> jax.Array:
@@ -79,10 +78,6 @@ class ImpulseMeter:
     """(P + 1,) largest window per part (N s)."""
 
 
-def window_steps(dt: float) -> int:
-    return max(1, int(round(WINDOW_S / dt)))
-
-
 def meter_init(n_parts: int, dt: float) -> ImpulseMeter:
     w = window_steps(dt)
     return ImpulseMeter(ring=jnp.zeros(w), ring_part=jnp.zeros((w, n_parts + 1)), k=jnp.int32(0),
@@ -98,20 +93,3 @@ def meter_update(meter: ImpulseMeter, forces, mass: float, gravity: float, dt: f
     ring, ring_part = meter.ring.at[slot].set(j), meter.ring_part.at[slot].set(j * share)
     return ImpulseMeter(ring=ring, ring_part=ring_part, k=meter.k + 1, max_window=jnp.maximum(meter.max_window, ring.sum()),
                         max_part_window=jnp.maximum(meter.max_part_window, ring_part.sum(0)))
-
-
-def step_impulses(forces_total: np.ndarray, mass: float, gravity: float, dt: float) -> np.ndarray:
-    """Per-step whole-body impulses max(0, (F - m g) dt) of a force trace (T,) N -> (T,) N s."""
-    return np.maximum(0.0, (np.asarray(forces_total) - mass * gravity) * dt)
-
-
-def window_sums(j: np.ndarray, dt: float) -> np.ndarray:
-    """Sums of (T, ...) per-step values over the sliding 20 ms window ending at each step."""
-    j = np.asarray(j)
-    c = np.concatenate([np.zeros((1, *j.shape[1:])), np.cumsum(j, 0)])
-    return c[1:] - c[np.maximum(np.arange(1, len(j) + 1) - window_steps(dt), 0)]
-
-
-def windowed_impulse(forces_total: np.ndarray, mass: float, gravity: float, dt: float) -> np.ndarray:
-    """Reference: the 20 ms sliding-window impulse of a whole-body vertical force trace (T,) N -> (T,) N s."""
-    return window_sums(step_impulses(forces_total, mass, gravity, dt), dt)

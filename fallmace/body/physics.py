@@ -24,8 +24,8 @@ import numpy as np
 from mujoco import mjx
 
 from fallmace.config import PhysicsConfig
+from fallmace.sim.robot import FLOOR_GEOM
 
-FLOOR_GEOM = "floor"
 SENSOR_PREFIX = "floor_contact_"
 SLOT_SIZE = 6
 """Values per contact slot of a floor sensor: the force in the contact frame (3; the normal force first), the normal (3)."""

@@ -8,6 +8,8 @@ import pathlib
 import mujoco
 import numpy as np
 
+from fallmace.sim import video
+
 CONTROLLER_COLORS = {"unplanned": "C3", "dp": "C1", "policy": "C0"}
 
 
@@ -59,25 +61,12 @@ def filmstrip(path: pathlib.Path, model: mujoco.MjModel, qpos: np.ndarray, times
     """Frames of a fall every ``every_s`` seconds up to ``until_s``, side by side, into one PNG.
 
     A side camera (looking along the lateral axis, square to ``forward``, which points to the right) at
-    ``distance`` metres from the COM's ground track ``height`` metres above the floor, following the COM along the floor.
+    ``distance`` metres from the COM's ground track ``height`` metres above the floor, following the COM along the
+    floor (``sim.video.frames``).
     """
     from PIL import Image  # matplotlib's dependency
 
-    d = mujoco.MjData(model)
-    fw = np.asarray(forward, float)
-    cam = mujoco.MjvCamera()
-    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-    lateral = np.cross([0.0, 0.0, 1.0], fw)  # the camera looks along +lateral: forward points to the right
-    cam.azimuth = float(np.degrees(np.arctan2(lateral[1], lateral[0])))
-    cam.elevation, cam.distance = -12.0, distance
-    picks = [int(np.argmin(np.abs(times - t)))
-             for t in np.arange(times[0], max(times[0], min(times[-1], until_s)) + 1e-9, every_s)]
-    frames = []
-    with mujoco.Renderer(model, size[1], size[0]) as r:
-        for k in picks:
-            d.qpos[:] = qpos[k]
-            mujoco.mj_forward(model, d)
-            cam.lookat[:] = (d.subtree_com[0][0], d.subtree_com[0][1], height)
-            r.update_scene(d, camera=cam)
-            frames.append(r.render())
-    Image.fromarray(np.concatenate(frames, 1)).save(path)
+    times = np.asarray(times)
+    at = np.arange(times[0], max(times[0], min(times[-1], until_s)) + 1e-9, every_s)
+    pics = video.frames(model, qpos, times, at, forward, size, distance, height)
+    Image.fromarray(np.concatenate(pics, 1)).save(path)

@@ -21,9 +21,7 @@ from mujoco import mjx
 from fallmace.body import contacts, dynamics, events, physics
 from fallmace.body.projection import project
 from fallmace.body.scene import Scene, push_direction, push_wrench
-
-TOUCH_N = 0.05  # a part touches the floor when its vertical contact force exceeds this (N)
-GRAVITY = 9.81
+from fallmace.sim.metrics import GRAVITY, TOUCH_N  # noqa: F401  (re-exported: the thresholds of every fall)
 
 
 @struct.dataclass

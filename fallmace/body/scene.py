@@ -19,10 +19,7 @@ from mujoco import mjx
 
 from fallmace.body.physics import FloorSensors, PhysicsConfig, constraint_rows_per_world, floor_sensors, prepare_model
 from fallmace.model.robot import RobotSpec
-
-PUSH_SITE = "site_push"
-IMU_SENSOR = "head_accel"
-FLOOR_GEOM = "floor"
+from fallmace.sim.robot import FLOOR_GEOM, IMU_SENSOR, PUSH_SITE, RobotIndices, robot_indices  # noqa: F401
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -85,53 +82,21 @@ class Scene:
                              f"(Warp's contact buffers); raise --physics.max-worlds")
 
 
-def _id(model, kind, name: str) -> int:
-    i = mujoco.mj_name2id(model, kind, name)
-    if i < 0:
-        raise ValueError(f"the MJCF has no {kind.name[6:].lower()} named {name!r}")
-    return i
-
-
 def make_scene(spec: RobotSpec, physics: PhysicsConfig | None = None) -> Scene:
-    """The scene of ``spec``'s MJCF (contact parts from robot.toml; push site, IMU and floor by name) on ``physics``'s
-    backend and options (default: ``PhysicsConfig()``, ``auto`` resolved; the MJCF's options)."""
+    """The scene of ``spec``'s MJCF (its indices: ``sim.robot.robot_indices``) on ``physics``'s backend and options
+    (default: ``PhysicsConfig()``, ``auto`` resolved; the MJCF's options)."""
     physics = (PhysicsConfig() if physics is None else physics).resolved()
     m = prepare_model(spec.mjcf_path, physics)
-    geom_part = np.full(m.ngeom, -2, np.int32)
-    for g in range(m.ngeom):
-        if m.geom_contype[g] or m.geom_conaffinity[g]:
-            geom_part[g] = len(spec.parts)  # collides, but belongs to no part unless named below
-    for i, part in enumerate(spec.parts):
-        if part.pivot_only:
-            continue  # its geoms are other parts' (the toes are the two toe capsules)
-        for name in part.geoms:
-            geom_part[_id(m, mujoco.mjtObj.mjOBJ_GEOM, name)] = i
-    floor = _id(m, mujoco.mjtObj.mjOBJ_GEOM, FLOOR_GEOM)
-    geom_part[floor] = -1
-    geom_part[geom_part == -2] = len(spec.parts)  # visual-only geoms never touch; label them "other"
-    n_sites = max(len(p.sites) for p in spec.parts)
-    part_sites = np.asarray([[_id(m, mujoco.mjtObj.mjOBJ_SITE, p.sites[min(k, len(p.sites) - 1)]) for k in range(n_sites)]
-                             for p in spec.parts], np.int32)
-    push_site = _id(m, mujoco.mjtObj.mjOBJ_SITE, PUSH_SITE)
-    imu = _id(m, mujoco.mjtObj.mjOBJ_SENSOR, IMU_SENSOR)
-    keys = [_id(m, mujoco.mjtObj.mjOBJ_KEY, s.keyframe) for s in spec.stances]
-    free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
-    if len(free) != 1:
-        raise ValueError(f"the MJCF must have one free joint (the floating torso); it has {len(free)}")
+    ix = robot_indices(spec, m)
     kin_model = mjx.put_model(m)
     if physics.impl == "warp":
         import warp
 
         warp.config.log_level = warp.LOG_WARNING  # no line per kernel module loaded (hundreds per rollout compiled)
     sim_model = kin_model if physics.impl == "jax" else quiet_iteration_limits(mjx.put_model(m, impl="warp"))
-    sensors = floor_sensors(m, geom_part)
+    sensors = floor_sensors(m, ix.geom_part)
     return Scene(spec=spec, mj_model=m, mjx_model=sim_model, kin_model=kin_model, physics=physics,
-                 floor_sensors=sensors, geom_part=geom_part, part_sites=part_sites,
-                 push_body=int(m.site_bodyid[push_site]), push_site=push_site, torso_body=int(m.jnt_bodyid[free[0]]),
-                 imu_adr=int(m.sensor_adr[imu]),
-                 stance_qpos=np.asarray(m.key_qpos[keys]), stance_ctrl=np.asarray(m.key_ctrl[keys]),
-                 mass=float(m.body_mass.sum()), forward=np.asarray(spec.forward), up=np.asarray(spec.up),
-                 dt=float(m.opt.timestep))
+                 floor_sensors=sensors, **{f.name: getattr(ix, f.name) for f in dataclasses.fields(RobotIndices)})
 
 
 def quiet_iteration_limits(model: mjx.Model) -> mjx.Model:

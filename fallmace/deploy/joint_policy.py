@@ -196,8 +196,9 @@ class GuardedJointPolicy:
             landed = (self.policy.landing_parts is not None
                       and int(np.argmax(obs[self.policy.contact_slice])) in self.policy.landing_parts)
             self.filtering = landed or (self.filter_from == "onset" and self.active)
-        if self.filtering and self.last_t is not None:  # filtering is only ever set with the filter on
-            self.sent = self.sent + (1.0 - np.exp(-max(t - self.last_t, 0.0) / self.filter_tau)) * (self.current - self.sent)
+        if self.filtering:  # only ever set with the filter on; it starts from the targets sent so far
+            dt = 0.0 if self.last_t is None else max(t - self.last_t, 0.0)  # a first call: no time has passed
+            self.sent = self.sent + (1.0 - np.exp(-dt / self.filter_tau)) * (self.current - self.sent)
         else:
             self.sent = self.current.copy()
         self.last_t = float(t)

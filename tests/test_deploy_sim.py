@@ -1,0 +1,143 @@
+"""The CPU deployment loop (``fallmace.sim``): Unplanned against the CPU MuJoCo reference, its observation against
+the environment's, the joint policy against MJX's controller on the same falls, the sim-to-sim table, the command
+and its refusals, and a video rendered headless."""
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from fallmace.model.robot import load_robot
+from fallmace.sim import compare
+from fallmace.sim.loop import CpuRobot, JointPolicyController, Sensors, Unplanned, push_wrench, run_fall
+from fallmace.sim.robot import push_direction
+
+CASES = ((0, 3.0), (1, 5.0), (2, 6.0))
+"""The 2017 cases (stance index, push N)."""
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return CpuRobot(load_robot("bioloidgp"))
+
+
+def test_unplanned_in_the_loop_is_the_cpu_reference(robot):
+    """The loop's Unplanned falls are ``reference.cpu_fall``'s (the CPU twin MJX is tested against), figure for
+    figure; the feet are the environment's."""
+    from fallmace.body import reference
+    from fallmace.body.scene import make_scene
+    from fallmace.rl.env import feet_parts
+
+    scene = make_scene(robot.spec)
+    np.testing.assert_array_equal(robot.feet, feet_parts(scene))
+    for stance, push in CASES:
+        ours = run_fall(robot, Unplanned(), robot.sweep_start(stance, push), 1.5)
+        ref = reference.cpu_fall(scene, stance, push, 0.1, 1.5)
+        assert ours["max_impulse"] == pytest.approx(ref["max_window_impulse"], rel=1e-12)
+        assert ours["head_peak_g"] == pytest.approx(ref["peak_accel_g"], rel=1e-12)
+        np.testing.assert_array_equal(ours["first_touch"], ref["first_touch"])
+        np.testing.assert_allclose(ours["part_window_impulse"], ref["part_window_impulse"], rtol=1e-9, atol=1e-12)
+    assert ours["head_contact"] and ours["contacts"].endswith("head 1.05")  # Unplanned's one-foot fall lands the head
+
+
+def test_the_loops_observation_is_the_environments(robot):
+    """Mid-fall (unbalanced, 5 N, 0.3 s), the loop's observation from CPU MuJoCo equals ``rl.env.observe``'s pieces
+    computed by MJX's kinematics on the same state: the projected abstract state and the IMU's gravity."""
+    from mujoco import mjx
+
+    from fallmace.body.projection import project
+    from fallmace.body.scene import make_scene
+
+    scene = make_scene(robot.spec)
+    s = robot.sweep_start(1, 5.0)
+    m, d = robot.model, mujoco.MjData(robot.model)
+    d.qpos[:], d.ctrl[:] = s.qpos, s.ctrl
+    mujoco.mj_forward(m, d)
+    sensors = Sensors(robot, m, d, robot.spec.stances[1].contact, s.ctrl)
+    direction = push_direction(robot.ix.forward, robot.ix.up, 0.0)
+    for _ in range(300):
+        d.xfrc_applied[:] = 0.0
+        if d.time < 0.1:
+            d.xfrc_applied[robot.ix.push_body] = push_wrench(robot, d, 5.0, np.zeros(3), direction)
+        mujoco.mj_step(m, d)
+        sensors.update()
+    obs = sensors.observe()
+    assert sensors.contact == robot.spec.part_index("hands")
+    st = project(scene, mjx.put_data(m, d), sensors.contact)
+    np.testing.assert_allclose(obs[-4:], [float(st.theta1), 0.1 * float(st.dtheta1), 5 * float(st.r1), float(st.dr1)],
+                               rtol=1e-5, atol=1e-6)
+    nu = m.nu
+    np.testing.assert_allclose(obs[2 * nu: 2 * nu + 3], d.xmat[robot.ix.torso_body].reshape(3, 3).T @ [0, 0, -1])
+    np.testing.assert_allclose(obs[:nu], d.qpos[robot.act_qadr] - s.ctrl)
+    assert obs[2 * nu + 9 + len(robot.feet)] == pytest.approx(0.3)  # the time since the push began
+
+
+@pytest.mark.slow
+def test_the_shipped_policy_in_the_loop_agrees_with_mjx_on_the_2017_cases(robot):
+    """The shipped forward policy with its guards, in the CPU loop (float64) and in MJX's controller (float32, the
+    evaluation's), on the 2017 cases: each max impulse within 15%, the same outcome class (no tumble, no head)."""
+    import math
+
+    from fallmace.body import falls
+    from fallmace.body.scene import make_scene
+    from fallmace.deploy.joint_policy import JointPolicy
+    from fallmace.rl.controller import joint_policy_falls, load_inputs
+
+    scene = make_scene(robot.spec)
+    path = robot.spec.folder / "joint_policy.npz"
+    inputs = load_inputs(path, scene, guards=True, onset_tilt=math.radians(5.0))
+    sims, _ = falls.push_phase(scene, np.asarray([c[0] for c in CASES]), np.asarray([c[1] for c in CASES], np.float32))
+    mjx_falls, _ = joint_policy_falls(scene, sims, inputs, duration_s=1.5)
+    ctrl = JointPolicyController(JointPolicy.load(path))
+    head = robot.spec.part_index("head")
+    for i, (stance, push) in enumerate(CASES):
+        cpu = run_fall(robot, ctrl, robot.sweep_start(stance, push), 1.5)
+        assert cpu["max_impulse"] == pytest.approx(float(mjx_falls.max_window_impulse[i]), rel=0.15)
+        assert not cpu["tumbled"] and not cpu["head_contact"]
+        assert not np.isfinite(np.asarray(mjx_falls.first_touch)[i, head])
+        assert len(cpu["query_s"]) == 70  # 1.4 s at 50 Hz from the first query on
+
+
+def test_sim2sim_counts_changed_outcomes():
+    cpu = [{"max_impulse": 0.5, "tumbled": False, "head_contact": True, "head_peak_g": 8.0, "contacts": "a"},
+           {"max_impulse": 0.3, "tumbled": False, "head_contact": False, "head_peak_g": 6.0, "contacts": "b"}]
+    mjx = [{"max_impulse": "0.4", "tumbled": "False", "head_contact": "False", "head_peak_g": "7.0", "contacts": "a"},
+           {"max_impulse": "0.3", "tumbled": "False", "head_contact": "False", "head_peak_g": "6.0", "contacts": "b"}]
+    c = compare.sim2sim(cpu, mjx)
+    assert c["same_outcome"] == 0.5 and c["new_in_cpu"] == {"tumbled": 0, "head_contact": 1}
+    assert c["mean_rel_diff"] == pytest.approx(0.8 / 0.7 - 1.0) and c["worst"][0]["index"] == 0
+    with pytest.raises(ValueError, match="not the same set"):
+        compare.sim2sim(cpu, mjx[:1])
+
+
+def test_deploy_sim_runs_the_shipped_policy_and_refuses_bad_input_by_name(tmp_path, capsys):
+    """Two sweep falls through the command, with sensor noise and an action delay: its files and figures; a policy
+    that is not there, starts that are not an evaluation and a bad field are refused in one line each."""
+    from fallmace.apps.deploy_sim import cli, main
+    from fallmace.sim.config import DeploySimConfig
+
+    summary = main(DeploySimConfig(limit=2, obs_noise=0.02, delay_s=0.01, out=str(tmp_path / "d")))
+    written = json.loads((tmp_path / "d" / "deploy_sim.json").read_text())
+    assert written["n_falls"] == 2 == summary["n_falls"] and written["latency"]["n"] > 0
+    assert (tmp_path / "d" / "deploy_falls.csv").read_text().count("\n") == 3
+    for args, what in ((["--policy", str(tmp_path / "none.npz")], "no joint-policy export"),
+                       (["--starts", str(tmp_path)], "not 'sweep' nor an evaluation directory"),
+                       (["--obs-noise", "-1"], "DeploySimConfig.obs_noise must be in")):
+        with pytest.raises(SystemExit) as e:
+            cli(args + ["--out", str(tmp_path / "x")])
+        captured = capsys.readouterr()
+        assert what in " ".join((str(e.value) + captured.out + captured.err).replace("│", " ").split()), args
+
+
+def test_a_fall_renders_to_a_video_headless(robot, tmp_path):
+    from fallmace.body.pictures import gl_available
+    from fallmace.sim.video import write_video
+
+    ok, why = gl_available()
+    if not ok:
+        pytest.skip(why)
+    r = run_fall(robot, Unplanned(), robot.sweep_start(0, 3.0), 0.3, trace=True)
+    path = write_video(tmp_path / "fall", robot.model, r["qpos"], r["time"], robot.ix.forward, fps=10, slowdown=1.0,
+                       size=(64, 48))
+    assert path.suffix in (".mp4", ".gif") and path.stat().st_size > 1000
