@@ -25,8 +25,9 @@ SHIPPED = {"robot": "joint_policy.npz", "robot:any": "joint_policy_any.npz"}
 """The joint-space policies a robot folder ships, by name (``evaluation.controllers.SHIPPED_JOINT``)."""
 
 
-def controller_of(cfg: DeploySimConfig, spec):
-    """The controller ``cfg.policy`` names, and its column name in an MJX evaluation's tables."""
+def controller_of(cfg: DeploySimConfig, spec, out: pathlib.Path):
+    """The controller ``cfg.policy`` names (its ``name``: its column in an MJX evaluation's tables); an ONNX
+    backend's graph is written into ``out``."""
     from fallmace.deploy.joint_policy import JointPolicy
     from fallmace.sim.loop import JointPolicyController, Unplanned
 
@@ -39,6 +40,13 @@ def controller_of(cfg: DeploySimConfig, spec):
     policy = JointPolicy.load(path)
     if policy.meta.get("robot") != spec.name:
         raise ValueError(f"policy {cfg.policy!r} was exported for robot {policy.meta.get('robot')!r}, not {spec.name!r}")
+    if cfg.backend == "onnx":
+        try:
+            from fallmace.deploy.onnx_export import OnnxJointPolicy, write_onnx
+        except ImportError as e:
+            raise ValueError(f"backend onnx: {e}; pip install fallmace[onnx]") from None
+        graph = write_onnx(policy, out / "joint_policy.onnx")
+        policy = OnnxJointPolicy(graph)
     return JointPolicyController(policy, guards=cfg.guards)
 
 
@@ -73,14 +81,15 @@ def main(cfg: DeploySimConfig) -> dict:
     try:
         spec = load_robot(cfg.robot)
         robot = CpuRobot(spec)
-        controller = controller_of(cfg, spec)
         starts, duration, hold, ev = falls_of(cfg, robot)
+        tag = pathlib.Path(cfg.policy.replace(":", "_")).stem.strip("._") or "policy"
+        default = ev / f"deploy_sim_{tag}" if ev else pathlib.Path("runs") / f"deploy-sim-{tag}"
+        out = pathlib.Path(cfg.out) if cfg.out else default
+        out.mkdir(parents=True, exist_ok=True)
+        controller = controller_of(cfg, spec, out)
     except (OSError, ValueError) as e:
         raise SystemExit(f"{PROG}: {e}") from None
     starts = starts[: cfg.limit] if cfg.limit else starts
-    tag = cfg.policy.replace(":", "_").replace("/", "_").strip("._") or "policy"
-    out = pathlib.Path(cfg.out) if cfg.out else (ev / f"deploy_sim_{tag}" if ev else pathlib.Path("runs") / f"deploy-sim-{tag}")
-    out.mkdir(parents=True, exist_ok=True)
     print(f"{len(starts)} falls of {duration} s in CPU MuJoCo, {controller.name} ({cfg.policy}) on {spec.name}")
     t0 = time.perf_counter()
     rows, queries = compare.deploy_falls(robot, controller, starts, duration, hold, cfg.obs_noise, cfg.delay_s, cfg.seed,
@@ -88,7 +97,7 @@ def main(cfg: DeploySimConfig) -> dict:
     wall = time.perf_counter() - t0
     summary = {"robot": spec.name, "controller": controller.name, "policy": cfg.policy, "starts": cfg.starts,
                "n_falls": len(rows), "duration_s": duration, "hold_s": hold, "obs_noise": cfg.obs_noise,
-               "delay_s": cfg.delay_s, "guards": cfg.guards, "wall_s": round(wall, 2),
+               "delay_s": cfg.delay_s, "guards": cfg.guards, "backend": cfg.backend, "wall_s": round(wall, 2),
                "mean_max_impulse": float(np.mean([r["max_impulse"] for r in rows])),
                "mean_head_peak_g": float(np.mean([r["head_peak_g"] for r in rows])),
                "tumbles": int(sum(r["tumbled"] for r in rows)), "head_contacts": int(sum(r["head_contact"] for r in rows)),

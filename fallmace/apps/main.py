@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "merge-reflex": ("fallmace.reflex.merge", "assemble one reflex from several reflex runs, stance by stance"),
     "filmstrips": ("fallmace.evaluation.full_body_report", "render the filmstrips of an earlier full-body evaluation"),
     "deploy-sim": ("fallmace.apps.deploy_sim", "run an exported policy as a robot does, in CPU MuJoCo, beside MJX"),
+    "export-onnx": ("fallmace.apps.export_onnx", "export a joint-space policy to ONNX (the [onnx] extra)"),
 }
 """command: (module whose ``cli(args)`` runs it, one line of help)."""
 

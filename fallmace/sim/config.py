@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 from fallmace.config import _check
 
@@ -29,6 +30,9 @@ class DeploySimConfig:
     """Gaussian noise (std) on the observation's sensed entries, as ``fallmace ppo --env.obs-noise``."""
     delay_s: float = 0.0
     """Extra action delay (s): the servos receive each target this much later (on top of a perturbed fall's own)."""
+    backend: Literal["numpy", "onnx"] = "numpy"
+    """How the joint policy is evaluated: numpy (``deploy.joint_policy``) or its ONNX graph in onnxruntime on one
+    thread (``deploy.onnx_export``, written beside the output; the ``onnx`` extra)."""
     guards: bool = True
     """Run the joint policy with its guards (docs/rl.md, "Guards"), as ``fallmace eval`` does by default."""
     limit: int = 0
