@@ -54,7 +54,7 @@ def test_the_loops_observation_is_the_environments(robot):
     m, d = robot.model, mujoco.MjData(robot.model)
     d.qpos[:], d.ctrl[:] = s.qpos, s.ctrl
     mujoco.mj_forward(m, d)
-    sensors = Sensors(robot, m, d, robot.spec.stances[1].contact, s.ctrl)
+    sensors = Sensors(robot, m, d, 1, s.ctrl)
     direction = push_direction(robot.ix.forward, robot.ix.up, 0.0)
     for _ in range(300):
         d.xfrc_applied[:] = 0.0
@@ -141,3 +141,26 @@ def test_a_fall_renders_to_a_video_headless(robot, tmp_path):
     path = write_video(tmp_path / "fall", robot.model, r["qpos"], r["time"], robot.ix.forward, fps=10, slowdown=1.0,
                        size=(64, 48))
     assert path.suffix in (".mp4", ".gif") and path.stat().st_size > 1000
+
+
+def test_traced_falls_render_to_side_by_side_videos(robot, tmp_path):
+    """``fallmace filmstrips DIR --video``'s renderer: one video per traced fall, its controllers side by side."""
+    import types
+
+    from fallmace.body.pictures import gl_available
+    from fallmace.evaluation.full_body_report import TRACES_DIRECTIONS, render_videos, write_traces
+
+    ok, why = gl_available()
+    if not ok:
+        pytest.skip(why)
+    falls = [run_fall(robot, Unplanned(), robot.sweep_start(st, 3.0), 0.2, trace=True) for st in (0, 1)]
+    traces = {c: {"qpos": np.stack([f["qpos"] for f in falls]), "time": np.stack([f["time"] for f in falls])}
+              for c in ("unplanned", "joint")}
+    write_traces(tmp_path / TRACES_DIRECTIONS, ["forward 3N", "left 3N"], traces, "bioloidgp", angles=[0.0, np.pi / 2])
+    scene = types.SimpleNamespace(spec=robot.spec, mj_model=robot.model, forward=robot.ix.forward, up=robot.ix.up)
+    names = render_videos(tmp_path, scene, size=(48, 40))
+    assert [n.rsplit(".", 1)[0] for n in names] == ["video_forward_3N", "video_left_3N"]
+    from PIL import Image
+
+    if names[0].endswith(".gif"):
+        assert Image.open(tmp_path / names[0]).size == (96, 40)  # two panels side by side

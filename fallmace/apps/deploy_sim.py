@@ -33,6 +33,19 @@ def controller_of(cfg: DeploySimConfig, spec, out: pathlib.Path):
 
     if cfg.policy == "unplanned":
         return Unplanned()
+    if cfg.policy.startswith("reflex:"):
+        from fallmace.deploy.reflex import ReflexSchedule
+        from fallmace.sim.loop import ReflexController
+
+        name = cfg.policy.removeprefix("reflex:")
+        path = pathlib.Path(spec.folder) / "reflex.npz" if name == "robot" else pathlib.Path(name)
+        path = path / "reflex.npz" if path.is_dir() else path
+        if not path.is_file():
+            raise ValueError(f"policy {cfg.policy!r}: no reflex file at {path}")
+        schedule = ReflexSchedule.load(path)
+        if schedule.meta.get("robot") != spec.name:
+            raise ValueError(f"policy {cfg.policy!r} is a reflex of robot {schedule.meta.get('robot')!r}, not {spec.name!r}")
+        return ReflexController(schedule)
     path = pathlib.Path(spec.folder) / SHIPPED[cfg.policy] if cfg.policy in SHIPPED else pathlib.Path(cfg.policy)
     path = path / "joint_policy.npz" if path.is_dir() else path
     if not path.is_file():
@@ -51,24 +64,28 @@ def controller_of(cfg: DeploySimConfig, spec, out: pathlib.Path):
 
 
 def falls_of(cfg: DeploySimConfig, robot):
-    """(starts, duration s, push phase s, the evaluation directory or None)."""
+    """(starts, duration s, push phase s, the evaluation directory or None, its table of the same falls or None)."""
     from fallmace.sim.compare import sweep_starts
     from fallmace.sim.loop import starts_from_file
 
     if cfg.starts == "sweep":
-        return sweep_starts(robot), cfg.duration_s or 1.5, 0.1, None
+        return sweep_starts(robot), cfg.duration_s or 1.5, 0.1, None, None
     ev = pathlib.Path(cfg.starts)
-    if not (ev / "random_falls.npz").is_file() or not (ev / "full_body.json").is_file():
-        raise ValueError(f"starts {cfg.starts!r}: not 'sweep' nor an evaluation directory with random_falls.npz and "
+    wanted = "random_falls.npz" if cfg.set == "random" else "full_body_sweep.csv"
+    if not (ev / wanted).is_file() or not (ev / "full_body.json").is_file():
+        raise ValueError(f"starts {cfg.starts!r}: not 'sweep' nor an evaluation directory with {wanted} and "
                          f"full_body.json (fallmace eval RUN --full-body --random-falls N)")
     summary = json.loads((ev / "full_body.json").read_text())
+    duration = cfg.duration_s or float(summary.get("duration_s", 1.5))
+    if cfg.set == "sweep":
+        return sweep_starts(robot, summary["pushes_N"]), duration, 0.1, ev, ev / "full_body_sweep.csv"
     with np.load(ev / "random_falls.npz") as z:
         starts = starts_from_file({k: z[k] for k in z.files})
     if starts and starts[0].qpos.shape != (robot.model.nq,):
         raise ValueError(f"starts {cfg.starts!r}: its falls have {starts[0].qpos.shape[0]} qpos entries, robot "
                          f"{robot.spec.name!r} has {robot.model.nq}: pass the evaluation's --robot")
     hold = float(summary["random"]["config"]["push_s_max"])
-    return starts, cfg.duration_s or float(summary.get("duration_s", 1.5)), hold, ev
+    return starts, duration, hold, ev, ev / "random_falls.csv"
 
 
 def main(cfg: DeploySimConfig) -> dict:
@@ -81,9 +98,9 @@ def main(cfg: DeploySimConfig) -> dict:
     try:
         spec = load_robot(cfg.robot)
         robot = CpuRobot(spec)
-        starts, duration, hold, ev = falls_of(cfg, robot)
+        starts, duration, hold, ev, table = falls_of(cfg, robot)
         tag = pathlib.Path(cfg.policy.replace(":", "_")).stem.strip("._") or "policy"
-        default = ev / f"deploy_sim_{tag}" if ev else pathlib.Path("runs") / f"deploy-sim-{tag}"
+        default = ev / f"deploy_sim_{cfg.set}_{tag}" if ev else pathlib.Path("runs") / f"deploy-sim-{tag}"
         out = pathlib.Path(cfg.out) if cfg.out else default
         out.mkdir(parents=True, exist_ok=True)
         controller = controller_of(cfg, spec, out)
@@ -96,6 +113,7 @@ def main(cfg: DeploySimConfig) -> dict:
                                          log=print)
     wall = time.perf_counter() - t0
     summary = {"robot": spec.name, "controller": controller.name, "policy": cfg.policy, "starts": cfg.starts,
+               "set": cfg.set if ev is not None else "sweep",
                "n_falls": len(rows), "duration_s": duration, "hold_s": hold, "obs_noise": cfg.obs_noise,
                "delay_s": cfg.delay_s, "guards": cfg.guards, "backend": cfg.backend, "wall_s": round(wall, 2),
                "mean_max_impulse": float(np.mean([r["max_impulse"] for r in rows])),
@@ -103,7 +121,7 @@ def main(cfg: DeploySimConfig) -> dict:
                "tumbles": int(sum(r["tumbled"] for r in rows)), "head_contacts": int(sum(r["head_contact"] for r in rows)),
                "latency": compare.latency(queries)}
     if ev is not None and cfg.compare:
-        mjx = compare.read_mjx_rows(ev / "random_falls.csv", controller.name)[: len(rows)]
+        mjx = compare.read_mjx_rows(table, controller.name)[: len(rows)]
         summary["sim2sim"] = compare.sim2sim(rows, mjx)
     for i in cfg.video:
         if i >= len(starts):

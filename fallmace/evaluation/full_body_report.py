@@ -64,6 +64,29 @@ def render_filmstrips(out: pathlib.Path, scene) -> list[str]:
     return names
 
 
+def render_videos(out: pathlib.Path, scene, size=(320, 280)) -> list[str]:
+    """One video per traced fall (the 2017 cases and the falls of every push direction), its controllers side by
+    side in the traces' order (Unplanned first), the camera side-on to the push as the filmstrips'; MP4 with the
+    ``video`` extra, else GIF; returns their file names."""
+    from fallmace.sim.video import write_video
+
+    spec = scene.spec
+    names = []
+    for traces in (TRACES, TRACES_DIRECTIONS):
+        if not (out / traces).is_file():
+            continue
+        with np.load(out / traces) as z:
+            angles = z["angles"] if "angles" in z.files else None
+            controllers = [str(c) for c in z["controllers"]]
+            for i, label in enumerate(z["cases"]):
+                forward = scene.forward if angles is None else fall_direction(scene, float(angles[i]))
+                path = write_video(out / f"video_{str(label).replace(' ', '_')}", scene.mj_model,
+                                   [z[f"{c}_qpos"][i] for c in controllers], [z[f"{c}_time"][i] for c in controllers],
+                                   forward, size=size, distance=spec.camera_distance, height=spec.camera_height)
+                names.append(path.name)
+    return names
+
+
 DIRECTIONS = ((0.0, "forward"), (45.0, "forward_left"), (90.0, "left"), (135.0, "back_left"), (180.0, "back"),
               (225.0, "back_right"), (270.0, "right"), (315.0, "forward_right"))
 """The eight push directions (degrees from forward, turning left: 90 pushes the robot to its left, from its right)
@@ -369,6 +392,9 @@ def markdown(summary: dict) -> str:
     if "transfer" in summary:
         lines += [""] + transfer.markdown(summary["transfer"])
     lines += [""] + [f"![{f}]({f})" for f in summary.get("filmstrips", [])]
+    if summary.get("videos"):
+        lines += ["", "Videos (controllers side by side, in the table's order): "
+                  + ", ".join(f"[{v}]({v})" for v in summary["videos"]) + "."]
     if summary.get("filmstrips_skipped"):
         lines += ["", f"Filmstrips skipped: {summary['filmstrips_skipped']}."]
     return "\n".join(lines) + "\n"
@@ -390,15 +416,18 @@ def terminal(summary: dict) -> str:
 
 
 def cli(argv=None) -> None:
-    """``fallmace filmstrips FULL_BODY_DIR``: render the filmstrips of an earlier ``fallmace eval --full-body`` (its
-    traces file, which names the robot) on a machine with GL (MUJOCO_GL=egl or osmesa)."""
+    """``fallmace filmstrips FULL_BODY_DIR [--video]``: render the filmstrips of an earlier ``fallmace eval
+    --full-body`` (its traces file, which names the robot) on a machine with GL (MUJOCO_GL=egl or osmesa); with
+    ``--video``, also a video of each traced fall with its controllers side by side (``render_videos``)."""
     import sys
 
     from fallmace.body.scene import make_scene
     from fallmace.model.robot import load_robot
 
-    args = sys.argv[1:] if argv is None else argv
-    if not args or args[0] in ("-h", "--help"):
+    args = list(sys.argv[1:] if argv is None else argv)
+    video = "--video" in args
+    args = [a for a in args if a != "--video"]
+    if len(args) != 1 or args[0] in ("-h", "--help"):
         raise SystemExit(cli.__doc__)
     out = pathlib.Path(args[0])
     if not (out / TRACES).is_file():
@@ -410,13 +439,16 @@ def cli(argv=None) -> None:
         robot = str(z["robot"])
     scene = make_scene(load_robot(robot))
     names = render_filmstrips(out, scene)
+    videos = render_videos(out, scene) if video else []
     summary_path = out / "full_body.json"
     if summary_path.is_file():
         summary = json.loads(summary_path.read_text())
         summary["filmstrips"], _ = names, summary.pop("filmstrips_skipped", None)
+        if videos:
+            summary["videos"] = videos
         atomic_write_text(summary_path, json.dumps(summary, indent=2, default=float) + "\n")
         atomic_write_text(out / "full_body.md", markdown(summary))
-    print("\n".join(str(out / n) for n in names))
+    print("\n".join(str(out / n) for n in names + videos))
 
 
 main = cli  # the name earlier versions' instructions used

@@ -17,10 +17,10 @@ OUTCOME = ("tumbled", "head_contact")
 """The outcome class of a fall: whether it tumbled, whether the head part landed."""
 
 
-def sweep_starts(robot: CpuRobot) -> list[FallStart]:
-    """The full-body sweep's falls: every stance x ``paper.SWEEP_PUSHES`` x push_scale, pushed 0.1 s forward
-    (``evaluation.full_body_report.full_body``'s order)."""
-    pushes = [f * robot.spec.push_scale for f in paper.SWEEP_PUSHES]
+def sweep_starts(robot: CpuRobot, pushes=None) -> list[FallStart]:
+    """The full-body sweep's falls: every stance x ``pushes`` (N; default ``paper.SWEEP_PUSHES`` x push_scale),
+    pushed 0.1 s forward (``evaluation.full_body_report.full_body``'s order)."""
+    pushes = [f * robot.spec.push_scale for f in paper.SWEEP_PUSHES] if pushes is None else list(pushes)
     return [robot.sweep_start(st, f) for st in range(len(robot.spec.stances)) for f in pushes]
 
 

@@ -17,13 +17,17 @@ class DeploySimConfig:
     """Robot: a folder name under fallmace/robots/ or a path to a robot folder."""
     policy: str = "robot"
     """What runs: 'unplanned' (the start pose held), 'robot' or 'robot:any' (the joint-space policies the robot
-    folder ships), a joint_policy.npz or a fallmace ppo run directory."""
+    folder ships), a joint_policy.npz or a fallmace ppo run directory, or 'reflex:robot' / 'reflex:FILE_OR_RUN'
+    (a fall reflex: the robot folder's reflex.npz, a reflex.npz or a fallmace reflex run directory)."""
     starts: str = "sweep"
     """The falls: 'sweep' (every stance x the sweep's pushes, forward) or a fallmace eval --full-body output
     directory with a randomised set (its random_falls.npz, perturbed robots included; its duration and push phase)."""
+    set: Literal["random", "sweep"] = "random"
+    """With an evaluation directory as ``starts``: replay its randomised set (random_falls.npz) or its sweep (the
+    stances' keyframes pushed forward with its pushes_N)."""
     compare: bool = True
-    """With an evaluation directory as ``starts``: the sim-to-sim table against its random_falls.csv (the MJX
-    figures of the same controller on the same falls)."""
+    """With an evaluation directory as ``starts``: the sim-to-sim table against its random_falls.csv or
+    full_body_sweep.csv (the MJX figures of the same controller on the same falls)."""
     duration_s: float = 0.0
     """Each fall's length from the push's start (s); 0: the evaluation's (1.5 s for the sweep)."""
     obs_noise: float = 0.0

@@ -28,7 +28,9 @@ from collections import deque
 import mujoco
 import numpy as np
 
+from fallmace.config import ModelConfig
 from fallmace.deploy.joint_policy import GuardedJointPolicy, JointPolicy
+from fallmace.deploy.reflex import ReflexSchedule
 from fallmace.model.robot import RobotSpec
 from fallmace.sim import metrics
 from fallmace.sim.robot import RobotIndices, part_forces, push_direction, robot_indices
@@ -103,9 +105,12 @@ class CpuRobot:
 class Sensors:
     """One fall's sensing: the contact tracker (``rollout.step``'s) and the observation of ``rl.env.observe``."""
 
-    def __init__(self, robot: CpuRobot, m: mujoco.MjModel, d: mujoco.MjData, pivot: int, ctrl0: np.ndarray):
+    def __init__(self, robot: CpuRobot, m: mujoco.MjModel, d: mujoco.MjData, stance: int, ctrl0: np.ndarray):
         self.robot, self.m, self.d = robot, m, d
-        self.contact = int(pivot)
+        self.stance = int(stance)
+        self.contact = int(robot.spec.stances[stance].contact)
+        self.pitch = self.raw_pitch()
+        """The torso's pitch (rad, forward positive), unwrapped (``rollout.FallSim.pitch``)."""
         self.ctrl0 = np.asarray(ctrl0, np.float64)
         self.forces = part_forces(robot.ix, m, d)
         self.touching0 = self.forces > metrics.TOUCH_N
@@ -122,6 +127,14 @@ class Sensors:
         stopper = landed[:-1] & self.robot.successors[self.contact]
         if stopper.any():
             self.contact = int(np.argmax(stopper))
+        raw = self.raw_pitch()
+        self.pitch += (raw - self.pitch + np.pi) % (2 * np.pi) - np.pi
+
+    def raw_pitch(self) -> float:
+        """The torso's pitch in (-pi, pi] (``rollout.torso_pitch``)."""
+        ix = self.robot.ix
+        up_axis = self.d.xmat[ix.torso_body].reshape(3, 3)[:, 2]
+        return float(np.arctan2(up_axis @ ix.forward, up_axis @ ix.up))
 
     def projected(self) -> np.ndarray:
         """(theta1 rad, dtheta1 rad/s, r1 m, dr1 m/s) of the COM about the current contact's point in the sagittal
@@ -187,6 +200,34 @@ class JointPolicyController:
         return targets, self.guarded.next_query_s != before
 
 
+class ReflexController:
+    """A fall reflex (``deploy.reflex.ReflexSchedule``): the start pose until the projected abstract state falls
+    (``body.controllers.is_falling``, judged by the abstract model's g), then each keyframe once started, by the
+    time since that onset, the torso's pitch or the time since the push, as the stance's trigger says."""
+
+    name = "reflex"
+
+    def __init__(self, schedule: ReflexSchedule, gravity: float = ModelConfig().gravity):
+        self.schedule, self.gravity = schedule, float(gravity)
+
+    def reset(self, sensors: Sensors) -> None:
+        self.stance = sensors.robot.spec.stances[sensors.stance].name
+        self.onset, self.reached = np.inf, -1
+        self.ctrl0 = sensors.ctrl0.copy()
+
+    def __call__(self, sensors: Sensors, noise) -> tuple[np.ndarray, bool]:
+        th, dth, r1, _ = sensors.projected()
+        energy = 0.5 * dth**2 > self.gravity * (1.0 - np.cos(th)) / r1
+        t = sensors.d.time
+        if np.isinf(self.onset) and dth > 0 and (th >= 0 or energy):
+            self.onset = t
+        before = self.reached
+        self.reached = self.schedule.keyframe(self.stance, t - self.onset if np.isfinite(self.onset) else -1.0,
+                                              sensors.pitch, self.reached, t)
+        targets = self.ctrl0 if self.reached < 0 else self.schedule.targets(self.stance, self.ctrl0, self.reached)
+        return targets, self.reached != before
+
+
 def push_wrench(robot: CpuRobot, d: mujoco.MjData, force: float, offset, direction) -> np.ndarray:
     """The (6,) wrench on the push body of a push of ``force`` N along ``direction`` at the push site moved by
     ``offset`` (m, world) (``body.scene.push_wrench``)."""
@@ -207,8 +248,7 @@ def run_fall(robot: CpuRobot, controller, start: FallStart, duration_s: float = 
     d = mujoco.MjData(m)
     d.qpos[:], d.ctrl[:] = start.qpos, start.ctrl
     mujoco.mj_forward(m, d)
-    pivot = robot.spec.stances[start.stance].contact
-    sensors = Sensors(robot, m, d, pivot, start.ctrl)
+    sensors = Sensors(robot, m, d, start.stance, start.ctrl)
     controller.reset(sensors)
     rng = np.random.default_rng(0) if rng is None else rng
     sensed = 2 * m.nu + 9

@@ -38,15 +38,24 @@ def frames(model: mujoco.MjModel, qpos: np.ndarray, times: np.ndarray, at_s, for
     return out
 
 
-def write_video(path: pathlib.Path, model: mujoco.MjModel, qpos: np.ndarray, times: np.ndarray, forward=(0.0, -1.0, 0.0),
+def write_video(path: pathlib.Path, model: mujoco.MjModel, qpos, times, forward=(0.0, -1.0, 0.0),
                 fps: float = 30.0, slowdown: float = 4.0, size=(480, 400), distance: float = 0.6,
                 height: float = 0.12) -> pathlib.Path:
-    """A video of a fall ``slowdown`` times slower than real time at ``fps`` frames/s: ``path`` with its suffix
-    .mp4 where imageio can write MP4 (``pip install fallmace[video]``), else .gif; returns the path written."""
-    t = np.asarray(times)
-    at = np.arange(t[0], t[-1] + 1e-9, 1.0 / (fps * slowdown))
-    images = frames(model, qpos, t, at, forward, size, distance, height)
-    path = pathlib.Path(path)
+    """A video of a fall ``slowdown`` times slower than real time at ``fps`` frames/s, or of several falls side by
+    side (``qpos`` and ``times`` lists of (T, nq) and (T,), e.g. two controllers on the same push): ``path`` with
+    its suffix .mp4 where imageio can write MP4 (``pip install fallmace[video]``), else .gif; returns the path
+    written."""
+    many = isinstance(qpos, (list, tuple))
+    qs, ts = (list(qpos), list(times)) if many else ([qpos], [times])
+    t0, t1 = min(float(np.asarray(t)[0]) for t in ts), max(float(np.asarray(t)[-1]) for t in ts)
+    at = np.arange(t0, t1 + 1e-9, 1.0 / (fps * slowdown))
+    panels = [frames(model, q, np.asarray(t), at, forward, size, distance, height) for q, t in zip(qs, ts)]
+    images = [np.concatenate(row, 1) for row in zip(*panels)]
+    return write_frames(pathlib.Path(path), images, fps)
+
+
+def write_frames(path: pathlib.Path, images: list[np.ndarray], fps: float) -> pathlib.Path:
+    """``images`` (RGB) as an MP4 at ``path`` with the suffix .mp4 (imageio and its ffmpeg), else an animated GIF."""
     try:
         import imageio.v2 as imageio
 
