@@ -351,8 +351,9 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
 
 @pytest.mark.slow
 def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_pitch_past_the_limit(scene):
-    """With ``head_contact_weight`` w and ``pitch_weight`` v, a fall's return is minus (its max 20 ms impulse + w x
-    the head part's largest window + v x its torso's largest pitch past ``pitch_limit``): 8 N pushes held to the end
+    """With ``head_contact_weight`` w, ``pitch_weight`` v and ``tilt_weight`` u, a fall's return is minus (its max
+    20 ms impulse + w x the head part's largest window + v x its torso's largest pitch past ``pitch_limit`` + u x
+    its largest tilt past ``tilt_limit``): 8 N pushes held to the end
     (zero actions: Unplanned) of 1.5 s falls at 25 Hz, where the head lands and the torso pitches past the limit.
     A run that leaves w and v at 0 keeps the checkpoint identity it had before the fields existed."""
     from fallmace.config import FallCostConfig, RandomFallsConfig
@@ -363,7 +364,8 @@ def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_p
     identity = PPO_RUN.identity
     limit = 2.55  # rad: some of these falls' torsos pitch past it (2.7-2.8 on MuJoCo's physics), some not (2.4-2.5)
     cfg = EnvConfig(control_hz=25.0, duration_s=1.5, cost=FallCostConfig(head_contact_weight=2.0, pitch_limit=limit,
-                                                                          pitch_weight=1.5),
+                                                                          pitch_weight=1.5, tilt_limit=limit,
+                                                                          tilt_weight=0.5),
                     random=RandomFallsConfig(push_min=8.0, push_max=8.0))
     env = FallEnv(scene, cfg)
     head = scene.spec.part_index("head")
@@ -376,14 +378,16 @@ def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_p
         start = env.reset(key)
         state, rewards = jax.lax.scan(step, start, None, length=env.episode_steps)
         meter, sim = state.pipeline_state.meter, state.pipeline_state
-        return rewards.sum(), meter.max_window, meter.max_part_window[head], start.pipeline_state.max_pitch, sim.max_pitch
+        return (rewards.sum(), meter.max_window, meter.max_part_window[head], start.pipeline_state.max_pitch,
+                sim.max_pitch, sim.max_tilt)
 
-    returns, window, head_window, pitch0, pitch = map(
+    returns, window, head_window, pitch0, pitch, tilt = map(
         np.asarray, jax.jit(jax.vmap(fall))(jax.random.split(jax.random.PRNGKey(3), 6)))
     assert head_window.max() > 0.2  # some of these falls land the head (Unplanned's one-foot falls do)
     assert pitch.max() > limit + 0.1 and (pitch < limit).any() and pitch0.max() < limit  # past the limit, and not
-    np.testing.assert_allclose(-returns, window + 2.0 * head_window + 1.5 * np.maximum(pitch - limit, 0.0),
-                               rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(-returns, window + 2.0 * head_window + 1.5 * np.maximum(pitch - limit, 0.0)
+                               + 0.5 * np.maximum(tilt - limit, 0.0), rtol=1e-4, atol=1e-5)
+    assert tilt.max() > limit + 0.1  # the tilt cost charges too (forward falls: tilt and pitch nearly equal)
     for field in ("head_contact_weight", "pitch_weight", "pitch_limit"):
         with pytest.raises(ValueError, match=f"FallCostConfig.{field} must be in"):
             FallCostConfig(**{field: -1.0})
