@@ -164,3 +164,37 @@ def test_traced_falls_render_to_side_by_side_videos(robot, tmp_path):
 
     if names[0].endswith(".gif"):
         assert Image.open(tmp_path / names[0]).size == (96, 40)  # two panels side by side
+
+
+def test_the_loop_runs_an_op3_export_at_its_control_rate(tmp_path):
+    """The OP3 (no shipped joint policy yet): Unplanned in the loop is its CPU reference, and a fresh export of
+    ``fallmace ppo --robot op3`` at 125 Hz (the OP3 framework's 8 ms cycle; its initial policy, which holds the pose)
+    is queried every 8 ms from the push phase's end."""
+    import dataclasses
+
+    import jax
+
+    from fallmace.body import reference
+    from fallmace.body.scene import make_scene
+    from fallmace.deploy.joint_policy import JointPolicy
+    from fallmace.rl import jaxppo
+    from fallmace.rl.config import PPO_PRESETS, EnvConfig
+    from fallmace.rl.env import FallEnv
+    from fallmace.rl.training import export
+
+    spec = load_robot("op3")
+    scene = make_scene(spec)
+    robot = CpuRobot(spec)
+    push = 3.0 * spec.push_scale
+    ours = run_fall(robot, Unplanned(), robot.sweep_start(0, push), 1.0)
+    ref = reference.cpu_fall(scene, 0, push, 0.1, 1.0)
+    assert ours["max_impulse"] == pytest.approx(ref["max_window_impulse"], rel=1e-12)
+    cfg = dataclasses.replace(PPO_PRESETS["quick"][1], robot="op3", env=EnvConfig(control_hz=125.0))
+    env = FallEnv(scene, cfg.env)
+    export(tmp_path / "op3.npz", env, jaxppo.export_params(jaxppo.init_state(env, cfg, jax.random.PRNGKey(0))))
+    policy = JointPolicy.load(tmp_path / "op3.npz")
+    assert policy.control_dt == pytest.approx(0.008) and policy.meta["robot"] == "op3"
+    r = run_fall(robot, JointPolicyController(policy, guards=False), robot.sweep_start(0, push), 0.5)
+    assert len(r["query_s"]) == 50  # 0.4 s at 125 Hz
+    held = run_fall(robot, Unplanned(), robot.sweep_start(0, push), 0.5)
+    assert r["max_tilt"] == pytest.approx(held["max_tilt"], rel=0.2)  # the initial policy about holds the pose
