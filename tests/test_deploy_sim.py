@@ -198,3 +198,56 @@ def test_the_loop_runs_an_op3_export_at_its_control_rate(tmp_path):
     assert len(r["query_s"]) == 50  # 0.4 s at 125 Hz
     held = run_fall(robot, Unplanned(), robot.sweep_start(0, push), 0.5)
     assert r["max_tilt"] == pytest.approx(held["max_tilt"], rel=0.2)  # the initial policy about holds the pose
+
+
+@pytest.mark.slow
+def test_an_evaluations_perturbed_falls_replay_in_the_loop_and_compare(robot, tmp_path):
+    """Two randomised falls on perturbed robots (``random_falls.npz``'s fields, as an evaluation writes them): the
+    loop's Unplanned is ``reference.cpu_fall`` on the same perturbed robot; ``--starts EVAL_DIR`` replays them and,
+    against a table of the same figures, reports no difference and the same outcomes."""
+    import csv
+
+    import jax
+
+    from fallmace.apps.deploy_sim import main
+    from fallmace.body import falls, reference
+    from fallmace.body.scene import make_scene
+    from fallmace.config import ROBUST_DYNAMICS, RandomFallsConfig
+    from fallmace.sim.config import DeploySimConfig
+    from fallmace.sim.loop import starts_from_file
+
+    scene = make_scene(robot.spec)
+    cfg = RandomFallsConfig()  # forward pushes: reference.cpu_fall pushes along the forward axis
+    start = jax.tree.map(np.asarray, falls.random_starts(scene, jax.random.PRNGKey(5), 2, cfg, None, ROBUST_DYNAMICS))
+    fields = {f: getattr(start, f) for f in ("stance", "push", "push_s", "push_offset", "push_angle", "qpos", "ctrl")}
+    fields |= {f"dyn_{f}": getattr(start.dyn, f) for f in ("body_mass", "body_inertia", "body_ipos", "geom_friction",
+                                                             "actuator_gainprm", "actuator_biasprm", "dof_damping",
+                                                             "dof_armature", "mass", "delay", "sent", "k")}
+    ev = tmp_path / "eval"
+    ev.mkdir()
+    np.savez(ev / "random_falls.npz", seed=np.asarray(5), **fields)
+    starts = starts_from_file(dict(np.load(ev / "random_falls.npz")))
+    one = jax.tree.map(lambda x: x[0], start.dyn)
+    ours = run_fall(robot, Unplanned(), starts[0], 1.0, hold_s=0.0)
+    ref = reference.cpu_fall(scene, int(start.stance[0]), float(start.push[0]), float(start.push_s[0]), 1.0,
+                             qpos=start.qpos[0], ctrl=start.ctrl[0], push_offset=start.push_offset[0], dyn=one)
+    assert ours["max_impulse"] == pytest.approx(ref["max_window_impulse"], rel=1e-9)
+    np.testing.assert_array_equal(ours["first_touch"], ref["first_touch"])
+    plain = run_fall(robot, Unplanned(), dataclasses_replace(starts[0], model=None, mass=None), 1.0, hold_s=0.0)
+    assert ours["max_impulse"] != pytest.approx(plain["max_impulse"], rel=1e-6)  # the perturbation is applied
+    (ev / "full_body.json").write_text('{"duration_s": 1.0, "random": {"config": {"push_s_max": 0.15}}}')
+    first = main(DeploySimConfig(policy="unplanned", starts=str(ev), compare=False, out=str(tmp_path / "a")))
+    with open(tmp_path / "a" / "deploy_falls.csv") as f, open(ev / "random_falls.csv", "w", newline="") as g:
+        rows = list(csv.DictReader(f))
+        w = csv.DictWriter(g, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    again = main(DeploySimConfig(policy="unplanned", starts=str(ev), out=str(tmp_path / "b")))
+    assert again["sim2sim"]["same_outcome"] == 1.0 and abs(again["sim2sim"]["mean_rel_diff"]) < 1e-12
+    assert again["mean_max_impulse"] == first["mean_max_impulse"] and again["duration_s"] == 1.0
+
+
+def dataclasses_replace(obj, **kw):
+    import dataclasses
+
+    return dataclasses.replace(obj, **kw)
