@@ -66,6 +66,6 @@ def write_frames(path: pathlib.Path, images: list[np.ndarray], fps: float) -> pa
         from PIL import Image
 
         gif = path.with_suffix(".gif")
-        pics = [Image.fromarray(f) for f in images]
-        pics[0].save(gif, save_all=True, append_images=pics[1:], duration=int(1000 / fps), loop=0)
+        pics = [Image.fromarray(f).quantize(colors=64) for f in images]  # a grey scene: 64 colours lose little
+        pics[0].save(gif, save_all=True, append_images=pics[1:], duration=int(1000 / fps), loop=0, optimize=True)
         return gif
