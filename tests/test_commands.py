@@ -11,9 +11,10 @@ from fallmace.apps.main import COMMANDS, main
 def test_fallmace_help_lists_every_command_and_refuses_an_unknown_one(capsys):
     main(["--help"])
     text = capsys.readouterr().out
-    for name in ("train", "eval", "finetune", "ppo", "reflex", "merge-reflex", "filmstrips"):
+    names = ("train", "eval", "finetune", "ppo", "reflex", "merge-reflex", "filmstrips", "deploy-sim", "export-onnx")
+    for name in names:
         assert f"\n  {name} " in text, name
-    assert set(COMMANDS) == {"train", "eval", "finetune", "ppo", "reflex", "merge-reflex", "filmstrips"}
+    assert set(COMMANDS) == set(names)
     with pytest.raises(SystemExit, match="unknown command 'trian'"):
         main(["trian"])
 
