@@ -25,6 +25,23 @@ SHIPPED = {"robot": "joint_policy.npz", "robot:any": "joint_policy_any.npz"}
 """The joint-space policies a robot folder ships, by name (``evaluation.controllers.SHIPPED_JOINT``)."""
 
 
+def export_path(name: str, shipped: pathlib.Path | None, file_name: str) -> pathlib.Path:
+    """The file a policy name means: ``shipped`` (the robot folder's) where given, a run directory's ``file_name``,
+    or the file itself."""
+    path = shipped if shipped is not None else pathlib.Path(name)
+    return path / file_name if path.is_dir() else path
+
+
+def loaded(policy: str, path: pathlib.Path, what: str, load, spec):
+    """``load(path)``, refused by name where the file is missing or made for another robot than ``spec``'s."""
+    if not path.is_file():
+        raise ValueError(f"policy {policy!r}: no {what} at {path}")
+    obj = load(path)
+    if obj.meta.get("robot") != spec.name:
+        raise ValueError(f"policy {policy!r} was made for robot {obj.meta.get('robot')!r}, not {spec.name!r}")
+    return obj
+
+
 def controller_of(cfg: DeploySimConfig, spec, out: pathlib.Path):
     """The controller ``cfg.policy`` names (its ``name``: its column in an MJX evaluation's tables); an ONNX
     backend's graph is written into ``out``."""
@@ -33,33 +50,22 @@ def controller_of(cfg: DeploySimConfig, spec, out: pathlib.Path):
 
     if cfg.policy == "unplanned":
         return Unplanned()
+    folder = pathlib.Path(spec.folder)
     if cfg.policy.startswith("reflex:"):
         from fallmace.deploy.reflex import ReflexSchedule
         from fallmace.sim.loop import ReflexController
 
         name = cfg.policy.removeprefix("reflex:")
-        path = pathlib.Path(spec.folder) / "reflex.npz" if name == "robot" else pathlib.Path(name)
-        path = path / "reflex.npz" if path.is_dir() else path
-        if not path.is_file():
-            raise ValueError(f"policy {cfg.policy!r}: no reflex file at {path}")
-        schedule = ReflexSchedule.load(path)
-        if schedule.meta.get("robot") != spec.name:
-            raise ValueError(f"policy {cfg.policy!r} is a reflex of robot {schedule.meta.get('robot')!r}, not {spec.name!r}")
-        return ReflexController(schedule)
-    path = pathlib.Path(spec.folder) / SHIPPED[cfg.policy] if cfg.policy in SHIPPED else pathlib.Path(cfg.policy)
-    path = path / "joint_policy.npz" if path.is_dir() else path
-    if not path.is_file():
-        raise ValueError(f"policy {cfg.policy!r}: no joint-policy export at {path}")
-    policy = JointPolicy.load(path)
-    if policy.meta.get("robot") != spec.name:
-        raise ValueError(f"policy {cfg.policy!r} was exported for robot {policy.meta.get('robot')!r}, not {spec.name!r}")
+        path = export_path(name, folder / "reflex.npz" if name == "robot" else None, "reflex.npz")
+        return ReflexController(loaded(cfg.policy, path, "reflex file", ReflexSchedule.load, spec))
+    path = export_path(cfg.policy, folder / SHIPPED[cfg.policy] if cfg.policy in SHIPPED else None, "joint_policy.npz")
+    policy = loaded(cfg.policy, path, "joint-policy export", JointPolicy.load, spec)
     if cfg.backend == "onnx":
         try:
             from fallmace.deploy.onnx_export import OnnxJointPolicy, write_onnx
         except ImportError as e:
             raise ValueError(f"backend onnx: {e}; pip install fallmace[onnx]") from None
-        graph = write_onnx(policy, out / "joint_policy.onnx")
-        policy = OnnxJointPolicy(graph)
+        policy = OnnxJointPolicy(write_onnx(policy, out / "joint_policy.onnx"))
     return JointPolicyController(policy, guards=cfg.guards)
 
 

@@ -32,14 +32,13 @@ class ExportOnnxConfig:
 
 
 def main(cfg: ExportOnnxConfig) -> pathlib.Path:
-    from fallmace.apps.deploy_sim import SHIPPED
+    from fallmace.apps.deploy_sim import SHIPPED, export_path
     from fallmace.deploy.joint_policy import JointPolicy
     from fallmace.model.robot import load_robot
 
     try:
-        path = (pathlib.Path(load_robot(cfg.robot).folder) / SHIPPED[cfg.policy] if cfg.policy in SHIPPED
-                else pathlib.Path(cfg.policy))
-        path = path / "joint_policy.npz" if path.is_dir() else path
+        shipped = pathlib.Path(load_robot(cfg.robot).folder) / SHIPPED[cfg.policy] if cfg.policy in SHIPPED else None
+        path = export_path(cfg.policy, shipped, "joint_policy.npz")
         policy = JointPolicy.load(path)
         from fallmace.deploy.onnx_export import OnnxJointPolicy, write_onnx
     except ImportError as e:

@@ -14,7 +14,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 from mujoco import mjx
 
 from fallmace.body.physics import FloorSensors, PhysicsConfig, constraint_rows_per_world, floor_sensors, prepare_model
@@ -23,8 +22,8 @@ from fallmace.sim.robot import FLOOR_GEOM, IMU_SENSOR, PUSH_SITE, RobotIndices, 
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class Scene:
-    """A robot's MJX scene and its static indices (numpy; hashable by identity for jit)."""
+class Scene(RobotIndices):
+    """A robot's MJX scene and its static indices (``RobotIndices``, numpy; hashable by identity for jit)."""
 
     spec: RobotSpec
     mj_model: mujoco.MjModel
@@ -36,24 +35,6 @@ class Scene:
     physics: PhysicsConfig
     floor_sensors: FloorSensors
     """Warp: where ``sensordata`` holds each collision geom's floor contacts (empty for JAX)."""
-    geom_part: np.ndarray
-    """(ngeom,) int: contact body part of each collision geom, P for a geom of no part ("other"), -1 for the floor."""
-    part_sites: np.ndarray
-    """(P, S) int site ids of each part's points, padded by repeating the first."""
-    push_body: int
-    push_site: int
-    torso_body: int
-    """The body of the free joint (the torso), whose pitch tells a fall over the head."""
-    imu_adr: int
-    """Address of the head accelerometer's 3 values in sensordata."""
-    stance_qpos: np.ndarray
-    """(n_stances, nq) keyframe poses."""
-    stance_ctrl: np.ndarray
-    """(n_stances, nu) keyframe position targets."""
-    mass: float
-    forward: np.ndarray
-    up: np.ndarray
-    dt: float
 
     @property
     def n_parts(self) -> int:

@@ -20,6 +20,7 @@ from fallmace.infra import plots
 from fallmace.infra.runtime import release_compiled_code
 from fallmace.infra.storage import atomic_write_text
 from fallmace.model.initial import robot_cases, sweep_pushes
+from fallmace.sim.robot import push_direction
 
 TRACES = "traces_2017.npz"
 """The 2017 cases' traces (per controller: qpos (3, T, nq), time (3, T)), for filmstrips and replays."""
@@ -37,8 +38,20 @@ def write_traces(path: pathlib.Path, labels: list[str], traces: dict, robot: str
 
 def fall_direction(scene, angle: float) -> np.ndarray:
     """The world direction (3,) of a push ``angle`` rad from the robot's forward axis, turning left."""
-    fw, up = np.asarray(scene.forward, float), np.asarray(scene.up, float)
-    return np.cos(angle) * fw + np.sin(angle) * np.cross(up, fw)
+    return push_direction(scene.forward, scene.up, angle)
+
+
+def traced_files(out: pathlib.Path, scene):
+    """Each traces file in ``out`` (the 2017 cases, then the falls of every push direction): (its arrays, its
+    controllers, its cases as (label, the direction each is seen side-on to), whether it is the directions')."""
+    for traces in (TRACES, TRACES_DIRECTIONS):
+        if not (out / traces).is_file():
+            continue
+        with np.load(out / traces) as z:
+            angles = z["angles"] if "angles" in z.files else None
+            cases = [(str(label), scene.forward if angles is None else fall_direction(scene, float(angles[i])))
+                     for i, label in enumerate(z["cases"])]
+            yield z, [str(c) for c in z["controllers"]], cases, angles is not None
 
 
 def render_filmstrips(out: pathlib.Path, scene) -> list[str]:
@@ -48,19 +61,14 @@ def render_filmstrips(out: pathlib.Path, scene) -> list[str]:
     returns their file names."""
     spec = scene.spec
     names = []
-    for traces in (TRACES, TRACES_DIRECTIONS):
-        if not (out / traces).is_file():
-            continue
-        with np.load(out / traces) as z:
-            angles = z["angles"] if "angles" in z.files else None
-            for c in z["controllers"]:
-                for i, label in enumerate(z["cases"]):
-                    name = f"filmstrip_{str(label).replace(' ', '_')}_{c}.png"
-                    forward = scene.forward if angles is None else fall_direction(scene, float(angles[i]))
-                    pictures.filmstrip(out / name, scene.mj_model, z[f"{c}_qpos"][i], z[f"{c}_time"][i], forward,
-                                       until_s=1.0 if angles is None else 1.5, distance=spec.camera_distance,
-                                       height=spec.camera_height)
-                    names.append(name)
+    for z, controllers, cases, directional in traced_files(out, scene):
+        for c in controllers:
+            for i, (label, forward) in enumerate(cases):
+                name = f"filmstrip_{label.replace(' ', '_')}_{c}.png"
+                pictures.filmstrip(out / name, scene.mj_model, z[f"{c}_qpos"][i], z[f"{c}_time"][i], forward,
+                                   until_s=1.5 if directional else 1.0, distance=spec.camera_distance,
+                                   height=spec.camera_height)
+                names.append(name)
     return names
 
 
@@ -72,18 +80,12 @@ def render_videos(out: pathlib.Path, scene, size=(320, 280)) -> list[str]:
 
     spec = scene.spec
     names = []
-    for traces in (TRACES, TRACES_DIRECTIONS):
-        if not (out / traces).is_file():
-            continue
-        with np.load(out / traces) as z:
-            angles = z["angles"] if "angles" in z.files else None
-            controllers = [str(c) for c in z["controllers"]]
-            for i, label in enumerate(z["cases"]):
-                forward = scene.forward if angles is None else fall_direction(scene, float(angles[i]))
-                path = write_video(out / f"video_{str(label).replace(' ', '_')}", scene.mj_model,
-                                   [z[f"{c}_qpos"][i] for c in controllers], [z[f"{c}_time"][i] for c in controllers],
-                                   forward, size=size, distance=spec.camera_distance, height=spec.camera_height)
-                names.append(path.name)
+    for z, controllers, cases, _ in traced_files(out, scene):
+        for i, (label, forward) in enumerate(cases):
+            path = write_video(out / f"video_{label.replace(' ', '_')}", scene.mj_model,
+                               [z[f"{c}_qpos"][i] for c in controllers], [z[f"{c}_time"][i] for c in controllers],
+                               forward, size=size, distance=spec.camera_distance, height=spec.camera_height)
+            names.append(path.name)
     return names
 
 
