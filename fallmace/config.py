@@ -434,6 +434,10 @@ class FallCostConfig:
     """Cost (N s per N s) of the head part's floor contact (robot.toml's "head": the head and chest on the
     BioloidGP): its largest 20 ms impulse window, added to the whole body's max impulse that already counts it
     once. A fall that ends on the head or the torso is a failed fall, however soft."""
+    head_touch_penalty: float = 0.0
+    """Cost (N s) of a fall whose head part touches the floor at all, charged once at its first contact: the
+    evaluation's "head or chest on the floor" count, which ``head_contact_weight`` charges only by the impulse (a
+    torso laid down softly costs it almost nothing)."""
     pitch_limit: float = math.pi
     """Torso pitch (rad, from upright, forward positive; ``rollout.FallSim.max_pitch``) past which ``pitch_weight``
     charges (pi: upside down, ``rollout.TUMBLE_PITCH``)."""
@@ -453,6 +457,7 @@ class FallCostConfig:
         _check(n, "tumble_penalty", self.tumble_penalty, 0.0, 100.0)
         _check(n, "head_weight", self.head_weight, 0.0, 10.0)
         _check(n, "head_contact_weight", self.head_contact_weight, 0.0, 100.0)
+        _check(n, "head_touch_penalty", self.head_touch_penalty, 0.0, 100.0)
         _check(n, "pitch_limit", self.pitch_limit, 0.0, 2 * math.pi)
         _check(n, "pitch_weight", self.pitch_weight, 0.0, 100.0)
         _check(n, "tilt_limit", self.tilt_limit, 0.0, 2 * math.pi)

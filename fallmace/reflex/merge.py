@@ -39,7 +39,8 @@ class MergeReflexConfig:
     cost: FallCostConfig = FallCostConfig(tumble_penalty=1.0, head_weight=0.01)
     """The one cost that compares the runs, of their validation figures: the mean max impulse, ``tumble_penalty``
     per tumble, ``head_weight`` x the mean head peak, ``head_contact_weight`` x the head part's mean largest window
-    (runs whose summary lacks that figure are then refused, unless ``remeasure``); the summaries hold no pitch or
+    (runs whose summary lacks that figure are then refused, unless ``remeasure``), ``head_touch_penalty`` x the
+    share of falls whose head part touched; the summaries hold no pitch or
     tilt, so ``pitch_weight`` and ``tilt_weight`` must stay 0."""
     tolerance: float = BATCH_POSITION_RTOL
     """Relative margin on the selection cost: each stance takes the earliest run (in ``runs``' order) whose cost is
@@ -90,9 +91,14 @@ def selection_costs(summary: dict, n_falls: int, cfg: MergeReflexConfig, where: 
     if c.head_contact_weight > 0 and "head_contact" not in v:
         raise ValueError(f"{where}'s summary.json has no head_contact figures (a search older than them); pass "
                          "--cost.head-contact-weight 0 or leave the run out")
-    contact = np.asarray(v.get("head_contact", np.zeros(len(v["max_impulse"]))))
+    if c.head_touch_penalty > 0 and "head_touched" not in v:
+        raise ValueError(f"{where}'s summary.json has no head_touched figures (a search older than them); pass "
+                         "--cost.head-touch-penalty 0 or leave the run out")
+    zeros = np.zeros(len(v["max_impulse"]))
+    contact, touched = (np.asarray(v.get(k, zeros)) for k in ("head_contact", "head_touched"))
     return (np.asarray(v["max_impulse"]) + c.tumble_penalty * np.asarray(v["tumbles"]) / n_falls
-            + c.head_weight * np.asarray(v["head_peak_g"]) + c.head_contact_weight * contact)
+            + c.head_weight * np.asarray(v["head_peak_g"]) + c.head_contact_weight * contact
+            + c.head_touch_penalty * touched / n_falls)
 
 
 def pick_runs(costs: np.ndarray, tolerance: float) -> tuple[np.ndarray, list[list[int]]]:

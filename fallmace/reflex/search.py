@@ -86,7 +86,8 @@ def head_part(scene: Scene) -> int:
 
 def cost(summary: falls.FallSummary, cfg: ReflexConfig, head: int) -> np.ndarray:
     """(B,) per fall: max impulse + tumble penalty + head weight x head peak + head contact weight x the head part's
-    largest window (part ``head`` of ``part_window_impulse``) + pitch weight x the torso's largest pitch past
+    largest window (part ``head`` of ``part_window_impulse``) + head touch penalty if the head part touched the floor
+    + pitch weight x the torso's largest pitch past
     ``pitch_limit`` + tilt weight x its largest tilt past ``tilt_limit`` (N s)."""
     c = cfg.cost
     over_pitch = np.maximum(np.asarray(summary.max_torso_pitch) - c.pitch_limit, 0.0)
@@ -94,6 +95,7 @@ def cost(summary: falls.FallSummary, cfg: ReflexConfig, head: int) -> np.ndarray
     return (np.asarray(summary.max_window_impulse) + c.tumble_penalty * summary.tumbled
             + c.head_weight * np.asarray(summary.peak_accel_g)
             + c.head_contact_weight * np.asarray(summary.part_window_impulse)[:, head]
+            + c.head_touch_penalty * np.isfinite(np.asarray(summary.first_touch)[:, head])
             + c.pitch_weight * over_pitch + c.tilt_weight * over_tilt)
 
 

@@ -206,21 +206,21 @@ class PPOConfig:
 
 SAFE_FALL_ENV = EnvConfig(
     duration_s=4.0, filter_tau=0.15,
-    cost=FallCostConfig(tumble_penalty=3.0, head_weight=0.06, head_contact_weight=2.0, tilt_limit=1.92,
-                        tilt_weight=2.0),
+    cost=FallCostConfig(tumble_penalty=3.0, head_weight=0.06, head_contact_weight=2.0, head_touch_penalty=1.0,
+                        tilt_limit=1.92, tilt_weight=2.0),
     random=RandomFallsConfig(push_angle_max=math.pi), dynamics=ROBUST_DYNAMICS, obs_noise=0.02,
     curriculum=CurriculumConfig(ramp_fraction=0.3, push_start=0.5, dynamics_start=0.0))
 """The safe-fall recipe's environment (docs/rl.md, "The safe-fall recipe"): pushes from every horizontal direction,
 a 4 s horizon, the servo targets low-passed (0.15 s), the costs of the shipped forward policy with the pitch cost
-turned into a tilt cost about any axis, every fall on a perturbed robot (``config.ROBUST_DYNAMICS``) with noisy
-sensors, and a curriculum that starts with half the push range on the MJCF's robot and widens both to the full
+turned into a tilt cost about any axis and 1 N s for any touch of the head part (the head and chest), every fall on
+a perturbed robot (``config.ROBUST_DYNAMICS``) with noisy sensors, and a curriculum that starts with half the push range on the MJCF's robot and widens both to the full
 ranges over the first 30% of the run."""
 
 PPO_PRESETS: dict[str, tuple[str, PPOConfig]] = {
     "gpu": ("the real run on one GPU (default)", PPOConfig()),
     "safe-fall": ("the every-direction safe-fall recipe for any robot folder (--robot), from scratch on one GPU: "
                   "perturbed robots, noisy sensors, a curriculum (SAFE_FALL_ENV)",
-                  PPOConfig(env=SAFE_FALL_ENV, num_timesteps=40_000_000, num_evals=20)),
+                  PPOConfig(env=SAFE_FALL_ENV, num_timesteps=30_000_000, num_evals=20)),
     "cpu": ("a real run on a CPU's cores: 64 falls at a time, 600,000 steps (hours on 2 cores; the GPU run's env)",
             PPOConfig(num_timesteps=600_000, num_envs=64, unroll_length=10, batch_size=64, num_minibatches=4,
                       learning_rate=1e-3, num_evals=30, num_eval_envs=64)),

@@ -14,7 +14,8 @@ period, so that an episode's return telescopes to minus the fall's max impulse
 (N s); optional terms subtract the rise of the head's peak acceleration (weighted,
 N s per G), a penalty the first time the torso passes upside down (a fall over
 the head, ``rollout.tumbled``), the rise of the head part's largest impulse window
-(weighted), the rises of the torso's running maximum pitch and tilt past their limits
+(weighted), a penalty the first time the head part touches the floor, the rises of the torso's running maximum
+pitch and tilt past their limits
 (weighted, N s per rad), all scaled by the curriculum's factor. docs/rl.md gives
 the observation's layout.
 """
@@ -156,6 +157,7 @@ class FallEnv:
         sim = falls.pushed_sim(self.scene, start, cfg.random.push_s_max)
         zero = jnp.float32(0.0)
         info = {"max_window": zero, "peak_g": zero, "tumbled": jnp.bool_(False), "head_window": zero,
+                "head_touched": jnp.bool_(False),
                 "pitch_excess": self._pitch_excess(sim), "tilt_excess": self._tilt_excess(sim), "sent": sim.ctrl0,
                 "cost_w": cost_w, "key": jax.random.fold_in(rng, 7)}  # the noise's own key: the starts are those of rng
         metrics = {"max_impulse": zero, "head_peak_g": zero, "tumbled": zero}
@@ -210,12 +212,15 @@ class FallEnv:
         finite = jnp.all(jnp.isfinite(sim.data.qpos))
         window, peak = sim.meter.max_window, sim.peak_accel_g
         tumbled = rollout.tumbled(sim.max_tilt)
-        head_window = sim.meter.max_part_window[self.scene.spec.part_index("head")]
+        head = self.scene.spec.part_index("head")
+        head_window = sim.meter.max_part_window[head]
+        head_touched = jnp.isfinite(sim.first_touch[head])
         info = state.info
         c = cfg.cost
         pitch_excess, tilt_excess = self._pitch_excess(sim), self._tilt_excess(sim)
         costs = (c.head_weight * (peak - info["peak_g"]) + c.tumble_penalty * (tumbled & ~info["tumbled"])
                  + c.head_contact_weight * (head_window - info["head_window"])
+                 + c.head_touch_penalty * (head_touched & ~info["head_touched"])
                  + c.pitch_weight * (pitch_excess - info["pitch_excess"])
                  + c.tilt_weight * (tilt_excess - info["tilt_excess"]))
         reward = -(window - info["max_window"]) - info["cost_w"] * costs
@@ -225,7 +230,7 @@ class FallEnv:
         metrics = {**state.metrics, "max_impulse": window - info["max_window"], "head_peak_g": peak - info["peak_g"],
                    "tumbled": (tumbled & ~info["tumbled"]).astype(jnp.float32)}
         info = {**info, "max_window": window, "peak_g": peak, "tumbled": tumbled, "head_window": head_window,
-                "pitch_excess": pitch_excess, "tilt_excess": tilt_excess, "sent": sent}
+                "head_touched": head_touched, "pitch_excess": pitch_excess, "tilt_excess": tilt_excess, "sent": sent}
         obs, info = self._observe(sim, info)
         return state.replace(pipeline_state=sim, obs=obs, reward=reward, done=done.astype(jnp.float32),
                              metrics=metrics, info=info)
