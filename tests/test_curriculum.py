@@ -51,34 +51,43 @@ def test_runs_without_the_recipes_fields_keep_their_identity_and_the_preset_sets
 
 
 @pytest.mark.slow
-def test_the_curriculum_narrows_pushes_and_dynamics_and_scales_the_costs(scene):
+def test_the_curriculum_narrows_pushes_and_dynamics_and_scales_the_costs_and_the_filter(scene):
     """At p = 0 with every start fraction 0: every push is push_min (x push_scale), every fall's dynamics are the
-    MJCF's, the cost factor 0; at p = 1 the draws are those without a curriculum; in between, the push range's top
-    and each perturbed field's offset scale with the fraction."""
+    MJCF's, the cost factor 0, no target filter; at p = 1 the draws are those without a curriculum and the filter is
+    ``filter_tau``; in between, the push range's top, each perturbed field's offset and the filter's time constant
+    scale with the fraction."""
     from fallmace.body import falls
     from fallmace.rl.env import FallEnv
 
-    cur = CurriculumConfig(ramp_fraction=0.5, push_start=0.0, dynamics_start=0.0, cost_start=0.0)
-    cfg = EnvConfig(random=RandomFallsConfig(push_angle_max=np.pi), dynamics=ROBUST_DYNAMICS, curriculum=cur)
+    cur = CurriculumConfig(ramp_fraction=0.5, push_start=0.0, dynamics_start=0.0, cost_start=0.0, filter_start=0.0)
+    cfg = EnvConfig(random=RandomFallsConfig(push_angle_max=np.pi), dynamics=ROBUST_DYNAMICS, curriculum=cur,
+                    filter_tau=0.15)
     env = FallEnv(scene, cfg, feet=np.arange(4))
     starts = falls.random_starts(scene, jax.random.PRNGKey(4), 8, cfg.random, None, cfg.dynamics)
     narrow = jax.jit(jax.vmap(env._curriculum, in_axes=(0, None)))
     m = scene.mj_model
     lo = cfg.random.push_min * scene.spec.push_scale
-    s0, w0 = narrow(starts, 0.0)
+    s0, w0, tau0 = narrow(starts, 0.0)
+    assert np.all(np.asarray(tau0) == 0)
     np.testing.assert_allclose(np.asarray(s0.push), lo, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(s0.dyn.body_mass), np.broadcast_to(m.body_mass, (8, m.nbody)), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(s0.dyn.mass), m.body_mass.sum(), rtol=1e-5)
     assert np.all(np.asarray(s0.dyn.delay) == 0) and np.all(np.asarray(w0) == 0)
-    s1, w1 = narrow(starts, 1.0)
+    s1, w1, tau1 = narrow(starts, 1.0)
+    np.testing.assert_allclose(np.asarray(tau1), 0.15, rtol=1e-6)
     for a, b in zip(jax.tree.leaves(s1), jax.tree.leaves(starts)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
     assert np.all(np.asarray(w1) == 1)
-    sh, wh = narrow(starts, 0.5)
+    sh, wh, tauh = narrow(starts, 0.5)
+    np.testing.assert_allclose(np.asarray(tauh), 0.075, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(sh.push) - lo, 0.5 * (np.asarray(starts.push) - lo), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(sh.dyn.dof_damping) - m.dof_damping,
                                0.5 * (np.asarray(starts.dyn.dof_damping) - m.dof_damping), rtol=1e-4, atol=1e-9)
     assert np.all(np.asarray(wh) == 0.5)
+    # The filter's gain travels with the fall: 1 (targets as sent) at p = 0, the static filter's at p = 1.
+    gain = jax.jit(lambda k, p: env.reset(k, p).info["alpha"])
+    assert float(gain(jax.random.PRNGKey(0), 0.0)) == 1.0
+    np.testing.assert_allclose(float(gain(jax.random.PRNGKey(0), 1.0)), 1.0 - np.exp(-scene.dt / 0.15), rtol=1e-5)
 
 
 @pytest.mark.slow

@@ -42,15 +42,19 @@ class CurriculumConfig:
     fraction of its way from the MJCF's value; the delay likewise)."""
     cost_start: float = 1.0
     """The costs' weights at p = 0 (tumble, head peak, head contact, pitch, tilt), as a fraction of ``cost``'s."""
+    filter_start: float = 1.0
+    """The target filter's time constant at p = 0, as a fraction of ``filter_tau`` (0: no filter at first, so the
+    early policy explores with unsmoothed targets and learns under the full filter by the ramp's end)."""
 
     def __post_init__(self):
         n = type(self).__name__
-        for field in ("ramp_fraction", "push_start", "dynamics_start", "cost_start"):
+        for field in ("ramp_fraction", "push_start", "dynamics_start", "cost_start", "filter_start"):
             _check(n, field, getattr(self, field), 0.0, 1.0)
 
     @property
     def active(self) -> bool:
-        return self.ramp_fraction > 0 and (self.push_start, self.dynamics_start, self.cost_start) != (1.0, 1.0, 1.0)
+        return self.ramp_fraction > 0 and (self.push_start, self.dynamics_start, self.cost_start,
+                                           self.filter_start) != (1.0, 1.0, 1.0, 1.0)
 
     def progress(self, step: int, num_timesteps: int) -> float:
         """p at environment step ``step`` of a run of ``num_timesteps``."""

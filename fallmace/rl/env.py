@@ -153,20 +153,28 @@ class FallEnv:
         ``config.curriculum`` says (1: the full ranges)."""
         cfg = self.config
         start = jax.tree.map(lambda x: x[0], falls.random_starts(self.scene, rng, 1, cfg.random, None, cfg.dynamics))
-        start, cost_w = self._curriculum(start, progress)
+        start, cost_w, tau = self._curriculum(start, progress)
         sim = falls.pushed_sim(self.scene, start, cfg.random.push_s_max)
         zero = jnp.float32(0.0)
         info = {"max_window": zero, "peak_g": zero, "tumbled": jnp.bool_(False), "head_window": zero,
                 "head_touched": jnp.bool_(False),
                 "pitch_excess": self._pitch_excess(sim), "tilt_excess": self._tilt_excess(sim), "sent": sim.ctrl0,
                 "cost_w": cost_w, "key": jax.random.fold_in(rng, 7)}  # the noise's own key: the starts are those of rng
+        if self._filter_ramped:  # the filter's per-step gain at this fall's p (1: targets sent as they are)
+            info["alpha"] = jnp.where(tau > 0, 1.0 - jnp.exp(-self.scene.dt / jnp.maximum(tau, 1e-9)), 1.0)
         metrics = {"max_impulse": zero, "head_peak_g": zero, "tumbled": zero}
         obs, info = self._observe(sim, info)
         return State(pipeline_state=sim, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
-    def _curriculum(self, start: falls.Starts, progress) -> tuple[falls.Starts, jax.Array]:
-        """The start with its push and dynamics narrowed to the curriculum's ranges at ``progress``, and the factor on
-        the costs' weights."""
+    @property
+    def _filter_ramped(self) -> bool:
+        """The curriculum widens the target filter's time constant (its gain then travels in the state's info)."""
+        cur = self.config.curriculum
+        return self.config.filter_tau > 0 and cur.ramp_fraction > 0 and cur.filter_start < 1.0
+
+    def _curriculum(self, start: falls.Starts, progress) -> tuple[falls.Starts, jax.Array, jax.Array]:
+        """The start with its push and dynamics narrowed to the curriculum's ranges at ``progress``, the factor on
+        the costs' weights and the target filter's time constant (s)."""
         cur = self.config.curriculum
         p = jnp.clip(jnp.asarray(progress, jnp.float32), 0.0, 1.0)
         lerp = lambda a: a + (1.0 - a) * p  # noqa: E731  (a fraction at p = 0, rising to 1 at p = 1)
@@ -174,7 +182,7 @@ class FallEnv:
         start = start.replace(push=lo + lerp(cur.push_start) * (start.push - lo))
         if start.dyn is not None and cur.dynamics_start < 1.0:
             start = start.replace(dyn=dynamics.narrowed(self.scene, start.dyn, lerp(cur.dynamics_start)))
-        return start, lerp(cur.cost_start)
+        return start, lerp(cur.cost_start), self.config.filter_tau * lerp(cur.filter_start)
 
     def _observe(self, sim: rollout.FallSim, info: dict) -> tuple[jax.Array, dict]:
         """The observation, with ``obs_noise`` on its sensed part (the first 2 nu + 9 entries); the info's noise key
@@ -202,6 +210,8 @@ class FallEnv:
         # The servos get the targets low-passed at every physics step (filter_tau > 0), as the deployed controller's
         # filter from the onset (``rl.controller.joint_policy_control``), or the targets themselves.
         alpha = 1.0 - float(np.exp(-self.scene.dt / cfg.filter_tau)) if cfg.filter_tau > 0 else None
+        if self._filter_ramped:
+            alpha = state.info["alpha"]  # the curriculum's filter at this fall's p
 
         def physics_step(_, carry):
             s, sent = carry

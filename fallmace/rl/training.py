@@ -79,7 +79,7 @@ PPO_RUN = RunSpec(
     + (("env.filter_tau", EnvConfig().filter_tau), ("value_warmup_steps", PPOConfig().value_warmup_steps),
        ("run.resume", ""), ("env.physics", dataclasses.asdict(LEGACY_PHYSICS)),
        ("env.dynamics", dataclasses.asdict(DynamicsConfig())), ("env.obs_noise", EnvConfig().obs_noise),
-       ("env.curriculum", dataclasses.asdict(CurriculumConfig()))),
+       ("env.curriculum", dataclasses.asdict(CurriculumConfig())), ("env.curriculum.filter_start", 1.0)),
     migrate=migrate_ppo)
 """A PPO run's lifecycle (``infra.run``). Its identity leaves out ``init_from`` (a resume goes on from its own
 checkpoint) and the fields added after runs were made, at their defaults. A resume changes nothing: the evaluation
