@@ -197,6 +197,26 @@ def test_direction_table_bins_pushes_by_sector(tmp_path):
     assert (tmp_path / "d.png").stat().st_size > 1000
 
 
+def test_contact_sectors_count_the_first_and_second_landings_beyond_the_feet():
+    """Per sector and controller: the feet are skipped, the two most common first and second landings with their
+    shares (a fall with one landing has "none" second), and the falls whose head part touched."""
+    from fallmace.evaluation import full_body as evaluate
+    from fallmace.evaluation import full_body_report as outputs
+
+    seqs = [(5.0, "l_toe 0.10 > hands 0.40", False), (-10.0, "hands 0.30 > elbows 0.20", False),
+            (15.0, "r_heel 0.05 > l_heel 0.02 > hands 0.50", False), (170.0, "r_heel 0.10 > head 0.90 > elbows 0.10", True)]
+    rows = [{"controller": "joint", "push_angle_deg": a, "contacts": c, "head_contact": h} for a, c, h in seqs]
+    assert evaluate.landings(seqs[3][1], ["l_toe", "r_heel"]) == ["head", "elbows"]
+    got = {e["direction_deg"]: e for e in evaluate.contact_sectors(rows, ["l_toe", "l_heel", "r_heel"])}
+    assert sorted(got) == [-180.0, 0.0]
+    front = got[0.0]
+    assert front["n_falls"] == 3 and front["first"]["joint"] == [["hands", 1.0]]
+    assert front["second"]["joint"] == [["none", pytest.approx(2 / 3)], ["elbows", pytest.approx(1 / 3)]]
+    assert got[-180.0]["first"]["joint"] == [["head", 1.0]] and got[-180.0]["head_contacts"]["joint"] == 1
+    lines = outputs.contact_sector_table(list(got.values()), ["joint"])
+    assert "| 0 | PPO (joint space) | hands 100% | none 67%, elbows 33% | 0/3 |" in lines
+
+
 def test_direction_falls_pick_the_strongest_push_of_each_direction():
     """The traced falls: per 45° direction, the strongest push within 22.5° of it (270° also written -90°); a
     direction without a push near it gives none; each is filmed side-on to its push."""

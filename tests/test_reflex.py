@@ -76,11 +76,15 @@ def test_the_cost_adds_the_tumble_the_head_peak_and_the_head_parts_contact():
     np.testing.assert_allclose(rs.cost(summary, over, 1), [0.6 + 1.0, 2.0 + 5.0], rtol=1e-6)
     tilted = rs.ReflexConfig(cost=FallCostConfig(tumble_penalty=1.0, head_weight=0.01, tilt_limit=1.0, tilt_weight=3.0))
     np.testing.assert_allclose(rs.cost(summary, tilted, 1), [0.6 + 1.5, 2.0 + 7.5], rtol=1e-6)
+    # 0.7 N s once the head part (index 1) touched at all: the second fall's, at 0.5 s.
+    touched = rs.ReflexConfig(cost=FallCostConfig(tumble_penalty=1.0, head_weight=0.01, head_touch_penalty=0.7))
+    np.testing.assert_allclose(rs.cost(summary, touched, 1), [0.6, 2.0 + 0.7], rtol=1e-6)
     fig = rs.stance_figures(summary, cfg, 2, 1)
     assert fig["head_touched"] == [0, 1] and fig["tumbles"] == [0, 1]
     np.testing.assert_allclose(fig["head_contact"], [0.0, 0.3], atol=1e-7)
-    with pytest.raises(ValueError, match="FallCostConfig.head_contact_weight must be in"):
-        FallCostConfig(head_contact_weight=-1.0)
+    for field in ("head_contact_weight", "head_touch_penalty"):
+        with pytest.raises(ValueError, match=f"FallCostConfig.{field} must be in"):
+            FallCostConfig(**{field: -1.0})
     old = {"tumble_penalty": 2.0, "head_weight": 0.0, "seed": 4}  # a config.json written before ReflexConfig.cost
     from fallmace.reflex.training import migrate_reflex
 

@@ -4,6 +4,7 @@ environment."""
 
 import dataclasses
 import json
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +19,9 @@ QUICK = PPO_PRESETS["quick"][1]
 TINY = dataclasses.replace(QUICK, trainer="jax", num_envs=16, batch_size=16, num_minibatches=4, unroll_length=5,
                            num_eval_envs=16, num_timesteps=2 * 320, num_evals=2)
 """The CPU test setting of the own PPO: 16 falls of the quick preset's environment, 320 control steps per update."""
+
+UNFILTERED = pathlib.Path(__file__).parent / "data" / "joint_policy_unfiltered.npz"
+"""A BioloidGP joint-policy export trained on 1.5 s falls without a target filter (tests/data/README.md)."""
 
 
 @pytest.fixture(scope="module")
@@ -325,10 +329,10 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
     def joint_policy(subject, config):
         return load_joint_policy(config.joint_policy, subject, guards_of(config)).inputs
 
-    # The forward policy was trained on 4 s falls under a 0.15 s target filter (docs/rl.md, "The shipped policies"),
-    # the any-direction one on 1.5 s falls without: the guard filter, once landed, is its.
+    # Both were trained on 4 s falls under a 0.15 s target filter (docs/rl.md, "The shipped policies"); a policy
+    # trained without one (tests/data) takes the guard filter once landed.
     expected = {"robot": (4.0, "from its first query, and held from 4 s."),
-                "robot:any": (1.5, "once landed, and held from 1.5 s.")}
+                "robot:any": (4.0, "from its first query, and held from 4 s.")}
     assert set(expected) == set(SHIPPED_JOINT)
     for name, file in SHIPPED_JOINT.items():
         inputs = joint_policy(fake, types.SimpleNamespace(**defaults, joint_policy=name))
@@ -351,9 +355,9 @@ def test_the_shipped_joint_policies_fit_their_robot_and_eval_finds_them(scene, t
 
 @pytest.mark.slow
 def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_pitch_past_the_limit(scene):
-    """With ``head_contact_weight`` w, ``pitch_weight`` v and ``tilt_weight`` u, a fall's return is minus (its max
-    20 ms impulse + w x the head part's largest window + v x its torso's largest pitch past ``pitch_limit`` + u x
-    its largest tilt past ``tilt_limit``): 8 N pushes held to the end
+    """With ``head_contact_weight`` w, ``head_touch_penalty`` h, ``pitch_weight`` v and ``tilt_weight`` u, a fall's
+    return is minus (its max 20 ms impulse + w x the head part's largest window + h if the head part touched + v x
+    its torso's largest pitch past ``pitch_limit`` + u x its largest tilt past ``tilt_limit``): 8 N pushes held to the end
     (zero actions: Unplanned) of 1.5 s falls at 25 Hz, where the head lands and the torso pitches past the limit.
     A run that leaves w and v at 0 keeps the checkpoint identity it had before the fields existed."""
     from fallmace.config import FallCostConfig, RandomFallsConfig
@@ -363,9 +367,9 @@ def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_p
 
     identity = PPO_RUN.identity
     limit = 2.55  # rad: some of these falls' torsos pitch past it (2.7-2.8 on MuJoCo's physics), some not (2.4-2.5)
-    cfg = EnvConfig(control_hz=25.0, duration_s=1.5, cost=FallCostConfig(head_contact_weight=2.0, pitch_limit=limit,
-                                                                          pitch_weight=1.5, tilt_limit=limit,
-                                                                          tilt_weight=0.5),
+    cfg = EnvConfig(control_hz=25.0, duration_s=1.5, cost=FallCostConfig(head_contact_weight=2.0, head_touch_penalty=0.7,
+                                                                          pitch_limit=limit, pitch_weight=1.5,
+                                                                          tilt_limit=limit, tilt_weight=0.5),
                     random=RandomFallsConfig(push_min=8.0, push_max=8.0))
     env = FallEnv(scene, cfg)
     head = scene.spec.part_index("head")
@@ -379,16 +383,18 @@ def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_p
         state, rewards = jax.lax.scan(step, start, None, length=env.episode_steps)
         meter, sim = state.pipeline_state.meter, state.pipeline_state
         return (rewards.sum(), meter.max_window, meter.max_part_window[head], start.pipeline_state.max_pitch,
-                sim.max_pitch, sim.max_tilt)
+                sim.max_pitch, sim.max_tilt, jnp.isfinite(sim.first_touch[head]))
 
-    returns, window, head_window, pitch0, pitch, tilt = map(
+    returns, window, head_window, pitch0, pitch, tilt, touched = map(
         np.asarray, jax.jit(jax.vmap(fall))(jax.random.split(jax.random.PRNGKey(3), 6)))
     assert head_window.max() > 0.2  # some of these falls land the head (Unplanned's one-foot falls do)
     assert pitch.max() > limit + 0.1 and (pitch < limit).any() and pitch0.max() < limit  # past the limit, and not
-    np.testing.assert_allclose(-returns, window + 2.0 * head_window + 1.5 * np.maximum(pitch - limit, 0.0)
-                               + 0.5 * np.maximum(tilt - limit, 0.0), rtol=1e-4, atol=1e-5)
+    assert touched.any() and not touched.all()  # the touch penalty charges some of these falls, once each
+    np.testing.assert_allclose(-returns, window + 2.0 * head_window + 0.7 * touched
+                               + 1.5 * np.maximum(pitch - limit, 0.0) + 0.5 * np.maximum(tilt - limit, 0.0),
+                               rtol=1e-4, atol=1e-5)
     assert tilt.max() > limit + 0.1  # the tilt cost charges too (forward falls: tilt and pitch nearly equal)
-    for field in ("head_contact_weight", "pitch_weight", "pitch_limit"):
+    for field in ("head_contact_weight", "head_touch_penalty", "pitch_weight", "pitch_limit"):
         with pytest.raises(ValueError, match=f"FallCostConfig.{field} must be in"):
             FallCostConfig(**{field: -1.0})
         assert field not in identity(PPOConfig())["env"]["cost"]
@@ -409,7 +415,7 @@ def test_the_guards_hold_the_stance_through_a_small_push_filter_the_targets_and_
     from fallmace.rl import controller
 
     sims, _ = falls.push_starts(scene, falls.starts(scene, np.zeros(2, np.int32), np.asarray([1.0, 5.0])), 0.1)
-    path = scene.spec.folder / "joint_policy_any.npz"  # trained without a target filter: the guard filter is its
+    path = UNFILTERED  # trained without a target filter: the guard filter is its
     guarded = controller.load_inputs(path, scene, guards=True).replace(hold_after_s=0.45)
     assert controller.load_inputs(path, scene, guards=True).hold_after_s == 1.5  # the export's training horizon
     assert guarded.filter_tau == 0.15 and not guarded.filter_from_onset
@@ -451,11 +457,9 @@ def test_the_numpy_guarded_policy_holds_the_stance_then_queries_at_its_rate_then
     horizon on; with it, the sent targets approach the policy's by 1 - exp(-dt / tau) per call, from the first
     query on (the default) or once the observation's contact is a landing part; a bad start_gravity, onset, time
     constant or start of the filter is refused by name."""
-    import pathlib
-
     from fallmace.deploy.joint_policy import GuardedJointPolicy, InputError, JointPolicy
 
-    policy = JointPolicy.load(pathlib.Path(__file__).parents[1] / "fallmace/robots/bioloidgp/joint_policy_any.npz")
+    policy = JointPolicy.load(UNFILTERED)
     n, rng = policy.action_size, np.random.default_rng(0)
     start = rng.uniform(-0.3, 0.3, n)
     guarded = GuardedJointPolicy(policy, start, [0.0, 0.0, -1.0], filter_tau=0.0)

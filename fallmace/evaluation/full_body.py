@@ -108,13 +108,46 @@ def direction_summary(rows: list[dict], sectors: int = 8) -> list[dict]:
     ``360/sectors`` wide, centred on multiples of that width, each holding the directions in [centre - width/2,
     centre + width/2). Each entry: ``{"direction_deg", "n_falls", "mean_max_impulse": {c: ..},
     "mean_head_peak_g": {c: ..}, "tumbles": {c: ..}}``; empty sectors are left out."""
-    width = 360.0 / sectors
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    return [{"direction_deg": centre} | controller_figures(sub, controllers) for centre, sub in by_sector(rows, sectors)]
+
+
+def by_sector(rows: list[dict], sectors: int = 8) -> list[tuple[float, list[dict]]]:
+    """(centre (°), rows) of each non-empty push-direction sector, as ``direction_summary`` bins them."""
+    width = 360.0 / sectors
     out = []
     for k in range(sectors):
         centre = ((k * width + 180.0) % 360.0) - 180.0
         sub = [r for r in rows if -width / 2 <= ((r["push_angle_deg"] - centre + 180.0) % 360.0) - 180.0 < width / 2]
-        if not sub:
-            continue
-        out.append({"direction_deg": float(centre)} | controller_figures(sub, controllers))
+        if sub:
+            out.append((float(centre), sub))
+    return out
+
+
+def landings(contacts: str, feet) -> list[str]:
+    """The parts of a row's contact sequence (``"l_toe 0.11 > hands 0.04 > knees 0.97"``) that land beyond the
+    ``feet`` (names), in their order."""
+    parts = [c.split()[0] for c in contacts.split(" > ") if c.strip()]
+    return [p for p in parts if p not in set(feet)]
+
+
+def contact_sectors(rows: list[dict], feet, sectors: int = 8) -> list[dict]:
+    """Which parts land first and second beyond the feet, per push-direction sector and controller, from rows with
+    ``push_angle_deg`` and ``contacts`` (a fall with fewer landings counts "none"). Each entry:
+    ``{"direction_deg", "n_falls", "first": {c: [[part, share], ..]}, "second": {c: ..}, "head_contacts": {c: n}}``,
+    the parts by falling share (the two most common)."""
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    out = []
+    for centre, sub in by_sector(rows, sectors):
+        entry = {"direction_deg": centre, "n_falls": 0, "first": {}, "second": {}, "head_contacts": {}}
+        for c in controllers:
+            mine = [r for r in sub if r["controller"] == c]
+            seqs = [landings(r["contacts"], feet) + ["none", "none"] for r in mine]
+            entry["n_falls"] = len(mine)
+            for k, key in enumerate(("first", "second")):
+                names = [s[k] for s in seqs]
+                common = sorted(set(names), key=lambda n: (-names.count(n), n))[:2]
+                entry[key][c] = [[n, names.count(n) / len(names)] for n in common]
+            entry["head_contacts"][c] = int(sum(bool(r.get("head_contact", False)) for r in mine))
+        out.append(entry)
     return out

@@ -232,6 +232,10 @@ def random_set(subject, controllers, out: pathlib.Path, n: int, seed: int, cfg: 
                "summary": evaluate.sweep_summary(rows)}
     if cfg.push_angle_max > 0:
         summary["directions"] = evaluate.direction_summary(rows)
+        from fallmace.rl.env import feet_parts
+
+        feet = [spec.part_names[i] for i in feet_parts(subject.scene)]
+        summary["contact_sectors"] = evaluate.contact_sectors(rows, feet)
         plots.direction_plot(out / "directions.png", summary["directions"], {c: NAMES.get(c, c) for c in results})
         release_compiled_code()
         summary["traced_directions"] = trace_directions(subject, controllers, out, start, cfg.push_s_max, **ctrl)
@@ -314,6 +318,20 @@ def direction_table(directions: list[dict], controllers: list[str]) -> list[str]
     return lines
 
 
+def contact_sector_table(entries: list[dict], controllers: list[str]) -> list[str]:
+    """Markdown rows of ``evaluate.contact_sectors``: per push-direction sector and controller, the parts that land
+    first and second beyond the feet (the two most common, with their shares) and the falls whose head part touched."""
+    pct = lambda pairs: ", ".join(f"{n} {100 * s:.0f}%" for n, s in pairs)  # noqa: E731
+    lines = ["The parts that land first and second beyond the feet (the two most common, with their shares of the "
+             "sector's falls; none: no further landing), and the falls whose head or chest touched the floor.", "",
+             "| direction (°) | controller | first | second | head or chest on the floor |", "|---|---|---|---|---|"]
+    for e in entries:
+        for c in controllers:
+            lines.append(f"| {e['direction_deg']:.0f} | {NAMES.get(c, c)} | {pct(e['first'][c])} | "
+                         f"{pct(e['second'][c])} | {e['head_contacts'][c]}/{e['n_falls']} |")
+    return lines
+
+
 def guard_settings(joint) -> dict:
     """The joint-space policy's guards (``rl.controller.JointPolicyInputs``) as plain numbers: onset (deg), target
     filter (s) and when it starts, hold (s; None: never)."""
@@ -380,6 +398,9 @@ def markdown(summary: dict) -> str:
         if r.get("directions"):
             lines += ["", "### By push direction", ""] + direction_table(r["directions"], controllers)
             lines += ["", "![max impulse by push direction](directions.png)"]
+        if r.get("contact_sectors"):
+            lines += ["", "### First and second landings by push direction", ""]
+            lines += contact_sector_table(r["contact_sectors"], controllers)
         if r.get("traced_directions"):
             lines += ["", "### The hardest fall of each push direction (traced; filmstrips below)", "",
                       "| fall | set index | push direction (°) | controller | contact sequence (impulse N s) | "
@@ -432,12 +453,13 @@ def cli(argv=None) -> None:
     if len(args) != 1 or args[0] in ("-h", "--help"):
         raise SystemExit(cli.__doc__)
     out = pathlib.Path(args[0])
-    if not (out / TRACES).is_file():
-        raise SystemExit(f"no {TRACES} in {out}: run fallmace eval RUN_DIR --full-body first")
+    traces = [out / n for n in (TRACES, TRACES_DIRECTIONS) if (out / n).is_file()]
+    if not traces:
+        raise SystemExit(f"no {TRACES} or {TRACES_DIRECTIONS} in {out}: run fallmace eval RUN_DIR --full-body first")
     ok, why = pictures.gl_available()
     if not ok:
         raise SystemExit(f"cannot render: {why}")
-    with np.load(out / TRACES) as z:
+    with np.load(traces[0]) as z:
         robot = str(z["robot"])
     scene = make_scene(load_robot(robot))
     names = render_filmstrips(out, scene)

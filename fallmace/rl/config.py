@@ -217,8 +217,9 @@ SAFE_FALL_ENV = EnvConfig(
 """The safe-fall recipe's environment (docs/rl.md, "The safe-fall recipe"): pushes from every horizontal direction,
 a 4 s horizon, the servo targets low-passed (0.15 s), the costs of the shipped forward policy with the pitch cost
 turned into a tilt cost about any axis and 1 N s for any touch of the head part (the head and chest), every fall on
-a perturbed robot (``config.ROBUST_DYNAMICS``) with noisy sensors, and a curriculum that starts with half the push range on the MJCF's robot and widens both to the full
-ranges over the first 30% of the run."""
+a perturbed robot (``config.ROBUST_DYNAMICS``) with noisy sensors, and a curriculum that starts with half the push
+range on the MJCF's robot and widens both to the full ranges over the first 30% of the run. 30 M steps: about 7
+minutes on one H100 or H200 (docs/rl.md, "The safe-fall recipe")."""
 
 PPO_PRESETS: dict[str, tuple[str, PPOConfig]] = {
     "gpu": ("the real run on one GPU (default)", PPOConfig()),
