@@ -634,6 +634,9 @@ class EvalConfig:
     robust_dynamics: bool = False
     """The randomised falls on robots perturbed at ``ROBUST_DYNAMICS``'s ranges (masses ±15%, the torso's COM ±1 cm,
     friction 0.5–1.2, gains ±25%, damping and armature ±30%, a delay of 0–20 ms); not beside --dynamics.*."""
+    obs_noise: float = 0.0
+    """Standard deviation of Gaussian noise on what the joint-space policies sense, at every query of every fall
+    (``EnvConfig.obs_noise``'s entries and units: 0.02 is 1.1° on an encoder, 0.2 rad/s on the gyro); 0: none."""
     settle: Literal["stance", "hold", "arms", "legs"] = "stance"
     """The planning controllers' pose where no contact is being prepared (after DP's plan, or where the abstract
     model ended the policy's fall): back to the starting pose, hold the last IK pose (the 2017 controller), or back
@@ -671,6 +674,7 @@ class EvalConfig:
         if self.robust_dynamics and self.dynamics.active:
             raise ValueError("EvalConfig.robust_dynamics sets every --dynamics.* range: give one or the other")
         _check("EvalConfig", "joint_onset_deg", self.joint_onset_deg, 0.0, 45.0)
+        _check("EvalConfig", "obs_noise", self.obs_noise, 0.0, 1.0)
         _check("EvalConfig", "joint_filter_tau_s", self.joint_filter_tau_s, 0.0, 10.0)
         if self.joint_filter_from not in get_args(JointFilterFrom):
             raise ValueError(f"EvalConfig.joint_filter_from must be one of {get_args(JointFilterFrom)}; "

@@ -112,3 +112,33 @@ def test_observation_noise_moves_the_sensed_entries_alone(scene):
     quiet, same = jax.jit(lambda s, i: FallEnv(scene, EnvConfig(), feet=env.feet)._observe(s, i))(sim, info)
     np.testing.assert_array_equal(np.asarray(quiet), clean)
     assert same is not None and np.array_equal(np.asarray(same["key"]), np.asarray(info["key"]))
+
+
+def test_the_evaluation_policy_senses_through_its_own_noise_stream(scene):
+    """``JointPolicyInputs.obs_noise`` (``fallmace eval --obs-noise``): 0 leaves the controller as it was (the
+    noise key untouched); above 0 the policy's targets move, each fall of a batch with its own stream, the same
+    on a rerun."""
+    from fallmace.body import rollout
+    from fallmace.rl import controller
+
+    sim = jax.jit(lambda: rollout.reset(scene, 0, 2.0))()
+    sims = jax.tree.map(lambda x: np.stack([x, x]), sim)  # two identical falls
+    path = scene.spec.folder / "joint_policy_any.npz"
+    quiet, noisy = (controller.load_inputs(path, scene, obs_noise=s) for s in (0.0, 0.05))
+    assert noisy.obs_noise == 0.05 and quiet.obs_noise == 0.0
+    start = controller.initial_states(sims)
+    assert not np.array_equal(np.asarray(start.key[0]), np.asarray(start.key[1]))
+
+    def step(inputs):
+        return jax.jit(jax.vmap(lambda s, c: controller.joint_policy_control(scene, s, c, inputs)))(sims, start)
+
+    (_, c0), (_, c1), (_, c2) = step(quiet), step(noisy), step(noisy)
+    np.testing.assert_array_equal(np.asarray(c0.key), np.asarray(start.key))
+    np.testing.assert_array_equal(np.asarray(c0.targets[0]), np.asarray(c0.targets[1]))
+    assert np.abs(np.asarray(c1.targets - c0.targets)).max() > 1e-4
+    assert not np.array_equal(np.asarray(c1.targets[0]), np.asarray(c1.targets[1]))
+    np.testing.assert_array_equal(np.asarray(c1.targets), np.asarray(c2.targets))
+    from fallmace.config import EvalConfig
+
+    with pytest.raises(ValueError, match="EvalConfig.obs_noise must be in"):
+        EvalConfig(run_dir="x", obs_noise=-0.1)

@@ -154,6 +154,7 @@ class JointGuards:
     onset_deg: float = 5.0
     filter_tau_s: float = 0.15
     filter_from: str = "landing"
+    obs_noise: float = 0.0
 
 
 def load_joint_policy(name: str, subj: Subject, guards: JointGuards = JointGuards()) -> Controller:
@@ -170,7 +171,7 @@ def load_joint_policy(name: str, subj: Subject, guards: JointGuards = JointGuard
         path = path / EXPORT if path.is_dir() else path
     try:
         inputs = load_inputs(path, subj.scene, guards=guards.guards, onset_tilt=math.radians(guards.onset_deg),
-                             filter_tau=guards.filter_tau_s, filter_from=guards.filter_from)
+                             filter_tau=guards.filter_tau_s, filter_from=guards.filter_from, obs_noise=guards.obs_noise)
     except (OSError, KeyError, ValueError) as e:
         raise ValueError(f"ppo:{name}: {e}") from None
     return joint_policy(inputs, source=name)

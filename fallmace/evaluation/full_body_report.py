@@ -338,7 +338,8 @@ def guard_settings(joint) -> dict:
     hold = float(joint.hold_after_s)
     return {"onset_deg": float(np.degrees(float(joint.onset_tilt))), "filter_tau_s": float(joint.filter_tau),
             "filter_from": "onset" if bool(joint.filter_from_onset) else "landing",
-            "hold_after_s": hold if np.isfinite(hold) else None}
+            "hold_after_s": hold if np.isfinite(hold) else None} | (
+                {"obs_noise": float(joint.obs_noise)} if getattr(joint, "obs_noise", 0.0) > 0 else {})
 
 
 def guard_text(g: dict | None) -> str:
@@ -347,15 +348,17 @@ def guard_text(g: dict | None) -> str:
         return ""
     tau = g.get("filter_tau_s", g.get("landing_tau_s", 0.0))  # files written before the filter could start at onset
     onset = g.get("filter_from", "landing") == "onset"
+    noise = (f" It sensed through noise of {g['obs_noise']:g} (standard deviation, in the observation's units)."
+             if g.get("obs_noise") else "")
     if g["onset_deg"] == 0 and g["hold_after_s"] is None and (tau == 0 or onset):
         bare = "PPO (joint space) ran as trained, without its guards (--no-joint-guards)"
         if tau == 0:
-            return bare + "."
-        return f"{bare}, with the target filter it was trained under ({tau:g} s) from its first query."  # docs/rl.md
+            return bare + "." + noise
+        return f"{bare}, with the target filter it was trained under ({tau:g} s) from its first query.{noise}"
     when = "from its first query" if onset else "once landed"
     hold = "never" if g["hold_after_s"] is None else f"from {g['hold_after_s']:g} s"
     return (f"PPO (joint space) ran with its guards (docs/rl.md): it acts once the torso has tilted {g['onset_deg']:g}° "
-            f"from its stance, its targets are low-passed ({tau:g} s) {when}, and held {hold}.")
+            f"from its stance, its targets are low-passed ({tau:g} s) {when}, and held {hold}.{noise}")
 
 
 def markdown(summary: dict) -> str:

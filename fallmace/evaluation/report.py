@@ -87,7 +87,8 @@ def run_evaluation(run: TrainedRun, config, out: pathlib.Path, log=print) -> dic
 def guards_of(config) -> JointGuards:
     """How ``config`` (an ``EvalConfig``) runs a joint-space policy."""
     return JointGuards(guards=config.joint_guards, onset_deg=config.joint_onset_deg,
-                       filter_tau_s=config.joint_filter_tau_s, filter_from=config.joint_filter_from)
+                       filter_tau_s=config.joint_filter_tau_s, filter_from=config.joint_filter_from,
+                       obs_noise=getattr(config, "obs_noise", 0.0))
 
 
 def mace_run_controllers(config, subject: Subject) -> list[Controller]:

@@ -21,6 +21,10 @@ A policy trained under a target filter (``EnvConfig.filter_tau``; its export's
 ``filter_tau_s`` > 0) always runs with that filter from its first query, guards
 or not: the filter is part of the policy as trained, and the guard filter's
 settings do not apply to it.
+
+``obs_noise`` adds Gaussian noise to the sensed part of every observation the
+policy is queried with (``EnvConfig.obs_noise``'s entries and units): the
+evaluation's noisy sensors, each fall with its own stream.
 """
 
 from __future__ import annotations
@@ -61,6 +65,9 @@ class JointPolicyInputs:
     """Guard: the time constant (s) of the low-pass filter on the targets (0: none)."""
     filter_from_onset: bool = False
     """Guard: the filter starts with the policy's first query (True) or once a landing part is the current contact."""
+    obs_noise: float = struct.field(pytree_node=False, default=0.0)
+    """Standard deviation of the noise on the sensed observation entries (0: none; static, so a noise-free
+    evaluation compiles without it)."""
 
 
 @struct.dataclass
@@ -77,6 +84,8 @@ class JointState:
     """(nu,) the targets sent to the servos: ``targets``, low-passed once filtering."""
     filtering: jax.Array
     """The filter has started (the onset, or a landing part has been the current contact)."""
+    key: jax.Array
+    """(2,) uint32: the fall's observation-noise stream, moved on at every physics step."""
 
 
 def action(inputs: JointPolicyInputs, obs) -> jax.Array:
@@ -103,23 +112,31 @@ def tilt_from_start(scene: Scene, sim: rollout.FallSim) -> jax.Array:
 def joint_policy_control(scene: Scene, sim: rollout.FallSim, cs: JointState, inputs: JointPolicyInputs):
     active = cs.active | (tilt_from_start(scene, sim) >= inputs.onset_tilt)
     query = active & (cs.k >= cs.next_k) & (sim.data.time < inputs.hold_after_s)
-    new = targets(scene, sim, action(inputs, observe(scene, np.asarray(inputs.feet), sim)), inputs.action_scale)
+    obs, key = observe(scene, np.asarray(inputs.feet), sim), cs.key
+    if inputs.obs_noise > 0:  # the sensed entries: joint angles and velocities, gravity, gyro, accelerometer
+        key, k = jax.random.split(cs.key)
+        sensed = 2 * inputs.action_size + 9
+        obs = obs.at[:sensed].add(inputs.obs_noise * jax.random.normal(k, (sensed,), jnp.float32))
+    new = targets(scene, sim, action(inputs, obs), inputs.action_scale)
     t = jnp.where(query, new, cs.targets)
     next_k = jnp.where(query, cs.k + inputs.substeps, jnp.where(active, cs.next_k, cs.k + 1))
     landed = jnp.any(sim.contact == jnp.asarray(inputs.landing_parts, jnp.int32))
     filtering = cs.filtering | landed | (inputs.filter_from_onset & active)
     alpha = 1.0 - jnp.exp(-scene.dt / jnp.maximum(inputs.filter_tau, 1e-9))
     sent = jnp.where(filtering & (inputs.filter_tau > 0), cs.sent + alpha * (t - cs.sent), t)
-    return sent, cs.replace(targets=t, k=cs.k + 1, next_k=next_k, active=active, sent=sent, filtering=filtering)
+    return sent, cs.replace(targets=t, k=cs.k + 1, next_k=next_k, active=active, sent=sent, filtering=filtering,
+                            key=key)
 
 
 def load_inputs(path, scene: Scene, guards: bool = False, onset_tilt: float = ONSET_TILT,
-                filter_tau: float = FILTER_TAU, filter_from: str = FILTER_FROM) -> JointPolicyInputs:
+                filter_tau: float = FILTER_TAU, filter_from: str = FILTER_FROM,
+                obs_noise: float = 0.0) -> JointPolicyInputs:
     """The controller inputs of a ``joint_policy.npz``; refused if exported for another robot or actuator set.
     With ``guards``: the onset guard at ``onset_tilt`` (rad), the target filter of ``filter_tau`` (s) from
     ``filter_from`` ("onset" or "landing") and the hold from the policy's training horizon on (its export's
     ``horizon_s``; never for an export without one). An export trained under a filter (``filter_tau_s`` > 0) has
-    that filter from the onset, with or without ``guards``, whatever ``filter_tau`` and ``filter_from`` say."""
+    that filter from the onset, with or without ``guards``, whatever ``filter_tau`` and ``filter_from`` say.
+    ``obs_noise``: the sensors' noise (``JointPolicyInputs.obs_noise``)."""
     if filter_from not in FILTER_FROM_CHOICES:
         raise ValueError(f"filter_from must be one of {FILTER_FROM_CHOICES}; got {filter_from!r}")
     try:
@@ -142,14 +159,20 @@ def load_inputs(path, scene: Scene, guards: bool = False, onset_tilt: float = ON
                              obs_clip=policy.obs_clip, onset_tilt=float(onset_tilt) if guards else 0.0,
                              hold_after_s=policy.horizon_s if guards and policy.horizon_s else float("inf"),
                              filter_tau=filter_tau if filtered else 0.0,
-                             filter_from_onset=filtered and filter_from == "onset")
+                             filter_from_onset=filtered and filter_from == "onset", obs_noise=float(obs_noise))
+
+
+NOISE_SEED = 2017
+"""Seed of the observation-noise streams: fall i of a batch draws from ``fold_in(PRNGKey(NOISE_SEED), i)``."""
 
 
 def initial_states(sims) -> JointState:
-    """(B,) the controller's states at the start of the pushed falls ``sims``: the start pose's targets held."""
+    """(B,) the controller's states at the start of the pushed falls ``sims``: the start pose's targets held, each
+    fall's noise stream keyed by its row."""
     b = sims.ctrl0.shape[0]
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(NOISE_SEED), i))(jnp.arange(b))
     return JointState(targets=sims.ctrl0, k=jnp.zeros(b, jnp.int32), next_k=jnp.zeros(b, jnp.int32),
-                      active=jnp.zeros(b, bool), sent=sims.ctrl0, filtering=jnp.zeros(b, bool))
+                      active=jnp.zeros(b, bool), sent=sims.ctrl0, filtering=jnp.zeros(b, bool), key=keys)
 
 
 def joint_policy_falls(scene: Scene, sims, inputs: JointPolicyInputs, **kw):
