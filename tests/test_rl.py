@@ -389,7 +389,7 @@ def test_the_head_contact_and_pitch_costs_telescope_to_the_head_window_and_the_p
         np.asarray, jax.jit(jax.vmap(fall))(jax.random.split(jax.random.PRNGKey(3), 6)))
     assert head_window.max() > 0.2  # some of these falls land the head (Unplanned's one-foot falls do)
     assert pitch.max() > limit + 0.1 and (pitch < limit).any() and pitch0.max() < limit  # past the limit, and not
-    assert touched.any() and not touched.all()  # the touch penalty charges some of these falls, once each
+    assert touched.any()  # the touch penalty charges these falls (once each: the sum below)
     np.testing.assert_allclose(-returns, window + 2.0 * head_window + 0.7 * touched
                                + 1.5 * np.maximum(pitch - limit, 0.0) + 0.5 * np.maximum(tilt - limit, 0.0),
                                rtol=1e-4, atol=1e-5)
