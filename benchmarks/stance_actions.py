@@ -24,7 +24,9 @@ from fallmace.experiment import load_run
 COLUMNS = (("stance", "{}"), ("same_first_share", "{:.1%}"), ("policy_reward", "{:.4f}"), ("dp_reward", "{:.4f}"),
            ("reward_ratio", "{:.1%}"), ("policy_impulse", "{:.3f}"), ("dp_impulse", "{:.3f}"),
            ("dp_then_policy_reward", "{:.4f}"), ("policy_then_dp_reward", "{:.4f}"),
-           ("first_contact_ends_both", "{:.1%}"), ("raw_infeasible_share", "{:.1%}"), ("filter_moved_share", "{:.1%}"),
+           ("first_contact_ends_both", "{:.1%}"), ("one_contact_policy_reward", "{:.4f}"),
+           ("one_contact_dp_reward", "{:.4f}"), ("policy_with_dp_rdot_reward", "{:.4f}"),
+           ("dp_with_policy_rdot_reward", "{:.4f}"), ("raw_infeasible_share", "{:.1%}"), ("filter_moved_share", "{:.1%}"),
            ("theta2_gap", "{:.3f}"), ("delta_gap", "{:.3f}"), ("rdot_gap", "{:.3f}"), ("value_error", "{:+.4f}"),
            ("value_abs_error", "{:.4f}"))
 

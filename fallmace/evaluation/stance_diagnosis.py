@@ -21,6 +21,7 @@ import numpy as np
 from fallmace.evaluation.compare import evaluate_both
 from fallmace.learning import learner, mace
 from fallmace.model.abstract import Action, action_box, phase, reward
+from fallmace.model.fall import record
 from fallmace.model.initial import fixed_states, one_stance
 
 
@@ -56,7 +57,17 @@ def first_contact_rows(exp, params, states) -> dict:
     over_d, over_p = np.asarray(dp_.fall.ends_fall)[0], np.asarray(pol.fall.ends_fall)[0]
     dp_then_policy = np.where(over_d, np.asarray(dp_.max_impulse), np.maximum(first_imp_d, _tail(rest_pol, 0)))
     policy_then_dp = np.where(over_p, np.asarray(pol.max_impulse), np.maximum(first_imp_p, _tail(rest_dp, 0)))
+    # One component swapped in the first contact (where it ends both falls, the only one that counts): the policy's
+    # action with the DP's rod speed, and the DP's action with the policy's.
+    def with_first(falls_, first):
+        acts = falls_.actions.copy()
+        acts[0] = first
+        return np.asarray(record(exp.model, states, falls_.parts, acts).min_reward)
+
+    policy_dp_rdot = with_first(pol, np.concatenate([a_p[:, :2], a_d[:, 2:]], 1))
+    dp_policy_rdot = with_first(dp_, np.concatenate([a_d[:, :2], a_p[:, 2:]], 1))
     return {"same_first": part_p == part_d, "policy_part": part_p, "dp_part": part_d,
+            "policy_with_dp_rdot_reward": policy_dp_rdot, "dp_with_policy_rdot_reward": dp_policy_rdot,
             "policy_reward": pol.min_reward, "dp_reward": dp_.min_reward,
             "policy_impulse": pol.max_impulse, "dp_impulse": dp_.max_impulse,
             "dp_then_policy_reward": np.asarray(reward(dp_then_policy)),
@@ -77,6 +88,7 @@ def stance_report(exp, params, n: int, seed: int) -> list[dict]:
         r = first_contact_rows(exp, params, fixed_states(one_stance(exp.start, i), seed, n))
         same = r["same_first"]
         gap = r["action_gap"][same]
+        one = same & r["first_only"]  # one contact decides both falls: the swaps of its action's components
         out.append({
             "stance": st.name, "n": n, "same_first_share": float(same.mean()),
             "policy_reward": float(r["policy_reward"].mean()), "dp_reward": float(r["dp_reward"].mean()),
@@ -85,6 +97,10 @@ def stance_report(exp, params, n: int, seed: int) -> list[dict]:
             "dp_then_policy_reward": float(r["dp_then_policy_reward"].mean()),
             "policy_then_dp_reward": float(r["policy_then_dp_reward"].mean()),
             "first_contact_ends_both": float(r["first_only"].mean()),
+            "one_contact_policy_reward": float(r["policy_reward"][one].mean()) if one.any() else float("nan"),
+            "one_contact_dp_reward": float(r["dp_reward"][one].mean()) if one.any() else float("nan"),
+            "policy_with_dp_rdot_reward": float(r["policy_with_dp_rdot_reward"][one].mean()) if one.any() else float("nan"),
+            "dp_with_policy_rdot_reward": float(r["dp_with_policy_rdot_reward"][one].mean()) if one.any() else float("nan"),
             "raw_infeasible_share": float((~r["raw_feasible"][same]).mean()),
             "filter_moved_share": float(r["filter_moved"][same].mean()),
             "filter_distance_mean": float(r["filter_distance"][same].mean()),
