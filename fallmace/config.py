@@ -252,6 +252,11 @@ class LearnerConfig:
     """Iterations over which the temperature falls linearly to the floor."""
     action_noise: float = 0.2
     """Gaussian exploration noise on the chosen actor's output, as a fraction of each action's range."""
+    actor_gain: float = 1.0
+    """g of the actors' squash into each expert's box, lo + clip((g tanh(z) + 1) / 2, 0, 1) (hi - lo): 1 is the
+    plain tanh squash, which reaches the box's faces only as z runs to infinity, so CACLA's regression falls short
+    of the DP's actions on a face (the rod speed at its limit, from two feet; docs/training.md, "Per stance"); g > 1
+    reaches them at a finite output. Not the paper's (which gives no squash); a documented extension."""
     eval_every: int = 25
     """Iterations between evaluations of the greedy policy on the fixed evaluation states."""
     eval_states: int = 100
@@ -275,6 +280,7 @@ class LearnerConfig:
         _check(n, "temperature_start", self.temperature_start, 0.0, 1e6, lo_open=True)
         _check(n, "temperature_floor", self.temperature_floor, 0.0, self.temperature_start, lo_open=True)
         _check(n, "action_noise", self.action_noise, 0.0, 10.0)
+        _check(n, "actor_gain", self.actor_gain, 1.0, 2.0)
         return self
 
 

@@ -142,7 +142,8 @@ def build_experiment(config: TrainConfig, table_progress: Callable[[str, int, in
     progress = None if table_progress is None else (lambda c, i, n: table_progress(spec.part_names[c], i, n))
     planner = load_planner(model, tables, config.dp, cache, progress=progress, name=spec.name, mesh=mesh)
     return Experiment(config=config, spec=spec, tables=tables, model=model, start=make_start_distribution(spec, config.start),
-                      planner=planner, net=mace.make_mace(model, spec.n_experts, config.action_filter))
+                      planner=planner, net=mace.make_mace(model, spec.n_experts, config.action_filter,
+                                                       config.learner.actor_gain))
 
 
 def read_config(run_dir: str | pathlib.Path) -> TrainConfig:
@@ -196,5 +197,8 @@ def load_policy(path: str | pathlib.Path, exp: Experiment) -> dict:
     if meta["action_filter"] != dataclasses.asdict(exp.config.action_filter):
         raise ValueError(f"{path} was exported with action filter {meta['action_filter']}, but the run's "
                          f"{CONFIG_FILE} says {dataclasses.asdict(exp.config.action_filter)}")
+    if float(meta.get("actor_gain", 1.0)) != exp.config.learner.actor_gain:  # exports before the field: 1
+        raise ValueError(f"{path} was exported with actor gain {meta.get('actor_gain', 1.0)}, but the run's "
+                         f"{CONFIG_FILE} says {exp.config.learner.actor_gain}")
     return jax.tree.map(jax.numpy.asarray, params)
 

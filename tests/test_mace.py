@@ -157,6 +157,44 @@ def test_export_parity_and_numpy_only(net, params, spec, model, tmp_path):
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
+def test_the_actor_gain_reaches_the_box_faces_in_jax_and_numpy(params, spec, model, tmp_path):
+    """``LearnerConfig.actor_gain`` g > 1: the squash reaches the box's faces at finite outputs (the plain tanh's
+    g = 1 never does), the numpy policy's raw actions equal the JAX network's with the gain, an export records it
+    and a run whose config says another gain refuses it; a gain outside [1, 2] is refused by name."""
+    import dataclasses
+    import types
+
+    from fallmace.config import ActionFilterConfig, TrainConfig
+    from fallmace.deploy.policy import Policy
+    from fallmace.experiment import load_policy
+    from fallmace.learning.checkpoint import export_policy, load_exported_params
+
+    raw = jnp.asarray([-4.0, -2.0, 0.0, 2.0, 4.0])
+    plain = mace.make_mace(model, spec.n_experts)
+    gained = mace.make_mace(model, spec.n_experts, ActionFilterConfig(window=0.0, fallback=False), actor_gain=1.15)
+    u1, u2 = np.asarray(mace.unit_action(plain, raw)), np.asarray(mace.unit_action(gained, raw))
+    assert 0.0 < u1.min() and u1.max() < 1.0 and u1[2] == 0.5
+    assert u2[0] == 0.0 and u2[-1] == 1.0 and u2[2] == 0.5
+    path = tmp_path / "policy.npz"
+    export_policy(path, jax.tree.map(np.asarray, params), spec, model, gained)
+    assert load_exported_params(path)[1]["actor_gain"] == 1.15
+    policy = Policy.load(path)
+    s = random_states(spec, 200, seed=21)
+    n = jax.tree.map(np.asarray, s)
+    part, action, _ = mace.act(gained, model, params, s)
+    np_part, np_action = policy(n.c1, n.theta1, n.dtheta1, n.r1, n.dr1, n.t, apply_filter=False)
+    np.testing.assert_array_equal(np_part, np.asarray(part))
+    going = np_part >= 0
+    np.testing.assert_allclose(np_action[going], np.asarray(action.as_array())[going], atol=1e-5)
+    filt = ActionFilterConfig(window=0.0, fallback=False)
+    same = TrainConfig(action_filter=filt, learner=dataclasses.replace(LearnerConfig(), actor_gain=1.15))
+    load_policy(path, types.SimpleNamespace(spec=spec, config=same))
+    with pytest.raises(ValueError, match="exported with actor gain 1.15"):
+        load_policy(path, types.SimpleNamespace(spec=spec, config=TrainConfig(action_filter=filt)))
+    with pytest.raises(ValueError, match="LearnerConfig.actor_gain must be in"):
+        LearnerConfig(actor_gain=0.5)
+
+
 def test_the_fallback_never_keeps_a_torso_impact_that_another_expert_avoids(net, params, spec, model):
     """At a greedy query the choice whose filtered action ends on the torso (infeasible, or lying flat before it
     lands) gives way to the best-valued successor whose action does not; checked by brute force over every expert

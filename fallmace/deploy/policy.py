@@ -90,6 +90,7 @@ class Policy:
         self._succ = [[int(e) for e in np.nonzero(row[:n_e])[0]] for row in self.successors]
         """Each part's successor experts, ascending."""
         self._fallback = bool(meta["action_filter"].get("fallback", False))
+        self.actor_gain = float(meta.get("actor_gain", 1.0))  # exports before the field: the plain tanh squash
         self.r_range: tuple[float, float] = (float(self.filter.table_lo[0]), float(self.filter.table_hi[0]))
         """(lo, hi) rod lengths (m) the robot's kinematic tables cover; from an r1 far outside, no stopper lands."""
 
@@ -245,6 +246,12 @@ class Policy:
         pick = lambda z: float(np.broadcast_to(z, shape).reshape(-1)[best])  # noqa: E731
         return int(np.broadcast_to(e, shape).reshape(-1)[best]), np.array([pick(theta2), pick(delta), pick(rdot)])
 
+    def _unit(self, raw):
+        """Actor outputs -> their place in the box, in [0, 1] (``mace.unit_action``)."""
+        if self.actor_gain == 1.0:
+            return (np.tanh(raw) + 1.0) / 2.0
+        return np.clip((self.actor_gain * np.tanh(raw) + 1.0) / 2.0, 0.0, 1.0)
+
     def _one_action(self, x, c1, dtheta1, theta1, r1, t, part, apply_filter: bool) -> tuple[np.ndarray, bool]:
         """``_action`` of one state: expert ``part``'s action (3,) and whether it is safe."""
         h = x
@@ -252,7 +259,7 @@ class Policy:
         for kh, bh in hidden:
             h = np.tanh(h @ kh + bh)
         lo, hi = self._box[0, c1, part], self._box[1, c1, part]
-        action = lo + (np.tanh(h @ k + b) + 1.0) / 2.0 * (hi - lo)
+        action = lo + self._unit(h @ k + b) * (hi - lo)
         if not apply_filter:
             return action, False
         a_t, a_d, a_r = action.tolist()
@@ -264,7 +271,7 @@ class Policy:
         it is safe (``ActionFilter.filter``; all False without the filter)."""
         c1, theta1, dtheta1, r1, t = state
         lo, hi = self._box[0, c1, part], self._box[1, c1, part]
-        action = lo + (np.tanh(raw) + 1.0) / 2.0 * (hi - lo)
+        action = lo + self._unit(raw) * (hi - lo)
         if not apply_filter:
             return action, np.zeros(len(part), bool)
         return self.filter.filter(c1, theta1, dtheta1, r1, t, part, action)

@@ -26,6 +26,7 @@ def export_policy(path: pathlib.Path, params: dict, spec, model, net) -> None:
                   "dt": model.dt, "integrator": model.integrator, "n_substeps": model.n_substeps,
                   "reach_rate": float(model.reach_rate), "min_rod_length": float(model.min_rod_length)},
         "action_filter": dataclasses.asdict(net.action_filter),
+        "actor_gain": float(net.actor_gain),
     }
     arrays |= {k: np.asarray(getattr(model, k)) for k in ("successors", "theta2_lo", "theta2_hi", "theta2_hat", "edge_index",
                                                           "occupancy", "table_lo", "table_hi")}

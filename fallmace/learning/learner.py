@@ -208,7 +208,7 @@ def actor_loss(actor_params, net, model, config, params, target_critic, batch, w
     raw = net.actors.apply({"params": actor_params}, net.features(s))
     raw_c = jnp.take_along_axis(raw, c[:, None, None], -2)[:, 0]
     lo, hi = action_box(model, s.c1, c)
-    u_pred = (jnp.tanh(raw_c) + 1.0) / 2.0
+    u_pred = (net.actor_gain * jnp.tanh(raw_c) + 1.0) / 2.0  # unclipped: the faces' targets are reached, not passed
     u_taken = jnp.clip((a - lo) / jnp.maximum(hi - lo, 1e-9), 0.0, 1.0)
     per = 0.5 * ((u_pred - u_taken) ** 2).sum(-1)
     share = positive.mean() if weight is None else positive.sum() / jnp.sum(weight)

@@ -120,6 +120,8 @@ class MACE:
     n_experts: int = struct.field(pytree_node=False)
     action_filter: ActionFilterConfig = struct.field(pytree_node=False, default=ActionFilterConfig())
     """The action filter applied to the chosen expert's action (``fallmace.learning.action_filter``)."""
+    actor_gain: float = struct.field(pytree_node=False, default=1.0)
+    """The actors' squash gain (``LearnerConfig.actor_gain``)."""
 
     @property
     def critics(self) -> Critics:
@@ -135,8 +137,17 @@ class MACE:
         return {"critic": self.critics.init(kc, x)["params"], "actor": self.actors.init(ka, x)["params"]}
 
 
-def make_mace(model: FallModel, n_experts: int, action_filter: ActionFilterConfig = ActionFilterConfig()) -> MACE:
-    return MACE(features=make_features(model), n_experts=n_experts, action_filter=action_filter)
+def make_mace(model: FallModel, n_experts: int, action_filter: ActionFilterConfig = ActionFilterConfig(),
+              actor_gain: float = 1.0) -> MACE:
+    return MACE(features=make_features(model), n_experts=n_experts, action_filter=action_filter,
+                actor_gain=float(actor_gain))
+
+
+def unit_action(net: MACE, raw):
+    """Actor outputs -> their place in the box, in [0, 1]: (g tanh(z) + 1) / 2, clipped where the gain g > 1."""
+    if net.actor_gain == 1.0:
+        return (jnp.tanh(raw) + 1.0) / 2.0
+    return jnp.clip((net.actor_gain * jnp.tanh(raw) + 1.0) / 2.0, 0.0, 1.0)
 
 
 def parameter_count(params) -> int:
@@ -161,7 +172,7 @@ def masked_values(model, net, critic_params, state):
 def squash(model: FallModel, net: MACE, c1, raw):
     """Unsquashed actor outputs (..., n, 3) -> actions in each expert's box for c1: (..., n, 3)."""
     lo, hi = action_box(model, c1[..., None], jnp.arange(net.n_experts))
-    return lo + (jnp.tanh(raw) + 1.0) / 2.0 * (hi - lo)
+    return lo + unit_action(net, raw) * (hi - lo)
 
 
 def actions(net: MACE, model: FallModel, actor_params, state: FallState) -> jax.Array:
