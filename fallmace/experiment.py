@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import pathlib
 from collections.abc import Callable
 
 import jax
 
-from fallmace.config import TrainConfig, migrate_run_fields
-from fallmace.infra.cli import from_dict
+from fallmace.config import TrainConfig
 from fallmace.learning import mace
 from fallmace.learning.checkpoint import load_exported_params
 from fallmace.model.abstract import FallModel, make_model
@@ -148,17 +146,15 @@ def build_experiment(config: TrainConfig, table_progress: Callable[[str, int, in
 
 def read_config(run_dir: str | pathlib.Path) -> TrainConfig:
     """The ``TrainConfig`` a run directory was written with; refused with the reason if missing or unreadable."""
-    path = pathlib.Path(run_dir) / CONFIG_FILE
-    if not path.is_file():
+    from fallmace.infra.run import RunError
+    from fallmace.learning.training import MACE_RUN
+
+    if not (pathlib.Path(run_dir) / CONFIG_FILE).is_file():
         raise ValueError(f"{run_dir} is not a run directory (no {CONFIG_FILE}); train one with train.py")
-    try:
-        data = migrate_run_fields(json.loads(path.read_text()))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: unreadable or truncated ({type(e).__name__}: {e})") from None
-    try:
-        return from_dict(TrainConfig, data)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{path}: not a valid run config ({e})") from None
+    try:  # the run lifecycle's reader: the earlier layouts migrated, the fields added later at their defaults
+        return MACE_RUN.read_config(pathlib.Path(run_dir))
+    except RunError as e:
+        raise ValueError(str(e).replace("not a valid mace run config", "not a valid run config")) from None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
