@@ -21,6 +21,7 @@ import numpy as np
 
 from fallmace import paper
 from fallmace.evaluation.compare import evaluate_both
+from fallmace.evaluation.stance_diagnosis import after_first, joined_impulse
 from fallmace.experiment import load_run
 from fallmace.learning import learner, mace
 from fallmace.model.abstract import Action, action_box, phase, reward
@@ -78,11 +79,8 @@ def main() -> None:
         parts = np.clip(pol.parts[0], 0, None)
         first = refined_first_actions(exp, params, states, parts, pol.actions[0], args.window, grid)
         one = record(exp.model, states, pol.parts[:1], first[None])  # the refined first contact, then the policy
-        after = jax.tree.map(lambda x: np.asarray(x)[1], one.fall.states)
-        rest = learner.greedy_falls(exp.net, exp.model, params, after, max(exp.depth - 1, 1))
-        tail = np.maximum(np.asarray(rest.fall.impulses).max(0), np.asarray(rest.fall.terminal_impulse))
-        total = np.where(np.asarray(one.fall.ends_fall)[0], one.max_impulse,
-                         np.maximum(np.asarray(one.fall.impulses)[0], tail))
+        rest = learner.greedy_falls(exp.net, exp.model, params, after_first(one), max(exp.depth - 1, 1))
+        total = joined_impulse(one, rest)
         r = np.asarray(reward(total))
         print(f"{st.name}: reward policy {pol.min_reward.mean():.4f}, refined {r.mean():.4f}, DP "
               f"{dp_.min_reward.mean():.4f} ({r.mean() / dp_.min_reward.mean():.1%} of the DP's, was "

@@ -127,8 +127,8 @@ def by_sector(rows: list[dict], sectors: int = 8) -> list[tuple[float, list[dict
 def landings(contacts: str, feet) -> list[str]:
     """The parts of a row's contact sequence (``"l_toe 0.11 > hands 0.04 > knees 0.97"``) that land beyond the
     ``feet`` (names), in their order."""
-    parts = [c.split()[0] for c in contacts.split(" > ") if c.strip()]
-    return [p for p in parts if p not in set(feet)]
+    feet = set(feet)
+    return [p for p in (c.split()[0] for c in contacts.split(" > ") if c.strip()) if p not in feet]
 
 
 def contact_sectors(rows: list[dict], feet, sectors: int = 8) -> list[dict]:

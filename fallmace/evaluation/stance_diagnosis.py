@@ -25,11 +25,21 @@ from fallmace.model.fall import record
 from fallmace.model.initial import fixed_states, one_stance
 
 
-def _tail(falls, after: int) -> np.ndarray:
-    """(B,) the largest impulse of each fall from contact ``after`` on (terminal impulse included), N s."""
-    imp = np.asarray(falls.fall.impulses)[after:]
-    rest = imp.max(0) if imp.shape[0] else np.zeros(imp.shape[1:])
-    return np.maximum(rest, np.asarray(falls.fall.terminal_impulse))
+def after_first(falls) -> object:
+    """The (B,) states that the first contact of ``falls`` (``PlannedFalls``) leaves."""
+    return jax.tree.map(lambda x: np.asarray(x)[1], falls.fall.states)
+
+
+def joined_impulse(falls, rest) -> np.ndarray:
+    """(B,) max impulse (N s) of the first contact of ``falls`` followed by the falls ``rest`` planned from the
+    states it leaves (``after_first``); where the first contact ends the fall, that fall's own."""
+    tail = np.maximum(np.asarray(rest.fall.impulses).max(0), np.asarray(rest.fall.terminal_impulse))
+    return np.where(np.asarray(falls.fall.ends_fall)[0], falls.max_impulse,
+                    np.maximum(np.asarray(falls.fall.impulses)[0], tail))
+
+
+def _mean_where(x: np.ndarray, mask: np.ndarray) -> float:
+    return float(x[mask].mean()) if mask.any() else float("nan")
 
 
 def first_contact_rows(exp, params, states) -> dict:
@@ -49,14 +59,10 @@ def first_contact_rows(exp, params, states) -> dict:
     span = np.maximum(hi - lo, 1e-12)
 
     # The swaps: one method's first contact, then the other's plan from the state it leaves.
-    after_dp, after_pol = (jax.tree.map(lambda x: np.asarray(x)[1], f.fall.states) for f in (dp_, pol))
     depth = max(exp.depth - 1, 1)
-    rest_pol = learner.greedy_falls(exp.net, exp.model, params, after_dp, depth)
-    rest_dp = exp.planner.falls(after_pol, depth)
-    first_imp_d, first_imp_p = np.asarray(dp_.fall.impulses)[0], np.asarray(pol.fall.impulses)[0]
+    dp_then_policy = joined_impulse(dp_, learner.greedy_falls(exp.net, exp.model, params, after_first(dp_), depth))
+    policy_then_dp = joined_impulse(pol, exp.planner.falls(after_first(pol), depth))
     over_d, over_p = np.asarray(dp_.fall.ends_fall)[0], np.asarray(pol.fall.ends_fall)[0]
-    dp_then_policy = np.where(over_d, np.asarray(dp_.max_impulse), np.maximum(first_imp_d, _tail(rest_pol, 0)))
-    policy_then_dp = np.where(over_p, np.asarray(pol.max_impulse), np.maximum(first_imp_p, _tail(rest_dp, 0)))
     # One component swapped in the first contact (where it ends both falls, the only one that counts): the policy's
     # action with the DP's rod speed, and the DP's action with the policy's.
     def with_first(falls_, first):
@@ -97,10 +103,10 @@ def stance_report(exp, params, n: int, seed: int) -> list[dict]:
             "dp_then_policy_reward": float(r["dp_then_policy_reward"].mean()),
             "policy_then_dp_reward": float(r["policy_then_dp_reward"].mean()),
             "first_contact_ends_both": float(r["first_only"].mean()),
-            "one_contact_policy_reward": float(r["policy_reward"][one].mean()) if one.any() else float("nan"),
-            "one_contact_dp_reward": float(r["dp_reward"][one].mean()) if one.any() else float("nan"),
-            "policy_with_dp_rdot_reward": float(r["policy_with_dp_rdot_reward"][one].mean()) if one.any() else float("nan"),
-            "dp_with_policy_rdot_reward": float(r["dp_with_policy_rdot_reward"][one].mean()) if one.any() else float("nan"),
+            **{k: _mean_where(r[src], one) for k, src in (
+                ("one_contact_policy_reward", "policy_reward"), ("one_contact_dp_reward", "dp_reward"),
+                ("policy_with_dp_rdot_reward", "policy_with_dp_rdot_reward"),
+                ("dp_with_policy_rdot_reward", "dp_with_policy_rdot_reward"))},
             "raw_infeasible_share": float((~r["raw_feasible"][same]).mean()),
             "filter_moved_share": float(r["filter_moved"][same].mean()),
             "filter_distance_mean": float(r["filter_distance"][same].mean()),

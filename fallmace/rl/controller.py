@@ -38,7 +38,7 @@ from fallmace.body import falls, rollout
 from fallmace.body.scene import Scene
 from fallmace.deploy.joint_policy import FILTER_FROM, FILTER_FROM_CHOICES, FILTER_TAU, ONSET_TILT, JointPolicy
 from fallmace.infra.export_format import read_export
-from fallmace.rl.env import observe, targets
+from fallmace.rl.env import observe, targets, with_sensor_noise
 
 
 @struct.dataclass
@@ -113,10 +113,8 @@ def joint_policy_control(scene: Scene, sim: rollout.FallSim, cs: JointState, inp
     active = cs.active | (tilt_from_start(scene, sim) >= inputs.onset_tilt)
     query = active & (cs.k >= cs.next_k) & (sim.data.time < inputs.hold_after_s)
     obs, key = observe(scene, np.asarray(inputs.feet), sim), cs.key
-    if inputs.obs_noise > 0:  # the sensed entries: joint angles and velocities, gravity, gyro, accelerometer
-        key, k = jax.random.split(cs.key)
-        sensed = 2 * inputs.action_size + 9
-        obs = obs.at[:sensed].add(inputs.obs_noise * jax.random.normal(k, (sensed,), jnp.float32))
+    if inputs.obs_noise > 0:
+        obs, key = with_sensor_noise(obs, key, inputs.obs_noise, inputs.action_size)
     new = targets(scene, sim, action(inputs, obs), inputs.action_scale)
     t = jnp.where(query, new, cs.targets)
     next_k = jnp.where(query, cs.k + inputs.substeps, jnp.where(active, cs.next_k, cs.k + 1))

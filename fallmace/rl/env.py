@@ -95,6 +95,14 @@ def observe(scene: Scene, feet, sim: rollout.FallSim) -> jax.Array:
     return jnp.nan_to_num(obs.astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)
 
 
+def with_sensor_noise(obs, key, sigma: float, nu: int) -> tuple[jax.Array, jax.Array]:
+    """``obs`` with Gaussian noise of std ``sigma`` on its sensed entries (the first 2 nu + 9: joint angles and
+    velocities, gravity's direction, gyro, accelerometer, in the observation's units), and the key moved on."""
+    key, k = jax.random.split(key)
+    sensed = 2 * nu + 9
+    return obs.at[:sensed].add(sigma * jax.random.normal(k, (sensed,), jnp.float32)), key
+
+
 def observation_size(scene: Scene, feet) -> int:
     nu = scene.mj_model.nu
     return 2 * nu + 9 + len(feet) + 1 + scene.n_parts + 4
@@ -190,9 +198,7 @@ class FallEnv:
         obs = observe(self.scene, self.feet, sim)
         if self.config.obs_noise <= 0:
             return obs, info
-        key, k = jax.random.split(info["key"])
-        sensed = 2 * self.action_size + 9
-        obs = obs.at[:sensed].add(self.config.obs_noise * jax.random.normal(k, (sensed,), jnp.float32))
+        obs, key = with_sensor_noise(obs, info["key"], self.config.obs_noise, self.action_size)
         return obs, {**info, "key": key}
 
     def _pitch_excess(self, sim: rollout.FallSim) -> jax.Array:
