@@ -42,7 +42,7 @@ import numpy as np
 from fallmace import paper
 from fallmace.deploy.policy import Policy
 from fallmace.experiment import POLICY_FILE, load_run
-from fallmace.infra.runtime import enable_compilation_cache
+from fallmace.infra.runtime import enable_compilation_cache, enable_gpu_command_buffers
 from fallmace.learning import learner, mace
 from fallmace.model.abstract import FallState
 from fallmace.model.initial import sample_initial_states
@@ -78,7 +78,8 @@ def rows_of(s: FallState) -> list[tuple]:
 
 def stats_ms(seconds) -> dict:
     a = 1e3 * np.asarray(seconds)
-    return {"median": float(np.median(a)), "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99)), "n": len(a)}
+    return {"median": float(np.median(a)), "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99)),
+            "max": float(np.max(a)), "n": len(a)}
 
 
 def per_state_latency(fns: dict, rows: list[tuple], repeats: int) -> dict[str, np.ndarray]:
@@ -153,17 +154,23 @@ def jax_rows(run, rows, repeats: int, unrolls: list[int]) -> dict:
     return {name: stats_ms(v) for name, v in lat.items()}
 
 
-def batched(run, policy, states: FallState, repeats: int, baseline=None) -> dict:
-    """States per second of one call on the whole batch: numpy ``Policy`` (and the baseline's), JAX policy, DP
-    search."""
+def batched(run, policy, states: FallState, repeats: int, baseline=None, unrolls=(1,)) -> dict:
+    """States per second of one call on the whole batch: numpy ``Policy`` (and the baseline's), JAX policy (for each
+    free-phase unroll), DP search."""
     exp = run.experiment
     planner = exp.planner
-    act = jax.jit(lambda p, x: mace.act(exp.net, exp.model, p, x)[:2])
     search = jax.jit(lambda x: dp.search(planner.model, planner.tables, x, planner.succ_lists[x.c1], planner.config))
     host = [np.asarray(getattr(states, f)) for f in FIELDS]
     dev = jax.tree.map(jnp.asarray, states)
-    fns = {"numpy policy": lambda: policy(*host), "jax policy": lambda: jax.block_until_ready(act(run.params, dev)),
-           "dp": lambda: jax.block_until_ready(search(dev))}
+
+    def jax_policy(unroll):
+        model = exp.model.replace(unroll=unroll)
+        act = jax.jit(lambda p, x: mace.act(exp.net, model, p, x)[:2])
+        return lambda: jax.block_until_ready(act(run.params, dev))
+
+    fns = {"numpy policy": lambda: policy(*host)}
+    fns |= {("jax policy" if u == 1 else f"jax policy unroll {u}"): jax_policy(u) for u in unrolls}
+    fns["dp"] = lambda: jax.block_until_ready(search(dev))
     if baseline is not None:
         fns["baseline numpy policy"] = lambda: baseline(*host)
     out = {}
@@ -190,8 +197,12 @@ def main() -> None:
     ap.add_argument("--baseline", default="", help="git revision whose numpy Policy is timed beside this one")
     ap.add_argument("--no-jax", action="store_true", help="numpy Policy only")
     ap.add_argument("--unroll", type=int, nargs="+", default=[1], help="free-phase unrolls of the JAX policy to time")
+    ap.add_argument("--no-command-buffers", action="store_true",
+                    help="leave XLA's GPU while loops unrecorded (runtime.GPU_COMMAND_BUFFERS off: the earlier launch)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
+    if not args.no_command_buffers:
+        enable_gpu_command_buffers()
     enable_compilation_cache()
     run = load_run(args.run_dir)
     policy = Policy.load(run.run_dir / POLICY_FILE)
@@ -208,7 +219,8 @@ def main() -> None:
     if not args.no_jax:
         every = jax.tree.map(lambda *x: np.concatenate(x), *sets.values())
         pick = np.random.default_rng(0).choice(len(every.c1), args.batch, replace=len(every.c1) < args.batch)
-        report["batched"] = batched(run, policy, jax.tree.map(lambda x: x[pick], every), args.repeats + 2, baseline)
+        report["batched"] = batched(run, policy, jax.tree.map(lambda x: x[pick], every), args.repeats + 2, baseline,
+                                    args.unroll)
         report["batched"]["batch"] = args.batch
         print("batched", json.dumps(report["batched"]), flush=True)
     print(markdown(report))
@@ -217,7 +229,7 @@ def main() -> None:
 
 
 def markdown(report: dict) -> str:
-    """The latency table (ms: median / p90 / p99) of every set and method."""
+    """The latency table (ms: median / p90 / p99 / max) of every set and method."""
     first = next(iter(report["sets"].values()))
     cols = [("numpy", "network"), ("numpy", "filter"), ("numpy", "both"), ("numpy", "baseline both")]
     cols += [(k,) for k in first if k.startswith("jax policy")] + [("dp",)]
@@ -228,7 +240,7 @@ def markdown(report: dict) -> str:
         cells = []
         for c in cols:
             s = e[c[0]] if len(c) == 1 else e[c[0]][c[1]]
-            cells.append(f"{s['median']:.3f} / {s['p90']:.3f} / {s['p99']:.3f}")
+            cells.append(f"{s['median']:.3f} / {s['p90']:.3f} / {s['p99']:.3f} / {s.get('max', float('nan')):.3f}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -35,11 +35,13 @@ PROG = "fallmace eval"
 def main(config: EvalConfig) -> pathlib.Path:
     """Evaluate a finished run as ``config`` says; returns the output directory. Bad input exits with one line."""
     from fallmace.infra.run import run_kind
-    from fallmace.infra.runtime import prepare_mjx_process
+    from fallmace.infra.runtime import enable_gpu_command_buffers, prepare_mjx_process
 
     out = pathlib.Path(config.out) if config.out else config.run_dir / "eval"
     try:
         kind = run_kind(config.run_dir)
+        if kind not in ("ppo", "reflex") and not config.full_body:
+            enable_gpu_command_buffers()  # the abstract model's loops (before the backends start)
         prepare_mjx_process()  # before any JAX computation (docs/rl.md, "The CPU deadlock")
         if kind in ("ppo", "reflex"):
             _evaluate_controller_run(config, kind, out)

@@ -23,7 +23,9 @@ def main(config: TrainConfig) -> pathlib.Path:
     """Run (or resume) a training run as ``config`` says; returns its run directory. Bad input exits with one line per
     problem; so does a run directory that another live process holds."""
     from fallmace.infra.distributed import initialize_from_env
+    from fallmace.infra.runtime import enable_gpu_command_buffers
 
+    enable_gpu_command_buffers()  # before the backends start
     try:
         initialize_from_env()
     except ValueError as e:

@@ -26,6 +26,25 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> pathlib.P
     return target
 
 
+GPU_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+"""The XLA flag that records whole while loops and conditionals into CUDA graphs: a loop's iterations then run on
+the GPU without a launch and a copy of its predicate to the host each (the abstract model's free phase and the
+minibatch updates are such loops; BENCHMARKS.md, "The GPU's iteration"). Ignored on a CPU."""
+
+
+def enable_gpu_command_buffers() -> bool:
+    """Add ``GPU_COMMAND_BUFFERS`` to ``$XLA_FLAGS``, unless it names the flag already (the user's choice) or the
+    backends have started (XLA reads the variable once, then); returns whether it was added. The arithmetic is
+    unchanged: the same kernels, launched from a graph. Call it before the first JAX computation."""
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_gpu_enable_command_buffer" in flags or xla_bridge.backends_are_initialized():
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {GPU_COMMAND_BUFFERS}".strip()
+    return True
+
+
 LAPACK_INLINE_JAXLIB = (0, 11)
 """The first jaxlib line whose batched LAPACK kernels run each batch inline instead of splitting it over XLA's CPU
 thread pool (docs/rl.md, "The CPU deadlock")."""

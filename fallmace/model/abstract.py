@@ -134,9 +134,10 @@ class FallModel:
     integrator: str = struct.field(pytree_node=False, default="euler")
     n_substeps: int = struct.field(pytree_node=False, default=201)
     """Integrator steps of the longest phase: ceil(delta_max / dt) + 1."""
-    unroll: int = struct.field(pytree_node=False, default=1)
+    unroll: int = struct.field(pytree_node=False, default=8)
     """Integrator steps per iteration of the free phase's loop: more means fewer iterations (on a GPU each costs a
-    launch and a sync) for more code; the same arithmetic, the same results."""
+    launch and a sync) for more code; the same arithmetic, the same results (steps past an entry's end are no-ops).
+    8: a MACE iteration 3.4x faster on an H200 than 1, as fast on a CPU (BENCHMARKS.md, "The GPU's iteration")."""
 
     @property
     def n_parts(self) -> int:
