@@ -1,15 +1,23 @@
-"""The action filter of one state in Python floats: a robot's query without numpy's per-call cost.
+"""The action filter and the rescue search of one state: a robot's query without numpy's per-call cost.
 
 ``ActionFilter.filter`` evaluates the whole candidate grid (``n_delta x n_theta2``
 actions around the network's) with numpy; for one state each numpy call costs a
-few microseconds whatever its size, and the grid takes some sixty of them. This
-search gives the same answer from the other end: it visits the candidates in
-the order of their distance to the action (ties by grid index, as ``argmin``
-breaks them) and stops at the first feasible one, computing each delta row's
-free phase and each theta2 column's terms only when a candidate first needs
-them. The arithmetic is ``ActionFilter.outcome``'s, operation for operation, in
-Python floats (IEEE float64 as numpy's), so the two agree but for the rare
-candidate within rounding of a table cell's edge (``tests/test_query.py``).
+few microseconds whatever its size, and the grid takes some sixty of them.
+``OneStateFilter`` gives the same answer from the other end: the nearest
+feasible candidate (least distance to the action, ties by grid index, as
+``argmin`` breaks them), searched row by row in order of the delta distance and
+each row's columns in order of the theta2 distance, until no candidate left can
+be nearer; a delta row's free phase and a theta2 column's terms are computed
+only when a candidate first needs them, and a row with no feasible column is
+passed at once. The arithmetic is ``ActionFilter.outcome``'s, operation for
+operation, in Python floats (IEEE float64 as numpy's), so the two agree but for
+the rare candidate within rounding of a table cell's edge (``tests/test_query.py``).
+
+``OneStateRescue`` is the fallback's rescue search (``ActionFilter.landing`` on
+every successor's whole box) of one state: each rod speed's free phase one
+trajectory in Python floats, the stopper geometry in numpy on the candidates
+that can be safe only; the same arithmetic, so the same answer
+(``tests/test_query_tail.py``).
 """
 
 from __future__ import annotations
@@ -40,7 +48,8 @@ class OneStateFilter:
         self.table = [(float(lo), float(hi - lo)) for lo, hi in zip(f.table_lo, f.table_hi)]
         """(lo, hi - lo) of the kinematic table's axes r1, r2, theta2."""
         _, self.n_r, _, self.n_t = f.occupancy.shape
-        self.occupancy = f.occupancy
+        self.cells = f.occupancy.astype(np.uint8).tobytes()
+        """The occupancy table (edge, r1, r2, theta2) flat, one byte a cell: indexing it costs no numpy call."""
         self.delta_min, self.delta_max = float(f.delta_min), float(f.delta_max)
         self.rdot_max, self.min_rod, self.reach_rate = float(f.rdot_max), float(f.min_rod_length), float(f.reach_rate)
         self.gravity, self.dt, self.n_substeps = float(f.gravity), float(f.dt), int(f.n_substeps)
@@ -60,39 +69,71 @@ class OneStateFilter:
         span_t, span_d = self.theta2_span[c1][c2], self.delta_max - self.delta_min
         theta2 = [min(max(a_t + o * span_t, lo_t), hi_t) for o in self.off_t]
         delta = [min(max(a_d + o * span_d, self.delta_min), self.delta_max) for o in self.off_d]
-        u = np.asarray([((x - a_t) / span_t) ** 2 for x in theta2])
-        w = np.asarray([((x - a_d) / span_d) ** 2 for x in delta])
-        order = np.argsort(np.add.outer(w, u).ravel(), kind="stable").tolist()  # nearest first, ties by grid index
-        if dtheta1 <= 0:  # the fall is already over: every candidate is feasible and safe
-            k = order[0]
-            return theta2[k % len(theta2)], delta[k // len(theta2)], True
-        rows: dict[int, tuple | None] = {}
+        u = [((x - a_t) / span_t) ** 2 for x in theta2]
+        w = [((x - a_d) / span_d) ** 2 for x in delta]
+        n_t, over = len(theta2), dtheta1 <= 0  # over: the fall is already over, every candidate feasible and safe
+        rows: dict[int, tuple] = {}  # the rows that may hold a feasible candidate
         cols: dict[int, tuple | None] = {}
         traj = _Trajectory(self, theta1, dtheta1, r1, a_r if abs(a_r) <= self.rdot_max else 0.0)
         moving = self.successors[c1][c2] and abs(a_r) <= self.rdot_max
         e, hat = self.edge_index[c1][c2], self.theta2_hat[c1][c2]
-        n_t = len(theta2)
-        for k in order:
-            d, j = divmod(k, n_t)
-            if d not in rows:
+        # The nearest feasible candidate: the least (w[d] + u[j], grid index d n_t + j). Rows in order of w, each
+        # row's columns in order of u; a rounded sum never falls below either term, so a row whose w exceeds the best
+        # distance, or the rest of a row past it, holds no better candidate, and a row with no feasible column is
+        # passed at once.
+        by_u = sorted(range(n_t), key=u.__getitem__)
+        n_r, cells, (lo_r2, span_r2) = self.n_r, self.cells, self.table[1]
+        best, best_k = math.inf, -1
+        for d in sorted(range(len(delta)), key=w.__getitem__):
+            wd = w[d]
+            if wd > best:
+                break
+            ends = over  # every column of the row is feasible: the fall is over, or it stops or fails in the free phase
+            if not over:
                 dd = delta[d]
                 moves = (moving and self.delta_min <= dd <= self.delta_max and r1 + min(a_r, 0.0) * dd >= self.min_rod)
                 row = self._row(traj, dd, a_r, t) if moves else None
                 # a row that neither stops nor fails lands nowhere without an edge, a COM above ground, a table cell
-                rows[d] = row if row is not None and (row[0] or (e >= 0 and row[4] > 0 and row[9] >= 0)) else None
-            row = rows[d]
-            if row is None:
-                continue
-            if j not in cols:
-                x = theta2[j]
-                wrapped = math.pi - (math.pi - (x - hat)) % TWO_PI
-                cols[j] = ((math.sin(x), math.cos(x), abs(wrapped), self._index(x, 2, self.n_t))
-                           if lo_t <= x <= hi_t else None)
-            col = cols[j]
-            if col is None:
-                continue
-            if row[0] or (col[2] < row[8] and self._lands(row, col, e)):
-                return theta2[j], delta[d], not row[1]
+                if row is None or not (row[0] or (e >= 0 and row[4] > 0 and row[9] >= 0)):
+                    continue
+                rows[d] = row
+                ends, _, sin_t, cos_t, y1, ydot1, dtheta, _, reach, i_r1 = row
+                cell_r1 = (e * n_r + i_r1) * n_r
+            for j in by_u:
+                dist = wd + u[j]
+                if dist > best:
+                    break
+                k = d * n_t + j
+                if dist == best and k > best_k:
+                    continue
+                if not over:
+                    if j not in cols:
+                        x = theta2[j]
+                        wrapped = math.pi - (math.pi - (x - hat)) % TWO_PI
+                        cols[j] = ((math.sin(x), math.cos(x), abs(wrapped), self._index(x, 2, self.n_t))
+                                   if lo_t <= x <= hi_t else None)
+                    col = cols[j]
+                    if col is None:
+                        continue
+                    if not ends:  # feasible where the stopper lands (ActionFilter.outcome's at_impact), inline:
+                        sin_2, cos_2, wrapped, i_t = col  # in reach, in the table, moving down
+                        if not (wrapped < reach and i_t >= 0):
+                            continue
+                        phi_c = cos_t * cos_2 - sin_t * sin_2
+                        if not phi_c < -1e-6:
+                            continue
+                        r2 = y1 / -phi_c
+                        cell_r2 = (r2 - lo_r2) / span_r2 * n_r  # _index(r2, 1, n_r), tested first: most fail here
+                        if not (r2 > 0 and 0 <= cell_r2 < n_r):
+                            continue
+                        if not ydot1 - r2 * (sin_t * cos_2 + cos_t * sin_2) * dtheta < 0:
+                            continue
+                        if cells[(cell_r1 + int(cell_r2)) * self.n_t + i_t] != 1:
+                            continue
+                best, best_k = dist, k
+        if best_k >= 0:
+            d, j = divmod(best_k, n_t)
+            return theta2[j], delta[d], over or not rows[d][1]
         return a_t, a_d, False
 
     def _row(self, traj, delta: float, rdot: float, t: float):
@@ -118,23 +159,6 @@ class OneStateFilter:
         f = math.floor((x - lo) / span * n) if math.isfinite(x) else -1
         return f if 0 <= f < n else -1
 
-    def _lands(self, row, col, e: int) -> bool:
-        """The stopper of a candidate lands in reach, in the table, moving down (``ActionFilter.outcome``'s
-        ``at_impact``)."""
-        _, _, sin_t, cos_t, y1, ydot1, dtheta, r, reach, i_r1 = row
-        sin_2, cos_2, wrapped, i_t = col
-        phi_c = cos_t * cos_2 - sin_t * sin_2
-        if not (phi_c < -1e-6 and y1 > 0 and wrapped < reach and e >= 0 and i_r1 >= 0 and i_t >= 0):
-            return False
-        r2 = y1 / -phi_c
-        if not r2 > 0:
-            return False
-        phi_s = sin_t * cos_2 + cos_t * sin_2
-        if not ydot1 - r2 * phi_s * dtheta < 0:
-            return False
-        i_r2 = self._index(r2, 1, self.n_r)
-        return i_r2 >= 0 and bool(self.occupancy[e, i_r1, i_r2, i_t])
-
 
 class _Trajectory:
     """The free phase's whole-step states of one state, integrated on demand and frozen at the first stop or
@@ -150,21 +174,179 @@ class _Trajectory:
         s = self.states
         if len(s) <= n and not (self.stopped or self.failed):
             search, rdot = self.search, self.rdot
-            g, dt, euler = search.gravity, search.dt, search.f.integrator == "euler"
+            g, dt, euler, sin, append = search.gravity, search.dt, search.f.integrator == "euler", math.sin, s.append
+            two_rdot, step_r = 2.0 * rdot, dt * rdot  # the step's own first products
             theta, dtheta, r = s[-1]
-            while len(s) <= n:
+            for _ in range(n + 1 - len(s)):
                 if euler:  # inline: the step's arithmetic of OneStateFilter._step
-                    theta, dtheta, r = (theta + dt * dtheta, dtheta + dt * ((g * math.sin(theta) - 2.0 * rdot * dtheta) / r),
-                                        r + dt * rdot)
+                    theta, dtheta, r = theta + dt * dtheta, dtheta + dt * ((g * sin(theta) - two_rdot * dtheta) / r), r + step_r
                 else:
                     theta, dtheta, r = search._step(theta, dtheta, r, rdot, dt)
-                s.append((theta, dtheta, r))
-                if abs(theta) > HALF_PI:
-                    self.failed = True
-                    break
-                if dtheta <= 0:
-                    self.stopped = True
+                append((theta, dtheta, r))
+                if theta > HALF_PI or theta < -HALF_PI or dtheta <= 0:
+                    self.failed = abs(theta) > HALF_PI
+                    self.stopped = not self.failed
                     break
         if n < len(s) - 1:  # before the last integrated step: still falling
             return (*s[n], False, False)
         return (*s[-1], self.stopped, self.failed)
+
+
+class OneStateRescue:
+    """The rescue search's contact phases (``ActionFilter.landing`` on ``ActionFilter.rescue_grid``) for one state:
+    ``landings(c1, theta1, dtheta1, r1, t)``, the same arithmetic as ``landing``'s on the candidates that can be safe
+    (numpy's sin and cos are the C library's, as Python's math). Each rod speed's free phase is one trajectory in
+    Python floats read at the grid's deltas; the stopper geometry runs in numpy on the (rdot, delta) rows that go on
+    with the COM above ground and in the table, and on their reachable columns only."""
+
+    def __init__(self, f, succ: list[list[int]]):
+        """``f``: the ``action_filter.ActionFilter``; ``succ``: each part's successor experts, ascending."""
+        self.f, self.succ = f, succ
+        _, self.n_r, _, self.n_t = f.occupancy.shape
+        self.r_cell = [(lo, hi - lo) for lo, hi in zip(f.table_lo[:2], f.table_hi[:2])]
+        """(lo, hi - lo) of the table's r1 and r2 axes in the table's dtype, as ``ActionFilter._in_table``."""
+        self._grids: dict[int, _RescueGrid] = {}
+
+    def grid(self, c1: int) -> _RescueGrid:
+        """Part c1's rescue grid and its state-free terms (built once)."""
+        g = self._grids.get(c1)
+        if g is None:
+            g = self._grids[c1] = _RescueGrid(self.f, c1, self.succ[c1], self.n_t)
+        return g
+
+    def _free_phases(self, theta: float, dtheta: float, r: float, rdot: float, g: _RescueGrid, moves: list) -> list:
+        """The free phase (``ActionFilter.free_phase``) of each delta that moves, from one trajectory in Python floats
+        (``ActionFilter._scalar_trajectory``): [theta, dtheta, r, stopped, failed] (5 lists of D) at the deltas' ends."""
+        f = self.f
+        dt, euler, sin, grav = f.dt, f.integrator == "euler", math.sin, f.gravity
+        two_rdot, step_r = 2.0 * rdot, dt * rdot  # the step's own first products
+        ths, ws, rs, stops, fails = out = [[], [], [], [], []]
+        k, stopped, failed = 0, False, False
+        for n, h, mv in zip(g.n_whole, g.rest, moves):
+            if mv and not (stopped or failed):
+                if euler:  # inline: ActionFilter._scalar_trajectory's step
+                    for _ in range(n - k):  # the whole steps from the last delta's to this one's
+                        theta, dtheta, r = (theta + dt * dtheta, dtheta + dt * ((grav * sin(theta) - two_rdot * dtheta) / r),
+                                            r + step_r)
+                        if theta > HALF_PI or theta < -HALF_PI or dtheta <= 0:
+                            break
+                else:
+                    for _ in range(n - k):
+                        theta, dtheta, r = (float(v) for v in f._integrate((theta, dtheta, r), rdot, dt))
+                        if theta > HALF_PI or theta < -HALF_PI or dtheta <= 0:
+                            break
+                if n > k:  # the flags where the trajectory stands (frozen from a stop or a failure on)
+                    failed = abs(theta) > HALF_PI
+                    stopped = not failed and dtheta <= 0
+                    k = n
+                if h > 0 and not (stopped or failed):  # the remainder step: this delta's end, not the trajectory's
+                    if euler:
+                        nt, nd, nr = theta + h * dtheta, dtheta + h * ((grav * sin(theta) - two_rdot * dtheta) / r), r + h * rdot
+                    else:
+                        nt, nd, nr = (float(v) for v in f._integrate((theta, dtheta, r), rdot, h))
+                    now_failed = abs(nt) > HALF_PI
+                    for seq, v in zip(out, (nt, nd, nr, not now_failed and nd <= 0, now_failed)):
+                        seq.append(v)
+                    continue
+            ths.append(theta)
+            ws.append(dtheta)
+            rs.append(r)
+            stops.append(stopped)
+            fails.append(failed)
+        return out
+
+    def landings(self, c1: int, theta1: float, dtheta1: float, r1: float, t: float):
+        """The safe candidates of state (c1, theta1, dtheta1 > 0, r1, t) on part c1's grid, by flat index into
+        (S successors, R rdot, D delta, T theta2): (``stop``: the first candidate whose free phase stops (safe, done,
+        no impulse), -1 if none; ``land``: the flat indices (L,) ascending of the candidates whose stopper lands,
+        their impulse (N s), whether the fall ends there, and the state after the impact (theta1, dtheta1, r1, dr1))."""
+        f, g = self.f, self.grid(c1)
+        R, D, T = g.shape[1:]
+        moves = g.moves & (r1 + g.shrink >= f.min_rod_length)  # (R, D)
+        phases = np.array([self._free_phases(theta1, dtheta1, r1, rd, g, mv) for rd, mv in zip(g.rdot_list, moves.tolist())])
+        th, w, r = phases[:, 0], phases[:, 1], phases[:, 2]  # (R, D) each
+        live = moves & (phases[:, 4] == 0)  # moves and does not fail
+        stops = np.flatnonzero(live & (phases[:, 3] != 0))
+        stop = (g.first_s * R * D + int(stops[0])) * T + g.first_t if len(stops) and g.first_s >= 0 else -1
+        cos_t = np.cos(th)
+        y1 = r * cos_t
+        lo, span = self.r_cell[0]
+        cell_r1 = np.floor((r - lo) / span * self.n_r)
+        rows = np.flatnonzero(live & (phases[:, 3] == 0) & (y1 > 0) & (cell_r1 >= 0) & (cell_r1 < self.n_r))  # (L,)
+        empty = np.zeros(0)
+        land = (np.zeros(0, np.int64), empty, np.zeros(0, bool), (empty, empty, empty, empty))
+        if not len(rows):
+            return stop, land
+        # the rows' terms (L,), then the pairs (S, L, T) whose stopper can land in reach; integer gathers throughout
+        sin_t, cos_t, y1, r, w, th, rdot, cell_r1, delta = (
+            z.reshape(-1)[rows] for z in (np.sin(th), cos_t, y1, r, w, th, g.rdot_rd, cell_r1, g.delta_rd))
+        xdot1, ydot1 = rdot * sin_t + r * cos_t * w, rdot * cos_t - r * sin_t * w  # the COM's velocity
+        phi_c = cos_t[None, :, None] * g.cos_2[:, None, :] - sin_t[None, :, None] * g.sin_2[:, None, :]
+        reach = (t + delta) * f.reach_rate
+        s, a, j = np.nonzero((phi_c < -1e-6) & (g.wrapped[:, None, :] < reach[None, :, None]) & g.lands[:, None, :])
+        if not len(s):
+            return stop, land
+        phi_c = phi_c[s, a, j]
+        col = s * T + j
+        sin_2, cos_2 = g.sin_2.reshape(-1)[col], g.cos_2.reshape(-1)[col]
+        r2 = y1[a] / -phi_c
+        phi_s = sin_t[a] * cos_2 + cos_t[a] * sin_2
+        lo, span = self.r_cell[1]
+        cell_r2 = np.floor((r2 - lo) / span * self.n_r)
+        k = np.flatnonzero((r2 > 0) & (ydot1[a] - r2 * phi_s * w[a] < 0) & (cell_r2 >= 0) & (cell_r2 < self.n_r))
+        k = k[f.occupancy[g.edge[s[k]], cell_r1[a[k]].astype(np.int64), cell_r2[k].astype(np.int64), g.cell.reshape(-1)[col[k]]]]
+        if not len(k):
+            return stop, land
+        r2, phi_s, phi_c, col, ak = r2[k], phi_s[k], phi_c[k], col[k], a[k]
+        xdot1, ydot1, w = xdot1[ak], ydot1[ak], w[ak]
+        dx = r2 * phi_s
+        impulse = -(ydot1 - dx * w) / (1.0 / f.mass + dx**2 / f.inertia)
+        new_dtheta = w - dx * impulse / f.inertia
+        new_theta = np.pi - np.mod(np.pi - (th[ak] + g.theta2.reshape(-1)[col] - np.pi), 2 * np.pi)  # to (-pi, pi]
+        new_dr = -(xdot1 * phi_s + (ydot1 + impulse / f.mass) * phi_c)
+        flat = (s[k] * (R * D) + rows[ak]) * T + j[k]
+        return stop, (flat, impulse, new_dtheta <= 0, (new_theta, new_dtheta, r2, new_dr))
+
+    def action(self, c1: int, flat: int) -> tuple[int, np.ndarray]:
+        """(part, action (theta2 rad, delta s, rdot m/s)) of candidate ``flat`` of part c1's grid."""
+        g = self.grid(c1)
+        s, i, d, j = np.unravel_index(flat, g.shape)
+        return int(g.succ[s]), np.array([float(g.theta2[s, j]), float(g.delta[d]), float(g.rdot[i])])
+
+
+class _RescueGrid:
+    """Part c1's rescue grid (``ActionFilter.rescue_grid``: S successors x R rdot x D delta x T theta2) and the terms
+    of ``ActionFilter._phase`` that depend on no state, in its arithmetic."""
+
+    def __init__(self, f, c1: int, succ: list[int], n_t: int):
+        self.succ = np.asarray(succ, np.int64)
+        theta2, delta, rdot = f.rescue_grid(c1, self.succ)
+        self.theta2, self.delta, self.rdot = theta2[:, 0, 0], delta[0, :, 0], rdot[:, 0, 0]  # (S, T), (D,), (R,)
+        theta2, delta, rdot = self.theta2, self.delta, self.rdot
+        self.shape = (len(succ), len(rdot), len(delta), theta2.shape[1])
+        self.per_part = len(rdot) * len(delta) * theta2.shape[1]
+        """Candidates per successor: a flat index over ``shape`` divided by it is the successor's place in ``succ``."""
+        in_box = (theta2 >= f.theta2_lo[c1, self.succ][:, None]) & (theta2 <= f.theta2_hi[c1, self.succ][:, None])
+        in_box &= f.successors[c1, self.succ][:, None]
+        cell = np.floor((theta2 - f.table_lo[2]) / (f.table_hi[2] - f.table_lo[2]) * n_t)
+        in_table = (cell >= 0) & (cell < n_t)
+        edge = f.edge_index[c1, self.succ]
+        self.lands = in_box & in_table & (edge >= 0)[:, None]
+        """(S, T) the columns whose stopper can land: in the box, in the table, on an edge."""
+        self.sin_2, self.cos_2 = np.sin(theta2), np.cos(theta2)
+        self.wrapped = np.abs(np.pi - np.mod(np.pi - (theta2 - f.theta2_hat[c1, self.succ][:, None]), 2 * np.pi))
+        self.cell, self.edge = np.where(in_table, cell, 0).astype(np.int64), np.maximum(edge, 0)
+        """(S, T) each column's theta2 cell in the table; (S,) each successor's edge (0 for none)."""
+        has = np.flatnonzero(in_box.any(-1))
+        self.first_s = int(has[0]) if len(has) else -1
+        self.first_t = int(np.argmax(in_box[has[0]])) if len(has) else -1
+        """The first successor with a column in its box, and that column: the first candidate of a row that stops."""
+        n_whole = np.minimum(np.floor(delta / f.dt + 1e-4), f.n_substeps).astype(np.int64)
+        rest = np.maximum(delta - n_whole * f.dt, 0.0)
+        self.n_whole, self.rest = n_whole.tolist(), np.where(rest > 1e-4 * f.dt, rest, 0.0).tolist()
+        self.rdot_list = rdot.tolist()
+        self.moves = ((delta >= f.delta_min) & (delta <= f.delta_max))[None, :] & (np.abs(rdot) <= f.rdot_max)[:, None]
+        self.shrink = np.minimum(rdot, 0.0)[:, None] * delta[None, :]
+        """(R, D) the rod's change over the phase where it shortens (m): a row moves where r1 + shrink >= min length."""
+        self.rdot_rd = np.broadcast_to(rdot[:, None], self.shrink.shape)
+        self.delta_rd = np.broadcast_to(delta, self.shrink.shape)

@@ -33,15 +33,17 @@ import pathlib
 import numpy as np
 
 from fallmace.deploy.action_filter import ActionFilter
-from fallmace.deploy.one_state import OneStateFilter
+from fallmace.deploy.one_state import OneStateFilter, OneStateRescue
 from fallmace.infra.export_format import EXPORT_FORMAT, read_export
 from fallmace.infra.state_domain import InputError, InputTypeError, check_fields, check_scalars
 
 __all__ = ["InputError", "InputTypeError", "Policy"]
 
 
-RESCUE_CRITIC_CHUNK = 128
-"""Candidates per critic pass of the rescue search (best reward first; it stops once none left can win)."""
+RESCUE_CRITIC_CHUNK = 8
+"""Candidates per critic pass of the rescue search (best reward first; it stops once none left can win): the first
+pass settles nearly every state. Keep it under 32: from about 64 rows OpenBLAS splits the critic's products over
+threads, which on a busy host costs milliseconds a product."""
 
 
 class Policy:
@@ -89,6 +91,7 @@ class Policy:
         """(2, n_parts, n_experts, 3) float64 lo and hi of each edge's action box (theta2, delta, rdot)."""
         self._succ = [[int(e) for e in np.nonzero(row[:n_e])[0]] for row in self.successors]
         """Each part's successor experts, ascending."""
+        self._rescuer = OneStateRescue(self.filter, self._succ)
         self._fallback = bool(meta["action_filter"].get("fallback", False))
         self.actor_gain = float(meta.get("actor_gain", 1.0))  # exports before the field: the plain tanh squash
         self.r_range: tuple[float, float] = (float(self.filter.table_lo[0]), float(self.filter.table_hi[0]))
@@ -212,39 +215,40 @@ class Policy:
         """The fallback's last resort where no successor's filtered action is safe (the JAX policy's
         ``mace._rescue``): each successor's whole box on the rescue grid in one contact phase; of the safe candidates
         the one of the highest one-step value, its reward where the model ends the fall there, else min(reward,
-        max_j V_j(s')). Returns (part, action (3,)), or None where no candidate is safe."""
-        f = self.filter
-        succ = np.asarray(self._succ[int(c1)], np.int64)
-        if not len(succ):
+        max_j V_j(s')), the first of equal maxima in grid order. Returns (part, action (3,)), or None where no
+        candidate is safe. The phases come from ``one_state.OneStateRescue`` (the safe candidates only)."""
+        c1, theta1, dtheta1, r1, t = int(c1), float(theta1), float(dtheta1), float(r1), float(t)
+        if not self._succ[c1]:
             return None
-        e = succ[:, None, None, None]
-        theta2, delta, rdot = f.rescue_grid(int(c1), succ)
-        # One rdot at a time: the free phase of a scalar state and rod speed is one trajectory in Python floats.
-        each = [f.landing(c1, theta1, dtheta1, r1, t, e[:, 0], theta2[:, 0], delta[0], float(rd)) for rd in rdot.ravel()]
-        shape = (len(succ), len(each), delta.shape[1], theta2.shape[-1])
-        stack = lambda z: np.stack([np.broadcast_to(x, (shape[0], *shape[2:])) for x in z], 1)  # noqa: E731
-        safe, done, impulse = (stack([o[i] for o in each]) for i in range(3))
-        th, dth, r, dr = (stack([o[3][i] for o in each]) for i in range(4))
+        if dtheta1 <= 0:  # the fall is already over: every candidate is safe and done, of reward 1: the first
+            return self._rescuer.action(c1, 0)
+        stop, (flat, impulse, done, (th, dth, r, dr)) = self._rescuer.landings(c1, theta1, dtheta1, r1, t)
+        # A candidate that stops in the free phase scores 1, the highest reward; the landings score their reward where
+        # the fall ends, else min(reward, V(s')): the critics run on the next states of those that go on, best reward
+        # first, until none left can reach the best score (a score is at most its reward).
+        best = 1.0 if stop >= 0 else -np.inf
         rew = 1.0 / (1.0 + impulse)
-        score = np.where(safe & done, rew, -np.inf).reshape(-1)
-        # The critics run on the next states of the candidates that go on, best reward first, until no candidate left
-        # can reach the best score (a score is at most its reward): the argmax below is the whole grid's.
-        go_on = np.nonzero((safe & ~done).reshape(-1))[0]
-        go_on = go_on[np.argsort(-rew.reshape(-1)[go_on], kind="stable")]
-        flat_parts = np.broadcast_to(e, shape).reshape(-1)
+        score = np.where(done, rew, -np.inf)
+        if len(score):
+            best = max(best, float(score.max()))
+        go_on = np.flatnonzero(~done)
+        go_on = go_on[np.argsort(-rew[go_on], kind="stable")]
+        g = self._rescuer.grid(c1)
         for k in range(0, len(go_on), RESCUE_CRITIC_CHUNK):
             rows = go_on[k : k + RESCUE_CRITIC_CHUNK]
-            if rew.reshape(-1)[rows[0]] < score.max():
+            if rew[rows[0]] < best:
                 break
-            parts = flat_parts[rows]
-            x = self.features(parts, *(z.reshape(-1)[rows] for z in (th, dth, r, dr)))
+            parts = g.succ[flat[rows] // g.per_part]
+            x = np.zeros((len(rows), self.n_parts + 4))  # features(parts, th, dth, r, dr) of the next states
+            x[np.arange(len(rows)), parts] = 1.0
+            x[:, self.n_parts:] = (np.array([th[rows], r[rows], dr[rows], dth[rows]]).T - self._mid) / self._half
             v_next = np.max(np.where(self.successors[parts][:, : self.n_experts], self.values(x), -np.inf), -1)
-            score[rows] = np.minimum(rew.reshape(-1)[rows], v_next)
-        best = int(np.argmax(score))
-        if not np.isfinite(score[best]):
-            return None
-        pick = lambda z: float(np.broadcast_to(z, shape).reshape(-1)[best])  # noqa: E731
-        return int(np.broadcast_to(e, shape).reshape(-1)[best]), np.array([pick(theta2), pick(delta), pick(rdot)])
+            score[rows] = np.minimum(rew[rows], v_next)
+            best = max(best, float(score[rows].max()))
+        i = int(np.argmax(score)) if len(score) else -1
+        if i >= 0 and np.isfinite(score[i]) and (stop < 0 or score[i] > 1.0 or (score[i] == 1.0 and flat[i] < stop)):
+            return self._rescuer.action(c1, int(flat[i]))
+        return self._rescuer.action(c1, stop) if stop >= 0 else None
 
     def _unit(self, raw):
         """Actor outputs -> their place in the box, in [0, 1] (``mace.unit_action``)."""
