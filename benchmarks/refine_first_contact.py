@@ -23,6 +23,7 @@ from fallmace import paper
 from fallmace.evaluation.compare import evaluate_both
 from fallmace.evaluation.stance_diagnosis import after_first, joined_impulse
 from fallmace.experiment import load_run
+from fallmace.infra.export_format import offsets as grid_offsets
 from fallmace.learning import learner, mace
 from fallmace.model.abstract import Action, action_box, phase, reward
 from fallmace.model.fall import record
@@ -35,8 +36,7 @@ def refined_first_actions(exp, params, states, first_parts, first_actions, windo
     nt, nd, nr = grid
     s = jax.tree.map(jnp.asarray, states)
     lo, hi = (np.asarray(x) for x in action_box(exp.model, s.c1, jnp.asarray(first_parts)))
-    offsets = (np.linspace(-window, window, nt), np.linspace(-window, window, nd),
-               np.linspace(-3 * window, 3 * window, nr))
+    offsets = (grid_offsets(nt, window), grid_offsets(nd, window), grid_offsets(nr, 3 * window))
     axes = []
     for k in range(3):
         shape = [1, 1, 1]
@@ -66,7 +66,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dir", type=pathlib.Path)
     ap.add_argument("--window", type=float, default=0.05, help="half-width of theta2's and delta's grid (box units)")
-    ap.add_argument("--grid", default="7,7,9", help="candidates of theta2, delta and the rod speed")
+    ap.add_argument("--grid", default="7,7,9", help="candidates of theta2, delta and the rod speed (odd: the action "
+                    "itself is the middle one; 1: that component kept)")
     ap.add_argument("--n", type=int, default=1000, help="held-out states per stance")
     args = ap.parse_args()
     grid = tuple(int(x) for x in args.grid.split(","))

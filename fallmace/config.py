@@ -208,6 +208,15 @@ class ActionFilterConfig:
     """At a greedy query (evaluation, the full body, deployment), when the chosen expert's filtered action ends the
     fall on the torso in the abstract model (infeasible, or the body lies flat before it lands), take the
     best-valued successor whose filtered action does not (none: keep the choice). Training's rollouts never fall back."""
+    refine_window: float = 0.05
+    """Half-width (a fraction of each action's range) of the query's local refinement; 0: none. At a greedy query
+    the final action gives way to the best of a refine_n x refine_n grid of (theta2, delta) around it (rdot kept),
+    each candidate scored by its one contact phase in the abstract model: its reward where that contact ends the
+    fall, else min(reward, max_j V_j(s')) (the rescue's score; unsafe candidates never win). The action itself is
+    the middle candidate and stands unless another scores higher. Not the paper's: a documented extension for the
+    landing from two feet (docs/training.md, "Per stance"). Training's rollouts never refine."""
+    refine_n: int = 5
+    """Candidates per axis of the refinement's grid (odd, so that the action itself is one)."""
 
     def __post_init__(self):
         self.validate()
@@ -215,7 +224,8 @@ class ActionFilterConfig:
     def validate(self) -> ActionFilterConfig:
         n = type(self).__name__
         _check(n, "window", self.window, 0.0, 1.0)
-        for field in ("n_theta2", "n_delta"):
+        _check(n, "refine_window", self.refine_window, 0.0, 1.0)
+        for field in ("n_theta2", "n_delta", "refine_n"):
             value = getattr(self, field)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1 or value > 201 or value % 2 == 0:
                 raise ValueError(f"{n}.{field} must be an odd integer in [1, 201]; got {value!r}")
@@ -252,7 +262,7 @@ class LearnerConfig:
     """Iterations over which the temperature falls linearly to the floor."""
     action_noise: float = 0.2
     """Gaussian exploration noise on the chosen actor's output, as a fraction of each action's range."""
-    actor_gain: float = 1.0
+    actor_gain: float = 1.15
     """g of the actors' squash into each expert's box, lo + clip((g tanh(z) + 1) / 2, 0, 1) (hi - lo): 1 is the
     plain tanh squash, which reaches the box's faces only as z runs to infinity, so CACLA's regression falls short
     of the DP's actions on a face (the rod speed at its limit, from two feet; docs/training.md, "Per stance"); g > 1

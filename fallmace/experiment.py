@@ -180,6 +180,10 @@ def load_run(run_dir: str | pathlib.Path, cache_dir: str | None = None) -> Train
     return TrainedRun(run_dir=run_dir, experiment=exp, params=load_policy(run_dir / POLICY_FILE, exp))
 
 
+EXPORTED_BEFORE_REFINE = {"refine_window": 0.0, "refine_n": 5}
+"""The action filter's refinement fields as an export made before them reads them: no refinement."""
+
+
 def load_policy(path: str | pathlib.Path, exp: Experiment) -> dict:
     """The network parameters of a policy export for ``exp``'s network; refused if exported for another robot or
     another action filter."""
@@ -190,8 +194,9 @@ def load_policy(path: str | pathlib.Path, exp: Experiment) -> dict:
     if meta["robot"] != exp.spec.name or meta["parts"] != list(exp.spec.part_names):
         raise ValueError(f"{path} was exported for robot {meta['robot']!r} with parts {meta['parts']}, "
                          f"not {exp.spec.name!r} with {list(exp.spec.part_names)}")
-    if meta["action_filter"] != dataclasses.asdict(exp.config.action_filter):
-        raise ValueError(f"{path} was exported with action filter {meta['action_filter']}, but the run's "
+    exported = EXPORTED_BEFORE_REFINE | meta["action_filter"]  # exports before the refinement: none
+    if exported != dataclasses.asdict(exp.config.action_filter):
+        raise ValueError(f"{path} was exported with action filter {exported}, but the run's "
                          f"{CONFIG_FILE} says {dataclasses.asdict(exp.config.action_filter)}")
     if float(meta.get("actor_gain", 1.0)) != exp.config.learner.actor_gain:  # exports before the field: 1
         raise ValueError(f"{path} was exported with actor gain {meta.get('actor_gain', 1.0)}, but the run's "

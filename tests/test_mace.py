@@ -134,7 +134,7 @@ def test_export_parity_and_numpy_only(net, params, spec, model, tmp_path):
     s = s.replace(t=jax.random.uniform(jax.random.key(12), s.t.shape, maxval=0.4))
     n = jax.tree.map(np.asarray, s)
     args = (n.c1, n.theta1, n.dtheta1, n.r1, n.dr1, n.t)
-    raw_net = mace.make_mace(model, spec.n_experts, ActionFilterConfig(window=0.0, fallback=False))
+    raw_net = mace.make_mace(model, spec.n_experts, ActionFilterConfig(window=0.0, fallback=False, refine_window=0.0))
     part, raw_action, _ = mace.act(raw_net, model, params, s)
     np_part, np_raw = policy(*args, apply_filter=False)
     np.testing.assert_array_equal(np_part, np.asarray(part))
@@ -171,7 +171,8 @@ def test_the_actor_gain_reaches_the_box_faces_in_jax_and_numpy(params, spec, mod
 
     raw = jnp.asarray([-4.0, -2.0, 0.0, 2.0, 4.0])
     plain = mace.make_mace(model, spec.n_experts)
-    gained = mace.make_mace(model, spec.n_experts, ActionFilterConfig(window=0.0, fallback=False), actor_gain=1.15)
+    gained = mace.make_mace(model, spec.n_experts, ActionFilterConfig(window=0.0, fallback=False, refine_window=0.0),
+                            actor_gain=1.15)
     u1, u2 = np.asarray(mace.unit_action(plain, raw)), np.asarray(mace.unit_action(gained, raw))
     assert 0.0 < u1.min() and u1.max() < 1.0 and u1[2] == 0.5
     assert u2[0] == 0.0 and u2[-1] == 1.0 and u2[2] == 0.5
@@ -186,11 +187,12 @@ def test_the_actor_gain_reaches_the_box_faces_in_jax_and_numpy(params, spec, mod
     np.testing.assert_array_equal(np_part, np.asarray(part))
     going = np_part >= 0
     np.testing.assert_allclose(np_action[going], np.asarray(action.as_array())[going], atol=1e-5)
-    filt = ActionFilterConfig(window=0.0, fallback=False)
+    filt = ActionFilterConfig(window=0.0, fallback=False, refine_window=0.0)
     same = TrainConfig(action_filter=filt, learner=dataclasses.replace(LearnerConfig(), actor_gain=1.15))
     load_policy(path, types.SimpleNamespace(spec=spec, config=same))
+    plain_gain = TrainConfig(action_filter=filt, learner=dataclasses.replace(LearnerConfig(), actor_gain=1.0))
     with pytest.raises(ValueError, match="exported with actor gain 1.15"):
-        load_policy(path, types.SimpleNamespace(spec=spec, config=TrainConfig(action_filter=filt)))
+        load_policy(path, types.SimpleNamespace(spec=spec, config=plain_gain))
     with pytest.raises(ValueError, match="LearnerConfig.actor_gain must be in"):
         LearnerConfig(actor_gain=0.5)
 

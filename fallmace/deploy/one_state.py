@@ -53,6 +53,16 @@ class OneStateFilter:
         self.delta_min, self.delta_max = float(f.delta_min), float(f.delta_max)
         self.rdot_max, self.min_rod, self.reach_rate = float(f.rdot_max), float(f.min_rod_length), float(f.reach_rate)
         self.gravity, self.dt, self.n_substeps = float(f.gravity), float(f.dt), int(f.n_substeps)
+        self._last: _Trajectory | None = None
+
+    def trajectory(self, theta: float, dtheta: float, r: float, rdot: float) -> _Trajectory:
+        """The free phase's trajectory of the state at rod speed ``rdot``: the last one asked for where it is the
+        same (the query's refinement reads the filter's on from where the filter left it), else a new one."""
+        last = self._last
+        if last is not None and last.rdot == rdot and last.states[0] == (theta, dtheta, r):
+            return last
+        self._last = _Trajectory(self, theta, dtheta, r, rdot)
+        return self._last
 
     def _step(self, theta, dtheta, r, rdot, h):
         """One integrator step of length h (``ActionFilter._integrate``)."""
@@ -74,7 +84,7 @@ class OneStateFilter:
         n_t, over = len(theta2), dtheta1 <= 0  # over: the fall is already over, every candidate feasible and safe
         rows: dict[int, tuple] = {}  # the rows that may hold a feasible candidate
         cols: dict[int, tuple | None] = {}
-        traj = _Trajectory(self, theta1, dtheta1, r1, a_r if abs(a_r) <= self.rdot_max else 0.0)
+        traj = self.trajectory(theta1, dtheta1, r1, a_r if abs(a_r) <= self.rdot_max else 0.0)
         moving = self.successors[c1][c2] and abs(a_r) <= self.rdot_max
         e, hat = self.edge_index[c1][c2], self.theta2_hat[c1][c2]
         # The nearest feasible candidate: the least (w[d] + u[j], grid index d n_t + j). Rows in order of w, each

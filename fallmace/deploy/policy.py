@@ -34,6 +34,7 @@ import numpy as np
 
 from fallmace.deploy.action_filter import ActionFilter
 from fallmace.deploy.one_state import OneStateFilter, OneStateRescue
+from fallmace.deploy.refine import OneStateRefinement, Refinement
 from fallmace.infra.export_format import EXPORT_FORMAT, read_export
 from fallmace.infra.state_domain import InputError, InputTypeError, check_fields, check_scalars
 
@@ -93,6 +94,13 @@ class Policy:
         """Each part's successor experts, ascending."""
         self._rescuer = OneStateRescue(self.filter, self._succ)
         self._fallback = bool(meta["action_filter"].get("fallback", False))
+        refine_window = float(meta["action_filter"].get("refine_window", 0.0))  # exports before the field: none
+        refine_n = meta["action_filter"].get("refine_n", 5)
+        self._refine = Refinement(self, refine_window, refine_n) if refine_window > 0 else None
+        """The query's local refinement of a batch (``refine.Refinement``), None where the export has none."""
+        self._one_refine = (OneStateRefinement(self, refine_window, refine_n, self._one_filter or OneStateFilter(self.filter))
+                            if refine_window > 0 else None)
+        """The same for one state in Python floats (``refine.OneStateRefinement``)."""
         self.actor_gain = float(meta.get("actor_gain", 1.0))  # exports before the field: the plain tanh squash
         self.r_range: tuple[float, float] = (float(self.filter.table_lo[0]), float(self.filter.table_hi[0]))
         """(lo, hi) rod lengths (m) the robot's kinematic tables cover; from an r1 far outside, no stopper lands."""
@@ -146,8 +154,10 @@ class Policy:
         The inputs are checked first (``check_inputs``): a bad one raises ``InputError`` and no action is returned.
         With the filter, and the export's ``action_filter.fallback``, a choice whose filtered action would end the
         fall on the torso in the abstract model gives way to the best-valued successor whose action does not (the
-        JAX policy's ``mace._safe_choice``). Only the chosen expert's actor runs, and only the states that need the
-        fallback try the other experts, in the order of their values."""
+        JAX policy's ``mace._safe_choice``); with the export's ``action_filter.refine_window`` the final action then
+        gives way to the best of its local grid (``refine.Refinement``, the JAX policy's ``mace.refine``). Only the
+        chosen expert's actor runs, and only the states that need the fallback try the other experts, in the order of
+        their values."""
         if self._one_filter is not None or not apply_filter:  # one state in Python numbers: a robot's query
             one = check_scalars(dict(c1=c1, theta1=theta1, dtheta1=dtheta1, r1=r1, dr1=dr1, t=t), self.n_parts)
             if one is not None:
@@ -185,7 +195,10 @@ class Policy:
                     rescued = self._rescue(*(z[i] for z in state))
                     if rescued is not None:
                         part[i], action[i] = rescued
-        return np.where(has, part, -1).reshape(shape), action.reshape(*shape, 3)
+        part = np.where(has, part, -1)
+        if apply_filter and self._refine is not None:
+            action = self._refine(c1, theta1, dtheta1, r1, t, part, action)
+        return part.reshape(shape), action.reshape(*shape, 3)
 
     def _one(self, c1: int, theta1: float, dtheta1: float, r1: float, dr1: float, t: float, apply_filter: bool):
         """``__call__`` of one state, the same arithmetic without the batch's bookkeeping: the chosen expert's actor
@@ -209,6 +222,9 @@ class Policy:
                 rescued = self._rescue(c1, theta1, dtheta1, r1, t)
                 if rescued is not None:
                     part, action = rescued
+        if has and apply_filter and self._one_refine is not None:
+            a_t, a_d, a_r = (float(x) for x in action)
+            action = np.array([*self._one_refine(c1, theta1, dtheta1, r1, t, int(part), a_t, a_d, a_r), a_r])
         return np.asarray(part if has else -1), action
 
     def _rescue(self, c1, theta1, dtheta1, r1, t) -> tuple[int, np.ndarray] | None:

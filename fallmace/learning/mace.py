@@ -26,7 +26,7 @@ import numpy as np
 from flax import struct
 
 from fallmace.config import ActionFilterConfig
-from fallmace.learning.action_filter import box_grid, filter_action, filter_action_outcome
+from fallmace.learning.action_filter import box_grid, candidates, filter_action, filter_action_outcome
 from fallmace.model.abstract import Action, FallModel, FallState, action_box, phase, reward
 
 HIDDEN_CRITIC = 32
@@ -220,8 +220,42 @@ def act(net: MACE, model: FallModel, params, state: FallState, key=None, tempera
         action = Action.from_array(chosen)
         if net.action_filter.window > 0:
             action, _ = filter_action(model, net.action_filter, state, part, action)
+    if key is None and net.action_filter.refine_window > 0:
+        action = refine(net, model, params["critic"], state, part, action)
     part = jnp.where(mask.any(-1), part, -1).astype(jnp.int32)
     return part, action, v
+
+
+def one_step_score(net: MACE, model: FallModel, critic_params, nxt: FallState, tr):
+    """A candidate action's one-step value, the rescue's and the refinement's score: its contact's reward where the
+    abstract model ends the fall there, else min(reward, max_j V_j(s')) over the next state's successors (-inf
+    where it has none); -inf where the action is not safe (infeasible, or the body lies flat before the stopper
+    lands). ``nxt`` and ``tr``: ``phase``'s next states and transitions."""
+    r = reward(tr.impulse)
+    score = jnp.where(tr.done, r, jnp.minimum(r, jnp.max(masked_values(model, net, critic_params, nxt), -1)))
+    return jnp.where(tr.feasible & ~tr.failed, score, -jnp.inf)
+
+
+def refine(net: MACE, model: FallModel, critic_params, state: FallState, part, action: Action) -> Action:
+    """``ActionFilterConfig.refine_window``: each state's action for contact ``part`` (...,) replaced by the best of
+    the refine_n x refine_n grid of (theta2, delta) around it (clipped to the box, rdot kept), by
+    ``one_step_score``; the action itself (the middle candidate) stands unless another scores higher, ties going
+    to the first in (delta, theta2) order. Where ``part`` is -1 the action is returned as it is."""
+    cfg = net.action_filter
+    grid_cfg = dataclasses.replace(cfg, window=cfg.refine_window, n_theta2=cfg.refine_n, n_delta=cfg.refine_n)
+    c2 = jnp.maximum(part, 0)
+    theta2, delta, _ = candidates(model, grid_cfg, state.c1, c2, action)  # (..., 1, n), (..., n, 1)
+    grid = lambda x: jnp.asarray(x)[..., None, None]  # noqa: E731
+    nxt, tr = phase(model, jax.tree.map(grid, state), grid(c2), Action(theta2, delta, grid(action.rdot)))
+    n = cfg.refine_n
+    score = one_step_score(net, model, critic_params, nxt, tr).reshape(*tr.feasible.shape[:-2], n * n)
+    best = jnp.argmax(score, -1)
+    middle = (n // 2) * n + n // 2
+    better = (part >= 0) & (jnp.take_along_axis(score, best[..., None], -1)[..., 0] > score[..., middle])
+    pick = lambda x: jnp.take_along_axis(jnp.broadcast_to(x, tr.feasible.shape).reshape(score.shape),  # noqa: E731
+                                         best[..., None], -1)[..., 0]
+    return Action(theta2=jnp.where(better, pick(theta2), action.theta2), delta=jnp.where(better, pick(delta), action.delta),
+                  rdot=action.rdot)
 
 
 def _safe_choice(net: MACE, model: FallModel, state: FallState, mask, v, acts, critic_params=None):
@@ -300,11 +334,9 @@ def _rescue_one(net: MACE, model: FallModel, critic_params, state: FallState, ma
     experts = jnp.arange(net.n_experts)
     theta2, delta, rdot = box_grid(model, state.c1, experts)  # (n, 1, 1, T), (n, 1, D, 1), (R, 1, 1)
     nxt, tr = phase(model, state, experts[:, None, None, None], Action(theta2, delta, rdot))
-    r = reward(tr.impulse)
-    score = jnp.where(tr.done, r, jnp.minimum(r, jnp.max(masked_values(model, net, critic_params, nxt), -1)))
-    safe = mask[:, None, None, None] & tr.feasible & ~tr.failed
+    score = jnp.where(mask[:, None, None, None], one_step_score(net, model, critic_params, nxt, tr), -jnp.inf)
     flat = lambda x: jnp.broadcast_to(x, tr.feasible.shape).reshape(-1)  # noqa: E731
-    score = flat(jnp.where(safe, score, -jnp.inf))
+    score = flat(score)
     best = jnp.argmax(score)
     pick = lambda x: flat(x)[best]  # noqa: E731
     part = pick(experts[:, None, None, None]).astype(jnp.int32)

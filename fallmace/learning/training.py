@@ -94,7 +94,9 @@ def iteration_key(key, iteration: int, stacked: bool):
 
 
 MACE_RUN = RunSpec(kind="mace", config_cls=TrainConfig, command="fallmace train", volatile=("run",),
-                   resumable=("learner.iterations",), added_later=(("learner.actor_gain", 1.0),),
+                   resumable=("learner.iterations",),
+                   added_later=(("learner.actor_gain", 1.0), ("action_filter.refine_window", 0.0),
+                                ("action_filter.refine_n", 5)),
                    migrate=migrate_run_fields)
 """A MACE training run's lifecycle (``infra.run``): ``--resume`` may change only ``--learner.iterations``."""
 
