@@ -207,6 +207,7 @@ def test_the_fallback_never_keeps_a_torso_impact_that_another_expert_avoids(net,
     from fallmace.model.abstract import Action, phase
 
     s = random_states(spec, 400, seed=21)
+    net = net.replace(action_filter=dataclasses.replace(net.action_filter, refine_window=0.0))  # the fallback alone
     plain = net.replace(action_filter=dataclasses.replace(net.action_filter, fallback=False))
     outcome = jax.jit(lambda p, x: mace.act(net, model, p, x)[:2])
     outcome_plain = jax.jit(lambda p, x: mace.act(plain, model, p, x)[:2])

@@ -134,18 +134,30 @@ class FallModel:
     integrator: str = struct.field(pytree_node=False, default="euler")
     n_substeps: int = struct.field(pytree_node=False, default=201)
     """Integrator steps of the longest phase: ceil(delta_max / dt) + 1."""
-    unroll: int = struct.field(pytree_node=False, default=8)
+    unroll: int = struct.field(pytree_node=False, default=1)
     """Integrator steps per iteration of the free phase's loop: more means fewer iterations (on a GPU each costs a
     launch and a sync) for more code; the same arithmetic, the same results (steps past an entry's end are no-ops).
-    8: a MACE iteration 3.4x faster on an H200 than 1, as fast on a CPU (BENCHMARKS.md, "The GPU's iteration")."""
+    ``make_model`` takes ``free_phase_unroll()``: 8 on a GPU, 1 on a CPU."""
 
     @property
     def n_parts(self) -> int:
         return self.successors.shape[0]
 
 
+GPU_FREE_PHASE_UNROLL = 8
+"""``FallModel.unroll`` on a GPU: a MACE iteration 3.4x faster on an H200 than at 1 (4.8x with XLA's command
+buffers; BENCHMARKS.md, "The GPU's iteration"). On a CPU a loop iteration costs nothing to launch and the unrolled
+body only lengthens compilation, so there it is 1."""
+
+
+def free_phase_unroll() -> int:
+    """``FallModel.unroll`` for JAX's default backend: ``GPU_FREE_PHASE_UNROLL`` on a GPU, else 1."""
+    return GPU_FREE_PHASE_UNROLL if jax.default_backend() in ("gpu", "cuda", "rocm") else 1
+
+
 def make_model(spec: RobotSpec, tables: KinematicTables, config: ModelConfig = ModelConfig()) -> FallModel:
-    """The abstract model of a robot: its derived spec, its tables and the model settings."""
+    """The abstract model of a robot: its derived spec, its tables and the model settings; the free phase's unroll
+    for the backend (``free_phase_unroll``)."""
     n = len(spec.parts)
     edge_index = np.full((n, n), -1, np.int32)
     lo, hi = np.zeros((n, n)), np.zeros((n, n))
@@ -163,7 +175,7 @@ def make_model(spec: RobotSpec, tables: KinematicTables, config: ModelConfig = M
         table_lo=jnp.asarray([tc.r_min, tc.r_min, tc.theta2_min], f),
         table_hi=jnp.asarray([tc.r_max, tc.r_max, tc.theta2_max], f),
         dt=config.dt, integrator=config.integrator,
-        n_substeps=int(np.ceil(config.delta_max / config.dt - 1e-9)) + 1,
+        n_substeps=int(np.ceil(config.delta_max / config.dt - 1e-9)) + 1, unroll=free_phase_unroll(),
     )
 
 
