@@ -76,6 +76,21 @@ class OneStateRefinement:
         self.mass, self.inertia = float(f.mass), float(f.inertia)
         self.succ = [[e for e in range(policy.n_experts) if row[e]] for row in policy.successors.tolist()]
         """Each part's successor experts: the next state's critics that count."""
+        k_s, b_s, k_h, b_h, _, b_o = policy._critic
+        h = k_h.shape[1] // policy.n_experts
+        k_o = [policy.critic["out"][0][e, :, 0] for e in range(policy.n_experts)]
+        self.critics = []
+        """Per part: the fused critics of its successors only, (k_s, b_s, k_h, b_h, k_out, b_out) as
+        ``Policy.values`` multiplies them, or None where it has none."""
+        for succ in self.succ:
+            if not succ:
+                self.critics.append(None)
+                continue
+            cols = np.concatenate([np.arange(e * h, (e + 1) * h) for e in succ])
+            out = np.zeros((len(succ) * h, len(succ)))
+            for i, e in enumerate(succ):
+                out[i * h:(i + 1) * h, i] = k_o[e]
+            self.critics.append((k_s, b_s, np.ascontiguousarray(k_h[:, cols]), b_h[cols], out, b_o[succ]))
 
     def __call__(self, c1: int, theta1: float, dtheta1: float, r1: float, t: float, part: int, a_t: float, a_d: float,
                  a_r: float) -> tuple[float, float]:
@@ -151,15 +166,17 @@ class OneStateRefinement:
         # A score is at most its reward: only the candidates that go on and could reach the best need the critics
         # (the middle one always, whose score the choice is against; equal rewards too, for argmax's order).
         go_on = [(k, rew, nxt) for k, rew, done, nxt in rows if not done and (rew >= best_done or k == self.middle)]
-        succ = self.succ[part]
-        if go_on and succ:
+        critics = self.critics[part]
+        if go_on and critics is not None:
             p = self.policy
             # The features of the next states as Policy.features builds them (the one-hot of the new contact, then
-            # theta1, r1, dr1, dtheta1 normalised), without its broadcasting.
+            # theta1, r1, dr1, dtheta1 normalised), without its broadcasting; the successors' critics alone.
             x = np.zeros((len(go_on), p.n_parts + 4))
             x[:, part] = 1.0
             x[:, p.n_parts:] = (np.array([(g[2][0], g[2][2], g[2][3], g[2][1]) for g in go_on]) - p._mid) / p._half
-            for (k, rew, _), best_v in zip(go_on, p.values(x)[:, succ].max(-1).tolist()):
+            k_s, b_s, k_h, b_h, k_out, b_out = critics
+            v = np.tanh(np.tanh(x @ k_s + b_s) @ k_h + b_h) @ k_out + b_out
+            for (k, rew, _), best_v in zip(go_on, v.max(-1).tolist()):
                 score[k] = min(rew, best_v)
         if not score:
             return a_t, a_d
