@@ -13,8 +13,12 @@ import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 TINY = ["--preset", "quick", "--learner.iterations", "4", "--learner.eval-every", "2", "--learner.eval-states", "10",
-        "--learner.checkpoint-every", "3", "--n-tuples", "100", "--n-test", "20", "--no-progress"]
-"""conftest.tiny_run's settings: the 2-seed run's first seed is compared with it."""
+        "--learner.checkpoint-every", "3", "--n-tuples", "100", "--n-test", "20", "--no-progress",
+        "--learner.actor-gain", "1.0", "--action-filter.refine-window", "0.0"]
+"""conftest.tiny_run's settings: the 2-seed run's first seed is compared with it. The plain squash and no query
+refinement (the paper's network and query): four iterations of fine-tuning in MJX lower the impulse of this
+run's greedy falls (tests/test_finetune.py), not of the refined query's; tests/test_refine.py covers the
+refinement."""
 
 
 class Job:

@@ -243,6 +243,8 @@ def test_the_rescue_finds_a_safe_action_where_no_expert_has_one(net, params, spe
     """Where no successor's filtered action is safe, the rescue searches every successor's whole box: its choice is
     safe wherever some candidate of the grid is, and it is the candidate of the highest one-step value (brute force
     over the grid, expert by expert); the numpy policy makes the same choice on nearly all of those states."""
+    import dataclasses
+
     from fallmace.deploy.policy import Policy
     from fallmace.learning.action_filter import box_grid
     from fallmace.learning.checkpoint import export_policy
@@ -250,6 +252,7 @@ def test_the_rescue_finds_a_safe_action_where_no_expert_has_one(net, params, spe
 
     s = random_states(spec, 300, seed=31)
     s = s.replace(t=jax.random.uniform(jax.random.key(32), s.t.shape, maxval=0.4))
+    net = net.replace(action_filter=dataclasses.replace(net.action_filter, refine_window=0.0))  # the rescue alone
     act = jax.jit(lambda p, x, rescue: mace.act(net, model, p, x, rescue=rescue)[:2], static_argnums=2)
     part, action = act(params, s, True)
     part0, action0 = act(params, s, False)
