@@ -141,6 +141,22 @@ def model(spec, tables):
 
 
 @pytest.fixture(scope="session")
+def untrained_policy(spec, model, tmp_path_factory):
+    """The numpy ``Policy`` export of an untrained MACE network (key 3): it chooses badly often."""
+    import jax
+    import numpy as np
+
+    from fallmace.deploy.policy import Policy
+    from fallmace.learning import mace
+    from fallmace.learning.checkpoint import export_policy
+
+    net = mace.make_mace(model, spec.n_experts)
+    path = tmp_path_factory.mktemp("untrained_policy") / "policy.npz"
+    export_policy(path, jax.tree.map(np.asarray, net.init(jax.random.key(3))), spec, model, net)
+    return Policy.load(path)
+
+
+@pytest.fixture(scope="session")
 def scene(spec):
     """The BioloidGP's MJX scene. One object for the session: the rollouts are jitted with the scene as a static
     argument (hashed by identity), so the tests that share it share their compiled code."""

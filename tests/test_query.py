@@ -7,21 +7,15 @@ import numpy as np
 import pytest
 
 from fallmace.infra.state_domain import check_fields, check_scalars
-from fallmace.learning import mace
 from fallmace.model.abstract import Action, phase
 from fallmace.model.initial import make_start_distribution, sample_initial_states
 
 
 @pytest.fixture(scope="module")
-def policy(spec, model, tmp_path_factory):
-    """The numpy export of an untrained network: it chooses badly often, so the filter and the fallback work hard."""
-    from fallmace.deploy.policy import Policy
-    from fallmace.learning.checkpoint import export_policy
-
-    net = mace.make_mace(model, spec.n_experts)
-    path = tmp_path_factory.mktemp("query") / "policy.npz"
-    export_policy(path, jax.tree.map(np.asarray, net.init(jax.random.key(3))), spec, model, net)
-    return Policy.load(path)
+def policy(untrained_policy):
+    """The numpy export of an untrained network (``conftest.untrained_policy``): it chooses badly often, so the
+    filter, the fallback and the rescue work hard."""
+    return untrained_policy
 
 
 def random_rows(spec, n: int, seed: int) -> list[tuple]:

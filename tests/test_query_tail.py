@@ -3,24 +3,15 @@
 the critic on every candidate, and the one-state filter's row-by-row search against the nearest-first order of the
 whole grid; on states where an untrained network's choices need them."""
 
-import jax
 import numpy as np
 import pytest
 
-from fallmace.learning import mace
-
 
 @pytest.fixture(scope="module")
-def policy(spec, model, tmp_path_factory):
-    """The numpy export of an untrained network: it chooses badly often, so the fallback tries every expert and
-    the rescue runs."""
-    from fallmace.deploy.policy import Policy
-    from fallmace.learning.checkpoint import export_policy
-
-    net = mace.make_mace(model, spec.n_experts)
-    path = tmp_path_factory.mktemp("query_tail") / "policy.npz"
-    export_policy(path, jax.tree.map(np.asarray, net.init(jax.random.key(3))), spec, model, net)
-    return Policy.load(path)
+def policy(untrained_policy):
+    """The numpy export of an untrained network (``conftest.untrained_policy``): it chooses badly often, so the
+    filter, the fallback and the rescue work hard."""
+    return untrained_policy
 
 
 def random_rows(spec, n: int, seed: int) -> list[tuple]:

@@ -146,17 +146,22 @@ class OneStateFilter:
             return theta2[j], delta[d], over or not rows[d][1]
         return a_t, a_d, False
 
-    def _row(self, traj, delta: float, rdot: float, t: float):
-        """A delta candidate's free phase: (stopped or failed, failed, theta, dtheta, r, reach bound, r1 index) ."""
+    def free_end(self, traj, delta: float):
+        """(theta, dtheta, r, stopped, failed) after the free phase of ``delta`` s: its whole steps read off the
+        trajectory, then the remainder step (``ActionFilter.free_phase``)."""
         n_whole = min(math.floor(delta / self.dt + 1e-4), self.n_substeps)
         rest = max(delta - n_whole * self.dt, 0.0)
         rest = rest if rest > 1e-4 * self.dt else 0.0
         theta, dtheta, r, stopped, failed = traj.at(n_whole)
         if not (stopped or failed) and rest > 0:
-            nt, nd, nr = self._step(theta, dtheta, r, traj.rdot, rest)
-            failed = abs(nt) > HALF_PI
-            stopped = not failed and nd <= 0
-            theta, dtheta, r = nt, nd, nr
+            theta, dtheta, r = self._step(theta, dtheta, r, traj.rdot, rest)
+            failed = abs(theta) > HALF_PI
+            stopped = not failed and dtheta <= 0
+        return theta, dtheta, r, stopped, failed
+
+    def _row(self, traj, delta: float, rdot: float, t: float):
+        """A delta candidate's free phase: (stopped or failed, failed, theta, dtheta, r, reach bound, r1 index) ."""
+        theta, dtheta, r, stopped, failed = self.free_end(traj, delta)
         sin_t, cos_t = math.sin(theta), math.cos(theta)
         y1 = r * cos_t
         ydot1 = rdot * cos_t - r * sin_t * dtheta

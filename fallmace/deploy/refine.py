@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from fallmace.deploy.one_state import HALF_PI, TWO_PI, OneStateFilter
+from fallmace.deploy.one_state import TWO_PI, OneStateFilter
 from fallmace.infra.export_format import offsets
 
 
@@ -115,7 +115,7 @@ class OneStateRefinement:
         for d, dd in enumerate(delta):
             if not (moving and s.delta_min <= dd <= s.delta_max and r1 + min(a_r, 0.0) * dd >= s.min_rod):
                 continue  # the candidate does not move: infeasible
-            theta, dth, r, stopped, failed = self._free(traj, dd)
+            theta, dth, r, stopped, failed = s.free_end(traj, dd)
             if failed:
                 continue
             if stopped:  # the fall ends in the free phase: every candidate in the box is safe, no impulse, reward 1
@@ -144,20 +144,6 @@ class OneStateRefinement:
                        -(xdot1 * phi_s + (ydot1 + jmp / m) * phi_c))
                 rows.append((d * len(cols) + j, 1.0 / (1.0 + jmp), new_dtheta <= 0, nxt))
         return self._best(rows, part, theta2, delta, a_t, a_d)
-
-    def _free(self, traj, delta: float):
-        """(theta, dtheta, r, stopped, failed) after the free phase of ``delta`` s: its whole steps read off the
-        trajectory, then the remainder step (``ActionFilter.free_phase``)."""
-        s = self.s
-        n_whole = min(math.floor(delta / s.dt + 1e-4), s.n_substeps)
-        rest = max(delta - n_whole * s.dt, 0.0)
-        rest = rest if rest > 1e-4 * s.dt else 0.0
-        theta, dtheta, r, stopped, failed = traj.at(n_whole)
-        if not (stopped or failed) and rest > 0:
-            theta, dtheta, r = s._step(theta, dtheta, r, traj.rdot, rest)
-            failed = abs(theta) > HALF_PI
-            stopped = not failed and dtheta <= 0
-        return theta, dtheta, r, stopped, failed
 
     def _best(self, rows, part, theta2, delta, a_t, a_d):
         """The grid's best by score, the action itself where nothing scores higher than it."""
